@@ -1,0 +1,1 @@
+"""Actors own the simulation and acting: the MuJoCo env, the actor process, the mask client."""

@@ -1,0 +1,1 @@
+"""Configs, launching, and the ``gcrl`` command line."""

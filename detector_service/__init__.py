@@ -1,0 +1,1 @@
+"""Detection: the batched mask service over Zenoh and its pluggable backends."""

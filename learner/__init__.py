@@ -1,0 +1,1 @@
+"""Optimisation: the PPO update, the policy network, the learner process."""

@@ -1,0 +1,273 @@
+"""The system's config: one typed section per role, shared by every process.
+
+A run is configured by one TOML file (see ``deploy/configs/``) whose tables are the
+sections below; every process of the run loads the same file, so the actors, the
+detector and the learner always agree. ``gcrl config`` prints every key with its help.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from protocol.configuration import ConfigError, setting
+
+TRAIN_OBJECTS = ("apple", "block", "donut", "flask", "rubber_duck")
+OOD_OBJECTS = ("banana", "alarm_clock", "cup")
+ALL_OBJECTS = TRAIN_OBJECTS + OOD_OBJECTS
+DEFAULT_PROMPTS = {name: name.replace("_", " ") for name in ALL_OBJECTS}
+
+GoalMode = Literal["onehot", "image", "mask"]
+MaskSource = Literal["gt", "external"]
+MaskStyle = Literal["bbox", "paper_code"]
+Control = Literal["joint_velocity", "ee_delta"]
+
+
+def resolve_objects(objects: str | list[str]) -> tuple[str, ...]:
+    """``"train"``, ``"ood"``, ``"all"`` or a list of object names -> the names."""
+    if isinstance(objects, str):
+        sets = {"train": TRAIN_OBJECTS, "ood": OOD_OBJECTS, "all": ALL_OBJECTS}
+        if objects not in sets:
+            raise ConfigError(
+                f"objects = {objects!r} is not an object set; use 'train', 'ood', 'all' "
+                f"or a list of names from {', '.join(ALL_OBJECTS)}"
+            )
+        return sets[objects]
+    unknown = [o for o in objects if o not in ALL_OBJECTS]
+    if unknown or not objects:
+        raise ConfigError(
+            f"unknown object(s) {unknown or objects!r}; valid names: {', '.join(ALL_OBJECTS)}"
+        )
+    if len(set(objects)) != len(objects):
+        raise ConfigError(f"objects {objects!r} names an object twice")
+    return tuple(objects)
+
+
+@dataclass
+class EnvConfig:
+    """The reach-and-grasp task (``actors.sim``)."""
+
+    objects: str | list[str] = setting(
+        "train", "Object set the goal and distractors are drawn from: 'train', 'ood', 'all' or a list of names."
+    )
+    n_objects: int = setting(5, "Objects on the table each episode (1 to 5); the goal is always one of them.")
+    goal_mode: GoalMode = setting("mask", "How the goal is given to the policy: 'onehot', 'image' or 'mask'.")
+    mask_source: MaskSource = setting(
+        "gt", "Where goal masks come from: 'gt' (simulator boxes) or 'external' (set_goal_mask, e.g. the detector)."
+    )
+    mask_style: MaskStyle = setting(
+        "bbox", "GT mask shape: 'bbox' (projected bounding box, the paper) or 'paper_code' (the original code's square)."
+    )
+    image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.")
+    detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.")
+    detector_frame: bool = setting(False, "Render the detector-resolution frame into info['detector_frame'] every step.")
+    control: Control = setting(
+        "joint_velocity", "'joint_velocity' (the paper: 7 joint velocity targets) or 'ee_delta' (xyz + gripper, IK)."
+    )
+    control_period_s: float = setting(0.024, "Seconds of simulated time per env step.")
+    substeps: int = setting(12, "Physics steps per env step (timestep = control_period_s / substeps).")
+    max_steps: int = setting(250, "Steps before an episode is truncated.")
+    proprio_time: bool = setting(True, "Append the episode time (fraction of max_steps) to proprioception.")
+    prompts: dict[str, str] = setting({}, "Prompt per object name, overriding the default (the name, spaces for '_').")
+    layout_offset_m: float = setting(0.10, "Half-range of the random common xy offset of the object slots (m).")
+    robot_assets_dir: str = setting(
+        "", "Directory holding MuJoCo Menagerie's universal_robots_ur10e and robotiq_2f85; empty uses the built-in model."
+    )
+
+    def __post_init__(self) -> None:
+        names = resolve_objects(self.objects)
+        if not 1 <= self.n_objects <= 5:
+            raise ConfigError(f"n_objects = {self.n_objects} must be between 1 and 5")
+        if self.n_objects > len(names):
+            raise ConfigError(
+                f"n_objects = {self.n_objects} but the object set has only {len(names)} objects "
+                f"({', '.join(names)}); lower n_objects or widen objects"
+            )
+        for key in ("image_size", "detector_size", "substeps", "max_steps"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"{key} = {getattr(self, key)} must be a positive integer")
+        if self.control_period_s <= 0:
+            raise ConfigError(f"control_period_s = {self.control_period_s} must be positive")
+        unknown = [k for k in self.prompts if k not in DEFAULT_PROMPTS]
+        if unknown:
+            raise ConfigError(f"prompts name unknown objects {unknown}; valid: {', '.join(ALL_OBJECTS)}")
+
+    def prompt_for(self, name: str) -> str:
+        return self.prompts.get(name, DEFAULT_PROMPTS[name])
+
+
+@dataclass
+class ZenohConfig:
+    """How a process joins the Zenoh network."""
+
+    mode: Literal["peer", "client", "router"] = setting("peer", "Zenoh session mode.")
+    connect: list[str] = setting([], "Endpoints to connect to, e.g. ['tcp/10.0.0.5:7447']; empty: the launcher's hub.")
+    listen: list[str] = setting(
+        ["tcp/127.0.0.1:0"], "Endpoints to listen on; the default accepts only local peers on a free port."
+    )
+    multicast_scouting: bool = setting(False, "Discover peers by UDP multicast (off: never reaches other machines).")
+    gossip_scouting: bool = setting(True, "Learn about peers from the ones already connected (stays on known links).")
+    hub_port: int = setting(0, "Port of the launcher's loopback hub; 0 picks a free one at launch.")
+    lease_s: float = setting(10.0, "Seconds after which a silent peer is declared gone.")
+    shm_pool_mib: int = setting(0, "Shared-memory pool size in MiB (0: Zenoh's default, 16).")
+    user: str = setting("", "User name for Zenoh user/password authentication (empty: no auth).")
+    password: str = setting("", "Password for Zenoh user/password authentication.")
+    tls_root_ca: str = setting("", "Root CA certificate file for TLS endpoints (tls/host:port).")
+    tls_cert: str = setting("", "This process's TLS certificate file (listen side).")
+    tls_key: str = setting("", "This process's TLS private key file (listen side).")
+
+
+@dataclass
+class RunConfig:
+    """Run identity, budget and where its files go."""
+
+    id: str = setting("local", "Run id: prefixes every Zenoh key, so two runs on one network never hear each other.")
+    dir: str = setting("", "Run directory; empty means runs/<id>.")
+    seed: int = setting(0, "Base seed; each env's seed derives from it, its actor id and env index.")
+    total_steps: int = setting(200_000, "Stop after this many environment steps have been trained on.")
+    time_budget_s: float = setting(0.0, "Stop after this many seconds of wall-clock time (0: no limit).")
+    log_level: str = setting("INFO", "Logging level of every process.")
+
+
+@dataclass
+class ActorsConfig:
+    """Simulation actors."""
+
+    count: int = setting(2, "Actor processes to launch.")
+    envs_per_actor: int = setting(1, "Environments each actor process steps in turn.")
+    chunk_steps: int = setting(128, "Steps per env in each trajectory chunk sent to the learner.")
+    mask_sync: Literal["latest", "block", "gt_local"] = setting(
+        "latest",
+        "'latest': act on the newest mask (async); 'block': wait for this frame's mask; "
+        "'gt_local': ground truth in the actor, no service.",
+    )
+    first_frame: Literal["wait", "empty"] = setting(
+        "wait", "At an episode's first step wait for its mask, or act on an empty one."
+    )
+    mask_timeout_s: float = setting(2.0, "Seconds to wait for a detector reply before going on with the last mask.")
+    max_chunks_in_flight: int = setting(
+        4, "Chunks an actor may send beyond what the learner acknowledged before it pauses."
+    )
+    weights_poll: bool = setting(True, "Swap in newly published policy weights between steps (never waits).")
+    deterministic: bool = setting(False, "Act with the policy mean instead of sampling.")
+    restart_limit: int = setting(3, "Times the launcher restarts a crashed actor before giving up on it.")
+
+
+@dataclass
+class DetectorConfig:
+    """The batched detector service."""
+
+    backend: Literal["oracle", "noisy_oracle", "grounding_dino", "owlvit"] = setting(
+        "oracle", "Which detector answers mask requests."
+    )
+    max_batch: int = setting(16, "Most requests run in one backend call.")
+    max_wait_ms: float = setting(5.0, "Longest wait for a batch to fill, counted from its first queued request.")
+    queue_size: int = setting(256, "Requests held waiting; beyond this new ones are refused with 'overloaded'.")
+    deadline_ms: float = setting(5000.0, "Requests queued longer than this are answered with an error, not run.")
+    frame_encoding: Literal["raw", "png", "jpeg"] = setting(
+        "jpeg", "How actors encode detector frames on the wire (see protocol/README.md for measured sizes)."
+    )
+    model_dir: str = setting("", "Local directory of the transformers model (grounding_dino / owlvit); never downloaded.")
+    box_threshold: float = setting(0.55, "Minimum box score.")
+    text_threshold: float = setting(0.25, "Minimum text-token score (GroundingDINO).")
+    box_select: Literal["top", "all"] = setting("top", "Draw the top-scoring box or every box above threshold.")
+    max_box_area_frac: float = setting(0.8, "Reject boxes covering more than this fraction of the frame (the gripper).")
+    device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
+    half_precision: bool = setting(True, "Use float16 on CUDA.")
+    miss_prob: float = setting(0.05, "noisy_oracle: chance a visible goal is not detected.")
+    confusion_prob_per_distractor: float = setting(
+        0.05, "noisy_oracle: chance, per visible distractor, that a distractor's box is returned instead."
+    )
+    jitter_frac: float = setting(0.05, "noisy_oracle: box corner noise, as a fraction of the box size (std).")
+    latency_ms: float = setting(0.0, "noisy_oracle: added latency per backend call (ms).")
+    latency_per_image_ms: float = setting(0.0, "noisy_oracle: added latency per image in a call (ms).")
+    seed: int = setting(0, "noisy_oracle: seed of its error model.")
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.")
+
+
+@dataclass
+class LearnerConfig:
+    """The PPO learner."""
+
+    device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
+    steps_per_update: int = setting(2048, "Environment steps gathered per PPO update (all actors together).")
+    minibatch_size: int = setting(64, "Samples per gradient step.")
+    epochs: int = setting(10, "Passes over each batch.")
+    learning_rate: float = setting(3e-4, "Initial learning rate.")
+    lr_schedule: Literal["linear", "constant"] = setting("linear", "Learning-rate schedule over total_steps.")
+    clip_range: float = setting(0.1, "Initial PPO clip range.")
+    clip_schedule: Literal["linear", "constant"] = setting("linear", "Clip-range schedule over total_steps.")
+    gamma: float = setting(0.99, "Discount factor.")
+    gae_lambda: float = setting(0.95, "GAE lambda.")
+    entropy_coef: float = setting(0.01, "Entropy bonus.")
+    value_coef: float = setting(0.5, "Value-loss weight.")
+    max_grad_norm: float = setting(0.5, "Gradient-norm clip.")
+    ratio_clamp: float = setting(20.0, "Hard clamp of the importance ratio to [1/x, x] for stale samples.")
+    max_policy_lag: int = setting(8, "Samples from policies more than this many versions old are dropped.")
+    hidden: int = setting(512, "Units in each of the two layers of the policy and value heads (paper: 512; 1024 goal image).")
+    vector_features: int = setting(16, "Units of the linear layer over proprioception and one-hot goal.")
+    log_std_init: float = setting(0.0, "Initial log standard deviation of the Gaussian policy.")
+    normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
+    checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.")
+
+
+@dataclass
+class ArchiveConfig:
+    """The MCAP rollout archive."""
+
+    enabled: bool = setting(True, "Archive rollouts to runs/<id>/rollouts/*.mcap.")
+    every_k_episodes: int = setting(1, "Archive every k-th episode of each env (1: all).")
+    only_eval: bool = setting(False, "Archive only evaluation runs.")
+    image_encoding: Literal["png", "jpeg", "raw"] = setting("png", "How camera frames are stored.")
+    rotate_episodes: int = setting(50, "Start a new file after this many episodes.")
+    rotate_mib: float = setting(256.0, "Start a new file (at the next episode boundary) past this size.")
+    compression: Literal["zstd", "lz4", "none"] = setting("lz4", "MCAP chunk compression.")
+    chunk_kib: int = setting(1024, "MCAP chunk size; a crash loses at most the unfinished chunk.")
+
+
+@dataclass
+class SystemConfig:
+    """A whole run: every process loads this from the same TOML file."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    actors: ActorsConfig = field(default_factory=ActorsConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    archive: ArchiveConfig = field(default_factory=ArchiveConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+    def __post_init__(self) -> None:
+        if self.actors.count < 1:
+            raise ConfigError(f"actors.count = {self.actors.count} must be at least 1")
+        if self.actors.envs_per_actor < 1:
+            raise ConfigError(f"actors.envs_per_actor = {self.actors.envs_per_actor} must be at least 1")
+        if self.actors.chunk_steps < 1:
+            raise ConfigError(f"actors.chunk_steps = {self.actors.chunk_steps} must be at least 1")
+        if self.learner.minibatch_size > self.learner.steps_per_update:
+            raise ConfigError(
+                f"learner.minibatch_size = {self.learner.minibatch_size} is larger than "
+                f"learner.steps_per_update = {self.learner.steps_per_update}"
+            )
+        if self.learner.minibatch_size < 1:
+            raise ConfigError("learner.minibatch_size must be at least 1")
+        if self.detector.max_batch < 1:
+            raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
+        if self.detector.queue_size < 1:
+            raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
+        if self.actors.mask_sync != "gt_local" and self.env.goal_mode == "mask":
+            # Masks come from the detector service; the env takes them from outside.
+            self.env.mask_source = "external"
+        if not self.run.id or any(c in self.run.id for c in "/*$?#@ "):
+            raise ConfigError(
+                f"run.id = {self.run.id!r} must be non-empty and free of '/', '*', '$', '?', '#', '@', spaces"
+            )
+
+    @property
+    def run_dir(self) -> str:
+        return self.run.dir or f"runs/{self.run.id}"
+
+    @property
+    def uses_detector_service(self) -> bool:
+        return self.env.goal_mode == "mask" and self.actors.mask_sync != "gt_local"

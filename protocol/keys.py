@@ -1,0 +1,58 @@
+"""Every Zenoh key expression of a run, built in one place.
+
+Each key starts with the run id, so two runs sharing a network never hear each other.
+"""
+
+from __future__ import annotations
+
+from protocol.configuration import ConfigError
+
+_FORBIDDEN = set("/*$?#@ ")
+
+
+def _check_id(run_id: str) -> str:
+    if not run_id or set(run_id) & _FORBIDDEN:
+        raise ConfigError(f"run id {run_id!r} must be non-empty and contain none of '/*$?#@ '")
+    return run_id
+
+
+def mask_requests(run_id: str) -> str:
+    """Queryable of the detector service."""
+    return f"{_check_id(run_id)}/detector/mask"
+
+
+def trajectories(run_id: str, actor_id: int | str = "*") -> str:
+    return f"{_check_id(run_id)}/trajectory/{actor_id}"
+
+
+def chunk_acks(run_id: str, actor_id: int | str = "*") -> str:
+    return f"{_check_id(run_id)}/ack/{actor_id}"
+
+
+def weights(run_id: str) -> str:
+    return f"{_check_id(run_id)}/weights"
+
+
+def latest_weights(run_id: str) -> str:
+    """Queryable of the learner: the newest weights, for actors that start late."""
+    return f"{_check_id(run_id)}/weights/latest"
+
+
+def stats(run_id: str, role: str = "*", name: str = "*") -> str:
+    return f"{_check_id(run_id)}/stats/{role}/{name}"
+
+
+def liveliness(run_id: str, role: str = "*", name: str = "*") -> str:
+    return f"{_check_id(run_id)}/alive/{role}/{name}"
+
+
+def control(run_id: str) -> str:
+    return f"{_check_id(run_id)}/control"
+
+
+def parse_liveliness(key: str) -> tuple[str, str]:
+    """``run/alive/role/name`` -> (role, name)."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[1] != "alive":
+        raise ValueError(f"{key!r} is not a liveliness key")
+    return parts[2], parts[3]

@@ -1,0 +1,249 @@
+"""Every message the processes exchange, and that the rollout archive stores.
+
+Each is a dataclass with a ``KIND`` (unique id on the wire) and a ``VERSION`` (bumped on
+any change of its fields). ``msg.encode()`` gives bytes; ``Cls.decode(bytes)`` gives the
+message back or raises :class:`protocol.codec.ProtocolError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.codec import Message, ProtocolError, array_field, arrays_field
+
+MAX_PROMPT_CHARS = 512
+
+
+def _same_length(where: str, **arrays: np.ndarray) -> int:
+    lengths = {name: len(a) for name, a in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ProtocolError(f"{where}: per-step arrays differ in length: {lengths}")
+    return next(iter(lengths.values()))
+
+
+@dataclass
+class MaskRequest(Message):
+    """An actor asks the detector for the goal's box in one frame.
+
+    ``gt_boxes`` / ``gt_labels`` (the visible objects' true boxes, in frame pixels, and
+    their prompts) are filled only for the oracle backends; a real detector ignores them.
+    """
+
+    KIND = 1
+    VERSION = 1
+    run_id: str
+    actor_id: int
+    env_id: int
+    request_id: int
+    prompt: str
+    frame: np.ndarray = array_field("uint8", (-1, -1, 3))
+    policy_size: int = 224
+    sent_unix_s: float = 0.0
+    step: int = 0
+    n_objects: int = 1
+    gt_boxes: np.ndarray = array_field("float32", (-1, 4), default=np.zeros((0, 4)))
+    gt_labels: list[str] = field(default_factory=list)
+    gt_segmentation: np.ndarray = array_field("uint8", (-1, -1), default=np.zeros((0, 0)))
+
+    def validate(self) -> None:
+        if not self.prompt.strip():
+            raise ProtocolError("MaskRequest.prompt is empty; give the goal object's text prompt")
+        if len(self.prompt) > MAX_PROMPT_CHARS:
+            raise ProtocolError(f"MaskRequest.prompt is longer than {MAX_PROMPT_CHARS} characters")
+        if self.frame.shape[0] == 0 or self.frame.shape[1] == 0:
+            raise ProtocolError("MaskRequest.frame is empty")
+        if len(self.gt_boxes) != len(self.gt_labels):
+            raise ProtocolError(
+                f"MaskRequest has {len(self.gt_boxes)} gt_boxes but {len(self.gt_labels)} gt_labels"
+            )
+        if self.policy_size <= 0:
+            raise ProtocolError(f"MaskRequest.policy_size = {self.policy_size} must be positive")
+
+
+@dataclass
+class MaskReply(Message):
+    """The detector's answer: every box above threshold, the chosen one, and timings.
+
+    Boxes are ``[x0, y0, x1, y1]`` in the request frame's pixels. ``chosen`` indexes
+    ``boxes`` (-1: nothing detected, the mask is empty). ``ok`` false means the request
+    was refused (``error_kind`` says why: 'bad_request', 'deadline', 'overloaded',
+    'backend') and carries no boxes.
+    """
+
+    KIND = 2
+    VERSION = 1
+    request_id: int
+    ok: bool
+    frame_size: list[int] = field(default_factory=lambda: [0, 0])
+    boxes: np.ndarray = array_field("float32", (-1, 4), default=np.zeros((0, 4)))
+    scores: np.ndarray = array_field("float32", (-1,), default=np.zeros((0,)))
+    labels: list[str] = field(default_factory=list)
+    chosen: list[int] = field(default_factory=list)
+    error_kind: str = ""
+    error: str = ""
+    backend: str = ""
+    queue_ms: float = 0.0
+    inference_ms: float = 0.0
+    batch_size: int = 0
+
+    def validate(self) -> None:
+        if len(self.boxes) != len(self.scores) or len(self.boxes) != len(self.labels):
+            raise ProtocolError(
+                f"MaskReply has {len(self.boxes)} boxes, {len(self.scores)} scores, {len(self.labels)} labels"
+            )
+        if any(not -1 <= c < len(self.boxes) for c in self.chosen):
+            raise ProtocolError(f"MaskReply.chosen {self.chosen} indexes past {len(self.boxes)} boxes")
+        if len(self.frame_size) != 2:
+            raise ProtocolError("MaskReply.frame_size must be [height, width]")
+
+    def chosen_boxes(self) -> np.ndarray:
+        idx = [c for c in self.chosen if c >= 0]
+        return self.boxes[idx] if idx else np.zeros((0, 4), np.float32)
+
+
+@dataclass
+class EpisodeSummary:
+    """One finished episode, as the actor saw it."""
+
+    actor_id: int
+    env_id: int
+    episode: int
+    seed: int
+    goal: str
+    prompt: str
+    objects: list[str]
+    n_objects: int
+    episode_return: float
+    length: int
+    success: bool
+    touched: bool
+    terminated: bool
+    policy_version_first: int
+    policy_version_last: int
+    mean_mask_age: float = 0.0
+    mask_timeouts: int = 0
+    detector_on_goal: int = 0
+    detector_on_distractor: int = 0
+    detector_missing: int = 0
+    eval: bool = False
+
+
+@dataclass
+class TrajectoryChunk(Message):
+    """``T`` consecutive steps of one env, under the policy versions that acted.
+
+    Step ``t`` pairs ``obs[t]`` with ``actions[t]``; ``rewards[t]``, ``terminated[t]``,
+    ``truncated[t]`` are what followed it. ``truncation_values[t]`` is the value of the
+    final observation of an episode truncated at ``t`` (0 elsewhere), and
+    ``next_value`` the value of the observation after step ``T-1``: together they let
+    the learner bootstrap correctly across truncations and chunk boundaries.
+    """
+
+    KIND = 3
+    VERSION = 1
+    run_id: str
+    actor_id: int
+    env_id: int
+    chunk_index: int
+    actions: np.ndarray = array_field("float32", (-1, -1))
+    log_probs: np.ndarray = array_field("float32", (-1,))
+    values: np.ndarray = array_field("float32", (-1,))
+    rewards: np.ndarray = array_field("float32", (-1,))
+    terminated: np.ndarray = array_field("bool", (-1,))
+    truncated: np.ndarray = array_field("bool", (-1,))
+    policy_versions: np.ndarray = array_field("int64", (-1,))
+    mask_age: np.ndarray = array_field("int32", (-1,))
+    truncation_values: np.ndarray = array_field("float32", (-1,))
+    obs: dict[str, np.ndarray] = arrays_field()
+    next_value: float = 0.0
+    episodes: list[EpisodeSummary] = field(default_factory=list)
+    collect_s: float = 0.0
+
+    def validate(self) -> None:
+        n = _same_length(
+            "TrajectoryChunk", actions=self.actions, log_probs=self.log_probs, values=self.values,
+            rewards=self.rewards, terminated=self.terminated, truncated=self.truncated,
+            policy_versions=self.policy_versions, mask_age=self.mask_age,
+            truncation_values=self.truncation_values,
+        )
+        for key, arr in self.obs.items():
+            if len(arr) != n:
+                raise ProtocolError(f"TrajectoryChunk.obs/{key} has {len(arr)} steps, actions have {n}")
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class PolicyWeights(Message):
+    """A policy snapshot (``torch.save`` of a state dict) published after each update."""
+
+    KIND = 4
+    VERSION = 1
+    run_id: str
+    version: int
+    state: bytes
+    architecture: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class ChunkAck(Message):
+    """The learner tells an actor how many of its chunks it has taken in (flow control)."""
+
+    KIND = 5
+    VERSION = 1
+    actor_id: int
+    chunks_received: int
+    policy_version: int
+
+
+@dataclass
+class Stats(Message):
+    """A process's periodic health and throughput report (also its heartbeat)."""
+
+    KIND = 6
+    VERSION = 1
+    role: str
+    name: str
+    pid: int
+    unix_time: float
+    status: str
+    figures: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class StepRecord(Message):
+    """One env step as archived: what was done, what followed, and under which policy."""
+
+    KIND = 7
+    VERSION = 1
+    actor_id: int
+    env_id: int
+    episode: int
+    step: int
+    action: list[float]
+    reward: float
+    terminated: bool
+    truncated: bool
+    proprio: list[float]
+    policy_version: int
+    log_prob: float
+    value: float
+    mask_age: int
+    success: bool = False
+    touched: bool = False
+    distance: float = 0.0
+
+
+@dataclass
+class Control(Message):
+    """Launcher -> everyone: 'stop' ends the run cleanly."""
+
+    KIND = 8
+    VERSION = 1
+    command: str
+    reason: str = ""

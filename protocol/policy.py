@@ -1,0 +1,124 @@
+"""The policy network: the meaning of the weights that ``PolicyWeights`` carries.
+
+Actors act with it and the learner optimises it, so its architecture is part of the
+protocol. As in the paper's code: a CNN (32@8x8/4, 64@4x4/2, 64@3x3/1) over the image
+channels stacked (RGB plus goal image or mask), a linear layer over the vector inputs
+(proprioception, one-hot goal), concatenated into separate policy and value heads of two
+``hidden``-unit layers. Actions are Gaussian with a state-independent log std; the env
+clips them to [-1, 1] and the log-probability is of the unclipped sample (as SB3 does).
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+IMAGE_KEYS = ("rgb", "goal_image", "goal_mask")
+
+
+def _mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(inputs, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, outputs)
+    )
+
+
+class GoalConditionedPolicy(nn.Module):
+    def __init__(
+        self,
+        obs_shapes: dict[str, tuple[int, ...]],
+        action_dim: int,
+        hidden: int = 512,
+        vector_features: int = 16,
+        image_features: int = 256,
+        log_std_init: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
+        self.image_keys = [k for k in IMAGE_KEYS if k in obs_shapes]
+        self.vector_keys = sorted(k for k in obs_shapes if k not in IMAGE_KEYS)
+        self.architecture = {
+            "action_dim": action_dim, "hidden": hidden, "vector_features": vector_features,
+            "image_features": image_features,
+        }
+        channels = sum(obs_shapes[k][0] for k in self.image_keys)
+        height, width = obs_shapes["rgb"][1:]
+        self.cnn = nn.Sequential(
+            nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
+        self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
+        vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
+        self.vector_head = nn.Sequential(nn.Linear(vector_size, vector_features), nn.ReLU())
+        features = image_features + vector_features
+        self.policy_head = _mlp(features, hidden, action_dim)
+        self.value_head = _mlp(features, hidden, 1)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
+        # Small initial actions, as SB3 initialises its action head.
+        nn.init.orthogonal_(self.policy_head[-1].weight, gain=0.01)
+        nn.init.zeros_(self.policy_head[-1].bias)
+
+    def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        images = torch.cat([obs[k].float() / 255.0 for k in self.image_keys], dim=1)
+        vectors = torch.cat([obs[k].float().flatten(1) for k in self.vector_keys], dim=1)
+        return torch.cat([self.image_head(self.cnn(images)), self.vector_head(vectors)], dim=1)
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feats = self.features(obs)
+        mean = self.policy_head(feats)
+        return mean, self.log_std.expand_as(mean), self.value_head(feats).squeeze(-1)
+
+    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        mean, log_std, value = self(obs)
+        return torch.distributions.Normal(mean, log_std.exp()), value
+
+    def evaluate(
+        self, obs: dict[str, torch.Tensor], actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(log_prob, entropy, value) of given actions, for the PPO loss."""
+        dist, value = self.distribution(obs)
+        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), value
+
+    @torch.no_grad()
+    def act(
+        self, obs: dict[str, np.ndarray], deterministic: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched numpy observations -> (actions, log_probs, values) as numpy."""
+        tensors = {k: torch.as_tensor(np.asarray(obs[k])) for k in self.obs_shapes}
+        device = self.log_std.device
+        tensors = {k: v.to(device) for k, v in tensors.items()}
+        dist, value = self.distribution(tensors)
+        action = dist.mean if deterministic else dist.sample()
+        log_prob = dist.log_prob(action).sum(-1)
+        return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
+
+    @torch.no_grad()
+    def value(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        tensors = {k: torch.as_tensor(np.asarray(obs[k])).to(self.log_std.device) for k in self.obs_shapes}
+        return self(tensors)[2].cpu().numpy()
+
+
+def build_policy(obs_shapes: dict[str, tuple[int, ...]], action_dim: int, learner_cfg: Any) -> GoalConditionedPolicy:
+    return GoalConditionedPolicy(
+        obs_shapes, action_dim, hidden=learner_cfg.hidden,
+        vector_features=learner_cfg.vector_features, log_std_init=learner_cfg.log_std_init,
+    )
+
+
+def state_to_bytes(policy: nn.Module) -> bytes:
+    buffer = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in policy.state_dict().items()}, buffer)
+    return buffer.getvalue()
+
+
+def load_state_bytes(policy: nn.Module, data: bytes) -> None:
+    """Load weights published by the learner; ``weights_only`` refuses anything but tensors."""
+    state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    policy.load_state_dict(state)
