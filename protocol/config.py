@@ -256,9 +256,9 @@ class SystemConfig:
             raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
         if self.detector.queue_size < 1:
             raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
-        if self.actors.mask_sync != "gt_local" and self.env.goal_mode == "mask":
-            # Masks come from the detector service; the env takes them from outside.
-            self.env.mask_source = "external"
+        if self.env.goal_mode == "mask":
+            # The actor decides where masks come from: the env's own GT, or the service.
+            self.env.mask_source = "gt" if self.actors.mask_sync == "gt_local" else "external"
         if not self.run.id or any(c in self.run.id for c in "/*$?#@ "):
             raise ConfigError(
                 f"run.id = {self.run.id!r} must be non-empty and free of '/', '*', '$', '?', '#', '@', spaces"
@@ -267,6 +267,13 @@ class SystemConfig:
     @property
     def run_dir(self) -> str:
         return self.run.dir or f"runs/{self.run.id}"
+
+    @property
+    def detector_frame_size(self) -> int:
+        """Side of the frames actors send: oracles read boxes, not pixels, so they get the small frame."""
+        if self.detector.backend in ("oracle", "noisy_oracle"):
+            return self.env.image_size
+        return self.env.detector_size
 
     @property
     def uses_detector_service(self) -> bool:
