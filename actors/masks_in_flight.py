@@ -1,0 +1,147 @@
+"""How an actor gets goal masks from the detector service without waiting for it.
+
+One :class:`EnvMasks` per env remembers the mask the policy sees now, which frame it
+came from (its age in steps), and the one request in flight. ``mask_sync`` decides how
+it is used: ``latest`` sends the newest frame whenever nothing is in flight and acts on
+the newest mask; ``block`` waits for every frame's mask (the paper's synchronous loop).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from actors.rollout import judge_detection, mask_from_reply
+from protocol.masks import scale_boxes
+from protocol.messages import MaskReply, MaskRequest
+
+
+@dataclass
+class PendingRequest:
+    request_id: int
+    episode: int
+    step: int
+    sent: float
+    goal_box: np.ndarray | None
+    other_boxes: list[np.ndarray]
+
+
+@dataclass
+class EnvMasks:
+    size: int
+    mask: np.ndarray = field(init=False)
+    mask_step: int = 0
+    pending: PendingRequest | None = None
+    timeouts: int = 0
+    replies: int = 0
+    latency_ms_sum: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.mask = np.zeros((1, self.size, self.size), np.uint8)
+
+    def new_episode(self) -> None:
+        self.mask = np.zeros_like(self.mask)
+        self.mask_step = 0
+        self.pending = None
+
+    def age(self, step: int) -> int:
+        return max(0, step - self.mask_step)
+
+
+class MaskExchange:
+    """All of an actor's mask traffic: builds requests, matches replies, counts outcomes."""
+
+    def __init__(self, client: Any, config: Any, actor_id: int, n_envs: int) -> None:
+        self.client = client
+        self.config = config
+        self.actor_id = actor_id
+        self.frame_size = config.detector_frame_size
+        self.timeout_s = config.actors.mask_timeout_s
+        self.envs = [EnvMasks(config.env.image_size) for _ in range(n_envs)]
+        self.next_request_id = actor_id * 1_000_000_000
+        self.errors: dict[str, int] = {}
+
+    def _frame(self, env: Any, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.frame_size == self.config.env.image_size:
+            return np.ascontiguousarray(obs["rgb"].transpose(1, 2, 0))
+        return env.render_detector_frame()
+
+    def send(self, env_id: int, env: Any, obs: dict[str, np.ndarray], info: dict, episode: int, step: int) -> None:
+        scale = (self.config.env.detector_size, self.config.env.detector_size)
+        target = (self.frame_size, self.frame_size)
+        gt_boxes = scale_boxes(np.asarray(info["gt_boxes"], np.float32).reshape(-1, 4), scale, target)
+        labels = list(info["gt_labels"])
+        goal_box = None
+        others = []
+        for box, label in zip(gt_boxes, labels):
+            if label == info["prompt"] and goal_box is None:
+                goal_box = box
+            else:
+                others.append(box)
+        self.next_request_id += 1
+        request = MaskRequest(
+            run_id=self.config.run.id, actor_id=self.actor_id, env_id=env_id,
+            request_id=self.next_request_id, prompt=info["prompt"], frame=self._frame(env, obs),
+            policy_size=self.config.env.image_size, sent_unix_s=time.time(), step=step,
+            n_objects=int(info["n_objects"]), gt_boxes=gt_boxes, gt_labels=labels,
+        )
+        self.client.request(env_id, request)
+        self.envs[env_id].pending = PendingRequest(
+            self.next_request_id, episode, step, time.monotonic(), goal_box, others
+        )
+
+    def _accept(self, env_id: int, reply: MaskReply, tracker: Any) -> None:
+        state = self.envs[env_id]
+        pending = state.pending
+        if pending is None or reply.request_id != pending.request_id:
+            return  # a late answer to a request we already gave up on
+        state.pending = None
+        if not reply.ok:
+            self.errors[reply.error_kind or "error"] = self.errors.get(reply.error_kind or "error", 0) + 1
+            return
+        state.mask = mask_from_reply(reply, state.size)
+        state.mask_step = pending.step
+        state.replies += 1
+        state.latency_ms_sum += reply.queue_ms + reply.inference_ms
+        if tracker is not None:
+            verdict = judge_detection(reply, pending.goal_box, pending.other_boxes)
+            if verdict in tracker.detections:
+                tracker.detections[verdict] += 1
+
+    def poll(self, trackers: list[Any]) -> None:
+        """Take in every reply that has arrived and give up on requests past the timeout."""
+        for env_id, reply in self.client.poll():
+            self._accept(env_id, reply, trackers[env_id])
+        now = time.monotonic()
+        for env_id, state in enumerate(self.envs):
+            if state.pending is not None and now - state.pending.sent > self.timeout_s:
+                state.pending = None
+                state.timeouts += 1
+                if trackers[env_id] is not None:
+                    trackers[env_id].mask_timeouts += 1
+
+    def wait(self, env_id: int, tracker: Any) -> None:
+        """Block until this env's request is answered or times out (mask unchanged on timeout)."""
+        state = self.envs[env_id]
+        if state.pending is None:
+            return
+        reply = self.client.wait(env_id, self.timeout_s)
+        if reply is None:
+            state.pending = None
+            state.timeouts += 1
+            if tracker is not None:
+                tracker.mask_timeouts += 1
+            return
+        self._accept(env_id, reply, tracker)
+
+    def figures(self) -> dict[str, float]:
+        replies = sum(s.replies for s in self.envs)
+        return {
+            "mask_replies": float(replies),
+            "mask_timeouts": float(sum(s.timeouts for s in self.envs)),
+            "mask_errors": float(sum(self.errors.values())),
+            "detector_latency_ms": sum(s.latency_ms_sum for s in self.envs) / max(1, replies),
+        }

@@ -1,0 +1,351 @@
+"""The actor process: step envs with the newest policy, stream chunks, never wait for peers.
+
+Each loop: take in new weights and mask replies (non-blocking), ask the detector for the
+newest frame's mask, act on all envs in one batched forward pass, step them, and send
+every full chunk to the learner. It pauses only when the learner has not acknowledged
+``actors.max_chunks_in_flight`` chunks (bounded memory) and says so in its stats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from protocol import keys
+from protocol.config import SystemConfig
+from protocol.configuration import add_config_arguments, config_from_args
+from protocol.messages import ChunkAck, Control, EpisodeSummary, PolicyWeights, Stats
+
+log = logging.getLogger("gcrl.actor")
+
+
+def env_seed(run_seed: int, actor_id: int, env_index: int, purpose: str = "train") -> int:
+    """Distinct, reproducible seeds per (run, actor, env); evaluation draws from another stream."""
+    stream = 0 if purpose == "train" else 1
+    return int(np.random.SeedSequence([run_seed, stream, actor_id, env_index]).generate_state(1)[0])
+
+
+class Actor:
+    def __init__(self, config: SystemConfig, actor_id: int, session: Any, stop_event: Any = None,
+                 is_eval: bool = False, on_episode: Callable[[EpisodeSummary], None] | None = None) -> None:
+        import torch
+
+        from actors.sim import ReachGraspEnv
+        from protocol.policy import build_policy
+        from protocol.spaces import action_dim, observation_shapes
+
+        torch.set_num_threads(1)  # many actors share the cores; one thread each scales best
+        self.config, self.actor_id, self.session = config, actor_id, session
+        self.name = f"actor{actor_id}"
+        self.stop_event = stop_event or threading.Event()
+        self.is_eval, self.on_episode = is_eval, on_episode
+        self.n_envs = config.actors.envs_per_actor
+        self.envs = [ReachGraspEnv(config.env) for _ in range(self.n_envs)]
+        self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
+        self.policy.eval()
+        self.version = -1
+        self._pending_weights: PolicyWeights | None = None
+        self._acked = 0
+        self.chunks_sent = 0
+        self.steps = 0
+        self.episodes_done = 0
+        self.paused_s = 0.0
+        self.recent: list[EpisodeSummary] = []
+        self.bad_messages = 0
+        self._declare(session)
+        self.masks = self._mask_exchange()
+        self.writer = self._archive_writer()
+
+    # --- Zenoh wiring -------------------------------------------------------------------
+    def _declare(self, session: Any) -> None:
+        import zenoh
+
+        run = self.config.run.id
+        self._subs = [
+            session.declare_subscriber(keys.weights(run), self._on_weights),
+            session.declare_subscriber(keys.chunk_acks(run, self.actor_id), self._on_ack),
+            session.declare_subscriber(keys.control(run), self._on_control),
+        ]
+        self.chunk_pub = session.declare_publisher(
+            keys.trajectories(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.stats_pub = session.declare_publisher(keys.stats(run, "actor", self.name))
+        self.token = session.liveliness().declare_token(keys.liveliness(run, "actor", self.name))
+
+    def _on_weights(self, sample: Any) -> None:
+        try:
+            weights = PolicyWeights.decode(sample.payload.to_bytes())
+        except ValueError:
+            self.bad_messages += 1
+            return
+        if weights.run_id == self.config.run.id:
+            self._pending_weights = weights
+
+    def _on_ack(self, sample: Any) -> None:
+        try:
+            self._acked = max(self._acked, ChunkAck.decode(sample.payload.to_bytes()).chunks_received)
+        except ValueError:
+            self.bad_messages += 1
+
+    def _on_control(self, sample: Any) -> None:
+        try:
+            if Control.decode(sample.payload.to_bytes()).command == "stop":
+                self.stop_event.set()
+        except ValueError:
+            self.bad_messages += 1
+
+    def _mask_exchange(self) -> Any:
+        if not self.config.uses_detector_service:
+            return None
+        from actors.mask_client import MaskClient
+        from actors.masks_in_flight import MaskExchange
+
+        client = MaskClient(self.session, self.config.run.id, self.config.actors.mask_timeout_s,
+                            frame_encoding=self.config.detector.frame_encoding)
+        return MaskExchange(client, self.config, self.actor_id, self.n_envs)
+
+    def _archive_writer(self) -> Any:
+        cfg = self.config.archive
+        if not cfg.enabled or (cfg.only_eval and not self.is_eval):
+            return None
+        from protocol.archive.writer import RolloutWriter
+
+        from protocol.configuration import to_dict
+
+        directory = os.path.join(self.config.run_dir, "rollouts" if not self.is_eval else "eval_rollouts")
+        return RolloutWriter(directory, self.config.run.id, self.actor_id, to_dict(self.config), cfg)
+
+    # --- weights and flow control -------------------------------------------------------
+    def fetch_initial_weights(self, timeout_s: float = 600.0) -> bool:
+        """Ask the learner for its newest weights; log while waiting, give up at the timeout."""
+        start = time.monotonic()
+        while not self.stop_event.is_set() and time.monotonic() - start < timeout_s:
+            for reply in self.session.get(keys.latest_weights(self.config.run.id), timeout=2.0):
+                if reply.ok is not None:
+                    try:
+                        self._pending_weights = PolicyWeights.decode(reply.ok.payload.to_bytes())
+                    except ValueError:
+                        self.bad_messages += 1
+            if self._swap_weights():
+                return True
+            if self._pending_weights is None:
+                log.info("%s waiting for the learner's weights (%.0f s)", self.name, time.monotonic() - start)
+                self.publish_stats("waiting for learner")
+                time.sleep(0.5)
+        return False
+
+    def _swap_weights(self) -> bool:
+        weights, self._pending_weights = self._pending_weights, None
+        if weights is None or weights.version <= self.version:
+            return False
+        from protocol.policy import load_state_bytes
+
+        load_state_bytes(self.policy, weights.state)
+        self.version = weights.version
+        return True
+
+    def _wait_for_learner(self) -> None:
+        if self.is_eval:
+            return
+        start = None
+        while self.chunks_sent - self._acked > self.config.actors.max_chunks_in_flight and not self.stop_event.is_set():
+            if start is None:
+                start = time.monotonic()
+                log.info("%s paused: learner has not acknowledged %d chunks", self.name, self.chunks_sent - self._acked)
+                self.publish_stats("paused: learner behind")
+            time.sleep(0.01)
+            self._swap_weights()
+        if start is not None:
+            self.paused_s += time.monotonic() - start
+
+    # --- stats --------------------------------------------------------------------------
+    def publish_stats(self, status: str) -> None:
+        recent = self.recent[-50:]
+        figures = {
+            "steps": float(self.steps), "episodes": float(self.episodes_done),
+            "chunks_sent": float(self.chunks_sent), "chunks_acked": float(self._acked),
+            "policy_version": float(self.version), "paused_s": self.paused_s,
+            "bad_messages": float(self.bad_messages),
+            "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
+            "steps_per_s": self._rate(),
+        }
+        if self.masks is not None:
+            figures.update(self.masks.figures())
+        stats = Stats(role="actor", name=self.name, pid=os.getpid(), unix_time=time.time(),
+                      status=status, figures=figures)
+        self.stats_pub.put(stats.encode())
+
+    def _rate(self) -> float:
+        now = time.monotonic()
+        last_t, last_steps = getattr(self, "_rate_mark", (now, self.steps))
+        self._rate_mark = (now, self.steps)
+        return (self.steps - last_steps) / (now - last_t) if now > last_t else 0.0
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        for env in self.envs:
+            env.close()
+        self.token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+
+    # --- the loop -----------------------------------------------------------------------
+    def _reset(self, i: int) -> tuple[dict, dict]:
+        from actors.rollout import EpisodeTracker
+
+        self.episode_index[i] += 1
+        purpose = "eval" if self.is_eval else "train"
+        seed = env_seed(self.config.run.seed, self.actor_id, i, purpose) + self.episode_index[i]
+        obs, info = self.envs[i].reset(seed=seed % 2**31)
+        self.trackers[i] = EpisodeTracker(seed=seed % 2**31, goal=info["goal"], prompt=info["prompt"],
+                                          objects=list(info["objects"]))
+        if self.masks is not None:
+            self.masks.envs[i].new_episode()
+            if self.config.actors.first_frame == "wait":
+                self.masks.send(i, self.envs[i], obs, info, self.episode_index[i], 0)
+                self.masks.wait(i, self.trackers[i])
+        return obs, info
+
+    def _observe(self, i: int, obs: dict) -> tuple[dict, int]:
+        """The observation the policy sees, with the newest mask, and that mask's age."""
+        if self.masks is None:
+            return obs, 0
+        state = self.masks.envs[i]
+        obs = dict(obs)
+        obs["goal_mask"] = state.mask
+        return obs, state.age(self.trackers[i].length)
+
+    def run(self, max_episodes: int = 0) -> None:
+        """Collect until stopped (or ``max_episodes`` finished, for evaluation)."""
+        from actors.rollout import ChunkBuffer
+
+        cfg = self.config
+        self.episode_index = [-1] * self.n_envs
+        self.trackers: list[Any] = [None] * self.n_envs
+        buffers = [ChunkBuffer(cfg.run.id, self.actor_id, i) for i in range(self.n_envs)]
+        current = [self._reset(i) for i in range(self.n_envs)]
+        last_stats = time.monotonic()
+        while not self.stop_event.is_set():
+            if max_episodes and self.episodes_done >= max_episodes:
+                break
+            loop_start = time.monotonic()
+            if cfg.actors.weights_poll:
+                self._swap_weights()
+            self._wait_for_learner()
+            if self.masks is not None:
+                self.masks.poll(self.trackers)
+                for i, (obs, info) in enumerate(current):
+                    if self.masks.envs[i].pending is None:
+                        self.masks.send(i, self.envs[i], obs, info, self.episode_index[i], self.trackers[i].length)
+                        if cfg.actors.mask_sync == "block":
+                            self.masks.wait(i, self.trackers[i])
+            seen = [self._observe(i, obs) for i, (obs, _) in enumerate(current)]
+            batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
+            actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
+            for i in range(self.n_envs):
+                if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
+                    self._send(buffers[i], float(values[i]))
+                obs_seen, mask_age = seen[i]
+                buffers[i].add(obs_seen, actions[i], float(log_probs[i]), float(values[i]), self.version, mask_age)
+                current[i] = self._step(i, obs_seen, actions[i], buffers[i], mask_age, float(log_probs[i]),
+                                        float(values[i]))
+            self.steps += self.n_envs
+            spent = time.monotonic() - loop_start
+            for buffer in buffers:
+                buffer.collect_s += spent / self.n_envs
+            if time.monotonic() - last_stats > 2.0:
+                self.publish_stats("collecting")
+                last_stats = time.monotonic()
+        self.publish_stats("stopped")
+
+    def _step(self, i: int, obs_seen: dict, action: np.ndarray, buffer: Any, mask_age: int,
+              log_prob: float, value: float) -> tuple[dict, dict]:
+        from protocol.messages import StepRecord
+
+        env, tracker = self.envs[i], self.trackers[i]
+        next_obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+        if tracker.first_version < 0:
+            tracker.first_version = self.version
+        tracker.episode_return += float(reward)
+        tracker.touched = tracker.touched or bool(info["touched"])
+        tracker.mask_age_sum += mask_age
+        if self.writer is not None:
+            record = StepRecord(
+                actor_id=self.actor_id, env_id=i, episode=self.episode_index[i], step=tracker.length,
+                action=[float(a) for a in action], reward=float(reward), terminated=bool(terminated),
+                truncated=bool(truncated), proprio=[float(p) for p in obs_seen["proprio"]],
+                policy_version=self.version, log_prob=log_prob, value=value, mask_age=mask_age,
+                success=bool(info["success"]), touched=bool(info["touched"]), distance=float(info["distance"]),
+            )
+            self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record)
+        tracker.length += 1
+        truncation_value = 0.0
+        if truncated and not terminated:
+            truncation_value = float(self.policy.value({k: v[None] for k, v in self._observe(i, next_obs)[0].items()})[0])
+        buffer.add_outcome(float(reward), bool(terminated), bool(truncated), truncation_value)
+        if not (terminated or truncated):
+            return next_obs, info
+        summary = tracker.summary(self.actor_id, i, self.episode_index[i], bool(info["success"]),
+                                  bool(terminated), self.version, self.is_eval)
+        buffer.episodes.append(summary)
+        self.recent.append(summary)
+        self.recent = self.recent[-200:]
+        self.episodes_done += 1
+        if self.writer is not None:
+            self.writer.end_episode(summary, self._observe(i, next_obs)[0])
+        if self.on_episode is not None:
+            self.on_episode(summary)
+        return self._reset(i)
+
+    def _send(self, buffer: Any, next_value: float) -> None:
+        self.chunk_pub.put(buffer.to_chunk(next_value).encode())
+        self.chunks_sent += 1
+
+
+def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None) -> int:
+    """Entry point the launcher spawns: one actor until a stop command or signal."""
+    import signal
+
+    from protocol.session import open_session
+
+    stop = stop_event or threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_session(config.zenoh)
+    actor = None
+    try:
+        actor = Actor(config, actor_id, session, stop)
+        if not actor.fetch_initial_weights():
+            log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
+                      actor.name, config.run.id)
+            return 0 if stop.is_set() else 3
+        log.info("%s collecting with policy version %d", actor.name, actor.version)
+        actor.run()
+        return 0
+    finally:
+        if actor is not None:
+            actor.close()
+        session.close()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--id", type=int, default=0, help="actor id (distinct per actor of a run)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(SystemConfig, args)
+    if args.connect:
+        config.zenoh.connect = list(args.connect)
+    logging.basicConfig(level=config.run.log_level, format="%(asctime)s %(name)s %(message)s")
+    return main(config, args.id)

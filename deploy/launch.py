@@ -1,0 +1,193 @@
+"""``gcrl launch CONFIG``: start the detector, the learner and N actors; watch; stop cleanly.
+
+The launcher holds the run's loopback hub (a Zenoh peer the others connect to), gives
+every process its own log file in the run directory, restarts crashed processes (up to
+``actors.restart_limit`` times each, saying why they died), and ends the run when the
+learner has trained ``run.total_steps`` steps, ``run.time_budget_s`` has passed, or on
+Ctrl-C - always by publishing a stop command, then waiting, then terminating.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import sys
+import time
+from typing import Any
+
+from protocol import keys
+from protocol.config import SystemConfig
+from protocol.configuration import add_config_arguments, config_from_args, to_dict
+from protocol.messages import Control
+
+log = logging.getLogger("gcrl.launch")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_resolved_config(config: SystemConfig, run_dir: str) -> str:
+    import tomli_w
+
+    path = os.path.join(run_dir, "config.toml")
+    with open(path, "wb") as f:
+        tomli_w.dump(to_dict(config), f)
+    return path
+
+
+class Launcher:
+    def __init__(self, config: SystemConfig, resume: bool = False, live: bool | None = None) -> None:
+        from deploy.processes import ManagedProcess
+
+        self.config = config
+        self.run_dir = config.run_dir
+        os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
+        if not config.zenoh.connect:
+            port = config.zenoh.hub_port or free_port()
+            self.hub_endpoint = f"tcp/127.0.0.1:{port}"
+            config.zenoh.connect = [self.hub_endpoint]
+        else:
+            self.hub_endpoint = ""
+        self.config_path = write_resolved_config(config, self.run_dir)
+        logs = os.path.join(self.run_dir, "logs")
+        self.processes: list[ManagedProcess] = []
+        if config.uses_detector_service:
+            self.processes.append(ManagedProcess("detector", "detector", {}, os.path.join(logs, "detector.log")))
+        self.processes.append(ManagedProcess("learner", "learner", {"resume": resume}, os.path.join(logs, "learner.log")))
+        for i in range(config.actors.count):
+            self.processes.append(ManagedProcess("actor", f"actor{i}", {"actor_id": i}, os.path.join(logs, f"actor{i}.log")))
+        self.live = sys.stdout.isatty() if live is None else live
+        self.stopping = False
+        self.stop_reason = ""
+        self.events: list[str] = []
+
+    def _event(self, text: str) -> None:
+        self.events.append(text)
+        print(text, flush=True)
+
+    def _open_hub(self) -> Any:
+        from protocol.session import open_session
+
+        listen = [self.hub_endpoint] if self.hub_endpoint else list(self.config.zenoh.listen)
+        return open_session(self.config.zenoh, listen=listen, connect=[] if self.hub_endpoint else None)
+
+    def run(self) -> int:
+        from deploy.live_view import RunMonitor
+
+        session = self._open_hub()
+        monitor = RunMonitor(session, self.config.run.id)
+        control = session.declare_publisher(keys.control(self.config.run.id))
+        previous = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        start = time.monotonic()
+        code = 0
+        try:
+            for proc in self.processes:
+                proc.start(self.config)
+            self._event(f"launched {len(self.processes)} processes; run dir {self.run_dir}; "
+                        f"logs in {os.path.join(self.run_dir, 'logs')}")
+            code = self._watch(monitor, start)
+        except KeyboardInterrupt:
+            self.stop_reason = "interrupted"
+            code = 130
+        finally:
+            self._stop_all(control)
+            signal.signal(signal.SIGTERM, previous)
+            monitor.close()
+            session.close()
+        self._event(f"run ended ({self.stop_reason}); metrics: {os.path.join(self.run_dir, 'metrics.csv')}; "
+                    f"curves: {os.path.join(self.run_dir, 'learning_curves.png')}")
+        return code
+
+    def _watch(self, monitor: Any, start: float) -> int:
+        from contextlib import nullcontext
+
+        from deploy.live_view import render_table
+
+        live_ctx: Any = nullcontext()
+        if self.live:
+            from rich.live import Live
+
+            live_ctx = Live(render_table(monitor, self.processes, 0.0, self.config.run.total_steps),
+                            refresh_per_second=2, transient=False)
+        last_print = 0.0
+        with live_ctx as live:
+            while True:
+                elapsed = time.monotonic() - start
+                learner = next(p for p in self.processes if p.role == "learner")
+                if learner.exitcode == 0:
+                    self.stop_reason = "learner reached its step budget"
+                    return 0
+                if self.config.run.time_budget_s and elapsed > self.config.run.time_budget_s:
+                    self.stop_reason = f"time budget of {self.config.run.time_budget_s:.0f} s"
+                    return 0
+                failure = self._restart_crashed()
+                if failure:
+                    self.stop_reason = failure
+                    return 1
+                if live is not None:
+                    live.update(render_table(monitor, self.processes, elapsed, self.config.run.total_steps))
+                elif elapsed - last_print > 5.0:
+                    last_print = elapsed
+                    self._print_status(monitor, elapsed)
+                time.sleep(0.25)
+
+    def _print_status(self, monitor: Any, elapsed: float) -> None:
+        fig = monitor.figure
+        actors = [p for p in self.processes if p.role == "actor"]
+        rate = sum(fig("actor", p.name, "steps_per_s") for p in actors)
+        print(f"[{elapsed:5.0f} s] trained {fig('learner', 'learner', 'env_steps'):.0f}/{self.config.run.total_steps} "
+              f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'policy_version'):.0f}  "
+              f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'success_rate'):.2f}  "
+              f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}", flush=True)
+
+    def _restart_crashed(self) -> str:
+        for proc in self.processes:
+            if proc.alive or proc.gave_up or proc.exitcode is None:
+                continue
+            proc.exit_codes.append(proc.exitcode)
+            reason = f"{proc.name} exited with code {proc.exitcode}; last log lines:\n{proc.log_tail()}"
+            if proc.restarts >= self.config.actors.restart_limit:
+                proc.gave_up = True
+                self._event(f"giving up on {reason}")
+                if proc.role != "actor" or all(p.gave_up for p in self.processes if p.role == "actor"):
+                    return f"{proc.name} kept crashing"
+                continue
+            proc.restarts += 1
+            if proc.role == "learner":
+                proc.kwargs["resume"] = True
+            self._event(f"restarting ({proc.restarts}/{self.config.actors.restart_limit}) {reason}")
+            proc.start(self.config)
+        return ""
+
+    def _stop_all(self, control: Any) -> None:
+        self.stopping = True
+        try:
+            control.put(Control(command="stop", reason=self.stop_reason).encode())
+        except Exception as exc:  # the hub may already be closing; processes still get SIGTERM below
+            log.warning("could not publish stop: %s", exc)
+        # Actors first so no chunk is sent to a learner that has gone; the learner writes its
+        # final checkpoint; the detector last, since actors may still be waiting on it.
+        for role in ("actor", "learner", "detector"):
+            for proc in self.processes:
+                if proc.role == role:
+                    proc.stop(timeout_s=20.0 if role == "learner" else 10.0)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser, default_config=None)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
+    parser.add_argument("--no-live", action="store_true", help="plain status lines instead of the live table")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(SystemConfig, args)
+    logging.basicConfig(level=config.run.log_level, format="%(asctime)s %(name)s %(message)s")
+    launcher = Launcher(config, resume=args.resume, live=False if args.no_live else None)
+    return launcher.run()

@@ -1,0 +1,107 @@
+"""What the launcher shows while a run goes: who is alive, throughput, lag, success, detector."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+from protocol import keys
+from protocol.messages import Stats
+
+
+class RunMonitor:
+    """Collects every process's Stats and liveliness over Zenoh (callbacks only store)."""
+
+    def __init__(self, session: Any, run_id: str) -> None:
+        self.lock = threading.Lock()
+        self.stats: dict[tuple[str, str], Stats] = {}
+        self.received_at: dict[tuple[str, str], float] = {}
+        self.alive: dict[tuple[str, str], bool] = {}
+        self.bad_messages = 0
+        self._subs = [
+            session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
+            session.liveliness().declare_subscriber(keys.liveliness(run_id, "*", "*"), self._on_alive, history=True),
+        ]
+
+    def _on_stats(self, sample: Any) -> None:
+        try:
+            stats = Stats.decode(sample.payload.to_bytes())
+        except ValueError:
+            self.bad_messages += 1
+            return
+        with self.lock:
+            self.stats[(stats.role, stats.name)] = stats
+            self.received_at[(stats.role, stats.name)] = time.monotonic()
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        try:
+            role_name = keys.parse_liveliness(str(sample.key_expr))
+        except ValueError:
+            return
+        with self.lock:
+            self.alive[role_name] = sample.kind == zenoh.SampleKind.PUT
+
+    def figure(self, role: str, name: str, key: str, default: float = 0.0) -> float:
+        with self.lock:
+            stats = self.stats.get((role, name))
+            return stats.figures.get(key, default) if stats else default
+
+    def silent_for(self, role: str, name: str) -> float | None:
+        with self.lock:
+            at = self.received_at.get((role, name))
+        return None if at is None else time.monotonic() - at
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, total_steps: int) -> Any:
+    from rich.table import Table
+
+    learner = ("learner", "learner")
+    trained = monitor.figure(*learner, "env_steps")
+    title = (
+        f"gcrl run: {elapsed_s:6.0f} s   trained {trained:,.0f} / {total_steps:,} steps   "
+        f"policy v{monitor.figure(*learner, 'policy_version'):.0f}   "
+        f"lag mean {monitor.figure(*learner, 'lag_mean'):.1f} max {monitor.figure(*learner, 'lag_max'):.0f}   "
+        f"success {monitor.figure(*learner, 'success_rate'):.2f}"
+    )
+    table = Table(title=title, expand=True)
+    for column in ("process", "pid", "alive", "status", "steps/s", "key figures", "restarts"):
+        table.add_column(column)
+    for proc in processes:
+        role, name = proc.role, proc.name
+        with monitor.lock:
+            stats = monitor.stats.get((role, name))
+            alive = monitor.alive.get((role, name))
+        silent = monitor.silent_for(role, name)
+        status = stats.status if stats else "starting"
+        if silent is not None and silent > 10:
+            status = f"SILENT {silent:.0f} s"
+        if not proc.alive:
+            status = f"exited ({proc.exitcode})" if not proc.gave_up else "gave up"
+        figures = stats.figures if stats else {}
+        table.add_row(
+            name, str(proc.process.pid if proc.process else "-"),
+            {True: "yes", False: "no", None: "?"}[alive], status,
+            f"{figures.get('steps_per_s', figures.get('requests_per_s', 0.0)):.0f}",
+            _key_figures(role, figures), str(proc.restarts),
+        )
+    return table
+
+
+def _key_figures(role: str, f: dict[str, float]) -> str:
+    if role == "actor":
+        return (f"v{f.get('policy_version', -1):.0f} eps {f.get('episodes', 0):.0f} "
+                f"succ {f.get('success_rate', 0):.2f} timeouts {f.get('mask_timeouts', 0):.0f} "
+                f"paused {f.get('paused_s', 0):.0f}s")
+    if role == "learner":
+        return (f"upd {f.get('update', 0):.0f} learn {f.get('learn_steps_per_s', 0):.0f}/s "
+                f"dropped {f.get('chunks_dropped', 0):.0f} rejected {f.get('chunks_rejected', 0):.0f}")
+    return (f"batch {f.get('mean_batch', 0):.1f} p50 {f.get('latency_p50_ms', 0):.1f} ms "
+            f"p99 {f.get('latency_p99_ms', 0):.1f} ms queue {f.get('queue_depth', 0):.0f} "
+            f"errors {f.get('errors', 0):.0f}")

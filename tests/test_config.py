@@ -1,0 +1,64 @@
+"""Configs: TOML + overrides build typed sections; bad keys and values are named."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from protocol.config import EnvConfig, SystemConfig
+from protocol.configuration import ConfigError, describe, load_config
+
+CONFIGS = sorted((Path(__file__).parent.parent / "deploy" / "configs").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_shipped_configs_load(path: Path) -> None:
+    config = load_config(SystemConfig, path)
+    assert config.actors.count >= 1
+
+
+def test_override_changes_actor_count_and_lists(tmp_path: Path) -> None:
+    config = load_config(SystemConfig, CONFIGS[0], ["actors.count=8", 'env.objects=["apple","cup"]', "env.n_objects=2"])
+    assert config.actors.count == 8
+    assert config.env.objects == ["apple", "cup"]
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("env.colour=1", "unknown key 'env.colour'"),
+        ("actors.count=0", "actors.count = 0"),
+        ("actors.count='two'", "'actors.count' must be an integer"),
+        ("env.goal_mode='depth'", "'onehot', 'image', 'mask'"),
+        ("env.n_objects=6", "between 1 and 5"),
+        ("env.objects=['apple','teapot']", "teapot"),
+        ("learner.minibatch_size=9999", "larger than"),
+        ("run.id='a/b'", "run.id"),
+        ("nosuchsection.x=1", "unknown key 'nosuchsection'"),
+    ],
+)
+def test_bad_settings_name_the_key(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        load_config(SystemConfig, None, [override])
+
+
+def test_bad_toml_file_is_named(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[env\nn_objects = 2")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(SystemConfig, bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(SystemConfig, tmp_path / "missing.toml")
+
+
+def test_every_setting_has_help() -> None:
+    rows = describe(SystemConfig)
+    assert len(rows) > 50
+    assert all(help_text for _, _, _, help_text in rows), [k for k, _, _, h in rows if not h]
+
+
+def test_mask_sync_decides_mask_source() -> None:
+    assert load_config(SystemConfig, None, ["actors.mask_sync='gt_local'"]).env.mask_source == "gt"
+    assert load_config(SystemConfig, None, ["actors.mask_sync='latest'"]).env.mask_source == "external"
+    assert EnvConfig().mask_source == "gt"
