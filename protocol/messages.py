@@ -69,13 +69,17 @@ class MaskReply(Message):
     Boxes are ``[x0, y0, x1, y1]`` in the request frame's pixels. ``chosen`` indexes
     ``boxes`` (-1: nothing detected, the mask is empty). ``ok`` false means the request
     was refused (``error_kind`` says why: 'bad_request', 'deadline', 'overloaded',
-    'backend') and carries no boxes.
+    'backend', 'shutdown'; the client adds 'timeout', 'no_service', 'bad_reply' for
+    replies that never came or did not decode) and carries no boxes. ``env_id`` and
+    ``actor_id`` echo the request's (-1 when it could not be decoded).
     """
 
     KIND = 2
-    VERSION = 1
+    VERSION = 2  # 2: env_id, actor_id
     request_id: int
     ok: bool
+    env_id: int = -1
+    actor_id: int = -1
     frame_size: list[int] = field(default_factory=lambda: [0, 0])
     boxes: np.ndarray = array_field("float32", (-1, 4), default=np.zeros((0, 4)))
     scores: np.ndarray = array_field("float32", (-1,), default=np.zeros((0,)))

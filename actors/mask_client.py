@@ -1,0 +1,182 @@
+"""The actors' side of the detector service: ask for masks without ever blocking.
+
+``request`` encodes the frame and starts a Zenoh ``get`` whose callbacks drop the reply
+into a thread-safe inbox; ``poll`` collects whatever has finished; ``wait`` is for the
+'block' mask mode and always returns by its timeout. Every request ends in exactly one
+:class:`MaskReply`: the service's answer, or one made here when none came
+(``error_kind`` 'timeout', 'no_service' when no detector is up, 'bad_reply' when the
+answer did not decode). Replies arriving after their request was given up are dropped.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from protocol import keys
+from protocol.codec import ProtocolError
+from protocol.masks import boxes_to_mask, scale_boxes
+from protocol.messages import MaskReply, MaskRequest
+
+# A request with no answer this long after its timeout is expired here, in case Zenoh
+# never calls back (it always should: a silent queryable gives a timeout error reply).
+_GRACE_S = 1.0
+
+
+@dataclass
+class _InFlight:
+    env_id: int
+    request_id: int
+    actor_id: int
+    sent_s: float
+    replied: bool = False
+
+
+class MaskClient:
+    def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, image_encoding: str = "jpeg"):
+        self.session = session
+        self.key = keys.mask_requests(run_id)
+        self.timeout_s = timeout_s
+        self.image_encoding = image_encoding
+        self._cond = threading.Condition()
+        self._inbox: list[MaskReply] = []
+        self._in_flight: dict[int, _InFlight] = {}  # by request_id
+        self.counts: Counter[str] = Counter()
+        self.latencies_ms: list[float] = []
+
+    def request(self, env_id: int, request: MaskRequest) -> None:
+        """Send ``request`` for ``env_id`` and return at once (its reply comes via poll/wait)."""
+        import zenoh
+
+        payload = request.encode(self.image_encoding)
+        entry = _InFlight(env_id, request.request_id, request.actor_id, time.monotonic())
+        with self._cond:
+            if request.request_id in self._in_flight:
+                raise ValueError(f"request_id {request.request_id} is already in flight; use a new id per request")
+            self._in_flight[request.request_id] = entry
+            self.counts["sent"] += 1
+        handler = zenoh.handlers.Callback(
+            lambda reply: self._on_reply(entry, reply), lambda: self._on_done(entry)
+        )
+        self.session.get(self.key, handler, payload=payload, timeout=self.timeout_s)
+
+    def in_flight(self, env_id: int) -> bool:
+        with self._cond:
+            return any(e.env_id == env_id for e in self._in_flight.values())
+
+    def poll(self) -> list[MaskReply]:
+        """Every reply that has arrived since the last poll (never waits)."""
+        with self._cond:
+            self._expire_overdue()
+            replies, self._inbox = self._inbox, []
+            return replies
+
+    def wait(self, env_id: int, timeout_s: float | None = None) -> MaskReply | None:
+        """The next reply for ``env_id``, waiting at most ``timeout_s`` (default: the client's)."""
+        give_up = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        with self._cond:
+            while True:
+                self._expire_overdue()
+                for i, reply in enumerate(self._inbox):
+                    if reply.env_id == env_id:
+                        return self._inbox.pop(i)
+                left = give_up - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def stats(self) -> dict[str, float]:
+        """Counters since the start: sent, ok, each error kind, in flight, latency p50/p99."""
+        with self._cond:
+            figures = {f"mask_{k}": float(v) for k, v in self.counts.items()}
+            figures["mask_in_flight"] = float(len(self._in_flight))
+            if self.latencies_ms:
+                figures["mask_latency_p50_ms"] = float(np.percentile(self.latencies_ms, 50))
+                figures["mask_latency_p99_ms"] = float(np.percentile(self.latencies_ms, 99))
+            return figures
+
+    @property
+    def timeouts(self) -> int:
+        return self.counts["timeout"]
+
+    # -- Zenoh callbacks: they only record, under the lock, and never call Zenoh.
+
+    def _on_reply(self, entry: _InFlight, reply: Any) -> None:
+        if reply.ok is not None:
+            try:
+                message = MaskReply.decode(reply.ok.payload.to_bytes())
+            except ProtocolError as exc:
+                message = self._made_up(entry, "bad_reply", f"the detector's reply does not decode: {exc}")
+        else:
+            text = _err_text(reply.err)
+            kind = "timeout" if "timeout" in text.lower() else "zenoh"
+            message = self._made_up(entry, kind, f"no answer in {self.timeout_s:.2f} s ({text})")
+        self._deliver(entry, message)
+
+    def _on_done(self, entry: _InFlight) -> None:
+        self._deliver(entry, self._made_up(entry, "no_service", f"no detector answers on {self.key}"))
+
+    def _made_up(self, entry: _InFlight, kind: str, text: str) -> MaskReply:
+        return MaskReply(request_id=entry.request_id, ok=False, env_id=entry.env_id,
+                         actor_id=entry.actor_id, error_kind=kind, error=text)
+
+    def _deliver(self, entry: _InFlight, message: MaskReply) -> None:
+        with self._cond:
+            if entry.replied or self._in_flight.get(entry.request_id) is not entry:
+                return  # a second reply, or one for a request already given up
+            entry.replied = True
+            del self._in_flight[entry.request_id]
+            self.counts["ok" if message.ok else message.error_kind] += 1
+            if message.ok:
+                self.latencies_ms.append((time.monotonic() - entry.sent_s) * 1000)
+                del self.latencies_ms[:-10_000]
+            self._inbox.append(message)
+            self._cond.notify_all()
+
+    def _expire_overdue(self) -> None:
+        # Called with the lock held.
+        now = time.monotonic()
+        for entry in [e for e in self._in_flight.values() if now - e.sent_s > self.timeout_s + _GRACE_S]:
+            entry.replied = True
+            del self._in_flight[entry.request_id]
+            self.counts["timeout"] += 1
+            self._inbox.append(self._made_up(entry, "timeout", f"no answer in {self.timeout_s:.2f} s"))
+
+
+def _err_text(err: Any) -> str:
+    try:
+        return err.payload.to_string()
+    except Exception:
+        return str(err)
+
+
+def reply_to_mask(reply: MaskReply, policy_size: int | tuple[int, int]) -> np.ndarray | None:
+    """The 1xHxW uint8 goal mask at the policy's resolution, or None for a refused request.
+
+    The chosen boxes are scaled from the request frame (``reply.frame_size``) to the
+    policy image and drawn filled; an answer with no box gives an empty mask.
+    """
+    if not reply.ok:
+        return None
+    size = (policy_size, policy_size) if isinstance(policy_size, int) else tuple(policy_size)
+    boxes = reply.chosen_boxes()
+    if len(boxes) and min(reply.frame_size) > 0:
+        boxes = scale_boxes(boxes, (reply.frame_size[0], reply.frame_size[1]), size)
+    return boxes_to_mask(boxes, size)
+
+
+def wait_for_service(session: Any, run_id: str, timeout_s: float = 10.0, name: str = "*") -> bool:
+    """True once a detector's liveliness token is seen (checks every 50 ms up to ``timeout_s``)."""
+    give_up = time.monotonic() + timeout_s
+    key = keys.liveliness(run_id, "detector", name)
+    while time.monotonic() < give_up:
+        replies = session.liveliness().get(key, timeout=0.5)
+        if any(r.ok is not None for r in replies):
+            return True
+        time.sleep(0.05)
+    return False

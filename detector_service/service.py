@@ -1,0 +1,298 @@
+"""``gcrl detector``: the batched detector service.
+
+Three threads, none of which answers inside a Zenoh callback:
+
+* Zenoh's callback only appends each query, with its arrival time, to an inbox;
+* the intake thread decodes it, refuses malformed ones ('bad_request') and, when the
+  bounded queue is full, refuses it ('overloaded'); the rest go to the :class:`Batcher`;
+* the batch worker takes a batch (``max_batch``, or ``max_wait_ms`` after its oldest
+  request arrived), refuses requests older than ``deadline_ms`` ('deadline'), runs one
+  backend call and answers every query with a :class:`MaskReply`.
+
+The main thread publishes :class:`Stats` every ``stats_interval_s`` (and logs them) until
+SIGINT / SIGTERM or a ``Control(command="stop")`` on the run's control key.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from protocol import keys
+from protocol.codec import ProtocolError
+from protocol.config import SystemConfig
+from protocol.configuration import ConfigError, add_config_arguments, config_from_args
+from protocol.messages import Control, MaskReply, MaskRequest, Stats
+
+log = logging.getLogger("gcrl.detector")
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)  # histogram bucket b holds sizes in [b, next b)
+
+
+def add_arguments(parser: Any) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--name", default="detector", help="service name in stats and liveliness keys")
+
+
+def run(args: Any) -> int:
+    config = config_from_args(SystemConfig, args)
+    return main(config, name=args.name)
+
+
+class ServiceStats:
+    """Counters for one stats interval, plus running totals; safe across threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.totals: Counter[str] = Counter()
+        self._reset(time.monotonic())
+
+    def _reset(self, now: float) -> None:
+        self.since = now
+        self.served = 0
+        self.batches: list[int] = []
+        self.latencies_ms: list[float] = []
+        self.errors: Counter[str] = Counter()
+
+    def batch(self, size: int, latencies_ms: list[float]) -> None:
+        with self.lock:
+            self.served += size
+            self.batches.append(size)
+            self.latencies_ms.extend(latencies_ms)
+            self.totals["served"] += size
+            self.totals["batches"] += 1
+
+    def error(self, kind: str) -> None:
+        with self.lock:
+            self.errors[kind] += 1
+            self.totals[f"errors_{kind}"] += 1
+
+    def snapshot(self, queue_depth: int) -> dict[str, float]:
+        """Figures since the last snapshot, then start a new interval."""
+        with self.lock:
+            now = time.monotonic()
+            elapsed = max(now - self.since, 1e-9)
+            figures: dict[str, float] = {
+                "requests_per_s": self.served / elapsed,
+                "served": float(self.served),
+                "batches": float(len(self.batches)),
+                "batch_mean": float(np.mean(self.batches)) if self.batches else 0.0,
+                "queue_depth": float(queue_depth),
+            }
+            for lo, hi in zip(BATCH_BUCKETS, BATCH_BUCKETS[1:] + (10**9,)):
+                label = f"{lo}" if hi == lo + 1 else f"{lo}_{hi - 1}" if hi < 10**9 else f"{lo}_up"
+                figures[f"batch_hist_{label}"] = float(sum(lo <= b < hi for b in self.batches))
+            for q in (50, 95, 99):
+                value = float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else 0.0
+                figures[f"latency_p{q}_ms"] = value
+            for kind in ("bad_request", "deadline", "overloaded", "backend", "shutdown"):
+                figures[f"errors_{kind}"] = float(self.errors[kind])
+            for name, value in self.totals.items():
+                figures[f"total_{name}"] = float(value)
+            self._reset(now)
+            return figures
+
+
+def describe(figures: dict[str, float]) -> str:
+    errors = {k[7:]: int(v) for k, v in figures.items() if k.startswith("errors_") and v}
+    return (
+        f"{figures['requests_per_s']:.1f} req/s, mean batch {figures['batch_mean']:.2f}, "
+        f"queue {int(figures['queue_depth'])}, latency p50 {figures['latency_p50_ms']:.1f} / "
+        f"p95 {figures['latency_p95_ms']:.1f} / p99 {figures['latency_p99_ms']:.1f} ms"
+        + (f", errors {errors}" if errors else "")
+    )
+
+
+class DetectorService:
+    """The queryable, the intake thread and the batch worker; ``stop()`` ends all three."""
+
+    def __init__(self, session: Any, config: SystemConfig, backend: Any):
+        from detector_service.batcher import Batcher
+
+        det = config.detector
+        self.session = session
+        self.run_id = config.run.id
+        self.backend = backend
+        self.stats = ServiceStats()
+        self.batcher = Batcher(
+            det.max_batch, det.max_wait_ms / 1000.0, det.queue_size, deadline_s=det.deadline_ms / 1000.0
+        )
+        self.inbox: queue.SimpleQueue[tuple[Any, float] | None] = queue.SimpleQueue()
+        self.queryable: Any = None
+        self.threads = [
+            threading.Thread(target=self._intake_loop, name="detector-intake", daemon=True),
+            threading.Thread(target=self._batch_loop, name="detector-batches", daemon=True),
+        ]
+
+    def start(self) -> None:
+        for thread in self.threads:
+            thread.start()
+        # The callback must not call Zenoh: it only hands the query to the intake thread.
+        self.queryable = self.session.declare_queryable(
+            keys.mask_requests(self.run_id), lambda query: self.inbox.put((query, time.monotonic()))
+        )
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self.queryable is not None:
+            self.queryable.undeclare()
+            self.queryable = None
+        self.inbox.put(None)
+        self.threads[0].join(timeout_s)
+        for pending in self.batcher.close():
+            self._refuse(pending.item[0], pending.item[1], "shutdown", "the detector service is stopping")
+        self.threads[1].join(timeout_s)
+        while True:  # queries that arrived after the intake thread ended
+            try:
+                entry = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if entry is not None:
+                self._refuse(entry[0], None, "shutdown", "the detector service is stopping")
+
+    def _intake_loop(self) -> None:
+        while True:
+            entry = self.inbox.get()
+            if entry is None:
+                return
+            query, arrived = entry
+            try:
+                payload = query.payload
+                if payload is None:
+                    raise ProtocolError("the query carries no payload; send an encoded MaskRequest")
+                request = MaskRequest.decode(payload.to_bytes())
+            except ProtocolError as exc:
+                self._refuse(query, None, "bad_request", f"malformed MaskRequest: {exc}")
+                continue
+            if not self.batcher.put((query, request), arrived):
+                self._refuse(
+                    query, request, "overloaded",
+                    f"the detector queue is full ({self.batcher.capacity} requests); retry later",
+                )
+
+    def _batch_loop(self) -> None:
+        while not self.batcher.closed:
+            batch = self.batcher.take(timeout_s=0.25)
+            now = time.monotonic()
+            for pending in batch.expired:
+                query, request = pending.item
+                waited = (now - pending.arrived_s) * 1000
+                self._refuse(
+                    query, request, "deadline",
+                    f"request waited {waited:.0f} ms in the queue, past detector.deadline_ms",
+                )
+            if batch.ready:
+                self._run_batch(batch.ready)
+
+    def _run_batch(self, ready: list[Any]) -> None:
+        requests = [p.item[1] for p in ready]
+        started = time.monotonic()
+        try:
+            detections = self.backend.detect(requests)
+            if len(detections) != len(requests):
+                raise RuntimeError(f"backend returned {len(detections)} detections for {len(requests)} requests")
+        except Exception as exc:  # a backend failure fails this batch, never the service
+            log.exception("backend %s failed on a batch of %d", self.backend.name, len(requests))
+            for pending in ready:
+                self._refuse(pending.item[0], pending.item[1], "backend", f"{type(exc).__name__}: {exc}")
+            return
+        inference_ms = (time.monotonic() - started) * 1000
+        latencies = []
+        for pending, request, det in zip(ready, requests, detections):
+            reply = MaskReply(
+                request_id=request.request_id, ok=True, env_id=request.env_id, actor_id=request.actor_id,
+                frame_size=[int(request.frame.shape[0]), int(request.frame.shape[1])],
+                boxes=np.asarray(det.boxes, np.float32).reshape(-1, 4),
+                scores=np.asarray(det.scores, np.float32).reshape(-1),
+                labels=list(det.labels), chosen=list(det.chosen), backend=self.backend.name,
+                queue_ms=(started - pending.arrived_s) * 1000, inference_ms=inference_ms,
+                batch_size=len(requests),
+            )
+            self._answer(pending.item[0], reply)
+            latencies.append((time.monotonic() - pending.arrived_s) * 1000)
+        self.stats.batch(len(requests), latencies)
+
+    def _refuse(self, query: Any, request: MaskRequest | None, kind: str, text: str) -> None:
+        self.stats.error(kind)
+        reply = MaskReply(
+            request_id=request.request_id if request else -1, ok=False,
+            env_id=request.env_id if request else -1, actor_id=request.actor_id if request else -1,
+            error_kind=kind, error=text, backend=self.backend.name,
+        )
+        self._answer(query, reply)
+
+    def _answer(self, query: Any, reply: MaskReply) -> None:
+        try:
+            query.reply(query.key_expr, reply.encode())
+        except Exception as exc:  # the querier may have timed out and gone away
+            log.debug("could not reply to a query: %s", exc)
+        finally:
+            query.drop()  # finalise now, so the querier's get() completes at once
+
+
+def main(config: SystemConfig, stop_event: threading.Event | None = None, name: str = "detector") -> int:
+    """Serve mask requests until SIGINT / SIGTERM, a stop Control, or ``stop_event``."""
+    from detector_service.backends import build_backend
+    from protocol.session import open_session
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    logging.basicConfig(level=config.run.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    stop = stop_event or threading.Event()
+    try:
+        backend = build_backend(config.detector)
+    except (ConfigError, FileNotFoundError, ImportError) as exc:
+        log.error("cannot start the %s backend: %s", config.detector.backend, exc)
+        return 2
+    restore = _install_signal_handlers(stop)
+    session = open_session(config.zenoh)
+    service = DetectorService(session, config, backend)
+    run_id = config.run.id
+    try:
+        control = session.declare_subscriber(keys.control(run_id), lambda sample: _on_control(sample, stop))
+        service.start()
+        token = session.liveliness().declare_token(keys.liveliness(run_id, "detector", name))
+        stats_key = keys.stats(run_id, "detector", name)
+        log.info("detector %s serving %s with backend %s", name, keys.mask_requests(run_id), backend.name)
+        while not stop.wait(config.detector.stats_interval_s):
+            figures = service.stats.snapshot(len(service.batcher))
+            stats = Stats(role="detector", name=name, pid=os.getpid(), unix_time=time.time(),
+                          status="serving", figures=figures)
+            session.put(stats_key, stats.encode())
+            log.info("%s", describe(figures))
+        log.info("detector %s stopping", name)
+        token.undeclare()
+        control.undeclare()
+    finally:
+        service.stop()
+        backend.close()
+        session.close()
+        restore()
+    return 0
+
+
+def _on_control(sample: Any, stop: threading.Event) -> None:
+    try:
+        if Control.decode(sample.payload.to_bytes()).command == "stop":
+            stop.set()
+    except ProtocolError as exc:
+        log.warning("ignoring a malformed control message: %s", exc)
+
+
+def _install_signal_handlers(stop: threading.Event) -> Any:
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, lambda *_: stop.set())
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore
