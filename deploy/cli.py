@@ -10,8 +10,8 @@ import argparse
 import importlib
 import sys
 
-from protocol.configuration import ConfigError
 from protocol.codec import ProtocolError
+from protocol.configuration import ConfigError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("actors.demo", "scripted expert grasps; writes what the wrist camera saw"),

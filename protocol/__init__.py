@@ -1,7 +1,7 @@
 """The shared vocabulary of every gcrl process: messages, keys, encoding, config types."""
 
 from protocol.codec import ProtocolError
-from protocol.configuration import ConfigError, load_config
 from protocol.config import SystemConfig
+from protocol.configuration import ConfigError, load_config
 
 __all__ = ["ConfigError", "ProtocolError", "SystemConfig", "load_config"]
