@@ -148,6 +148,7 @@ class Actor:
         from protocol.policy import load_state_bytes
 
         load_state_bytes(self.policy, weights.state)
+        log.info("%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
         self.version = weights.version
         return True
 

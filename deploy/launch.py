@@ -71,6 +71,17 @@ class Launcher:
         self.events.append(text)
         print(text, flush=True)
 
+    def _write_process_table(self) -> None:
+        """runs/<id>/processes.json: who runs under which pid (for users and for tests)."""
+        import json
+
+        table = [{"role": p.role, "name": p.name, "pid": p.process.pid if p.process else None,
+                  "restarts": p.restarts, "exit_codes": p.exit_codes} for p in self.processes]
+        path = os.path.join(self.run_dir, "processes.json")
+        with open(path + ".tmp", "w") as f:
+            json.dump({"launcher_pid": os.getpid(), "processes": table}, f, indent=1)
+        os.replace(path + ".tmp", path)
+
     def _open_hub(self) -> Any:
         from protocol.session import open_session
 
@@ -90,6 +101,7 @@ class Launcher:
         try:
             for proc in self.processes:
                 proc.start(self.config)
+            self._write_process_table()
             self._event(f"launched {len(self.processes)} processes; run dir {self.run_dir}; "
                         f"logs in {os.path.join(self.run_dir, 'logs')}")
             code = self._watch(monitor, start)
@@ -98,6 +110,7 @@ class Launcher:
             code = 130
         finally:
             self._stop_all(control)
+            self._write_process_table()
             signal.signal(signal.SIGTERM, previous)
             monitor.close()
             session.close()
@@ -164,6 +177,7 @@ class Launcher:
                 proc.kwargs["resume"] = True
             self._event(f"restarting ({proc.restarts}/{self.config.actors.restart_limit}) {reason}")
             proc.start(self.config)
+            self._write_process_table()
         return ""
 
     def _stop_all(self, control: Any) -> None:
