@@ -100,7 +100,9 @@ class MaskExchange:
             return  # a late answer to a request we already gave up on
         state.pending = None
         if not reply.ok:
-            self.errors[reply.error_kind or "error"] = self.errors.get(reply.error_kind or "error", 0) + 1
+            kind = reply.error_kind or "error"
+            self.errors[kind] = self.errors.get(kind, 0) + 1
+            self._count_timeout(state, tracker)  # no new mask: the policy goes on with the last one
             return
         state.mask = mask_from_reply(reply, state.size)
         state.mask_step = pending.step
@@ -111,31 +113,35 @@ class MaskExchange:
             if verdict in tracker.detections:
                 tracker.detections[verdict] += 1
 
+    @staticmethod
+    def _count_timeout(state: EnvMasks, tracker: Any) -> None:
+        state.timeouts += 1
+        if tracker is not None:
+            tracker.mask_timeouts += 1
+
     def poll(self, trackers: list[Any]) -> None:
-        """Take in every reply that has arrived and give up on requests past the timeout."""
+        """Take in every reply that has arrived; give up on requests the client lost track of."""
         for env_id, reply in self.client.poll():
             self._accept(env_id, reply, trackers[env_id])
+        # The client answers every request by its timeout; this is only a safety net.
         now = time.monotonic()
         for env_id, state in enumerate(self.envs):
-            if state.pending is not None and now - state.pending.sent > self.timeout_s:
+            if state.pending is not None and now - state.pending.sent > 2 * self.timeout_s + 1.0:
                 state.pending = None
-                state.timeouts += 1
-                if trackers[env_id] is not None:
-                    trackers[env_id].mask_timeouts += 1
+                self._count_timeout(state, trackers[env_id])
 
     def wait(self, env_id: int, tracker: Any) -> None:
         """Block until this env's request is answered or times out (mask unchanged on timeout)."""
         state = self.envs[env_id]
-        if state.pending is None:
-            return
-        reply = self.client.wait(env_id, self.timeout_s)
-        if reply is None:
-            state.pending = None
-            state.timeouts += 1
-            if tracker is not None:
-                tracker.mask_timeouts += 1
-            return
-        self._accept(env_id, reply, tracker)
+        give_up = time.monotonic() + self.timeout_s + 1.0
+        while state.pending is not None:
+            left = give_up - time.monotonic()
+            reply = self.client.wait(env_id, max(0.0, left)) if left > 0 else None
+            if reply is None:
+                state.pending = None
+                self._count_timeout(state, tracker)
+                return
+            self._accept(env_id, reply, tracker)
 
     def figures(self) -> dict[str, float]:
         replies = sum(s.replies for s in self.envs)
