@@ -1,0 +1,111 @@
+"""What a gcrl rollout archive file holds: topics, schemas, metadata and how steps align.
+
+One MCAP file holds whole episodes of one actor process (every env it steps). Per env
+``e`` of actor ``a`` there are these channels (``{p}`` = ``/actor{a}/env{e}``):
+
+=========================  ==============================================  ==========
+topic                      schema (encoding)                               one per
+=========================  ==============================================  ==========
+``{p}/camera``             foxglove.CompressedImage (png/jpeg) or          observation
+                           foxglove.RawImage (rgb8) (protobuf)
+``{p}/goal_mask``          same, mono8 / png (never jpeg: masks are binary) observation
+``{p}/goal_image``         same as camera                                  observation
+``{p}/detections``         foxglove.ImageAnnotations (protobuf)            step
+``{p}/step``               gcrl.StepRecord (JSON, JSON schema)             step
+``{p}/episode``            foxglove.Event (protobuf)                       episode
+=========================  ==============================================  ==========
+
+Every message of one env step has the same log time, and ``sequence`` = the step number.
+Step alignment (Minari style, T+1 observations for T actions) is in ``STEP_ALIGNMENT``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from typing import Any
+
+from protocol.messages import EpisodeSummary, StepRecord
+
+FORMAT_VERSION = "1"
+METADATA_NAME = "gcrl.archive"
+STEP_SCHEMA_NAME = "gcrl.StepRecord"
+IMAGE_TOPICS = {"rgb": "camera", "goal_mask": "goal_mask", "goal_image": "goal_image"}
+# Archive-only fields of a step message, beside StepRecord's own.
+STEP_EXTRA_FIELDS = {"detector_latency_ms": "number"}
+
+STEP_ALIGNMENT = (
+    "Minari-style: an episode of T steps stores T+1 observations and T actions. The step "
+    "message with sequence t (log time L_t) holds action[t] and the reward, terminated and "
+    "truncated that followed it; the camera / goal_mask / goal_image messages at the same "
+    "log time L_t (sequence t) are observation[t], the one the policy acted on; its "
+    "proprioception is the step message's 'proprio'. The final observation (after action "
+    "T-1) is stored as image messages with sequence T at a later log time L_T with no step "
+    "message; the episode's foxglove.Event has log time L_T and carries the final "
+    "proprioception under 'final_proprio'. terminated[T-1] true means a true end (success), "
+    "truncated[T-1] true means the step limit; an episode whose event is missing was cut "
+    "off by a crash."
+)
+
+
+def env_prefix(actor_id: int, env_id: int) -> str:
+    return f"/actor{actor_id}/env{env_id}"
+
+
+def topic(actor_id: int, env_id: int, name: str) -> str:
+    return f"{env_prefix(actor_id, env_id)}/{name}"
+
+
+def parse_topic(name: str) -> tuple[int, int, str] | None:
+    """'/actor3/env1/camera' -> (3, 1, 'camera'); None for a topic not of this layout."""
+    parts = name.split("/")
+    if len(parts) != 4 or parts[0] or not parts[1].startswith("actor") or not parts[2].startswith("env"):
+        return None
+    try:
+        return int(parts[1][5:]), int(parts[2][3:]), parts[3]
+    except ValueError:
+        return None
+
+
+_JSON_TYPES = {int: "integer", float: "number", bool: "boolean", str: "string"}
+
+
+def _json_type(tp: Any) -> dict[str, Any]:
+    if tp in _JSON_TYPES:
+        return {"type": _JSON_TYPES[tp]}
+    if typing.get_origin(tp) is list:
+        (item,) = typing.get_args(tp)
+        return {"type": "array", "items": _json_type(item)}
+    raise TypeError(f"no JSON schema type for {tp!r}")
+
+
+def step_json_schema() -> bytes:
+    """The JSON schema of a step message: StepRecord's fields plus the archive's extras."""
+    hints = typing.get_type_hints(StepRecord)
+    properties = {f.name: _json_type(hints[f.name]) for f in dataclasses.fields(StepRecord)}
+    properties.update({name: {"type": kind} for name, kind in STEP_EXTRA_FIELDS.items()})
+    schema = {
+        "title": STEP_SCHEMA_NAME,
+        "description": f"protocol.messages.StepRecord version {StepRecord.VERSION}, one env step",
+        "type": "object",
+        "properties": properties,
+        "required": [f.name for f in dataclasses.fields(StepRecord)],
+    }
+    return json.dumps(schema).encode()
+
+
+def summary_to_metadata(summary: EpisodeSummary) -> dict[str, str]:
+    """An EpisodeSummary as foxglove.Event key-value pairs (strings), readable in Foxglove."""
+    pairs = {}
+    for f in dataclasses.fields(EpisodeSummary):
+        value = getattr(summary, f.name)
+        pairs[f.name] = json.dumps(value) if isinstance(value, (list, bool)) else str(value)
+    pairs["summary_json"] = json.dumps(dataclasses.asdict(summary))
+    return pairs
+
+
+def summary_from_metadata(pairs: dict[str, str]) -> EpisodeSummary:
+    data = json.loads(pairs["summary_json"])
+    names = {f.name for f in dataclasses.fields(EpisodeSummary)}
+    return EpisodeSummary(**{k: v for k, v in data.items() if k in names})

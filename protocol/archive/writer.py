@@ -1,0 +1,410 @@
+"""``RolloutWriter``: what an actor process calls to archive its rollouts in MCAP.
+
+Usage, in the actor's loop (one writer per actor process, for all its envs)::
+
+    writer = RolloutWriter(f"{config.run_dir}/rollouts", config.run.id, actor_id,
+                           to_dict(config), config.archive, evaluation=False)
+    # every env step, after env.step(action) returned (obs_next, reward, term, trunc, info):
+    writer.write_step(env_id, episode, step, obs,          # obs: the observation acted on
+                      StepRecord(...),                      # action, reward, term/trunc, ...
+                      boxes=reply.chosen_boxes(), box_labels=[prompt],
+                      frame_size=(800, 800), detector_latency_ms=ms)
+    # when the episode ends (terminated or truncated):
+    writer.end_episode(summary, final_obs=obs_next)        # summary: EpisodeSummary
+    writer.close()                                          # at exit: finishes every file
+
+- ``obs`` is the env's observation dict: ``rgb`` (3,H,W) uint8, ``goal_mask`` (1,H,W) uint8
+  or ``goal_image`` (3,H,W) uint8, ``proprio`` float32 (stored in the step record).
+- ``boxes``: the detector's boxes ``[x0, y0, x1, y1]`` in pixels of a ``frame_size``
+  (H, W) frame; drawn over the camera image (rescaled) as ``foxglove.ImageAnnotations``.
+- ``episode`` is the env's own episode counter (0, 1, 2, ...): sampling with
+  ``ArchiveConfig.every_k_episodes = k`` keeps episodes with ``episode % k == 0``;
+  ``only_eval`` keeps nothing unless the writer was made with ``evaluation=True``. Calls for
+  an episode that is not kept return at once.
+- Files go to ``directory/actor{a}-{train|eval}-{n:04d}.mcap``. A file holds whole episodes:
+  once it has ``rotate_episodes`` finished episodes or ``rotate_mib`` MiB, new episodes go
+  to the next file and the old one is finished when its last episode ends.
+- Writing happens on a background thread by default (``background=True``): the call copies
+  the arrays and queues them (a bounded queue: a slow disk slows the actor, never drops
+  steps). Errors of the thread are raised by the next call. The stream is flushed to the OS
+  after every step, so a SIGKILL loses only the queued steps and the unfinished chunk;
+  ``gcrl recover`` rebuilds such a file.
+
+Layout, schemas and the step alignment convention: ``protocol/archive/format.py`` and
+docs/archive.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Event_pb2 import Event
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from protocol.archive import format as fmt
+from protocol.codec import encode_image
+from protocol.config import ArchiveConfig
+from protocol.messages import EpisodeSummary, StepRecord
+
+_COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+_BOX_COLOR = Color(r=1.0, g=0.2, b=0.1, a=1.0)
+_QUEUE_STEPS = 256
+
+
+def project_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("gcrl")
+    except Exception:
+        return "unknown"
+
+
+def git_commit() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def _plain(value: Any) -> Any:
+    """numpy values an actor may leave in a StepRecord -> JSON-able Python values."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    raise TypeError(f"a StepRecord field holds a {type(value).__name__}, which JSON cannot store")
+
+
+def _stamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def image_message(image_chw: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
+    """A (C,H,W) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
+    hwc = np.ascontiguousarray(np.asarray(image_chw, dtype=np.uint8).transpose(1, 2, 0))
+    channels = hwc.shape[2]
+    if channels == 1 and encoding == "jpeg":
+        encoding = "png"
+    if encoding == "raw":
+        msg = RawImage(timestamp=_stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
+                       encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels,
+                       data=hwc.tobytes())
+        return "foxglove.RawImage", msg.SerializeToString()
+    # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
+    data = encode_image(hwc[..., ::-1] if channels == 3 else hwc[..., 0], encoding)
+    msg = CompressedImage(timestamp=_stamp(ns), frame_id=frame_id, data=data, format=encoding)
+    return "foxglove.CompressedImage", msg.SerializeToString()
+
+
+def annotations_message(boxes: np.ndarray, labels: list[str], scale: tuple[float, float], ns: int) -> bytes:
+    stamp = _stamp(ns)
+    points, texts = [], []
+    for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 4)):
+        sx, sy = scale
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+        points.append(PointsAnnotation(timestamp=stamp, type=PointsAnnotation.LINE_LOOP, thickness=2.0,
+                                       outline_color=_BOX_COLOR,
+                                       points=[Point2(x=x * sx, y=y * sy) for x, y in corners]))
+        if i < len(labels):
+            texts.append(TextAnnotation(timestamp=stamp, position=Point2(x=x0 * sx, y=max(y0 * sy - 2, 0)),
+                                        text=labels[i], font_size=12.0, text_color=_BOX_COLOR,
+                                        background_color=Color(r=0, g=0, b=0, a=0.6)))
+    return ImageAnnotations(points=points, texts=texts).SerializeToString()
+
+
+@dataclass
+class _File:
+    """One open MCAP file and the episodes it holds."""
+
+    path: Path
+    stream: Any
+    mcap: Writer
+    schemas: dict[str, int] = field(default_factory=dict)
+    channels: dict[str, int] = field(default_factory=dict)
+    in_flight: set[tuple[int, int]] = field(default_factory=set)
+    episodes_done: int = 0
+
+    def size(self) -> int:
+        return self.stream.tell()
+
+
+@dataclass
+class _EnvState:
+    episode: int
+    file: _File
+    first_ns: int
+    latency_sum: float = 0.0
+    latency_count: int = 0
+
+
+class RolloutWriter:
+    """Archives one actor's episodes to MCAP files; see the module docstring."""
+
+    def __init__(self, directory: str | os.PathLike, run_id: str, actor_id: int, resolved_config: dict,
+                 cfg: ArchiveConfig | None = None, *, evaluation: bool = False, background: bool = True):
+        self.cfg = cfg or ArchiveConfig()
+        self.directory = Path(directory)
+        self.run_id, self.actor_id, self.evaluation = run_id, int(actor_id), evaluation
+        self.active = self.cfg.enabled and (evaluation or not self.cfg.only_eval)
+        self.files_written: list[Path] = []
+        self.steps_written = 0
+        self.episodes_written = 0
+        self._config_json = json.dumps(resolved_config, sort_keys=True, default=str)
+        self._version, self._commit = project_version(), git_commit()
+        self._current: _File | None = None
+        self._open: list[_File] = []
+        self._envs: dict[int, _EnvState] = {}
+        self._last_ns: dict[int, int] = {}
+        self._file_index = 0
+        self._closed = False
+        self._error: BaseException | None = None
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        if self.active:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        if self.active and background:
+            self._queue = queue.Queue(maxsize=_QUEUE_STEPS)
+            self._thread = threading.Thread(target=self._drain, name=f"archive-actor{actor_id}", daemon=True)
+            self._thread.start()
+
+    # ---- the API the actor calls -------------------------------------------------------
+
+    def keeps(self, episode: int) -> bool:
+        """Whether episodes numbered ``episode`` are archived under the sampling settings."""
+        return self.active and episode % max(1, self.cfg.every_k_episodes) == 0
+
+    def write_step(self, env_id: int, episode: int, step: int, obs: dict[str, np.ndarray], record: StepRecord,
+                   boxes: np.ndarray | None = None, box_labels: list[str] | tuple = (),
+                   frame_size: tuple[int, int] | None = None, detector_latency_ms: float | None = None) -> None:
+        if not self.keeps(episode):
+            return
+        self._check_usable()
+        ns = self._next_ns(env_id)
+        images = {k: np.array(v, dtype=np.uint8) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+        boxes = None if boxes is None else np.array(boxes, dtype=np.float32).reshape(-1, 4)
+        self._submit(self._write_step, env_id, episode, step, ns, images, record, boxes, list(box_labels),
+                     frame_size, detector_latency_ms)
+
+    def end_episode(self, summary: EpisodeSummary, final_obs: dict[str, np.ndarray] | None = None) -> None:
+        if not self.keeps(summary.episode):
+            return
+        self._check_usable()
+        final_obs = final_obs or {}
+        ns = self._next_ns(summary.env_id)
+        images = {k: np.array(v, dtype=np.uint8) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
+        proprio = np.asarray(final_obs.get("proprio", []), dtype=np.float32).ravel().tolist()
+        self._submit(self._end_episode, summary, ns, images, proprio)
+
+    def flush(self) -> None:
+        """Wait until every queued step is written and pushed to the OS."""
+        if self._queue is not None and not self._closed:
+            self._queue.join()
+        self._raise_thread_error()
+
+    def close(self) -> None:
+        """Write what is queued and finish every file (episodes still running stay without event)."""
+        if self._closed:
+            return
+        if self._queue is not None and self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+        self._closed = True
+        for f in list(self._open):
+            self._finish(f)
+        self._raise_thread_error()
+
+    def __enter__(self) -> RolloutWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ---- plumbing ----------------------------------------------------------------------
+
+    def _check_usable(self) -> None:
+        if self._closed:
+            raise RuntimeError("RolloutWriter is closed")
+        self._raise_thread_error()
+
+    def _raise_thread_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise RuntimeError(f"the archive writer thread failed: {error}") from error
+
+    def _next_ns(self, env_id: int) -> int:
+        # One log time per step, strictly increasing per env even if the clock stalls.
+        ns = max(time.time_ns(), self._last_ns.get(env_id, 0) + 1)
+        self._last_ns[env_id] = ns
+        return ns
+
+    def _submit(self, fn: Any, *args: Any) -> None:
+        if self._queue is None:
+            fn(*args)
+        else:
+            self._queue.put((fn, args))
+
+    def _drain(self) -> None:
+        assert self._queue is not None
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    fn, args = item
+                    fn(*args)
+            except BaseException as exc:  # reported to the actor by its next call
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def _open_file(self) -> _File:
+        tag = "eval" if self.evaluation else "train"
+        while True:
+            path = self.directory / f"actor{self.actor_id}-{tag}-{self._file_index:04d}.mcap"
+            self._file_index += 1
+            try:
+                stream = open(path, "xb")  # never overwrite a restarted actor's earlier files
+                break
+            except FileExistsError:
+                continue
+        writer = Writer(stream, chunk_size=self.cfg.chunk_kib * 1024,
+                        compression=_COMPRESSION[self.cfg.compression])
+        writer.start(profile="", library=f"gcrl {self._version}")
+        writer.add_metadata(fmt.METADATA_NAME, {
+            "format_version": fmt.FORMAT_VERSION, "run_id": self.run_id, "actor_id": str(self.actor_id),
+            "evaluation": json.dumps(self.evaluation), "project_version": self._version,
+            "git_commit": self._commit, "image_encoding": self.cfg.image_encoding,
+            "step_alignment": fmt.STEP_ALIGNMENT, "resolved_config": self._config_json,
+            "created_unix_s": f"{time.time():.3f}",
+        })
+        stream.flush()
+        f = _File(path=path, stream=stream, mcap=writer)
+        self._open.append(f)
+        self.files_written.append(path)
+        return f
+
+    def _finish(self, f: _File) -> None:
+        f.mcap.finish()
+        f.stream.close()
+        self._open.remove(f)
+        if self._current is f:
+            self._current = None
+
+    def _full(self, f: _File) -> bool:
+        return f.episodes_done >= self.cfg.rotate_episodes or f.size() >= self.cfg.rotate_mib * 2**20
+
+    def _channel(self, f: _File, env_id: int, name: str, schema: str) -> int:
+        t = fmt.topic(self.actor_id, env_id, name)
+        if t not in f.channels:
+            if schema not in f.schemas:
+                if schema == fmt.STEP_SCHEMA_NAME:
+                    f.schemas[schema] = f.mcap.register_schema(schema, "jsonschema", fmt.step_json_schema())
+                else:
+                    cls = {"foxglove.CompressedImage": CompressedImage, "foxglove.RawImage": RawImage,
+                           "foxglove.ImageAnnotations": ImageAnnotations, "foxglove.Event": Event}[schema]
+                    data = build_file_descriptor_set(cls).SerializeToString()
+                    f.schemas[schema] = f.mcap.register_schema(schema, "protobuf", data)
+            encoding = "json" if schema == fmt.STEP_SCHEMA_NAME else "protobuf"
+            f.channels[t] = f.mcap.register_channel(t, encoding, f.schemas[schema])
+        return f.channels[t]
+
+    def _file_for(self, env_id: int, episode: int, ns: int) -> _EnvState:
+        state = self._envs.get(env_id)
+        if state is not None and state.episode == episode:
+            return state
+        if state is not None:  # the env moved on without end_episode: that episode stays cut off
+            self._release(state.file, (env_id, state.episode))
+        if self._current is not None and self._full(self._current):
+            self._retire_current()
+        if self._current is None:
+            self._current = self._open_file()
+        self._current.in_flight.add((env_id, episode))
+        state = _EnvState(episode=episode, file=self._current, first_ns=ns)
+        self._envs[env_id] = state
+        return state
+
+    def _retire_current(self) -> None:
+        f, self._current = self._current, None
+        if f is not None and not f.in_flight:
+            self._finish(f)
+
+    def _release(self, f: _File, key: tuple[int, int]) -> None:
+        f.in_flight.discard(key)
+        if f is not self._current and not f.in_flight and f in self._open:
+            self._finish(f)
+
+    def _write_images(self, f: _File, env_id: int, images: dict[str, np.ndarray], ns: int, seq: int) -> None:
+        frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
+        for key, image in images.items():
+            schema, data = image_message(image, self.cfg.image_encoding, ns, frame_id)
+            f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
+                               data=data, publish_time=ns, sequence=seq)
+
+    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, np.ndarray],
+                    record: StepRecord, boxes: np.ndarray | None, labels: list[str],
+                    frame_size: tuple[int, int] | None, latency_ms: float | None) -> None:
+        state = self._file_for(env_id, episode, ns)
+        f = state.file
+        # The step message goes first: a reader streaming the file meets the episode number
+        # before the step's images.
+        if latency_ms is not None:
+            state.latency_sum += float(latency_ms)
+            state.latency_count += 1
+        payload = asdict(record)
+        payload["detector_latency_ms"] = float(latency_ms) if latency_ms is not None else -1.0
+        f.mcap.add_message(self._channel(f, env_id, "step", fmt.STEP_SCHEMA_NAME), log_time=ns,
+                           data=json.dumps(payload, default=_plain).encode(), publish_time=ns, sequence=step)
+        self._write_images(f, env_id, images, ns, step)
+        if boxes is not None:
+            cam = images.get("rgb")
+            cam_hw = cam.shape[1:] if cam is not None else (frame_size or (1, 1))
+            src_hw = frame_size or cam_hw
+            scale = (cam_hw[1] / src_hw[1], cam_hw[0] / src_hw[0])
+            f.mcap.add_message(self._channel(f, env_id, "detections", "foxglove.ImageAnnotations"), log_time=ns,
+                               data=annotations_message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
+        f.stream.flush()  # completed chunks reach the OS now: a SIGKILL cannot take them
+        self.steps_written += 1
+
+    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, np.ndarray],
+                     final_proprio: list[float]) -> None:
+        state = self._envs.get(summary.env_id)
+        if state is None or state.episode != summary.episode:
+            state = self._file_for(summary.env_id, summary.episode, ns)  # an episode with no step written
+        f = state.file
+        self._write_images(f, summary.env_id, images, ns, summary.length)
+        pairs = fmt.summary_to_metadata(summary)
+        pairs["final_proprio"] = json.dumps(final_proprio)
+        mean_latency = state.latency_sum / state.latency_count if state.latency_count else -1.0
+        pairs["mean_detector_latency_ms"] = f"{mean_latency:.3f}"
+        event = Event(start_time=_stamp(state.first_ns), end_time=_stamp(ns),
+                      metadata=[KeyValuePair(key=k, value=v) for k, v in pairs.items()])
+        f.mcap.add_message(self._channel(f, summary.env_id, "episode", "foxglove.Event"), log_time=ns,
+                           data=event.SerializeToString(), publish_time=ns, sequence=summary.episode)
+        f.stream.flush()
+        del self._envs[summary.env_id]
+        f.episodes_done += 1
+        self.episodes_written += 1
+        if f is self._current and self._full(f):
+            self._current = None
+        self._release(f, (summary.env_id, summary.episode))
