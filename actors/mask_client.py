@@ -1,7 +1,8 @@
 """The actors' side of the detector service: ask for masks without ever blocking.
 
 ``request`` encodes the frame and starts a Zenoh ``get`` whose callbacks drop the reply
-into a thread-safe inbox; ``poll`` collects whatever has finished; ``wait`` is for the
+into a thread-safe inbox; ``poll`` collects whatever has finished, as
+``(env_id, reply)`` pairs; ``wait`` is for the
 'block' mask mode and always returns by its timeout. Every request ends in exactly one
 :class:`MaskReply`: the service's answer, or one made here when none came
 (``error_kind`` 'timeout', 'no_service' when no detector is up, 'bad_reply' when the
@@ -38,13 +39,13 @@ class _InFlight:
 
 
 class MaskClient:
-    def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, image_encoding: str = "jpeg"):
+    def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, frame_encoding: str = "jpeg"):
         self.session = session
         self.key = keys.mask_requests(run_id)
         self.timeout_s = timeout_s
-        self.image_encoding = image_encoding
+        self.frame_encoding = frame_encoding
         self._cond = threading.Condition()
-        self._inbox: list[MaskReply] = []
+        self._inbox: list[tuple[int, MaskReply]] = []  # (env_id as given to request, reply)
         self._in_flight: dict[int, _InFlight] = {}  # by request_id
         self.counts: Counter[str] = Counter()
         self.latencies_ms: list[float] = []
@@ -53,7 +54,7 @@ class MaskClient:
         """Send ``request`` for ``env_id`` and return at once (its reply comes via poll/wait)."""
         import zenoh
 
-        payload = request.encode(self.image_encoding)
+        payload = request.encode(self.frame_encoding)
         entry = _InFlight(env_id, request.request_id, request.actor_id, time.monotonic())
         with self._cond:
             if request.request_id in self._in_flight:
@@ -69,8 +70,8 @@ class MaskClient:
         with self._cond:
             return any(e.env_id == env_id for e in self._in_flight.values())
 
-    def poll(self) -> list[MaskReply]:
-        """Every reply that has arrived since the last poll (never waits)."""
+    def poll(self) -> list[tuple[int, MaskReply]]:
+        """``(env_id, reply)`` for every reply that has arrived since the last poll (never waits)."""
         with self._cond:
             self._expire_overdue()
             replies, self._inbox = self._inbox, []
@@ -82,9 +83,9 @@ class MaskClient:
         with self._cond:
             while True:
                 self._expire_overdue()
-                for i, reply in enumerate(self._inbox):
-                    if reply.env_id == env_id:
-                        return self._inbox.pop(i)
+                for i, (reply_env, _) in enumerate(self._inbox):
+                    if reply_env == env_id:
+                        return self._inbox.pop(i)[1]
                 left = give_up - time.monotonic()
                 if left <= 0:
                     return None
@@ -135,7 +136,7 @@ class MaskClient:
             if message.ok:
                 self.latencies_ms.append((time.monotonic() - entry.sent_s) * 1000)
                 del self.latencies_ms[:-10_000]
-            self._inbox.append(message)
+            self._inbox.append((entry.env_id, message))
             self._cond.notify_all()
 
     def _expire_overdue(self) -> None:
@@ -145,7 +146,7 @@ class MaskClient:
             entry.replied = True
             del self._in_flight[entry.request_id]
             self.counts["timeout"] += 1
-            self._inbox.append(self._made_up(entry, "timeout", f"no answer in {self.timeout_s:.2f} s"))
+            self._inbox.append((entry.env_id, self._made_up(entry, "timeout", f"no answer in {self.timeout_s:.2f} s")))
 
 
 def _err_text(err: Any) -> str:
