@@ -1,0 +1,160 @@
+"""Per-update learner metrics: CSV, TensorBoard event files and a learning-curve plot.
+
+One row per PPO update, keyed by ``env_steps`` (environment steps trained on so far):
+throughput, policy lag, losses, approximate KL, clip fraction, explained variance, and
+the episodes that finished in the update's chunks (return, length, success, touched,
+overall and by goal object), mask age, and detector latency when chunks carry it.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CSV_NAME = "metrics.csv"
+PLOT_NAME = "learning_curves.png"
+RECENT_EPISODES = 100
+
+
+def chunk_figures(chunks: Sequence[Any]) -> dict[str, float]:
+    """Mask age and detector latency over a batch's chunks (latency only if they carry it)."""
+    figures: dict[str, float] = {}
+    ages = [c.mask_age for c in chunks if len(c.mask_age)]
+    if ages:
+        all_ages = np.concatenate(ages)
+        figures["mask_age_mean"] = float(all_ages.mean())
+        figures["mask_age_max"] = float(all_ages.max())
+    latencies = [getattr(c, "detector_latency_ms", None) for c in chunks]
+    latencies = [np.asarray(x, dtype=float) for x in latencies if x is not None and np.size(x)]
+    if latencies:
+        figures["detector_latency_ms"] = float(np.concatenate([x.ravel() for x in latencies]).mean())
+    collect_s = sum(float(c.collect_s) for c in chunks)
+    if collect_s > 0:
+        figures["actor_steps_per_s"] = sum(c.steps for c in chunks) / collect_s
+    return figures
+
+
+def episode_figures(episodes: Iterable[Any], prefix: str = "") -> dict[str, float]:
+    """Mean return / length / success / touched, overall and per goal, of EpisodeSummary's."""
+    episodes = [e for e in episodes if not e.eval]
+    if not episodes:
+        return {}
+    figures = {
+        f"{prefix}episodes": float(len(episodes)),
+        f"{prefix}episode_return": float(np.mean([e.episode_return for e in episodes])),
+        f"{prefix}episode_length": float(np.mean([e.length for e in episodes])),
+        f"{prefix}success_rate": float(np.mean([e.success for e in episodes])),
+        f"{prefix}touched_rate": float(np.mean([e.touched for e in episodes])),
+    }
+    for goal in sorted({e.goal for e in episodes}):
+        mine = [e.success for e in episodes if e.goal == goal]
+        figures[f"{prefix}success_rate/{goal}"] = float(np.mean(mine))
+    return figures
+
+
+class MetricsLog:
+    """Collects one row per update; writes CSV + TensorBoard as it goes, the plot at exit."""
+
+    def __init__(self, run_dir: str | Path, tensorboard: bool = True) -> None:
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.csv_path = self.run_dir / CSV_NAME
+        self.rows: list[dict[str, float]] = self._read_existing()  # continue a resumed run
+        self.recent_episodes: deque[Any] = deque(maxlen=RECENT_EPISODES)
+        self.writer = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+
+    def _read_existing(self) -> list[dict[str, float]]:
+        if not self.csv_path.is_file():
+            return []
+        with self.csv_path.open() as f:
+            return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+    def add_episodes(self, episodes: Iterable[Any]) -> None:
+        self.recent_episodes.extend(e for e in episodes if not e.eval)
+
+    def recent(self) -> dict[str, float]:
+        """Figures over the last 100 episodes (what stats and the live view show)."""
+        return episode_figures(self.recent_episodes, prefix="recent_")
+
+    def log(self, row: dict[str, float]) -> None:
+        row = {k: float(v) for k, v in row.items()}
+        self.rows.append(row)
+        if self.writer is not None:
+            step = int(row.get("env_steps", len(self.rows)))
+            for key, value in row.items():
+                if key != "env_steps" and math.isfinite(value):
+                    self.writer.add_scalar(key, value, step)
+            self.writer.flush()
+        self._write_csv()
+
+    def _write_csv(self) -> None:
+        # Columns can appear later (a goal's first episode), so the file is rewritten whole.
+        columns: list[str] = []
+        for row in self.rows:
+            columns.extend(k for k in row if k not in columns)
+        temporary = self.csv_path.with_suffix(".tmp")
+        with temporary.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns, restval="")
+            writer.writeheader()
+            writer.writerows(self.rows)
+        temporary.replace(self.csv_path)
+
+    def close(self) -> Path:
+        """Write the learning-curve PNG (empty axes before the first update); close TensorBoard."""
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        return plot_learning_curves(self.rows, self.run_dir / PLOT_NAME)
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def series(key: str) -> tuple[np.ndarray, np.ndarray]:
+        points = [(r["env_steps"], r[key]) for r in rows if key in r and math.isfinite(r.get(key, math.nan))]
+        return (np.array([p[0] for p in points]), np.array([p[1] for p in points])) if points else (
+            np.zeros(0), np.zeros(0))
+
+    panels = [
+        ("success rate (last 100 episodes)", ["recent_success_rate", "recent_touched_rate"]),
+        ("episode return (last 100)", ["recent_episode_return"]),
+        ("losses", ["policy_loss", "value_loss", "entropy"]),
+        ("approx KL / clip fraction", ["approx_kl", "clip_fraction"]),
+        ("policy lag (versions)", ["lag_min", "lag_mean", "lag_max"]),
+        ("steps/s", ["collect_steps_per_s", "learn_steps_per_s"]),
+    ]
+    figure, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, (title, keys) in zip(axes.ravel(), panels):
+        for key in keys:
+            x, y = series(key)
+            if len(x):
+                ax.plot(x, y, label=key)
+        ax.set_title(title)
+        ax.set_xlabel("env steps trained")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+    return Path(path)

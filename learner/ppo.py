@@ -1,0 +1,226 @@
+"""PPO for chunks of asynchronously collected experience, CleanRL style.
+
+Read top to bottom: :func:`chunk_advantages` (GAE over one chunk), :func:`assemble_batch`
+(chunks -> one batch, stale samples dropped), :func:`ppo_update` (the whole optimisation
+step: epochs of shuffled minibatches, clipped surrogate, value loss, entropy bonus).
+
+Asynchrony: every step carries the version of the policy that acted. The advantages
+are computed with the behaviour policy's values, samples more than ``max_policy_lag``
+versions old are dropped, and the importance ratio is hard-clamped to
+``[1 / ratio_clamp, ratio_clamp]`` before PPO's clip, so a stale sample can never take a
+huge step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def chunk_advantages(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    truncation_values: np.ndarray,
+    next_value: float,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GAE(lambda) over one chunk of consecutive steps of one env -> (advantages, returns).
+
+    The value that follows step ``t`` is: nothing when the episode terminated there; the
+    value of the episode's final observation (``truncation_values[t]``) when it was cut
+    off by the time limit; the next step's value inside the chunk; and ``next_value``
+    after the chunk's last step. The advantage recursion restarts at every episode end.
+    """
+    steps = len(rewards)
+    advantages = np.zeros(steps, dtype=np.float32)
+    following_advantage = 0.0  # past the chunk only its value is known, not its advantage
+    for t in reversed(range(steps)):
+        if terminated[t]:
+            following_value = 0.0
+        elif truncated[t]:
+            following_value = float(truncation_values[t])
+        elif t == steps - 1:
+            following_value = float(next_value)
+        else:
+            following_value = float(values[t + 1])
+        episode_goes_on = not (terminated[t] or truncated[t])
+        delta = float(rewards[t]) + gamma * following_value - float(values[t])
+        following_advantage = delta + gamma * gae_lambda * episode_goes_on * following_advantage
+        advantages[t] = following_advantage
+    returns = advantages + values.astype(np.float32)
+    return advantages, returns
+
+
+@dataclass
+class Batch:
+    """Training samples from many chunks, as tensors on the learner's device."""
+
+    obs: dict[str, torch.Tensor]
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    lags: np.ndarray  # policy versions behind the learner, per kept sample
+    dropped_samples: int = 0
+    stale_chunks: list[Any] = field(default_factory=list)  # chunks with every sample dropped
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def assemble_batch(
+    chunks: Sequence[Any],
+    learner_version: int,
+    max_policy_lag: int,
+    gamma: float,
+    gae_lambda: float,
+    device: torch.device | str = "cpu",
+) -> Batch:
+    """TrajectoryChunks -> one Batch; samples older than ``max_policy_lag`` are left out.
+
+    GAE runs over each whole chunk first (its steps are consecutive), then stale samples
+    are dropped, so the fresh samples of a partly stale chunk keep correct advantages.
+    """
+    kept: dict[str, list[np.ndarray]] = {
+        "actions": [], "log_probs": [], "values": [], "advantages": [], "returns": [], "lags": [],
+    }
+    kept_obs: dict[str, list[np.ndarray]] = {}
+    dropped, stale_chunks = 0, []
+    for chunk in chunks:
+        advantages, returns = chunk_advantages(
+            chunk.rewards, chunk.values, chunk.terminated, chunk.truncated,
+            chunk.truncation_values, chunk.next_value, gamma, gae_lambda,
+        )
+        lags = learner_version - np.asarray(chunk.policy_versions, dtype=np.int64)
+        fresh = lags <= max_policy_lag
+        dropped += int((~fresh).sum())
+        if not fresh.any():
+            stale_chunks.append(chunk)
+            continue
+        kept["actions"].append(chunk.actions[fresh])
+        kept["log_probs"].append(chunk.log_probs[fresh])
+        kept["values"].append(chunk.values[fresh])
+        kept["advantages"].append(advantages[fresh])
+        kept["returns"].append(returns[fresh])
+        kept["lags"].append(lags[fresh])
+        for key, array in chunk.obs.items():
+            kept_obs.setdefault(key, []).append(array[fresh])
+    if not kept["actions"]:
+        raise ValueError(
+            f"every sample of {len(chunks)} chunk(s) is older than max_policy_lag = {max_policy_lag}"
+        )
+
+    def tensor(parts: list[np.ndarray], dtype: torch.dtype | None = None) -> torch.Tensor:
+        return torch.as_tensor(np.concatenate(parts), dtype=dtype).to(device)
+
+    return Batch(
+        obs={key: tensor(parts) for key, parts in kept_obs.items()},
+        actions=tensor(kept["actions"], torch.float32),
+        log_probs=tensor(kept["log_probs"], torch.float32),
+        values=tensor(kept["values"], torch.float32),
+        advantages=tensor(kept["advantages"], torch.float32),
+        returns=tensor(kept["returns"], torch.float32),
+        lags=np.concatenate(kept["lags"]),
+        dropped_samples=dropped,
+        stale_chunks=stale_chunks,
+    )
+
+
+def scheduled(initial: float, schedule: str, steps_done: int, total_steps: int) -> float:
+    """A linear schedule falls from ``initial`` to 0 over ``total_steps``; constant stays."""
+    if schedule == "constant":
+        return initial
+    remaining = 1.0 - steps_done / max(total_steps, 1)
+    return initial * min(max(remaining, 0.0), 1.0)
+
+
+def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """1 - Var[target - predicted] / Var[target]; nan when the target does not vary."""
+    target_var = torch.var(target)
+    if target_var.item() == 0:
+        return float("nan")
+    return float(1.0 - torch.var(target - predicted) / target_var)
+
+
+def ppo_update(
+    policy: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    cfg: Any,
+    learning_rate: float,
+    clip_range: float,
+    generator: torch.Generator | None = None,
+) -> dict[str, float]:
+    """One PPO update over ``batch``: ``cfg.epochs`` passes of shuffled minibatches.
+
+    ``cfg`` is a :class:`protocol.config.LearnerConfig`. Returns the update's metrics,
+    averaged over its minibatches.
+    """
+    for group in optimizer.param_groups:
+        group["lr"] = learning_rate
+    n_samples = len(batch)
+    minibatch_size = min(cfg.minibatch_size, n_samples)
+    # Whole minibatches only (a 1-sample minibatch cannot standardise its advantages);
+    # a fresh permutation each epoch still visits every sample.
+    n_minibatches = n_samples // minibatch_size
+    sums = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
+                             "ratio_clamped_fraction", "grad_norm")}
+    gradient_steps = 0
+    policy.train()
+    for _epoch in range(cfg.epochs):
+        order = torch.randperm(n_samples, generator=generator).to(batch.actions.device)
+        for start in range(0, n_minibatches * minibatch_size, minibatch_size):
+            idx = order[start:start + minibatch_size]
+            obs = {key: value[idx] for key, value in batch.obs.items()}
+            new_log_prob, entropy, new_value = policy.evaluate(obs, batch.actions[idx])
+
+            advantages = batch.advantages[idx]
+            if cfg.normalize_advantages and len(idx) > 1:
+                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+            log_ratio = new_log_prob - batch.log_probs[idx]
+            ratio = torch.exp(log_ratio)
+            # The hard clamp bounds what a very stale sample can contribute (its gradient
+            # is cut where the clamp binds), before PPO's own clip.
+            clamped_ratio = torch.clamp(ratio, 1.0 / cfg.ratio_clamp, cfg.ratio_clamp)
+            surrogate = advantages * clamped_ratio
+            clipped_surrogate = advantages * torch.clamp(clamped_ratio, 1 - clip_range, 1 + clip_range)
+            policy_loss = -torch.min(surrogate, clipped_surrogate).mean()
+            value_loss = torch.mean((batch.returns[idx] - new_value) ** 2)
+            entropy_loss = -entropy.mean()
+            loss = policy_loss + cfg.value_coef * value_loss + cfg.entropy_coef * entropy_loss
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+
+            with torch.no_grad():
+                sums["policy_loss"] += policy_loss.item()
+                sums["value_loss"] += value_loss.item()
+                sums["entropy"] += -entropy_loss.item()
+                sums["approx_kl"] += ((ratio - 1) - log_ratio).mean().item()
+                sums["clip_fraction"] += ((ratio - 1).abs() > clip_range).float().mean().item()
+                sums["ratio_clamped_fraction"] += (ratio != clamped_ratio).float().mean().item()
+                sums["grad_norm"] += float(grad_norm)
+            gradient_steps += 1
+
+    metrics = {key: total / max(gradient_steps, 1) for key, total in sums.items()}
+    metrics.update(
+        explained_variance=explained_variance(batch.values, batch.returns),
+        learning_rate=learning_rate,
+        clip_range=clip_range,
+        gradient_steps=float(gradient_steps),
+        samples=float(n_samples),
+        log_std_mean=float(policy.log_std.detach().mean()) if hasattr(policy, "log_std") else float("nan"),
+    )
+    return metrics

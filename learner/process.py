@@ -1,0 +1,392 @@
+"""``gcrl learner``: the PPO learner process.
+
+It takes in TrajectoryChunks from every actor over Zenoh, acknowledges each (actors pause
+when too far ahead), gathers ``learner.steps_per_update`` steps, drops samples older
+than ``max_policy_lag`` versions, runs one PPO update, publishes the new weights with
+the next version, and logs metrics. It checkpoints at an interval and at exit, and stops
+at ``run.total_steps`` trained, at ``run.time_budget_s``, on a Control "stop", on
+SIGINT / SIGTERM, or when ``stop_event`` (the launcher's) is set: always cleanly, with a
+final checkpoint and plot.
+
+Threads: Zenoh callbacks only queue payloads or set flags (calling Zenoh inside a callback
+can deadlock). A receiver thread decodes chunks and sends acks, so actors keep going while
+the main thread is busy in an update; a queryable thread answers late actors' requests
+for the newest weights; the main thread trains, publishes weights and stats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from typing import Any
+
+from protocol import keys
+from protocol.config import SystemConfig
+from protocol.configuration import add_config_arguments, config_from_args, to_dict
+
+log = logging.getLogger("gcrl.learner")
+WAITING_LOG_S = 10.0
+POLL_S = 0.05
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from <run dir>/checkpoints/latest.pt (version and step counts go on)")
+
+
+def run(args: argparse.Namespace) -> int:
+    return main(config_from_args(SystemConfig, args), resume=args.resume)
+
+
+class ChunkInbox:
+    """Receives, validates, counts and acknowledges chunks, off the training thread.
+
+    Chunks are acknowledged on arrival while fewer than ``backlog_steps`` steps wait to
+    be trained on; past that, acks wait until the trainer takes chunks, which is what
+    makes actors pause instead of filling the learner's memory.
+    """
+
+    def __init__(self, session: Any, run_id: str, backlog_steps: int) -> None:
+        self.session, self.run_id, self.backlog_steps = session, run_id, backlog_steps
+        self.raw: queue.Queue[bytes] = queue.Queue()
+        self.lock = threading.Lock()
+        self.pending: list[Any] = []
+        self.pending_steps = 0
+        self.received: collections.Counter[int] = collections.Counter()
+        self.acked: collections.Counter[int] = collections.Counter()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.steps_received = 0
+        self.last_arrival = time.monotonic()
+        self.version = 0  # the learner's, sent back with each ack
+        self.closing = threading.Event()
+        self.subscriber = session.declare_subscriber(
+            keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes())
+        )
+        self.thread = threading.Thread(target=self._loop, name="chunk-inbox", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        from protocol.codec import ProtocolError
+        from protocol.messages import TrajectoryChunk
+
+        while not self.closing.is_set():
+            try:
+                payload = self.raw.get(timeout=POLL_S)
+            except queue.Empty:
+                self._send_acks()
+                continue
+            try:
+                chunk = TrajectoryChunk.decode(payload)
+                if chunk.run_id != self.run_id:
+                    raise ProtocolError(f"chunk of run {chunk.run_id!r} on run {self.run_id!r}'s key")
+                if chunk.steps == 0:
+                    raise ProtocolError("chunk has no steps")
+            except ProtocolError as exc:
+                reason = "wrong_run" if "chunk of run" in str(exc) else (
+                    "empty" if "no steps" in str(exc) else "malformed")
+                with self.lock:
+                    self.rejected[reason] += 1
+                log.warning("rejected a trajectory payload (%d bytes): %s", len(payload), exc)
+                continue
+            with self.lock:
+                self.pending.append(chunk)
+                self.pending_steps += chunk.steps
+                self.received[chunk.actor_id] += 1
+                self.steps_received += chunk.steps
+                self.last_arrival = time.monotonic()
+            self._send_acks()
+
+    def _send_acks(self) -> None:
+        from protocol.messages import ChunkAck
+
+        with self.lock:
+            if self.pending_steps > self.backlog_steps:
+                return
+            due = {a: n for a, n in self.received.items() if n > self.acked[a]}
+            self.acked.update({a: n - self.acked[a] for a, n in due.items()})
+            version = self.version
+        for actor_id, count in due.items():
+            ack = ChunkAck(actor_id=actor_id, chunks_received=count, policy_version=version)
+            self.session.put(keys.chunk_acks(self.run_id, actor_id), ack.encode())
+
+    def take(self) -> list[Any]:
+        with self.lock:
+            chunks, self.pending, self.pending_steps = self.pending, [], 0
+        return chunks
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(timeout=5)
+        self.subscriber.undeclare()
+
+
+class WeightsServer:
+    """Publishes each new version and answers queries for the newest (late actors)."""
+
+    def __init__(self, session: Any, run_id: str) -> None:
+        import zenoh
+
+        self.run_id = run_id
+        self.latest: bytes = b""
+        self.lock = threading.Lock()
+        self.publisher = session.declare_publisher(
+            keys.weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.queryable = session.declare_queryable(keys.latest_weights(run_id), complete=True)
+        self.closing = threading.Event()
+        self.thread = threading.Thread(target=self._answer, name="latest-weights", daemon=True)
+        self.thread.start()
+
+    def publish(self, policy: Any, version: int) -> None:
+        from protocol.messages import PolicyWeights
+        from protocol.policy import state_to_bytes
+
+        message = PolicyWeights(run_id=self.run_id, version=version, state=state_to_bytes(policy),
+                                architecture=dict(policy.architecture))
+        payload = message.encode()
+        with self.lock:
+            self.latest = payload
+        self.publisher.put(payload)
+
+    def _answer(self) -> None:
+        while not self.closing.is_set():
+            query = self.queryable.try_recv()
+            if query is None:
+                time.sleep(0.01)
+                continue
+            with query:  # a query must always be dropped, or its asker waits for the timeout
+                with self.lock:
+                    payload = self.latest
+                if payload:
+                    query.reply(keys.latest_weights(self.run_id), payload)
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(timeout=5)
+        self.queryable.undeclare()
+        self.publisher.undeclare()
+
+
+def pick_device(name: str) -> Any:
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"learner.device = {name!r} but CUDA is not available; use 'auto' or 'cpu'")
+    return torch.device(name)
+
+
+def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> int:
+    import numpy as np
+    import torch
+
+    from learner.checkpoint import load_checkpoint, save_checkpoint
+    from learner.metrics import MetricsLog, chunk_figures, episode_figures
+    from learner.ppo import assemble_batch, ppo_update, scheduled
+    from protocol.messages import Control, Stats
+    from protocol.policy import build_policy
+    from protocol.session import open_session
+    from protocol.spaces import action_dim, observation_shapes
+
+    logging.basicConfig(level=config.run.log_level.upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg, run_id, run_dir = config.learner, config.run.id, config.run_dir
+    os.makedirs(run_dir, exist_ok=True)
+    torch.manual_seed(config.run.seed)
+    device = pick_device(cfg.device)
+    policy = build_policy(observation_shapes(config.env), action_dim(config.env), cfg).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    progress = {"version": 0, "updates": 0, "env_steps": 0}
+    if resume:
+        checkpoint = load_checkpoint(run_dir)
+        policy.load_state_dict(checkpoint["policy"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        progress.update({k: int(checkpoint["progress"][k]) for k in progress})
+        log.info("resumed from %s/checkpoints at version %d, %d env steps",
+                 run_dir, progress["version"], progress["env_steps"])
+
+    stopping = threading.Event()
+    stop_reason = ["?"]
+
+    def request_stop(reason: str) -> None:
+        if not stopping.is_set():
+            stop_reason[0] = reason
+            stopping.set()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        request_stop(signal.Signals(signum).name)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+
+    def on_control(sample: Any) -> None:
+        try:
+            if Control.decode(sample.payload.to_bytes()).command == "stop":
+                request_stop("control stop")
+        except ValueError:
+            log.warning("ignored a malformed control message")
+
+    session = open_session(config.zenoh)
+    token = session.liveliness().declare_token(keys.liveliness(run_id, "learner", "learner"))
+    control_sub = session.declare_subscriber(keys.control(run_id), on_control)
+    stats_pub = session.declare_publisher(keys.stats(run_id, "learner", "learner"))
+    weights = WeightsServer(session, run_id)
+    inbox = ChunkInbox(session, run_id, backlog_steps=cfg.steps_per_update)
+    inbox.version = progress["version"]
+    metrics = MetricsLog(run_dir)
+    weights.publish(policy, progress["version"])
+    log.info("learner up: run %s, device %s, version %d published", run_id, device, progress["version"])
+
+    used = collections.Counter[int]()
+    dropped = collections.Counter[int]()
+    dropped_samples = 0
+    figures: dict[str, float] = {}
+    started = last_checkpoint = last_stats = last_waiting_log = time.monotonic()
+    steps_at_start = inbox.steps_received
+    status = "waiting for actors"
+    generator = torch.Generator().manual_seed(config.run.seed)
+
+    def publish_stats() -> None:
+        with inbox.lock:
+            counts = {
+                "chunks_received": float(sum(inbox.received.values())),
+                "chunks_rejected": float(sum(inbox.rejected.values())),
+                "steps_received": float(inbox.steps_received),
+                **{f"chunks_received/actor{a}": float(n) for a, n in inbox.received.items()},
+                **{f"chunks_rejected/{r}": float(n) for r, n in inbox.rejected.items()},
+            }
+        elapsed = max(time.monotonic() - started, 1e-9)
+        stats = Stats(
+            role="learner", name="learner", pid=os.getpid(), unix_time=time.time(), status=status,
+            figures={
+                **figures, **counts, **metrics.recent(),
+                "update": float(progress["updates"]), "version": float(progress["version"]),
+                "env_steps": float(progress["env_steps"]),
+                "collect_steps_per_s_overall": (inbox.steps_received - steps_at_start) / elapsed,
+                "chunks_used": float(sum(used.values())), "chunks_dropped": float(sum(dropped.values())),
+                **{f"chunks_used/actor{a}": float(n) for a, n in used.items()},
+                **{f"chunks_dropped/actor{a}": float(n) for a, n in dropped.items()},
+                "samples_dropped_stale": float(dropped_samples),
+            },
+        )
+        stats_pub.put(stats.encode())
+
+    def save() -> None:
+        save_checkpoint(run_dir, policy, optimizer, progress, to_dict(config))
+
+    batch_chunks: list[Any] = []
+    batch_steps = 0
+    gather_started = time.monotonic()
+    try:
+        while True:
+            if stop_event is not None and stop_event.is_set():
+                request_stop("launcher stop")
+            if progress["env_steps"] >= config.run.total_steps:
+                request_stop(f"total_steps {config.run.total_steps} trained")
+            if config.run.time_budget_s and time.monotonic() - started >= config.run.time_budget_s:
+                request_stop(f"time budget {config.run.time_budget_s:.0f} s spent")
+            if stopping.is_set():
+                break
+            now = time.monotonic()
+            if now - last_stats >= cfg.stats_interval_s:
+                publish_stats()
+                last_stats = now
+            if now - last_checkpoint >= cfg.checkpoint_interval_s:
+                save()
+                last_checkpoint = now
+
+            new_chunks = inbox.take()
+            if not new_chunks:
+                silent_s = now - inbox.last_arrival
+                if silent_s >= WAITING_LOG_S and now - last_waiting_log >= WAITING_LOG_S:
+                    log.info("waiting for actors: none seen for %.0f s", silent_s)
+                    status = f"waiting for actors ({silent_s:.0f} s)"
+                    last_waiting_log = now
+                stopping.wait(POLL_S)
+                continue
+            status = "gathering"
+            batch_chunks.extend(new_chunks)
+            batch_steps += sum(c.steps for c in new_chunks)
+            if batch_steps < cfg.steps_per_update:
+                continue
+
+            # --- one update -------------------------------------------------------------
+            collect_s = time.monotonic() - gather_started
+            version = progress["version"]
+            try:
+                batch = assemble_batch(batch_chunks, version, cfg.max_policy_lag, cfg.gamma,
+                                       cfg.gae_lambda, device)
+            except ValueError as exc:  # every sample too stale: drop them, gather afresh
+                log.warning("%s; dropping the batch", exc)
+                dropped.update(c.actor_id for c in batch_chunks)
+                dropped_samples += batch_steps
+                batch_chunks, batch_steps, gather_started = [], 0, time.monotonic()
+                continue
+            stale_ids = {id(c) for c in batch.stale_chunks}
+            dropped.update(c.actor_id for c in batch.stale_chunks)
+            used.update(c.actor_id for c in batch_chunks if id(c) not in stale_ids)
+            dropped_samples += batch.dropped_samples
+            episodes = [e for c in batch_chunks for e in c.episodes]
+            metrics.add_episodes(episodes)
+
+            status = "updating"
+            update_started = time.monotonic()
+            lr = scheduled(cfg.learning_rate, cfg.lr_schedule, progress["env_steps"], config.run.total_steps)
+            clip = scheduled(cfg.clip_range, cfg.clip_schedule, progress["env_steps"], config.run.total_steps)
+            losses = ppo_update(policy, optimizer, batch, cfg, lr, max(clip, 1e-3), generator)
+            update_s = time.monotonic() - update_started
+
+            progress["version"] += 1
+            progress["updates"] += 1
+            progress["env_steps"] += len(batch)
+            inbox.version = progress["version"]
+            weights.publish(policy, progress["version"])
+
+            figures = {
+                **losses,
+                "update": float(progress["updates"]), "version": float(progress["version"]),
+                "env_steps": float(progress["env_steps"]),
+                "collect_steps_per_s": batch_steps / max(collect_s, 1e-9),
+                "learn_steps_per_s": len(batch) / max(update_s, 1e-9),
+                "update_s": update_s,
+                "lag_min": float(np.min(batch.lags)), "lag_mean": float(np.mean(batch.lags)),
+                "lag_max": float(np.max(batch.lags)),
+                "samples_dropped_stale": float(batch.dropped_samples),
+                "chunks_in_batch": float(len(batch_chunks)),
+                "wall_s": time.monotonic() - started,
+                **chunk_figures(batch_chunks), **episode_figures(episodes), **metrics.recent(),
+            }
+            metrics.log(figures)
+            log.info(
+                "update %d (v%d): %d steps, lag %.1f (max %d), %.0f steps/s learning, "
+                "policy %.4f value %.4f kl %.4f, success %.2f",
+                progress["updates"], progress["version"], progress["env_steps"], figures["lag_mean"],
+                figures["lag_max"], figures["learn_steps_per_s"], losses["policy_loss"],
+                losses["value_loss"], losses["approx_kl"], figures.get("recent_success_rate", float("nan")),
+            )
+            batch_chunks, batch_steps, gather_started = [], 0, time.monotonic()
+            status = "gathering"
+    finally:
+        log.info("stopping (%s): final checkpoint at version %d", stop_reason[0], progress["version"])
+        status = f"stopped: {stop_reason[0]}"
+        save()
+        try:
+            publish_stats()
+        except Exception as exc:  # the session may be going down with the network
+            log.warning("could not publish the final stats: %s", exc)
+        log.info("learning curves: %s", metrics.close())
+        inbox.close()
+        weights.close()
+        control_sub.undeclare()
+        token.undeclare()
+        session.close()
+    return 0

@@ -1,0 +1,168 @@
+"""The PPO update: GAE across truncations and chunk ends, stale samples, the ratio clamp,
+and that updates improve a small problem."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner.ppo import assemble_batch, chunk_advantages, ppo_update, scheduled
+from protocol.config import EnvConfig, LearnerConfig
+from protocol.messages import TrajectoryChunk
+from protocol.policy import build_policy
+from protocol.spaces import action_dim, observation_shapes
+
+ENV = EnvConfig(image_size=36, control="ee_delta")
+SHAPES = observation_shapes(ENV)
+ACTION_DIM = action_dim(ENV)
+
+
+def random_obs(steps: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    obs = {}
+    for key, shape in SHAPES.items():
+        if len(shape) == 3:
+            obs[key] = rng.integers(0, 256, (steps, *shape), dtype=np.uint8)
+        else:
+            obs[key] = rng.standard_normal((steps, *shape)).astype(np.float32)
+    return obs
+
+
+def make_chunk(steps: int, versions: list[int] | int = 0, seed: int = 0, **fields) -> TrajectoryChunk:
+    rng = np.random.default_rng(seed)
+    versions = np.full(steps, versions) if isinstance(versions, int) else np.asarray(versions)
+    base = dict(
+        run_id="t", actor_id=0, env_id=0, chunk_index=0,
+        actions=rng.standard_normal((steps, ACTION_DIM)).astype(np.float32),
+        log_probs=np.full(steps, -3.0, np.float32), values=np.zeros(steps, np.float32),
+        rewards=np.ones(steps, np.float32), terminated=np.zeros(steps, bool),
+        truncated=np.zeros(steps, bool), policy_versions=versions.astype(np.int64),
+        mask_age=np.zeros(steps, np.int32), truncation_values=np.zeros(steps, np.float32),
+        obs=random_obs(steps, rng), next_value=0.0,
+    )
+    base.update(fields)
+    return TrajectoryChunk(**base)
+
+
+def test_gae_matches_a_hand_computed_chunk_with_a_truncation_and_a_chunk_end():
+    # gamma 0.9, lambda 0.5; the episode is truncated after step 1 (its final observation
+    # is worth 10), a new episode runs steps 2-3 and goes on past the chunk (next value 3).
+    advantages, returns = chunk_advantages(
+        rewards=np.array([1, 2, 3, 4], np.float32), values=np.array([0.5, 1.0, 1.5, 2.0], np.float32),
+        terminated=np.zeros(4, bool), truncated=np.array([False, True, False, False]),
+        truncation_values=np.array([0, 10, 0, 0], np.float32), next_value=3.0, gamma=0.9, gae_lambda=0.5,
+    )
+    # t=3: 4 + 0.9*3 - 2 = 4.7                      (bootstraps on next_value)
+    # t=2: 3 + 0.9*2 - 1.5 = 3.3; + 0.45*4.7 = 5.415
+    # t=1: 2 + 0.9*10 - 1 = 10                       (truncated: bootstraps on its final obs, no carry)
+    # t=0: 1 + 0.9*1 - 0.5 = 1.4; + 0.45*10 = 5.9
+    np.testing.assert_allclose(advantages, [5.9, 10.0, 5.415, 4.7], rtol=1e-6)
+    np.testing.assert_allclose(returns, advantages + [0.5, 1.0, 1.5, 2.0], rtol=1e-6)
+
+
+def test_gae_does_not_bootstrap_after_a_termination_even_at_the_chunk_end():
+    advantages, _ = chunk_advantages(
+        rewards=np.array([1, 1, 1], np.float32), values=np.array([2, 2, 2], np.float32),
+        terminated=np.array([False, False, True]), truncated=np.zeros(3, bool),
+        truncation_values=np.zeros(3, np.float32), next_value=100.0, gamma=1.0, gae_lambda=1.0,
+    )
+    # Terminal at the last step: next_value (the next episode's first obs) must not leak in.
+    np.testing.assert_allclose(advantages, [1.0, 0.0, -1.0])
+
+
+def test_gae_agrees_with_stable_baselines3_on_an_untruncated_chunk():
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    rng = np.random.default_rng(3)
+    steps = 16
+    rewards, values = rng.standard_normal(steps).astype(np.float32), rng.standard_normal(steps).astype(np.float32)
+    terminated = np.zeros(steps, bool)
+    terminated[[4, 11]] = True
+    buffer = RolloutBuffer(steps, spaces.Box(-1, 1, (1,)), spaces.Box(-1, 1, (1,)), gamma=0.97, gae_lambda=0.9)
+    starts = np.concatenate([[False], terminated[:-1]])
+    for t in range(steps):
+        buffer.add(np.zeros((1, 1)), np.zeros((1, 1)), rewards[t:t + 1], starts[t:t + 1],
+                   torch.tensor(values[t:t + 1]), torch.zeros(1))
+    buffer.compute_returns_and_advantage(torch.tensor([0.7]), np.array([False]))
+    ours, _ = chunk_advantages(rewards, values, terminated, np.zeros(steps, bool), np.zeros(steps, np.float32),
+                               0.7, gamma=0.97, gae_lambda=0.9)
+    np.testing.assert_allclose(ours, buffer.advantages[:, 0], rtol=1e-5, atol=1e-6)
+
+
+def test_stale_samples_are_dropped_and_fresh_ones_keep_their_whole_chunk_advantages():
+    mixed = make_chunk(4, versions=[2, 2, 5, 5], rewards=np.array([1, 2, 3, 4], np.float32), next_value=1.0)
+    stale = make_chunk(3, versions=1)
+    batch = assemble_batch([mixed, stale], learner_version=8, max_policy_lag=3, gamma=0.9, gae_lambda=0.8)
+    assert len(batch) == 2 and batch.dropped_samples == 2 + 3
+    assert batch.stale_chunks == [stale]
+    np.testing.assert_array_equal(batch.lags, [3, 3])
+    full, _ = chunk_advantages(mixed.rewards, mixed.values, mixed.terminated, mixed.truncated,
+                               mixed.truncation_values, 1.0, 0.9, 0.8)
+    np.testing.assert_allclose(batch.advantages.numpy(), full[2:])
+    assert batch.obs["rgb"].dtype == torch.uint8  # images stay compact until the network scales them
+    with pytest.raises(ValueError, match="max_policy_lag"):
+        assemble_batch([stale], learner_version=8, max_policy_lag=3, gamma=0.9, gae_lambda=0.8)
+
+
+def test_the_ratio_clamp_cuts_the_gradient_of_samples_far_off_policy():
+    """A negative-advantage sample with a huge ratio still pulls under PPO's clip alone
+    (min picks the unclipped term); the hard clamp stops it."""
+    cfg = LearnerConfig(hidden=32, minibatch_size=16, epochs=1, value_coef=0.0, entropy_coef=0.0,
+                        normalize_advantages=False, max_grad_norm=1e9)
+
+    def policy_change(ratio_clamp: float) -> tuple[float, float]:
+        torch.manual_seed(0)
+        policy = build_policy(SHAPES, ACTION_DIM, cfg)
+        before = [p.detach().clone() for p in policy.policy_head.parameters()]
+        chunk = make_chunk(16)
+        batch = assemble_batch([chunk], 0, 8, 0.99, 0.95)
+        with torch.no_grad():  # the behaviour policy found these actions e^4 (about 55) times less likely
+            batch.log_probs[:] = policy.evaluate(batch.obs, batch.actions)[0] - 4.0
+        batch.advantages[:] = -1.0
+        cfg.ratio_clamp = ratio_clamp
+        optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+        metrics = ppo_update(policy, optimizer, batch, cfg, 1e-3, 0.1)
+        moved = sum(float((p.detach() - b).abs().sum()) for p, b in zip(policy.policy_head.parameters(), before))
+        return moved, metrics["ratio_clamped_fraction"]
+
+    moved, clamped = policy_change(20.0)
+    assert clamped == 1.0 and moved == 0.0
+    moved, clamped = policy_change(1e30)
+    assert clamped == 0.0 and moved > 0.0
+
+
+def test_linear_schedules_fall_to_zero_over_the_run():
+    assert scheduled(3e-4, "linear", 0, 1000) == pytest.approx(3e-4)
+    assert scheduled(3e-4, "linear", 500, 1000) == pytest.approx(1.5e-4)
+    assert scheduled(3e-4, "linear", 2000, 1000) == 0.0
+    assert scheduled(0.1, "constant", 900, 1000) == 0.1
+
+
+def test_updates_move_the_mean_action_towards_the_rewarded_one():
+    """A contextual bandit from fake one-step chunks: reward is highest at action TARGET."""
+    target = np.array([0.6, -0.6, 0.3, -0.3], np.float32)[:ACTION_DIM]
+    cfg = LearnerConfig(hidden=64, steps_per_update=256, minibatch_size=64, epochs=4, learning_rate=3e-3)
+    torch.manual_seed(1)
+    rng = np.random.default_rng(1)
+    policy = build_policy(SHAPES, ACTION_DIM, cfg)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    probe = random_obs(64, np.random.default_rng(99))
+
+    def distance_to_target() -> float:
+        mean_action, _, _ = policy.act(probe, deterministic=True)
+        return float(np.linalg.norm(mean_action.mean(0) - target))
+
+    start = distance_to_target()
+    for update in range(8):
+        obs = random_obs(cfg.steps_per_update, rng)
+        actions, log_probs, values = policy.act(obs)
+        rewards = -((actions - target) ** 2).sum(1).astype(np.float32)
+        chunk = make_chunk(cfg.steps_per_update, versions=update, obs=obs, actions=actions.astype(np.float32),
+                           log_probs=log_probs.astype(np.float32), values=values.astype(np.float32),
+                           rewards=rewards, terminated=np.ones(cfg.steps_per_update, bool))
+        batch = assemble_batch([chunk], update, cfg.max_policy_lag, cfg.gamma, cfg.gae_lambda)
+        metrics = ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
+        assert np.isfinite(metrics["policy_loss"]) and metrics["gradient_steps"] == 16
+    assert distance_to_target() < 0.5 * start, (start, distance_to_target())
+    assert 0.0 <= metrics["clip_fraction"] <= 1.0 and metrics["approx_kl"] >= -1e-6
