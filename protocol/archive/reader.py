@@ -216,7 +216,7 @@ def _records(path: Path, report: FileReport) -> Iterator[Any]:
             yield record
 
 
-def _file_episodes(path: Path, images: bool, report: FileReport,
+def _file_episodes(path: Path, images: bool | tuple[int, int, int], report: FileReport,
                    include_incomplete: bool) -> Iterator[_Builder]:
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[int, int, str, int]] = {}
@@ -244,7 +244,7 @@ def _file_episodes(path: Path, images: bool, report: FileReport,
 
 
 def _take(open_eps: dict, path: str, actor_id: int, env_id: int, name: str, schema: str, msg: Message,
-          images: bool) -> list[_Builder]:
+          images: bool | tuple[int, int, int]) -> list[_Builder]:
     """File one message under its episode; return the episodes it closes (finished or abandoned)."""
     b = open_eps.get((actor_id, env_id))
     if name == "step":  # the writer puts a step's step message before its images
@@ -273,14 +273,14 @@ def _take(open_eps: dict, path: str, actor_id: int, env_id: int, name: str, sche
         return []
     if name == "detections":
         b.boxes[msg.sequence] = decode_boxes(msg.data)
-    elif images:
+    elif images is True or images == (actor_id, env_id, b.key[3]):
         key = next((k for k, t in fmt.IMAGE_TOPICS.items() if t == name), None)
         if key is not None:
             b.images.setdefault(key, []).append(decode_image(schema, msg.data))
     return []
 
 
-def iter_files(path: str | Path, images: bool = True, include_incomplete: bool = False,
+def iter_files(path: str | Path, images: bool | tuple[int, int, int] = True, include_incomplete: bool = False,
                reports: list[FileReport] | None = None) -> Iterator[_Builder]:
     for file in archive_files(path):
         report = FileReport(path=str(file), metadata={})
@@ -289,12 +289,12 @@ def iter_files(path: str | Path, images: bool = True, include_incomplete: bool =
         yield from _file_episodes(file, images, report, include_incomplete)
 
 
-def iter_episodes(path: str | Path, images: bool = True, include_incomplete: bool = False,
+def iter_episodes(path: str | Path, images: bool | tuple[int, int, int] = True, include_incomplete: bool = False,
                   reports: list[FileReport] | None = None) -> Iterator[Episode]:
     """Every finished episode under ``path`` as arrays, file by file, in the order written.
 
     ``images=False`` skips decoding the images (fast; ``observations`` then holds only
-    ``proprio``). ``include_incomplete`` also yields episodes cut off by a crash (their
+    ``proprio``); ``images=(actor, env, episode)`` decodes that episode's only. ``include_incomplete`` also yields episodes cut off by a crash (their
     ``summary`` is None). ``reports``, if given, receives one FileReport per file read.
     """
     for b in iter_files(path, images, include_incomplete, reports):
