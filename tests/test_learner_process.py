@@ -1,0 +1,194 @@
+"""A real learner process on loopback Zenoh, fed real TrajectoryChunks by the test.
+
+The test plays two actors: it asks for the first weights like a late actor, publishes
+chunks, and watches weights versions, acks and stats go by; then it stops the learner
+with SIGTERM, checks the checkpoint, resumes, and stops it with a Control message.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import socket
+import threading
+import time
+import uuid
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from learner.checkpoint import load_checkpoint, load_policy
+from learner.process import main as learner_main
+from protocol import keys
+from protocol.config import SystemConfig, ZenohConfig
+from protocol.configuration import load_config
+from protocol.messages import ChunkAck, Control, PolicyWeights, Stats, TrajectoryChunk
+from protocol.session import open_session
+from protocol.spaces import action_dim, observation_shapes
+
+pytestmark = pytest.mark.timeout(150)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+class FakeActors:
+    """The test's Zenoh session: publishes chunks, records weights, acks and stats."""
+
+    def __init__(self, config: SystemConfig, port: int) -> None:
+        self.config, self.run = config, config.run.id
+        self.session = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], gossip_scouting=False))
+        self.versions: list[int] = []
+        self.acks: dict[int, list[ChunkAck]] = defaultdict(list)
+        self.stats: list[Stats] = []
+        self.lock = threading.Lock()
+        self.subs = [
+            self.session.declare_subscriber(keys.weights(self.run), self._on_weights),
+            self.session.declare_subscriber(keys.chunk_acks(self.run), self._on_ack),
+            self.session.declare_subscriber(keys.stats(self.run, "learner", "learner"), self._on_stats),
+        ]
+        self.shapes = observation_shapes(config.env)
+        self.action_dim = action_dim(config.env)
+        self.rng = np.random.default_rng(0)
+        self.sent = defaultdict(int)
+
+    def _on_weights(self, sample) -> None:
+        with self.lock:
+            self.versions.append(PolicyWeights.decode(sample.payload.to_bytes()).version)
+
+    def _on_ack(self, sample) -> None:
+        ack = ChunkAck.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.acks[ack.actor_id].append(ack)
+
+    def _on_stats(self, sample) -> None:
+        with self.lock:
+            self.stats.append(Stats.decode(sample.payload.to_bytes()))
+
+    def latest_version(self) -> int | None:
+        """What a late actor does: query the learner's newest weights."""
+        for reply in self.session.get(keys.latest_weights(self.run), timeout=2.0):
+            if reply.ok is not None:
+                return PolicyWeights.decode(reply.ok.payload.to_bytes()).version
+        return None
+
+    def send_chunk(self, actor_id: int, version: int, steps: int = 32) -> None:
+        obs = {k: (self.rng.integers(0, 256, (steps, *s), dtype=np.uint8) if len(s) == 3
+                   else self.rng.standard_normal((steps, *s)).astype(np.float32))
+               for k, s in self.shapes.items()}
+        truncated = np.zeros(steps, bool)
+        truncated[steps // 2] = True
+        chunk = TrajectoryChunk(
+            run_id=self.run, actor_id=actor_id, env_id=0, chunk_index=self.sent[actor_id],
+            actions=self.rng.uniform(-1, 1, (steps, self.action_dim)).astype(np.float32),
+            log_probs=np.full(steps, -4.0, np.float32), values=np.zeros(steps, np.float32),
+            rewards=self.rng.standard_normal(steps).astype(np.float32), terminated=np.zeros(steps, bool),
+            truncated=truncated, policy_versions=np.full(steps, version, np.int64),
+            mask_age=np.ones(steps, np.int32), truncation_values=truncated.astype(np.float32),
+            obs=obs, next_value=0.5,
+        )
+        self.session.put(keys.trajectories(self.run, actor_id), chunk.encode())
+        self.sent[actor_id] += 1
+
+    def newest_version(self) -> int:
+        with self.lock:
+            return max(self.versions, default=-1)
+
+    def last_figures(self) -> dict[str, float]:
+        with self.lock:
+            return dict(self.stats[-1].figures) if self.stats else {}
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.session.close()
+
+
+def train_one_update(actors: FakeActors, version: int) -> int:
+    """Two actors send a chunk each under ``version`` (64 steps: one update) -> new version."""
+    for actor_id in (0, 1):
+        actors.send_chunk(actor_id, version)
+    wait_until(lambda: actors.newest_version() > version, 60, f"weights after version {version}")
+    return actors.newest_version()
+
+
+def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_path):
+    port = free_port()
+    run_id = f"learner-test-{uuid.uuid4().hex[:8]}"
+    config = load_config(SystemConfig, overrides=[
+        f"run.id='{run_id}'", f"run.dir='{tmp_path / 'run'}'", "run.total_steps=100000",
+        "env.image_size=36", "env.control='ee_delta'",
+        "learner.steps_per_update=64", "learner.minibatch_size=32", "learner.epochs=1",
+        "learner.hidden=32", "learner.max_policy_lag=1", "learner.stats_interval_s=0.3",
+        f"zenoh.connect=['tcp/127.0.0.1:{port}']", "zenoh.gossip_scouting=false",
+    ])
+    spawn = multiprocessing.get_context("spawn")
+    actors = FakeActors(config, port)
+    learner = spawn.Process(target=learner_main, args=(config,), daemon=True)
+    learner.start()
+    try:
+        wait_until(lambda: actors.latest_version() == 0, 60, "version 0 from the latest-weights queryable")
+        version = 0
+        for _ in range(2):
+            version = train_one_update(actors, version)
+        assert version == 2
+        wait_until(lambda: len(actors.acks[0]) >= 2 and len(actors.acks[1]) >= 2, 10, "acks")
+        assert [a.chunks_received for a in actors.acks[0]][:2] == [1, 2]
+        assert actors.acks[1][-1].policy_version >= 1
+
+        # Garbage on the trajectory key is rejected and counted; the learner carries on.
+        actors.session.put(keys.trajectories(run_id, 0), b"not a chunk at all")
+        # A chunk from version 0 is 2 versions behind: past max_policy_lag = 1, dropped.
+        actors.send_chunk(1, version=0)
+        version = train_one_update(actors, version)
+        assert version == 3
+        wait_until(lambda: actors.last_figures().get("chunks_dropped", 0) >= 1, 10, "stats with the drop")
+        figures = actors.last_figures()
+        assert figures["chunks_rejected/malformed"] == 1
+        assert figures["samples_dropped_stale"] == 32
+        assert figures["chunks_dropped/actor1"] == 1
+        assert figures["chunks_received/actor0"] == 3 and figures["chunks_received/actor1"] == 4
+        assert figures["chunks_used"] == 6 and figures["env_steps"] == 3 * 64
+        assert learner.is_alive()
+
+        learner.terminate()  # SIGTERM
+        learner.join(30)
+        assert learner.exitcode == 0
+        run_dir = tmp_path / "run"
+        checkpoint = load_checkpoint(run_dir)
+        assert checkpoint["progress"]["version"] == 3 and checkpoint["progress"]["env_steps"] == 192
+        assert checkpoint["config"]["run"]["id"] == run_id
+        policy, _ = load_policy(run_dir / "checkpoints" / "latest.pt")
+        assert policy.architecture["hidden"] == 32
+        assert (run_dir / "learning_curves.png").stat().st_size > 10_000
+        rows = (run_dir / "metrics.csv").read_text().splitlines()
+        assert len(rows) == 1 + 3 and "lag_mean" in rows[0] and "explained_variance" in rows[0]
+        assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+
+        # --resume: the version count goes on from the checkpoint.
+        learner = spawn.Process(target=learner_main, args=(config,), kwargs={"resume": True}, daemon=True)
+        learner.start()
+        wait_until(lambda: actors.latest_version() == 3, 60, "the resumed learner's version 3")
+        assert train_one_update(actors, 3) == 4
+        actors.session.put(keys.control(run_id), Control(command="stop", reason="test").encode())
+        learner.join(30)
+        assert learner.exitcode == 0
+        assert load_checkpoint(run_dir)["progress"]["version"] == 4
+        assert len((run_dir / "metrics.csv").read_text().splitlines()) == 1 + 4
+    finally:
+        if learner.is_alive():
+            learner.kill()
+        actors.close()
+    json.dumps(figures)  # stats figures are plain numbers
