@@ -56,14 +56,59 @@ def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> by
 
 
 def decode_image(data: bytes | memoryview, shape: tuple[int, ...]) -> np.ndarray:
+    """PNG / JPEG bytes -> the array of ``shape`` (channels as stored); ProtocolError otherwise.
+
+    The image's own size is read from its header first, so a small file that claims a
+    huge image is refused before anything is allocated for it.
+    """
     cv2 = _cv2()
-    flag = cv2.IMREAD_UNCHANGED
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
+    data = bytes(data)
+    declared = _image_size(data)
+    if declared is None:
+        raise ProtocolError("image bytes do not decode as PNG or JPEG")
+    if declared != tuple(shape[:2]):
+        raise ProtocolError(f"image is {declared[0]}x{declared[1]} pixels, header says {tuple(shape)}")
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise ProtocolError(f"image bytes do not decode as PNG or JPEG: {exc}") from None
     if image is None:
         raise ProtocolError("image bytes do not decode as PNG or JPEG")
-    if tuple(image.shape) != tuple(shape):
-        raise ProtocolError(f"image decodes to shape {image.shape}, header says {tuple(shape)}")
+    if image.ndim == 2 and len(shape) == 3 and shape[2] == 1:
+        image = image[..., None]
+    if tuple(image.shape) != tuple(shape) or image.dtype != np.uint8:
+        raise ProtocolError(f"image decodes to {image.dtype} {image.shape}, header says uint8 {tuple(shape)}")
     return image
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _image_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a PNG's IHDR or a JPEG's start-of-frame, or None."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        width, height = struct.unpack(">II", data[16:24])
+        return height, width
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                return None
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return height, width
+        if length < 2:
+            return None
+        i += 2 + length
+    return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +176,12 @@ def encode(message: Message, image_encoding: str = "raw") -> bytes:
         nonlocal offset
         value = np.ascontiguousarray(value)
         enc = image_encoding if image_encoding != "raw" and _is_image(value) and value.size else "raw"
-        data = value.tobytes() if enc == "raw" else encode_image(value, enc)
+        if enc == "jpeg" and not (value.ndim == 3 and value.shape[2] == 3):
+            enc = "png"  # single-channel arrays are masks / label maps: keep them exact
+        if enc == "raw":
+            data = value.tobytes()
+        else:  # arrays are RGB, cv2 writes BGR: flip so the PNG / JPEG itself is true RGB
+            data = encode_image(value[..., ::-1] if value.ndim == 3 and value.shape[2] == 3 else value, enc)
         arrays[name] = [value.dtype.name, list(value.shape), enc, offset, len(data)]
         blobs.append(data)
         offset += len(data)
@@ -139,7 +189,8 @@ def encode(message: Message, image_encoding: str = "raw") -> bytes:
     for f in dataclasses.fields(message):  # type: ignore[arg-type]
         value = getattr(message, f.name)
         if "array" in f.metadata:
-            add_array(f.name, np.asarray(value))
+            # The field's dtype, so a float64 box list from numpy still decodes.
+            add_array(f.name, np.asarray(value, dtype=f.metadata["array"].dtype))
         elif "arrays" in f.metadata:
             for key, arr in value.items():
                 add_array(f"{f.name}/{key}", np.asarray(arr))
@@ -168,7 +219,10 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
     """Decode any registered message; raise ProtocolError on anything malformed."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload must be bytes, got {type(payload).__name__}")
-    view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
+    try:
+        view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
+    except TypeError as exc:
+        raise ProtocolError(f"payload is not a flat byte buffer: {exc}") from None
     if len(view) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"payload of {len(view)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
     if len(view) < _PREFIX.size:
@@ -190,15 +244,19 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
         raise ProtocolError(f"header length {header_len} runs past the payload end (truncated?)")
     try:
         header = json.loads(bytes(view[_PREFIX.size : _PREFIX.size + header_len]).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # also too-long integers
         raise ProtocolError(f"{cls.__name__} header is not valid UTF-8 JSON: {exc}") from None
     if not isinstance(header, dict) or not isinstance(header.get("f"), dict) or not isinstance(header.get("a"), dict):
         raise ProtocolError(f"{cls.__name__} header must be an object with 'f' and 'a' tables")
     body = view[_PREFIX.size + header_len :]
     arrays = {name: _decode_array(cls, name, desc, body) for name, desc in header["a"].items()}
-    used = sum(desc[4] for desc in header["a"].values())
-    if used != len(body):
-        raise ProtocolError(f"{cls.__name__} carries {len(body)} array bytes but its arrays use {used}")
+    end = 0
+    for _, _, _, offset, nbytes in sorted(header["a"].values(), key=lambda d: (d[3], d[4])):
+        if offset != end:
+            raise ProtocolError(f"{cls.__name__}: arrays overlap or leave gaps at byte {offset} (expected {end})")
+        end = offset + nbytes
+    if end != len(body):
+        raise ProtocolError(f"{cls.__name__} carries {len(body)} array bytes but its arrays use {end}")
     return _build_message(cls, header["f"], arrays)
 
 
@@ -233,7 +291,7 @@ def _decode_array(cls: type, name: Any, desc: Any, body: memoryview) -> np.ndarr
         if dtype != "uint8" or len(shape) not in (2, 3) or count > 64 * 1024 * 1024:
             raise ProtocolError(f"{where}: {enc} is only for uint8 images, not {dtype} {shape}")
         image = decode_image(data, tuple(shape))
-        return image
+        return np.ascontiguousarray(image[..., ::-1]) if image.ndim == 3 and image.shape[2] == 3 else image
     raise ProtocolError(f"{where}: unknown array encoding {enc!r}")
 
 
@@ -249,7 +307,17 @@ def _check(value: Any, tp: Any, where: str) -> Any:
             raise ProtocolError(f"{where} must be {tp.__name__}, got a boolean")
         if not isinstance(value, _SCALARS[tp]):
             raise ProtocolError(f"{where} must be {tp.__name__}, got {type(value).__name__}")
-        return float(value) if tp is float else value
+        if tp is str:
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError:
+                raise ProtocolError(f"{where} is not valid text (lone surrogate characters)") from None
+        if tp is float:
+            try:
+                return float(value)
+            except OverflowError:
+                raise ProtocolError(f"{where} = {value} is too large for a float") from None
+        return value
     if origin is Literal:
         if value not in get_args(tp):
             raise ProtocolError(f"{where} = {value!r} is not one of {get_args(tp)}")
@@ -295,6 +363,13 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
     hints = typing.get_type_hints(cls)
     kwargs: dict[str, Any] = {}
     dict_fields = {f.name: f for f in dataclasses.fields(cls) if "arrays" in f.metadata}  # type: ignore[arg-type]
+    binary_fields = {
+        f.name for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+        if "array" in f.metadata or hints[f.name] is bytes
+    }
+    misplaced = set(scalars) & (binary_fields | set(dict_fields))
+    if misplaced:
+        raise ProtocolError(f"{cls.__name__}: {sorted(misplaced)} must travel as arrays, not header values")
     for name, arr in arrays.items():
         base, _, key = str(name).partition("/")
         if base in dict_fields and key:
@@ -302,8 +377,10 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
             if dtype is not None and arr.dtype.name != dtype:
                 raise ProtocolError(f"{cls.__name__}.{name}: dtype {arr.dtype.name} must be {dtype}")
             kwargs.setdefault(base, {})[key] = arr
-        else:
+        elif name in binary_fields and name not in scalars:
             kwargs[name] = arr
+        else:
+            raise ProtocolError(f"{cls.__name__}: {name!r} travels as an array but is not an array field")
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         where = f"{cls.__name__}.{f.name}"
         if "array" in f.metadata:
@@ -320,6 +397,8 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
         elif hints[f.name] is bytes:
             if f.name not in kwargs:
                 raise ProtocolError(f"{where} is missing")
+            if kwargs[f.name].dtype != np.uint8 or kwargs[f.name].ndim != 1:
+                raise ProtocolError(f"{where}: bytes must travel as a 1-D uint8 array")
             kwargs[f.name] = kwargs[f.name].tobytes()
         elif f.name in scalars:
             kwargs[f.name] = _check(scalars[f.name], hints[f.name], where)
@@ -336,6 +415,6 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
             validate()
     except ProtocolError:
         raise
-    except (TypeError, ValueError) as exc:
-        raise ProtocolError(f"{cls.__name__} is inconsistent: {exc}") from None
+    except Exception as exc:  # a validate() tripping over odd values must still be a ProtocolError
+        raise ProtocolError(f"{cls.__name__} is inconsistent: {type(exc).__name__}: {exc}") from None
     return message

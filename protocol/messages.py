@@ -60,6 +60,8 @@ class MaskRequest(Message):
             )
         if self.policy_size <= 0:
             raise ProtocolError(f"MaskRequest.policy_size = {self.policy_size} must be positive")
+        if not np.all(np.isfinite(self.gt_boxes)):
+            raise ProtocolError("MaskRequest.gt_boxes holds NaN or infinite coordinates")
 
 
 @dataclass
