@@ -258,14 +258,14 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
         service.start()
         token = session.liveliness().declare_token(keys.liveliness(run_id, "detector", name))
         stats_key = keys.stats(run_id, "detector", name)
-        log.info("detector %s serving %s with backend %s", name, keys.mask_requests(run_id), backend.name)
+        log.info("detector %r serving %s with backend %s", name, keys.mask_requests(run_id), backend.name)
         while not stop.wait(config.detector.stats_interval_s):
             figures = service.stats.snapshot(len(service.batcher))
             stats = Stats(role="detector", name=name, pid=os.getpid(), unix_time=time.time(),
                           status="serving", figures=figures)
             session.put(stats_key, stats.encode())
             log.info("%s", describe(figures))
-        log.info("detector %s stopping", name)
+        log.info("detector %r stopping", name)
         token.undeclare()
         control.undeclare()
     finally:
