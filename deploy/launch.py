@@ -156,8 +156,8 @@ class Launcher:
         actors = [p for p in self.processes if p.role == "actor"]
         rate = sum(fig("actor", p.name, "steps_per_s") for p in actors)
         print(f"[{elapsed:5.0f} s] trained {fig('learner', 'learner', 'env_steps'):.0f}/{self.config.run.total_steps} "
-              f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'policy_version'):.0f}  "
-              f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'success_rate'):.2f}  "
+              f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'version'):.0f}  "
+              f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'recent_success_rate'):.2f}  "
               f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}", flush=True)
 
     def _restart_crashed(self) -> str:

@@ -66,9 +66,9 @@ def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, to
     trained = monitor.figure(*learner, "env_steps")
     title = (
         f"gcrl run: {elapsed_s:6.0f} s   trained {trained:,.0f} / {total_steps:,} steps   "
-        f"policy v{monitor.figure(*learner, 'policy_version'):.0f}   "
+        f"policy v{monitor.figure(*learner, 'version'):.0f}   "
         f"lag mean {monitor.figure(*learner, 'lag_mean'):.1f} max {monitor.figure(*learner, 'lag_max'):.0f}   "
-        f"success {monitor.figure(*learner, 'success_rate'):.2f}"
+        f"success {monitor.figure(*learner, 'recent_success_rate'):.2f}"
     )
     table = Table(title=title, expand=True)
     for column in ("process", "pid", "alive", "status", "steps/s", "key figures", "restarts"):
