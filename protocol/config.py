@@ -64,6 +64,9 @@ class EnvConfig:
     control: Control = setting(
         "joint_velocity", "'joint_velocity' (the paper: 7 joint velocity targets) or 'ee_delta' (xyz + gripper, IK)."
     )
+    ee_step_m: float = setting(
+        0.02, "ee_delta control: pinch-point displacement (m) per step at full action (|a| = 1)."
+    )
     control_period_s: float = setting(0.024, "Seconds of simulated time per env step.")
     substeps: int = setting(12, "Physics steps per env step (timestep = control_period_s / substeps).")
     max_steps: int = setting(250, "Steps before an episode is truncated.")
@@ -219,7 +222,11 @@ class ArchiveConfig:
     enabled: bool = setting(True, "Archive rollouts to runs/<id>/rollouts/*.mcap.")
     every_k_episodes: int = setting(1, "Archive every k-th episode of each env (1: all).")
     only_eval: bool = setting(False, "Archive only evaluation runs.")
-    image_encoding: Literal["png", "jpeg", "raw"] = setting("png", "How camera frames are stored.")
+    image_encoding: Literal["png", "jpeg", "raw"] = setting(
+        "raw",
+        "How camera frames are stored: 'raw' (foxglove.RawImage; with lz4 chunks as small as png and ~30x "
+        "cheaper to write, see docs/archive.md), 'png' or 'jpeg' (foxglove.CompressedImage; masks stay png).",
+    )
     rotate_episodes: int = setting(50, "Start a new file after this many episodes.")
     rotate_mib: float = setting(256.0, "Start a new file (at the next episode boundary) past this size.")
     compression: Literal["zstd", "lz4", "none"] = setting("lz4", "MCAP chunk compression.")

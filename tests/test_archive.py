@@ -105,12 +105,13 @@ def stock_read(path: Path) -> tuple[dict, set[str], dict]:
     return steps, schema_names, metadata
 
 
-def test_stock_reader_reads_every_step_and_schemas_are_foxglove(tmp_path):
-    expected = write_archive(tmp_path, ArchiveConfig(rotate_episodes=100))
+@pytest.mark.parametrize("encoding,image_schema", [("png", "foxglove.CompressedImage"),
+                                                    ("raw", "foxglove.RawImage")])
+def test_stock_reader_reads_every_step_and_schemas_are_foxglove(tmp_path, encoding, image_schema):
+    expected = write_archive(tmp_path, ArchiveConfig(rotate_episodes=100, image_encoding=encoding))
     (path,) = sorted(tmp_path.glob("*.mcap"))
     steps, schema_names, metadata = stock_read(path)
-    assert schema_names == {"gcrl.StepRecord", "foxglove.CompressedImage", "foxglove.ImageAnnotations",
-                            "foxglove.Event"}
+    assert schema_names == {"gcrl.StepRecord", image_schema, "foxglove.ImageAnnotations", "foxglove.Event"}
     assert set(steps) == set(expected)
     for key, want in expected.items():
         got = steps[key]
@@ -142,7 +143,7 @@ def test_messages_of_one_step_share_a_log_time_and_events_decode(tmp_path):
     assert json.loads(events[0]["objects"]) == ["apple", "block"]
 
 
-@pytest.mark.parametrize("encoding", ["png", "raw"])
+@pytest.mark.parametrize("encoding", ["png", "raw", "jpeg"])
 def test_our_reader_gives_arrays_with_minari_alignment(tmp_path, encoding):
     expected = write_archive(tmp_path, ArchiveConfig(image_encoding=encoding), background=encoding == "png")
     episodes = {(e.info.env_id, e.info.episode): e for e in iter_episodes(tmp_path)}
@@ -153,7 +154,10 @@ def test_our_reader_gives_arrays_with_minari_alignment(tmp_path, encoding):
         assert ep.actions.shape == (T, 7) and ep.observations["rgb"].shape == (T + 1, 3, SIZE, SIZE)
         np.testing.assert_array_equal(ep.actions, np.array(want["actions"]))
         np.testing.assert_array_equal(ep.rewards, np.array(want["rewards"], np.float32))
-        np.testing.assert_array_equal(ep.observations["rgb"], np.stack(want["rgb"]))  # lossless both ways
+        if encoding == "jpeg":  # lossy for the camera only
+            assert np.abs(ep.observations["rgb"].astype(int) - np.stack(want["rgb"])).mean() < 8
+        else:
+            np.testing.assert_array_equal(ep.observations["rgb"], np.stack(want["rgb"]))
         np.testing.assert_array_equal(ep.observations["goal_mask"], np.stack(want["mask"]))
         assert ep.observations["proprio"].shape == (T + 1, 15)
         assert ep.terminated[-1] == (key[0] == 0) and ep.truncated[-1] == (key[0] != 0)

@@ -116,8 +116,12 @@ def decode_image(schema_name: str, data: bytes) -> np.ndarray:
         img = cv2.imdecode(np.frombuffer(CompressedImage.FromString(data).data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise ArchiveError("an image message does not decode as PNG or JPEG")
-        hwc = img[..., None] if img.ndim == 2 else img[..., ::-1]
-    return np.ascontiguousarray(hwc.transpose(2, 0, 1))
+        if img.ndim == 2:
+            return img[None]
+        hwc = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if hwc.shape[2] == 1:
+        return hwc.reshape(1, hwc.shape[0], hwc.shape[1]).copy()
+    return np.stack(cv2.split(hwc))  # far faster than a numpy transpose copy
 
 
 def decode_boxes(data: bytes) -> tuple[np.ndarray, list[str]]:

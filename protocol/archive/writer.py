@@ -46,6 +46,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -99,9 +100,17 @@ def _stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
 
-def image_message(image_chw: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
-    """A (C,H,W) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
-    hwc = np.ascontiguousarray(np.asarray(image_chw, dtype=np.uint8).transpose(1, 2, 0))
+def to_hwc(image_chw: np.ndarray) -> np.ndarray:
+    """(C,H,W) uint8 -> a new contiguous (H,W,C) array. cv2.merge is ~100x faster than a
+    numpy transpose copy here, and the copy is what lets the background thread own it."""
+    image = np.asarray(image_chw, dtype=np.uint8)
+    if image.shape[0] == 3:
+        return cv2.merge([image[0], image[1], image[2]])
+    return image.transpose(1, 2, 0).copy()  # one channel: already contiguous rows
+
+
+def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
+    """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
     channels = hwc.shape[2]
     if channels == 1 and encoding == "jpeg":
         encoding = "png"
@@ -111,7 +120,7 @@ def image_message(image_chw: np.ndarray, encoding: str, ns: int, frame_id: str) 
                        data=hwc.tobytes())
         return "foxglove.RawImage", msg.SerializeToString()
     # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
-    data = encode_image(hwc[..., ::-1] if channels == 3 else hwc[..., 0], encoding)
+    data = encode_image(cv2.cvtColor(hwc, cv2.COLOR_RGB2BGR) if channels == 3 else hwc[..., 0], encoding)
     msg = CompressedImage(timestamp=_stamp(ns), frame_id=frame_id, data=data, format=encoding)
     return "foxglove.CompressedImage", msg.SerializeToString()
 
@@ -200,7 +209,7 @@ class RolloutWriter:
             return
         self._check_usable()
         ns = self._next_ns(env_id)
-        images = {k: np.array(v, dtype=np.uint8) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+        images = {k: to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
         boxes = None if boxes is None else np.array(boxes, dtype=np.float32).reshape(-1, 4)
         self._submit(self._write_step, env_id, episode, step, ns, images, record, boxes, list(box_labels),
                      frame_size, detector_latency_ms)
@@ -211,7 +220,7 @@ class RolloutWriter:
         self._check_usable()
         final_obs = final_obs or {}
         ns = self._next_ns(summary.env_id)
-        images = {k: np.array(v, dtype=np.uint8) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
+        images = {k: to_hwc(v) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
         proprio = np.asarray(final_obs.get("proprio", []), dtype=np.float32).ravel().tolist()
         self._submit(self._end_episode, summary, ns, images, proprio)
 
@@ -378,7 +387,7 @@ class RolloutWriter:
         self._write_images(f, env_id, images, ns, step)
         if boxes is not None:
             cam = images.get("rgb")
-            cam_hw = cam.shape[1:] if cam is not None else (frame_size or (1, 1))
+            cam_hw = cam.shape[:2] if cam is not None else (frame_size or (1, 1))
             src_hw = frame_size or cam_hw
             scale = (cam_hw[1] / src_hw[1], cam_hw[0] / src_hw[0])
             f.mcap.add_message(self._channel(f, env_id, "detections", "foxglove.ImageAnnotations"), log_time=ns,
