@@ -299,3 +299,55 @@ def test_foreign_corrupt_and_missing_files_give_clear_errors(tmp_path, capsys):
     _assert_clear_error(capsys, ["recover", str(junk)], "not")
     _assert_clear_error(capsys, ["export", str(foreign), "--episode", "0", "--out", str(tmp_path / "a.png")],
                         "not a gcrl rollout archive")
+
+
+def test_real_env_rollout_reads_back_exactly(tmp_path):
+    """A MuJoCo rollout, archived as an actor does, equals what the stock reader and ours return."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        from actors.sim import ReachGraspEnv
+    except ImportError:  # until actors/sim/__init__.py re-exports it
+        from actors.sim.env import ReachGraspEnv
+    from protocol.config import EnvConfig
+
+    env = ReachGraspEnv(EnvConfig(image_size=64, max_steps=12, n_objects=2))
+    rng = np.random.default_rng(3)
+    produced = {}
+    with RolloutWriter(tmp_path, "env-run", 0, {}, ArchiveConfig()) as writer:
+        for episode in range(2):
+            obs, info = env.reset(seed=episode)
+            frames, actions, rewards, ret = [obs["rgb"].copy()], [], [], 0.0
+            for step in range(100):
+                action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+                next_obs, reward, terminated, truncated, next_info = env.step(action)
+                record = StepRecord(actor_id=0, env_id=0, episode=episode, step=step, action=action.tolist(),
+                                    reward=float(reward), terminated=terminated, truncated=truncated,
+                                    proprio=obs["proprio"].tolist(), policy_version=0, log_prob=0.0, value=0.0,
+                                    mask_age=int(next_info["mask_age"]))
+                box = info["goal_box"]
+                writer.write_step(0, episode, step, obs, record, boxes=None if box is None else box[None],
+                                  box_labels=[info["prompt"]], frame_size=(800, 800))
+                actions.append(action)
+                rewards.append(float(reward))
+                ret += float(reward)
+                obs, info = next_obs, next_info
+                frames.append(obs["rgb"].copy())
+                if terminated or truncated:
+                    break
+            writer.end_episode(EpisodeSummary(
+                actor_id=0, env_id=0, episode=episode, seed=info["seed"], goal=info["goal"], prompt=info["prompt"],
+                objects=list(info["objects"]), n_objects=info["n_objects"], episode_return=ret, length=step + 1,
+                success=bool(info["success"]), touched=bool(info["touched"]), terminated=bool(terminated),
+                policy_version_first=0, policy_version_last=0), final_obs=obs)
+            produced[episode] = (np.array(actions), rewards, np.stack(frames), info["goal"])
+    (path,) = tmp_path.glob("*.mcap")
+    steps, _, _ = stock_read(path)
+    for episode, (actions, rewards, _frames, _goal) in produced.items():
+        got = steps[(0, episode)]
+        assert len(got) == len(actions) and 1 <= len(actions) <= 12
+        np.testing.assert_array_equal(np.array([s["action"] for s in got], np.float32), actions)
+        assert [s["reward"] for s in got] == rewards
+    for ep in iter_episodes(tmp_path):
+        actions, rewards, frames, goal = produced[ep.info.episode]
+        np.testing.assert_array_equal(ep.observations["rgb"], frames)
+        assert ep.summary.goal == goal and (ep.truncated[-1] or ep.terminated[-1])

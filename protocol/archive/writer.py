@@ -42,7 +42,7 @@ import queue
 import subprocess
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +69,7 @@ from protocol.messages import EpisodeSummary, StepRecord
 _COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 _BOX_COLOR = Color(r=1.0, g=0.2, b=0.1, a=1.0)
 _QUEUE_STEPS = 256
+_STEP_FIELDS = [f.name for f in fields(StepRecord)]
 
 
 def project_version() -> str:
@@ -380,7 +381,7 @@ class RolloutWriter:
         if latency_ms is not None:
             state.latency_sum += float(latency_ms)
             state.latency_count += 1
-        payload = asdict(record)
+        payload = {name: getattr(record, name) for name in _STEP_FIELDS}  # flat: no deep copy as asdict
         payload["detector_latency_ms"] = float(latency_ms) if latency_ms is not None else -1.0
         f.mcap.add_message(self._channel(f, env_id, "step", fmt.STEP_SCHEMA_NAME), log_time=ns,
                            data=json.dumps(payload, default=_plain).encode(), publish_time=ns, sequence=step)
