@@ -64,6 +64,10 @@ def read_processes(run_dir: Path) -> dict:
     raise AssertionError("launcher never wrote processes.json")
 
 
+def log_text(path: Path) -> str:
+    return path.read_text() if path.exists() else ""
+
+
 def wait_for(predicate, timeout: float, what: str) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -99,14 +103,14 @@ def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
         table = read_processes(run_dir)
         actors = [p for p in table["processes"] if p["role"] == "actor"]
         assert len(actors) == 3
-        wait_for(lambda: "now acting with policy version" in (run_dir / "logs/actor1.log").read_text(),
+        wait_for(lambda: "now acting with policy version" in log_text(run_dir / "logs/actor1.log"),
                  90, "actor1 to collect")
         victim = actors[1]["pid"]
         os.kill(victim, signal.SIGKILL)
         wait_for(lambda: read_processes(run_dir)["processes"][3]["restarts"] == 1, 30, "actor1 restart")
         restarted = read_processes(run_dir)["processes"][3]
         assert restarted["pid"] != victim and pid_alive(restarted["pid"])
-        wait_for(lambda: (run_dir / "logs/actor1.log").read_text().count("now acting with policy version") >= 2,
+        wait_for(lambda: log_text(run_dir / "logs/actor1.log").count("collecting with policy version") >= 2,
                  90, "restarted actor1 to collect again")
     finally:
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
