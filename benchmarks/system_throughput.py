@@ -1,0 +1,243 @@
+"""Whole-system throughput, side by side in one run on this machine.
+
+1. Collection steps/s of the launched system (detector service with the oracle, learner,
+   N actors) with 1, 2, 4 actors, beside N bare env loops (same env, same policy forward,
+   no Zenoh, detector or learner) run at the same time. The system is measured twice:
+   with the learner training (what a run does: on a 2-core machine the learner takes CPU
+   from the actors) and collect-only (``learner.epochs=0``: every chunk still crosses
+   Zenoh, is decoded and acknowledged, only the gradient steps are skipped), which
+   isolates what the system's plumbing costs the actors.
+2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
+   against ``block``, and against stable-baselines3 PPO driving the same env whose every
+   step calls the same detector service synchronously.
+3. The learner's PPO update against SB3's (``benchmarks/ppo_update.py``).
+
+Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+BASE = [
+    "env.image_size=64", "env.n_objects=3", "env.control='ee_delta'", "env.max_steps=100",
+    "actors.envs_per_actor=1", "actors.chunk_steps=64", "learner.steps_per_update=512",
+    "learner.minibatch_size=128", "learner.epochs=2", "learner.hidden=256", "archive.enabled=false",
+    "run.total_steps=100000000",
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0) -> float:
+    """Launch the system, wait until every actor collects, then count steps for ``seconds``."""
+    from deploy.live_view import RunMonitor
+    from protocol.config import ZenohConfig
+    from protocol.session import open_session
+
+    port = free_port()
+    run_id = f"bench{port}"
+    run_dir = tempfile.mkdtemp(prefix="gcrl-bench-")
+    args = [sys.executable, "-m", "deploy.cli", "launch", "--no-live"]
+    for item in BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
+                                     f"run.time_budget_s={warmup_s + seconds + 90}"]:
+        args += ["--set", item]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    count = int(next(o for o in overrides if o.startswith("actors.count=")).split("=")[1])
+    names = [f"actor{i}" for i in range(count)]
+    time.sleep(1.0)
+    session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{port}"])
+    monitor = RunMonitor(session, run_id)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not all(monitor.figure("actor", n, "steps") > 0 for n in names):
+            time.sleep(0.5)
+        time.sleep(max(0.0, warmup_s - 20))
+        start_steps = sum(monitor.figure("actor", n, "steps") for n in names)
+        start = time.monotonic()
+        time.sleep(seconds)
+        steps = sum(monitor.figure("actor", n, "steps") for n in names) - start_steps
+        return steps / (time.monotonic() - start)
+    finally:
+        monitor.close()
+        session.close()
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _bare_loop(seconds: float, seed: int, queue: mp.Queue) -> None:
+    import torch
+
+    from actors.sim import ReachGraspEnv
+    from protocol.config import LearnerConfig, SystemConfig
+    from protocol.configuration import load_config
+    from protocol.policy import build_policy
+    from protocol.spaces import action_dim, observation_shapes
+
+    torch.set_num_threads(1)
+    cfg = load_config(SystemConfig, None, BASE + ["actors.mask_sync='gt_local'"])
+    env = ReachGraspEnv(cfg.env)
+    policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), LearnerConfig(hidden=256))
+    obs, _ = env.reset(seed=seed)
+    steps, start = 0, time.monotonic()
+    while time.monotonic() - start < seconds:
+        action, _, _ = policy.act({k: v[None] for k, v in obs.items()})
+        obs, _, terminated, truncated, _ = env.step(np.clip(action[0], -1, 1))
+        steps += 1
+        if terminated or truncated:
+            obs, _ = env.reset()
+    queue.put(steps / (time.monotonic() - start))
+
+
+def bare_rate(n: int, seconds: float) -> float:
+    ctx = mp.get_context("spawn")
+    queue: mp.Queue = ctx.Queue()
+    procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue)) for i in range(n)]
+    for p in procs:
+        p.start()
+    rates = [queue.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join()
+    return float(sum(rates))
+
+
+def _detector_process(config_data: dict) -> None:
+    from detector_service.service import main as detector_main
+    from protocol.config import SystemConfig
+    from protocol.configuration import from_dict
+
+    detector_main(from_dict(SystemConfig, config_data))
+
+
+def sb3_synchronous_detector_rate(latency_ms: float, steps: int) -> float:
+    """SB3 PPO on the same env, each step waiting for the detector service's mask (the paper's loop)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+
+    from actors.mask_client import MaskClient, reply_to_mask, wait_for_service
+    from actors.sim import ReachGraspEnv
+    from protocol.config import SystemConfig
+    from protocol.configuration import load_config, to_dict
+    from protocol.messages import MaskRequest
+    from protocol.session import open_session
+
+    torch.set_num_threads(1)
+    port = free_port()
+    cfg = load_config(SystemConfig, None, BASE + [
+        f"run.id='sb3{port}'", "detector.backend='noisy_oracle'", f"detector.latency_ms={latency_ms}",
+        "actors.mask_sync='block'", f"zenoh.listen=['tcp/127.0.0.1:{port}']"])
+    ctx = mp.get_context("spawn")
+    detector = ctx.Process(target=_detector_process, args=(to_dict(cfg),))
+    detector.start()
+    session = open_session(cfg.zenoh, listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        if not wait_for_service(session, cfg.run.id, timeout_s=60):
+            raise RuntimeError("detector service did not come up")
+        client = MaskClient(session, cfg.run.id, timeout_s=5.0, frame_encoding="jpeg")
+
+        class SynchronousDetectorMask(gym.Wrapper):
+            request_id = 0
+
+            def _with_mask(self, obs: dict, info: dict) -> dict:
+                self.request_id += 1
+                client.request(0, MaskRequest(
+                    run_id=cfg.run.id, actor_id=0, env_id=0, request_id=self.request_id,
+                    prompt=info["prompt"], frame=np.ascontiguousarray(obs["rgb"].transpose(1, 2, 0)),
+                    policy_size=cfg.env.image_size, gt_boxes=info["gt_boxes"] * (cfg.env.image_size / cfg.env.detector_size),
+                    gt_labels=list(info["gt_labels"]), n_objects=info["n_objects"]))
+                reply = client.wait(0, 5.0)
+                mask = reply_to_mask(reply, cfg.env.image_size) if reply is not None else None
+                obs = dict(obs)
+                obs["goal_mask"] = mask if mask is not None else np.zeros_like(obs["goal_mask"])
+                return obs
+
+            def reset(self, **kwargs):
+                obs, info = self.env.reset(**kwargs)
+                return self._with_mask(obs, info), info
+
+            def step(self, action):
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                return self._with_mask(obs, info), reward, terminated, truncated, info
+
+        env = SynchronousDetectorMask(ReachGraspEnv(cfg.env))
+        model = PPO("MultiInputPolicy", env, n_steps=128, batch_size=64, n_epochs=1, device="cpu", verbose=0)
+        start = time.monotonic()
+        model.learn(total_timesteps=steps)
+        return steps / (time.monotonic() - start)
+    finally:
+        session.close()
+        detector.terminate()
+        detector.join(10)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=25.0, help="measurement window per system run")
+    parser.add_argument("--counts", default="1,2,4")
+    parser.add_argument("--json", dest="json_path")
+    parser.add_argument("--skip-ppo", action="store_true", help="skip the PPO-update comparison")
+    args = parser.parse_args()
+    counts = [int(c) for c in args.counts.split(",")]
+    fig: dict[str, float] = {}
+    print("collection steps/s (oracle masks through the detector service)")
+    print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
+    for n in counts:
+        bare = bare_rate(n, args.seconds)
+        trained = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'"],
+                              args.seconds)
+        collect = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
+                               "learner.epochs=0"], args.seconds)
+        fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,
+                    f"system_over_bare_{n}": trained / bare, f"collect_only_steps_per_s_{n}": collect,
+                    f"collect_only_over_bare_{n}": collect / bare})
+        print(f"{n:>6} {bare:8.1f} {trained:8.1f} {trained / bare:6.2f} {collect:13.1f} {collect / bare:6.2f}")
+
+    print("\nwith a 100 ms detector (noisy oracle latency), 2 actors")
+    slow = ["actors.count=2", "detector.backend='noisy_oracle'", "detector.latency_ms=100", "learner.epochs=0",
+            "actors.mask_timeout_s=5.0"]
+    latest = system_rate(slow + ["actors.mask_sync='latest'"], args.seconds)
+    block = system_rate(slow + ["actors.mask_sync='block'"], args.seconds)
+    sb3 = sb3_synchronous_detector_rate(100.0, steps=256)
+    fig.update({"slow_detector_latest_steps_per_s": latest, "slow_detector_block_steps_per_s": block,
+                "slow_detector_sb3_sync_steps_per_s": sb3, "latest_over_block": latest / block,
+                "latest_over_sb3_sync": latest / sb3})
+    print(f"latest {latest:.1f} steps/s   block {block:.1f}   SB3 + synchronous detector (1 env) {sb3:.1f}")
+    print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
+
+    if not args.skip_ppo:
+        with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
+            subprocess.run([sys.executable, str(ROOT / "benchmarks/ppo_update.py"), "--json", tmp.name],
+                           check=True, cwd=ROOT)
+            fig.update({f"ppo_{k}": v for k, v in json.load(open(tmp.name)).items()})
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(fig, indent=1))
+        print(f"wrote {args.json_path}")
+
+
+if __name__ == "__main__":
+    main()
