@@ -21,7 +21,7 @@ import numpy as np
 from protocol import keys
 from protocol.config import SystemConfig
 from protocol.configuration import add_config_arguments, config_from_args
-from protocol.messages import ChunkAck, Control, EpisodeSummary, PolicyWeights, Stats
+from protocol.messages import ChunkAck, Control, EpisodeReport, EpisodeSummary, PolicyWeights, Stats
 
 log = logging.getLogger("gcrl.actor")
 
@@ -77,6 +77,9 @@ class Actor:
             keys.trajectories(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.stats_pub = session.declare_publisher(keys.stats(run, "actor", self.name))
+        self.episode_pub = session.declare_publisher(
+            keys.episodes(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self.token = session.liveliness().declare_token(keys.liveliness(run, "actor", self.name))
 
     def _on_weights(self, sample: Any) -> None:
@@ -116,7 +119,6 @@ class Actor:
         if not cfg.enabled or (cfg.only_eval and not self.is_eval):
             return None
         from protocol.archive.writer import RolloutWriter
-
         from protocol.configuration import to_dict
 
         directory = os.path.join(self.config.run_dir, "rollouts" if not self.is_eval else "eval_rollouts")
@@ -302,6 +304,7 @@ class Actor:
         self.episodes_done += 1
         if self.writer is not None:
             self.writer.end_episode(summary, self._observe(i, next_obs)[0])
+        self.episode_pub.put(EpisodeReport(run_id=self.config.run.id, summary=summary).encode())
         if self.on_episode is not None:
             self.on_episode(summary)
         return self._reset(i)
@@ -311,8 +314,13 @@ class Actor:
         self.chunks_sent += 1
 
 
-def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None) -> int:
-    """Entry point the launcher spawns: one actor until a stop command or signal."""
+def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eval: bool = False,
+         max_episodes: int = 0) -> int:
+    """Entry point the launcher spawns: one actor until a stop command or signal.
+
+    With ``is_eval`` it sends no chunks (episodes are reported on ``keys.episodes``), seeds
+    its envs from the evaluation stream, and stops after ``max_episodes`` episodes.
+    """
     import signal
 
     from protocol.session import open_session
@@ -323,13 +331,13 @@ def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None) -> int
     session = open_session(config.zenoh)
     actor = None
     try:
-        actor = Actor(config, actor_id, session, stop)
+        actor = Actor(config, actor_id, session, stop, is_eval=is_eval)
         if not actor.fetch_initial_weights():
             log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
                       actor.name, config.run.id)
             return 0 if stop.is_set() else 3
         log.info("%s collecting with policy version %d", actor.name, actor.version)
-        actor.run()
+        actor.run(max_episodes=max_episodes)
         return 0
     finally:
         if actor is not None:

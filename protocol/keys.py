@@ -56,3 +56,8 @@ def parse_liveliness(key: str) -> tuple[str, str]:
     if len(parts) < 4 or parts[1] != "alive":
         raise ValueError(f"{key!r} is not a liveliness key")
     return parts[2], parts[3]
+
+
+def episodes(run_id: str, actor_id: int | str = "*") -> str:
+    """Every finished episode's summary, published by its actor."""
+    return f"{_check_id(run_id)}/episodes/{actor_id}"

@@ -253,3 +253,13 @@ class Control(Message):
     VERSION = 1
     command: str
     reason: str = ""
+
+
+@dataclass
+class EpisodeReport(Message):
+    """An actor announces each finished episode at once (evaluation and live monitoring)."""
+
+    KIND = 9
+    VERSION = 1
+    run_id: str
+    summary: EpisodeSummary
