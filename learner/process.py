@@ -366,12 +366,14 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 **chunk_figures(batch_chunks), **episode_figures(episodes), **metrics.recent(),
             }
             metrics.log(figures)
+            success = figures.get("recent_success_rate")
             log.info(
-                "update %d (v%d): %d steps, lag %.1f (max %d), %.0f steps/s learning, "
-                "policy %.4f value %.4f kl %.4f, success %.2f",
+                "update %d (v%d): %d steps trained, lag %.1f (max %d), %d stale dropped, "
+                "%.0f steps/s learning, policy %.4f value %.4f kl %.4f, success %s",
                 progress["updates"], progress["version"], progress["env_steps"], figures["lag_mean"],
-                figures["lag_max"], figures["learn_steps_per_s"], losses["policy_loss"],
-                losses["value_loss"], losses["approx_kl"], figures.get("recent_success_rate", float("nan")),
+                figures["lag_max"], batch.dropped_samples, figures["learn_steps_per_s"],
+                losses["policy_loss"], losses["value_loss"], losses["approx_kl"],
+                "n/a (no episode ended yet)" if success is None else f"{success:.2f}",
             )
             batch_chunks, batch_steps, gather_started = [], 0, time.monotonic()
             status = "gathering"

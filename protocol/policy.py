@@ -54,6 +54,9 @@ class GoalConditionedPolicy(nn.Module):
         )
         with torch.no_grad():
             flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
+        # Channels-last conv weights run the CNN about 10-15% faster on CPU (measured in
+        # benchmarks/ppo_update.py); the values, state dict keys and shapes are unchanged.
+        self.cnn.to(memory_format=torch.channels_last)
         self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
         self.vector_head = nn.Sequential(nn.Linear(vector_size, vector_features), nn.ReLU())

@@ -1,0 +1,225 @@
+"""Our PPO update beside stable-baselines3's, on the same network, batch and minibatches.
+
+Both sides train the paper's network (CNN 32@8x8/4, 64@4x4/2, 64@3x3/1 over RGB + goal
+mask stacked, a 16-unit layer over proprioception, policy and value heads of two
+``--hidden`` units) on the same random batch of ``--steps`` samples for ``--epochs``
+epochs of ``--minibatch`` samples. Ours: ``learner.ppo.ppo_update`` on a batch assembled
+from TrajectoryChunks; SB3: ``PPO.train`` on a filled ``DictRolloutBuffer``. The runs
+alternate (ours, SB3, ours, SB3, ...) so load on the machine hits both alike; the table
+shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
+shared machine); medians go in the JSON too.
+
+    .venv/bin/python benchmarks/ppo_update.py [--image-size 84] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from learner.ppo import assemble_batch, ppo_update
+from protocol.config import EnvConfig, LearnerConfig
+from protocol.messages import TrajectoryChunk
+from protocol.policy import IMAGE_KEYS, build_policy
+from protocol.spaces import action_dim, observation_shapes
+
+CHUNK_STEPS = 128
+
+
+def fake_chunks(shapes: dict, n_actions: int, steps: int, rng: np.random.Generator) -> list[TrajectoryChunk]:
+    chunks = []
+    for index in range(steps // CHUNK_STEPS):
+        obs = {k: rng.integers(0, 256, (CHUNK_STEPS, *s), dtype=np.uint8) if len(s) == 3
+               else rng.standard_normal((CHUNK_STEPS, *s)).astype(np.float32) for k, s in shapes.items()}
+        chunks.append(TrajectoryChunk(
+            run_id="bench", actor_id=index % 4, env_id=0, chunk_index=index,
+            actions=rng.standard_normal((CHUNK_STEPS, n_actions)).astype(np.float32),
+            log_probs=rng.normal(-5, 1, CHUNK_STEPS).astype(np.float32),
+            values=rng.standard_normal(CHUNK_STEPS).astype(np.float32),
+            rewards=rng.standard_normal(CHUNK_STEPS).astype(np.float32),
+            terminated=rng.random(CHUNK_STEPS) < 0.01, truncated=np.zeros(CHUNK_STEPS, bool),
+            policy_versions=np.zeros(CHUNK_STEPS, np.int64), mask_age=np.zeros(CHUNK_STEPS, np.int32),
+            truncation_values=np.zeros(CHUNK_STEPS, np.float32), obs=obs, next_value=0.0,
+        ))
+    return chunks
+
+
+def time_ours(shapes, n_actions, chunks, cfg: LearnerConfig, device) -> tuple[float, float]:
+    """-> (seconds for the update alone, seconds for batch assembly incl. GAE)."""
+    torch.manual_seed(0)
+    policy = build_policy(shapes, n_actions, cfg).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    start = time.perf_counter()
+    batch = assemble_batch(chunks, 0, cfg.max_policy_lag, cfg.gamma, cfg.gae_lambda, device)
+    assembled = time.perf_counter()
+    ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - assembled, assembled - start
+
+
+def sb3_model(shapes, n_actions, cfg: LearnerConfig, device):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class PaperExtractor(BaseFeaturesExtractor):
+        """The same trunk as protocol.policy: stacked images through the CNN, vectors through 16 units."""
+
+        def __init__(self, observation_space: gym.spaces.Dict, image_features: int = 256) -> None:
+            super().__init__(observation_space, image_features + cfg.vector_features)
+            self.image_keys = [k for k in IMAGE_KEYS if k in observation_space.spaces]
+            self.vector_keys = sorted(k for k in observation_space.spaces if k not in IMAGE_KEYS)
+            channels = sum(observation_space[k].shape[0] for k in self.image_keys)
+            height, width = observation_space["rgb"].shape[1:]
+            self.cnn = nn.Sequential(
+                nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(), nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+                nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(), nn.Flatten(),
+            )
+            with torch.no_grad():
+                flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
+            self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
+            vector_size = sum(int(np.prod(observation_space[k].shape)) for k in self.vector_keys)
+            self.vector_head = nn.Sequential(nn.Linear(vector_size, cfg.vector_features), nn.ReLU())
+
+        def forward(self, obs: dict) -> torch.Tensor:  # SB3 has already scaled images to [0, 1]
+            images = torch.cat([obs[k] for k in self.image_keys], dim=1)
+            vectors = torch.cat([obs[k].flatten(1) for k in self.vector_keys], dim=1)
+            return torch.cat([self.image_head(self.cnn(images)), self.vector_head(vectors)], dim=1)
+
+    space = gym.spaces.Dict({
+        k: gym.spaces.Box(0, 255, s, np.uint8) if len(s) == 3 else gym.spaces.Box(-np.inf, np.inf, s, np.float32)
+        for k, s in shapes.items()
+    })
+
+    class ShapeOnlyEnv(gym.Env):
+        observation_space = space
+        action_space = gym.spaces.Box(-1, 1, (n_actions,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return self.observation_space.sample(), {}
+
+        def step(self, action):
+            return self.observation_space.sample(), 0.0, False, False, {}
+
+    model = PPO(
+        "MultiInputPolicy", ShapeOnlyEnv(), n_steps=cfg.steps_per_update, batch_size=cfg.minibatch_size,
+        n_epochs=cfg.epochs, learning_rate=cfg.learning_rate, clip_range=cfg.clip_range,
+        ent_coef=cfg.entropy_coef, vf_coef=cfg.value_coef, max_grad_norm=cfg.max_grad_norm,
+        gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, device=device, seed=0,
+        policy_kwargs=dict(features_extractor_class=PaperExtractor, activation_fn=nn.Tanh,
+                           net_arch=dict(pi=[cfg.hidden] * 2, vf=[cfg.hidden] * 2)),
+    )
+    model.set_logger(configure(folder=None, format_strings=[]))
+    return model
+
+
+def time_sb3(model, chunks) -> float:
+    """Fill the rollout buffer from the same chunks, then time ``PPO.train``."""
+    buffer = model.rollout_buffer
+    buffer.reset()
+    steps = buffer.buffer_size
+    for key in buffer.observations:
+        buffer.observations[key][:, 0] = np.concatenate([c.obs[key] for c in chunks])[:steps]
+    buffer.actions[:, 0] = np.concatenate([c.actions for c in chunks])[:steps]
+    buffer.rewards[:, 0] = np.concatenate([c.rewards for c in chunks])[:steps]
+    buffer.values[:, 0] = np.concatenate([c.values for c in chunks])[:steps]
+    buffer.log_probs[:, 0] = np.concatenate([c.log_probs for c in chunks])[:steps]
+    buffer.episode_starts[:, 0] = 0.0
+    buffer.pos, buffer.full = steps, True
+    buffer.compute_returns_and_advantage(torch.zeros(1), np.zeros(1, bool))
+    model._current_progress_remaining = 1.0
+    start = time.perf_counter()
+    model.train()
+    if model.device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image-size", type=int, default=84, help="image side (paper: 224)")
+    parser.add_argument("--steps", type=int, default=512, help="samples per update (paper: 2048 x 4 envs)")
+    parser.add_argument("--minibatch", type=int, default=64, help="minibatch size (paper: 64)")
+    parser.add_argument("--epochs", type=int, default=2, help="epochs per update (paper: 10)")
+    parser.add_argument("--hidden", type=int, default=512, help="head width (paper: 512)")
+    parser.add_argument("--repeats", type=int, default=5, help="alternating runs of each; the fastest reported")
+    parser.add_argument("--device", default="auto", help="'auto' (CUDA when present), 'cpu' or 'cuda'")
+    parser.add_argument("--json", metavar="PATH", help="also write the figures as one flat JSON object")
+    args = parser.parse_args()
+    if args.steps % CHUNK_STEPS:
+        parser.error(f"--steps must be a multiple of {CHUNK_STEPS} (the chunk size)")
+
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
+                          else ("cpu" if args.device == "auto" else args.device))
+    env = EnvConfig(image_size=args.image_size, goal_mode="mask")
+    shapes, n_actions = observation_shapes(env), action_dim(env)
+    cfg = LearnerConfig(steps_per_update=args.steps, minibatch_size=args.minibatch, epochs=args.epochs,
+                        hidden=args.hidden)
+    chunks = fake_chunks(shapes, n_actions, args.steps, np.random.default_rng(0))
+    model = sb3_model(shapes, n_actions, cfg, device)
+    ours_params = parameter_count(build_policy(shapes, n_actions, cfg))
+    sb3_params = parameter_count(model.policy)
+
+    time_ours(shapes, n_actions, chunks[:1], LearnerConfig(steps_per_update=CHUNK_STEPS, minibatch_size=64,
+                                                           epochs=1, hidden=args.hidden), device)  # warm-up
+    ours, assembly, sb3 = [], [], []
+    for _ in range(args.repeats):
+        update_s, assemble_s = time_ours(shapes, n_actions, chunks, cfg, device)
+        ours.append(update_s)
+        assembly.append(assemble_s)
+        sb3.append(time_sb3(model, chunks))
+
+    samples = args.steps * args.epochs
+    figures = {
+        "device": str(device), "torch_threads": torch.get_num_threads(),
+        "image_size": args.image_size, "steps_per_update": args.steps, "minibatch": args.minibatch,
+        "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
+        "ours_parameters": ours_params, "sb3_parameters": sb3_params,
+        "ours_update_s": min(ours), "sb3_update_s": min(sb3), "ours_assembly_s": min(assembly),
+        "ours_update_s_median": statistics.median(ours), "sb3_update_s_median": statistics.median(sb3),
+        "ours_samples_per_s": samples / min(ours), "sb3_samples_per_s": samples / min(sb3),
+        "ours_with_assembly_samples_per_s": samples / (min(ours) + min(assembly)),
+        "ratio_ours_over_sb3_median": statistics.median(sb3) / statistics.median(ours),
+    }
+    figures["ratio_ours_over_sb3"] = figures["ours_samples_per_s"] / figures["sb3_samples_per_s"]
+    figures["ratio_ours_with_assembly_over_sb3"] = (
+        figures["ours_with_assembly_samples_per_s"] / figures["sb3_samples_per_s"])
+
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=(f"PPO update, {args.steps} samples x {args.epochs} epochs, minibatch {args.minibatch}, "
+                         f"{args.image_size}px, heads 2x{args.hidden}, {device} ({torch.get_num_threads()} threads)"))
+    for column in ("", "update s (fastest)", "samples/s", "parameters", "vs SB3"):
+        table.add_column(column, justify="right")
+    table.add_row("ours: ppo_update", f"{figures['ours_update_s']:.2f}", f"{figures['ours_samples_per_s']:.0f}",
+                  f"{ours_params:,}", f"{figures['ratio_ours_over_sb3']:.2f}x")
+    table.add_row("ours incl. batch assembly + GAE",
+                  f"{figures['ours_update_s'] + figures['ours_assembly_s']:.2f}",
+                  f"{figures['ours_with_assembly_samples_per_s']:.0f}", "",
+                  f"{figures['ratio_ours_with_assembly_over_sb3']:.2f}x")
+    table.add_row("stable-baselines3 PPO.train", f"{figures['sb3_update_s']:.2f}",
+                  f"{figures['sb3_samples_per_s']:.0f}", f"{sb3_params:,}", "1.00x")
+    Console().print(table)
+    print("all runs (s): ours", [round(x, 3) for x in ours], "sb3", [round(x, 3) for x in sb3],
+          f"| ratio of medians {figures['ratio_ours_over_sb3_median']:.2f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(figures, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
