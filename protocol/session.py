@@ -25,7 +25,10 @@ def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: 
         endpoints = os.environ[HUB_ENV].split(",")
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen if listen is not None else cfg.listen)))
+    listen_on = list(listen if listen is not None else cfg.listen)
+    if cfg.mode == "client":
+        listen_on = []  # clients only connect; their router does the listening
+    conf.insert_json5("listen/endpoints", json.dumps(listen_on))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.gossip_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(cfg.lease_s * 1000)))

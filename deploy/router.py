@@ -1,0 +1,59 @@
+"""``gcrl router``: a Zenoh router for runs that span several hosts.
+
+No ``zenohd`` binary is installable from PyPI, but a Python session opened in mode
+"router" routes between clients and peers just as well. Start it on a host every other
+host can reach, then point each process at it with ``--set zenoh.connect=[...]`` (or
+``gcrl actor --connect tcp/ROUTER:7447``). It prints who is connected every few seconds
+and exits cleanly on Ctrl-C / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+
+from protocol.config import SystemConfig
+from protocol.configuration import add_config_arguments, config_from_args
+
+log = logging.getLogger("gcrl.router")
+
+
+def main(config: SystemConfig, listen: list[str], stop_event: threading.Event | None = None,
+         report_every_s: float = 10.0) -> int:
+    from protocol.session import open_session
+
+    stop = stop_event or threading.Event()
+    config.zenoh.mode = "router"
+    session = open_session(config.zenoh, listen=listen, connect=list(config.zenoh.connect))
+    log.info("router %s listening on %s", session.info.zid(), ", ".join(listen))
+    print(f"gcrl router listening on {', '.join(listen)} (Ctrl-C to stop)", flush=True)
+    try:
+        last = 0.0
+        while not stop.is_set():
+            if time.monotonic() - last > report_every_s:
+                last = time.monotonic()
+                connected = len(list(session.info.transports()))
+                routers = len(list(session.info.routers_zid()))
+                print(f"[router] {connected} sessions connected ({routers} other routers)", flush=True)
+            stop.wait(0.5)
+    finally:
+        session.close()
+    return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="endpoint to listen on (repeatable); default tcp/0.0.0.0:7447")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(SystemConfig, args)
+    logging.basicConfig(level=config.run.log_level, format="%(asctime)s %(name)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return main(config, args.listen or ["tcp/0.0.0.0:7447"], stop)
