@@ -150,4 +150,5 @@ class MaskExchange:
             "mask_timeouts": float(sum(s.timeouts for s in self.envs)),
             "mask_errors": float(sum(self.errors.values())),
             "detector_latency_ms": sum(s.latency_ms_sum for s in self.envs) / max(1, replies),
+            **{f"mask_error/{kind}": float(n) for kind, n in self.errors.items()},
         }

@@ -51,9 +51,14 @@ class Actor:
         self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
         self.policy.eval()
         self.version = -1
+        self.learner_id: str | None = None
         self._pending_weights: PolicyWeights | None = None
         self._acked = 0
+        self._sent_before_learner = 0  # chunks sent to earlier learner processes
         self.chunks_sent = 0
+        self.learner_restarts = 0
+        self.detectors_alive: set[str] = set()
+        self.detector_seen = False
         self.steps = 0
         self.episodes_done = 0
         self.paused_s = 0.0
@@ -81,6 +86,19 @@ class Actor:
             keys.episodes(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.token = session.liveliness().declare_token(keys.liveliness(run, "actor", self.name))
+        if self.config.uses_detector_service:
+            self._subs.append(session.liveliness().declare_subscriber(
+                keys.liveliness(run, "detector", "*"), self._on_detector_liveliness, history=True))
+
+    def _on_detector_liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        name = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.detectors_alive.add(name)
+            self.detector_seen = True
+        else:
+            self.detectors_alive.discard(name)
 
     def _on_weights(self, sample: Any) -> None:
         try:
@@ -93,9 +111,12 @@ class Actor:
 
     def _on_ack(self, sample: Any) -> None:
         try:
-            self._acked = max(self._acked, ChunkAck.decode(sample.payload.to_bytes()).chunks_received)
+            ack = ChunkAck.decode(sample.payload.to_bytes())
         except ValueError:
             self.bad_messages += 1
+            return
+        if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
+            self._acked = max(self._acked, ack.chunks_received)
 
     def _on_control(self, sample: Any) -> None:
         try:
@@ -145,28 +166,55 @@ class Actor:
 
     def _swap_weights(self) -> bool:
         weights, self._pending_weights = self._pending_weights, None
-        if weights is None or weights.version <= self.version:
+        if weights is None:
+            return False
+        new_learner = weights.learner_id != self.learner_id
+        if not new_learner and weights.version <= self.version:
             return False
         from protocol.policy import load_state_bytes
 
         load_state_bytes(self.policy, weights.state)
+        if new_learner:
+            if self.learner_id is not None:
+                # A restarted learner resumes from its checkpoint: its versions may be
+                # older than ours, and it counts our chunks from zero.
+                self.learner_restarts += 1
+                log.warning("%s: learner restarted (%s); taking its weights, version %d",
+                            self.name, weights.learner_id, weights.version)
+            self.learner_id = weights.learner_id
+            self._sent_before_learner = self.chunks_sent
+            self._acked = 0
         log.info("%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
         self.version = weights.version
         return True
 
-    def _wait_for_learner(self) -> None:
-        if self.is_eval:
+    def _unacknowledged(self) -> int:
+        return self.chunks_sent - self._sent_before_learner - self._acked
+
+    def _must_pause(self) -> str:
+        if not self.is_eval and self._unacknowledged() > self.config.actors.max_chunks_in_flight:
+            return "paused: learner behind"
+        if (self.config.actors.on_detector_loss == "pause" and self.config.uses_detector_service
+                and self.detector_seen and not self.detectors_alive):
+            return "paused: detector gone"
+        return ""
+
+    def _pause_while_needed(self) -> None:
+        """Bounded memory: hold still (reporting why every 2 s) until the reason goes away."""
+        reason = self._must_pause()
+        if not reason:
             return
-        start = None
-        while self.chunks_sent - self._acked > self.config.actors.max_chunks_in_flight and not self.stop_event.is_set():
-            if start is None:
-                start = time.monotonic()
-                log.info("%s paused: learner has not acknowledged %d chunks", self.name, self.chunks_sent - self._acked)
-                self.publish_stats("paused: learner behind")
+        start, last_report = time.monotonic(), 0.0
+        log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self._unacknowledged())
+        while reason and not self.stop_event.is_set():
+            if time.monotonic() - last_report > 2.0:
+                self.publish_stats(reason)
+                last_report = time.monotonic()
             time.sleep(0.01)
             self._swap_weights()
-        if start is not None:
-            self.paused_s += time.monotonic() - start
+            reason = self._must_pause()
+        self.paused_s += time.monotonic() - start
+        log.info("%s resumed after %.1f s", self.name, time.monotonic() - start)
 
     # --- stats --------------------------------------------------------------------------
     def publish_stats(self, status: str) -> None:
@@ -175,7 +223,9 @@ class Actor:
             "steps": float(self.steps), "episodes": float(self.episodes_done),
             "chunks_sent": float(self.chunks_sent), "chunks_acked": float(self._acked),
             "policy_version": float(self.version), "paused_s": self.paused_s,
-            "bad_messages": float(self.bad_messages),
+            "bad_messages": float(self.bad_messages), "learner_restarts": float(self.learner_restarts),
+            "chunks_unacknowledged": float(self._unacknowledged()),
+            "detectors_alive": float(len(self.detectors_alive)),
             "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
             "steps_per_s": self._rate(),
         }
@@ -242,7 +292,7 @@ class Actor:
             loop_start = time.monotonic()
             if cfg.actors.weights_poll:
                 self._swap_weights()
-            self._wait_for_learner()
+            self._pause_while_needed()
             if self.masks is not None:
                 self.masks.poll(self.trackers)
                 for i, (obs, info) in enumerate(current):

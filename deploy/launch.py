@@ -140,7 +140,8 @@ class Launcher:
                 if self.config.run.time_budget_s and elapsed > self.config.run.time_budget_s:
                     self.stop_reason = f"time budget of {self.config.run.time_budget_s:.0f} s"
                     return 0
-                failure = self._restart_crashed()
+                self._kill_hung(monitor)
+                failure = self._restart_crashed(monitor)
                 if failure:
                     self.stop_reason = failure
                     return 1
@@ -160,7 +161,23 @@ class Launcher:
               f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'recent_success_rate'):.2f}  "
               f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}", flush=True)
 
-    def _restart_crashed(self) -> str:
+    def _kill_hung(self, monitor: Any) -> None:
+        """A process whose liveliness token dropped while its pid lives is hung (or stopped):
+        Zenoh notices within ``zenoh.lease_s``. Say so by name, then kill it so it restarts."""
+        for proc in self.processes:
+            key = (proc.role, proc.name)
+            with monitor.lock:
+                alive = monitor.alive.get(key)
+            if proc.alive and alive is False:
+                self._event(f"{proc.name} (pid {proc.process.pid}) stopped answering: its liveliness lease "
+                            f"({self.config.zenoh.lease_s:.0f} s) expired while the process exists - hung or "
+                            "stopped; killing it to restart")
+                with monitor.lock:
+                    monitor.alive[key] = None
+                proc.process.kill()
+                proc.process.join(5.0)
+
+    def _restart_crashed(self, monitor: Any) -> str:
         for proc in self.processes:
             if proc.alive or proc.gave_up or proc.exitcode is None:
                 continue
@@ -176,6 +193,8 @@ class Launcher:
             if proc.role == "learner":
                 proc.kwargs["resume"] = True
             self._event(f"restarting ({proc.restarts}/{self.config.actors.restart_limit}) {reason}")
+            with monitor.lock:
+                monitor.alive[(proc.role, proc.name)] = None  # the old token's end is not the new one's
             proc.start(self.config)
             self._write_process_table()
         return ""

@@ -153,7 +153,10 @@ class ActorsConfig:
     )
     weights_poll: bool = setting(True, "Swap in newly published policy weights between steps (never waits).")
     deterministic: bool = setting(False, "Act with the policy mean instead of sampling.")
-    restart_limit: int = setting(3, "Times the launcher restarts a crashed actor before giving up on it.")
+    restart_limit: int = setting(3, "Times the launcher restarts a crashed (or hung) process before giving up on it.")
+    on_detector_loss: Literal["continue", "pause"] = setting(
+        "continue", "When no detector service is alive: go on with the last mask (counted) or pause until one is back."
+    )
 
 
 @dataclass

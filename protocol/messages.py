@@ -188,11 +188,12 @@ class PolicyWeights(Message):
     """A policy snapshot (``torch.save`` of a state dict) published after each update."""
 
     KIND = 4
-    VERSION = 1
+    VERSION = 2
     run_id: str
     version: int
     state: bytes
     architecture: dict[str, int] = field(default_factory=dict)
+    learner_id: str = ""  # new per learner process: a restarted learner's weights replace newer ones
 
 
 @dataclass
@@ -200,10 +201,11 @@ class ChunkAck(Message):
     """The learner tells an actor how many of its chunks it has taken in (flow control)."""
 
     KIND = 5
-    VERSION = 1
+    VERSION = 2
     actor_id: int
     chunks_received: int
     policy_version: int
+    learner_id: str = ""  # counts restart from 0 with each learner process
 
 
 @dataclass
