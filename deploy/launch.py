@@ -168,7 +168,9 @@ class Launcher:
             key = (proc.role, proc.name)
             with monitor.lock:
                 alive = monitor.alive.get(key)
-            if proc.alive and alive is False:
+                changed = monitor.alive_changed.get(key, 0.0)
+            # A drop within 2 s of this start is the previous incarnation's token ending.
+            if proc.alive and alive is False and changed - proc.started > 2.0:
                 self._event(f"{proc.name} (pid {proc.process.pid}) stopped answering: its liveliness lease "
                             f"({self.config.zenoh.lease_s:.0f} s) expired while the process exists - hung or "
                             "stopped; killing it to restart")

@@ -17,7 +17,8 @@ class RunMonitor:
         self.lock = threading.Lock()
         self.stats: dict[tuple[str, str], Stats] = {}
         self.received_at: dict[tuple[str, str], float] = {}
-        self.alive: dict[tuple[str, str], bool] = {}
+        self.alive: dict[tuple[str, str], bool | None] = {}
+        self.alive_changed: dict[tuple[str, str], float] = {}
         self.bad_messages = 0
         self._subs = [
             session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
@@ -43,6 +44,7 @@ class RunMonitor:
             return
         with self.lock:
             self.alive[role_name] = sample.kind == zenoh.SampleKind.PUT
+            self.alive_changed[role_name] = time.monotonic()
 
     def figure(self, role: str, name: str, key: str, default: float = 0.0) -> float:
         with self.lock:
