@@ -236,14 +236,18 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
             log.warning("ignored a malformed control message")
 
     session = open_session(config.zenoh)
-    token = session.liveliness().declare_token(keys.liveliness(run_id, "learner", "learner"))
-    control_sub = session.declare_subscriber(keys.control(run_id), on_control)
-    stats_pub = session.declare_publisher(keys.stats(run_id, "learner", "learner"))
-    weights = WeightsServer(session, run_id)
-    inbox = ChunkInbox(session, run_id, backlog_steps=cfg.steps_per_update)
-    inbox.version = progress["version"]
-    metrics = MetricsLog(run_dir)
-    weights.publish(policy, progress["version"])
+    try:
+        token = session.liveliness().declare_token(keys.liveliness(run_id, "learner", "learner"))
+        control_sub = session.declare_subscriber(keys.control(run_id), on_control)
+        stats_pub = session.declare_publisher(keys.stats(run_id, "learner", "learner"))
+        weights = WeightsServer(session, run_id)
+        inbox = ChunkInbox(session, run_id, backlog_steps=cfg.steps_per_update)
+        inbox.version = progress["version"]
+        metrics = MetricsLog(run_dir)
+        weights.publish(policy, progress["version"])
+    except BaseException:
+        session.close()  # an unclosed session can hang the interpreter at exit
+        raise
     log.info("learner up: run %s, device %s, version %d published", run_id, device, progress["version"])
 
     used = collections.Counter[int]()
