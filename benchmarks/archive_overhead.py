@@ -1,10 +1,10 @@
 """What archiving costs an actor: collection steps/s with the archive on and off, side by side.
 
-Steps the real MuJoCo env (``actors.sim``) with random actions, in alternating rounds of
-archive off / archive on (background writer thread, the default) / archive on written
-synchronously, so the machine's load hits every mode alike. Random actions skip policy
-inference, so the env step is cheaper than in training and the overhead ratio here is an
-upper bound. Then, per image encoding (png, jpeg, raw), the synchronous writing time per
+Steps the real MuJoCo env (``actors.sim``) with actions from the real policy network
+(``protocol.policy``, one torch thread, as an actor runs it; ``--no-policy`` for random
+actions, a cheaper step and so a harsher ratio), in short alternating rounds of archive off
+/ archive on (background writer thread, the default) / archive on written synchronously, so
+the machine's load hits every mode alike. Then, per image encoding (png, jpeg, raw), the synchronous writing time per
 step and the bytes per step on disk.
 
     .venv/bin/python benchmarks/archive_overhead.py [--steps 300] [--rounds 3] [--json out.json]
@@ -40,17 +40,23 @@ def make_env(cfg: EnvConfig):
 class Collector:
     """An actor's loop reduced to env stepping + (optionally) archiving."""
 
-    def __init__(self, env, seed: int = 0):
-        self.env, self.rng = env, np.random.default_rng(seed)
+    def __init__(self, env, seed: int = 0, policy=None):
+        self.env, self.rng, self.policy = env, np.random.default_rng(seed), policy
         self.episode, self.step_in_episode, self.ret = 0, 0, 0.0
         self.obs, self.info = env.reset(seed=seed)
 
-    def run(self, steps: int, writer: RolloutWriter | None) -> tuple[float, float]:
-        """Collect ``steps`` steps; return (wall seconds, seconds spent inside writer calls)."""
+    def run(self, steps: int, writer: RolloutWriter | None) -> tuple[float, float, float]:
+        """Collect ``steps`` steps; return (wall s, process CPU s incl. the writer thread, s inside writer calls)."""
         env, archive_s = self.env, 0.0
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         for _ in range(steps):
-            action = self.rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            log_prob = value = 0.0
+            if self.policy is None:
+                action = self.rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            else:
+                actions, log_probs, values = self.policy.act({k: v[None] for k, v in self.obs.items()})
+                action = np.clip(actions[0], -1, 1).astype(np.float32)
+                log_prob, value = float(log_probs[0]), float(values[0])
             obs, reward, terminated, truncated, info = env.step(action)
             self.ret += float(reward)
             if writer is not None:
@@ -58,7 +64,8 @@ class Collector:
                 record = StepRecord(actor_id=0, env_id=0, episode=self.episode, step=self.step_in_episode,
                                     action=action.tolist(), reward=float(reward), terminated=bool(terminated),
                                     truncated=bool(truncated), proprio=self.obs["proprio"].tolist(),
-                                    policy_version=0, log_prob=0.0, value=0.0, mask_age=int(info["mask_age"]))
+                                    policy_version=0, log_prob=log_prob, value=value,
+                                    mask_age=int(info["mask_age"]))
                 box = self.info.get("goal_box")
                 writer.write_step(0, self.episode, self.step_in_episode, self.obs, record,
                                   boxes=None if box is None else box[None], box_labels=[self.info["prompt"]],
@@ -83,7 +90,7 @@ class Collector:
             t0 = time.perf_counter()
             writer.flush()  # the thread's backlog is part of the cost of this round
             archive_s += time.perf_counter() - t0
-        return time.perf_counter() - start, archive_s
+        return time.perf_counter() - start, time.process_time() - cpu_start, archive_s
 
 
 def bytes_on_disk(directory: Path) -> int:
@@ -92,26 +99,44 @@ def bytes_on_disk(directory: Path) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=300, help="env steps per mode per round")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of every mode")
+    parser.add_argument("--steps", type=int, default=50, help="env steps per mode per round (short blocks, many"
+                        " rounds: a shared machine's load drifts slower than a round)")
+    parser.add_argument("--rounds", type=int, default=12, help="alternating rounds of every mode")
     parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--encoding", default=ArchiveConfig().image_encoding, choices=["raw", "png", "jpeg"],
+                        help="image encoding of the on/off comparison (default: the config default)")
+    parser.add_argument("--no-policy", action="store_true", help="random actions instead of the policy network")
     parser.add_argument("--json", default=None, help="write the figures as one flat JSON object here")
     args = parser.parse_args()
 
-    env = make_env(EnvConfig(image_size=args.image_size, max_steps=100))
-    collector = Collector(env)
+    env_cfg = EnvConfig(image_size=args.image_size, max_steps=100)
+    env = make_env(env_cfg)
+    policy = None
+    if not args.no_policy:
+        import torch
+
+        from protocol.config import LearnerConfig
+        from protocol.policy import build_policy
+        from protocol.spaces import action_dim, observation_shapes
+
+        torch.set_num_threads(1)
+        policy = build_policy(observation_shapes(env_cfg), action_dim(env_cfg), LearnerConfig())
+    collector = Collector(env, policy=policy)
     collector.run(20, None)  # warm up the renderer
     tmp = Path(tempfile.mkdtemp(prefix="archive-bench-"))
     modes = {"off": None, "thread": True, "sync": False}
     wall = dict.fromkeys(modes, 0.0)
+    cpu = dict.fromkeys(modes, 0.0)
     inside = dict.fromkeys(modes, 0.0)
     try:
-        writers = {m: RolloutWriter(tmp / m, "bench", 0, {}, ArchiveConfig(image_encoding="png"), background=bg)
+        writers = {m: RolloutWriter(tmp / m, "bench", 0, {}, ArchiveConfig(image_encoding=args.encoding),
+                                      background=bg)
                    for m, bg in modes.items() if bg is not None}
         for _ in range(args.rounds):
             for mode in modes:
-                seconds, archive_s = collector.run(args.steps, writers.get(mode))
+                seconds, cpu_s, archive_s = collector.run(args.steps, writers.get(mode))
                 wall[mode] += seconds
+                cpu[mode] += cpu_s
                 inside[mode] += archive_s
         for w in writers.values():
             w.close()
@@ -119,15 +144,23 @@ def main() -> None:
         results: dict[str, float] = {
             "env_steps_measured_per_mode": n,
             "image_size": args.image_size,
+            "comparison_encoding": args.encoding,
+            "policy_inference": policy is not None,
             "steps_per_s_archive_off": n / wall["off"],
             "steps_per_s_archive_on_thread": n / wall["thread"],
             "steps_per_s_archive_on_sync": n / wall["sync"],
+            "cpu_ms_per_step_archive_off": 1e3 * cpu["off"] / n,
+            "cpu_ms_per_step_archive_on_thread": 1e3 * cpu["thread"] / n,
+            "cpu_ms_per_step_archive_on_sync": 1e3 * cpu["sync"] / n,
             "ms_per_step_in_actor_thread": 1e3 * inside["thread"] / n,
             "ms_per_step_sync_write": 1e3 * inside["sync"] / n,
         }
         results["throughput_ratio_thread"] = results["steps_per_s_archive_on_thread"] / results["steps_per_s_archive_off"]
         results["throughput_ratio_sync"] = results["steps_per_s_archive_on_sync"] / results["steps_per_s_archive_off"]
-        results["bytes_per_step_png"] = bytes_on_disk(tmp / "sync") / writers["sync"].steps_written
+        # CPU time barely depends on what else the machine runs: the overhead on a core of one's own.
+        results["cpu_overhead_fraction_thread"] = cpu["thread"] / cpu["off"] - 1
+        results["cpu_overhead_fraction_sync"] = cpu["sync"] / cpu["off"] - 1
+        results["bytes_per_step_in_comparison"] = bytes_on_disk(tmp / "sync") / writers["sync"].steps_written
 
         # Per encoding: synchronous writing time and size, on the same recorded observations.
         frames = []
@@ -153,6 +186,9 @@ def main() -> None:
     width = max(len(k) for k in results)
     for key, value in results.items():
         print(f"{key:<{width}}  {value:,.3f}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    print(f"steps/s archive on / off: thread {results['throughput_ratio_thread']:.3f}, "
+          f"sync {results['throughput_ratio_sync']:.3f}; CPU per step on / off: thread "
+          f"{1 + results['cpu_overhead_fraction_thread']:.3f}, sync {1 + results['cpu_overhead_fraction_sync']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 

@@ -351,3 +351,39 @@ def test_real_env_rollout_reads_back_exactly(tmp_path):
         actions, rewards, frames, goal = produced[ep.info.episode]
         np.testing.assert_array_equal(ep.observations["rgb"], frames)
         assert ep.summary.goal == goal and (ep.truncated[-1] or ep.terminated[-1])
+
+
+def test_rotation_with_interleaved_envs_never_splits_an_episode(tmp_path):
+    rng = np.random.default_rng(5)
+    lengths = {0: 3, 1: 7}
+    written = {}
+    with RolloutWriter(tmp_path, "rot", 0, {}, ArchiveConfig(rotate_episodes=1)) as writer:
+        episode, step = {0: 0, 1: 0}, {0: 0, 1: 0}
+        for _ in range(21):
+            for env_id in (0, 1):
+                obs = synthetic_obs(rng)
+                e, t = episode[env_id], step[env_id]
+                last = t == lengths[env_id] - 1
+                record = StepRecord(actor_id=0, env_id=env_id, episode=e, step=t, action=[float(t)] * 7,
+                                    reward=float(e), terminated=False, truncated=last, proprio=[0.0] * 15,
+                                    policy_version=0, log_prob=0.0, value=0.0, mask_age=0)
+                writer.write_step(env_id, e, t, obs, record)
+                step[env_id] += 1
+                if last:
+                    writer.end_episode(EpisodeSummary(
+                        actor_id=0, env_id=env_id, episode=e, seed=e, goal="cup", prompt="cup", objects=["cup"],
+                        n_objects=1, episode_return=float(e * lengths[env_id]), length=lengths[env_id],
+                        success=False, touched=False, terminated=False, policy_version_first=0,
+                        policy_version_last=0), final_obs=synthetic_obs(rng))
+                    written[(env_id, e)] = lengths[env_id]
+                    episode[env_id] += 1
+                    step[env_id] = 0
+    seen = {}
+    for path in sorted(tmp_path.glob("*.mcap")):
+        steps, _, _ = stock_read(path)  # every file finished, even those closed while the other env ran
+        for key, records in steps.items():
+            assert key not in seen, f"episode {key} split across files"
+            seen[key] = len(records)
+    assert {k: v for k, v in seen.items() if k in written} == written
+    assert [(i.env_id, i.episode, i.steps) for i in read_infos(tmp_path) if i.env_id == 1] == \
+        [(1, 0, 7), (1, 1, 7), (1, 2, 7)]

@@ -68,7 +68,7 @@ from protocol.messages import EpisodeSummary, StepRecord
 
 _COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 _BOX_COLOR = Color(r=1.0, g=0.2, b=0.1, a=1.0)
-_QUEUE_STEPS = 256
+_QUEUE_STEPS = 64  # steps a SIGKILL can take beyond the open chunk; the thread keeps it near empty
 _STEP_FIELDS = [f.name for f in fields(StepRecord)]
 
 
