@@ -50,7 +50,12 @@ def render_frame(episode: Any, t: int) -> np.ndarray:
         for box in episode.boxes[t]:
             x0, y0, x1, y1 = (box * scale).round().astype(int).tolist()
             cv2.rectangle(camera, (x0, y0), (x1, y1), (255, 50, 30), 2)
-    frame = np.concatenate([camera, side], axis=1)
+    gap = np.full((PANEL, 4, 3), 90, np.uint8)
+    cv2.putText(camera, "camera + detector box", (4, PANEL - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1,
+                cv2.LINE_AA)
+    cv2.putText(side, side_key or "no goal image", (4, PANEL - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1,
+                cv2.LINE_AA)
+    frame = np.concatenate([camera, gap, side], axis=1)
     bar = np.zeros((BAR, frame.shape[1], 3), np.uint8)
     steps = len(episode.actions)
     reward = f"{episode.rewards[t]:+.2f}" if t < steps else "final"
@@ -66,8 +71,9 @@ def render_frame(episode: Any, t: int) -> np.ndarray:
 
 
 def contact_sheet(frames: list[np.ndarray], columns: int = 4) -> np.ndarray:
+    frames = [np.pad(f, ((0, 6), (0, 6), (0, 0)), constant_values=255) for f in frames]  # white gutters
     rows = [frames[i : i + columns] for i in range(0, len(frames), columns)]
-    blank = np.zeros_like(frames[0])
+    blank = np.full_like(frames[0], 255)
     rows = [row + [blank] * (columns - len(row)) for row in rows]
     return np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
 

@@ -118,12 +118,15 @@ def print_tables(summary: dict[str, Any], rows: list[dict[str, Any]] | None) -> 
         console.print(table)
     if rows is not None:
         table = Table(title="episodes")
-        cols = ("index", "actor", "env", "episode", "steps", "goal", "n_objects", "return", "success", "seed",
-                "policy_versions", "mean_mask_age")
-        for col in cols:
-            table.add_column("#" if col == "index" else col.replace("_", " "))
+        table.caption = "a/e/ep: actor/env/episode; n: objects on the table; pv: policy versions"
+        for col in ("#", "a/e/ep", "steps", "goal", "n", "return", "outcome", "seed", "pv", "mask age"):
+            table.add_column(col, no_wrap=True, min_width=len(col))
         for r in rows:
-            table.add_row(*[_fmt(r[c]) if c != "success" or r["complete"] else "cut off" for c in cols])
+            outcome = "cut off" if not r["complete"] else ("success" if r["success"] else "failure")
+            first, last = r["policy_versions"]
+            table.add_row(str(r["index"]), f"{r['actor']}/{r['env']}/{r['episode']}", str(r["steps"]),
+                          _fmt(r["goal"]), _fmt(r["n_objects"]), f"{r['return']:.1f}", outcome, _fmt(r["seed"]),
+                          f"{first}..{last}", f"{r['mean_mask_age']:.1f}")
         console.print(table)
 
 

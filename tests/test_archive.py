@@ -262,7 +262,7 @@ def test_export_writes_sheet_gif_and_video(tmp_path):
     import cv2
 
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
-    assert sheet.shape[1] == 4 * 2 * 224  # four frames a row, camera and mask side by side
+    assert sheet.shape[1] == 4 * (2 * 224 + 4 + 6)  # four frames a row, camera and mask side by side
     assert gcrl(["export", str(tmp_path), "--episode", "7", "--out", str(tmp_path / "x.png")]) == 2
 
 
