@@ -192,3 +192,15 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
             learner.kill()
         actors.close()
     json.dumps(figures)  # stats figures are plain numbers
+
+
+def test_gcrl_learner_command_takes_a_config_overrides_and_resume(tmp_path):
+    from deploy.cli import build_parser
+    from protocol.configuration import config_from_args
+
+    config_file = tmp_path / "tiny.toml"
+    config_file.write_text("[learner]\nsteps_per_update = 64\nminibatch_size = 32\n")
+    args = build_parser(only="learner").parse_args(
+        ["learner", str(config_file), "--set", "learner.epochs=1", "--resume"])
+    config = config_from_args(SystemConfig, args)
+    assert args.resume and config.learner.steps_per_update == 64 and config.learner.epochs == 1
