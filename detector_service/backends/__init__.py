@@ -87,12 +87,14 @@ def build_backend(config: DetectorConfig) -> Backend:
 def select_boxes(
     boxes: np.ndarray, scores: np.ndarray, frame_hw: tuple[int, int], config: DetectorConfig
 ) -> list[int]:
-    """Indices of the boxes to draw: drop those covering more than ``max_box_area_frac``
-    of the frame (usually the gripper's own fingers), then the top one or all of them."""
+    """Indices of the boxes to draw: drop empty ones and those covering more than
+    ``max_box_area_frac`` of the frame (usually the gripper's own fingers), then keep the
+    top-scoring one or all of them (``box_select``)."""
     h, w = frame_hw
     boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
     areas = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
-    keep = [i for i in range(len(boxes)) if areas[i] <= config.max_box_area_frac * h * w]
+    # Empty boxes (e.g. predicted off-frame, then clipped) would draw nothing: drop them too.
+    keep = [i for i in range(len(boxes)) if 0 < areas[i] <= config.max_box_area_frac * h * w]
     if not keep:
         return []
     if config.box_select == "all":
