@@ -291,6 +291,11 @@ def test_foreign_corrupt_and_missing_files_give_clear_errors(tmp_path, capsys):
     corrupt = tmp_path / "corrupt.mcap"
     corrupt.write_bytes(bytes(data))
     _assert_clear_error(capsys, ["inspect", str(corrupt)], "corrupt")
+    salvaged = tmp_path / "salvaged.mcap"
+    assert gcrl(["recover", str(corrupt), "--out", str(salvaged)]) == 0  # keeps what lies before the damage
+    assert "damaged record" in capsys.readouterr().out and corrupt.exists()
+    with open(salvaged, "rb") as f:
+        assert make_reader(f).get_summary() is not None
 
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(os.urandom(4096))
