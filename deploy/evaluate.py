@@ -1,0 +1,448 @@
+"""``gcrl eval CHECKPOINT``: success rates of a trained policy, with intervals.
+
+The policy runs through the same actor processes as in training (the detector service
+answers mask requests, the archive records rollouts), on a run id of its own, so an
+evaluation never mixes with training traffic. This process stands in for the learner:
+it answers the actors' query for the newest weights with the checkpoint's.
+
+Each actor k is its own shard: run id ``<eval id>-a<k>``, its own detector service when
+masks come from one, and a fixed share of the episodes (split evenly over its envs).
+Nothing one shard does changes another's episodes, and env seeds come from the
+evaluation stream (``actors.process.env_seed(..., purpose="eval")``), never the training
+one; with ``--deterministic`` (mean actions, synchronous masks) the same checkpoint and
+flags give the same episodes.
+
+Success is reported under both criteria: both pads on the goal (training's) and any pad
+(``touched``, the paper's evaluation table), each with a 95% Wilson interval, overall
+and per goal object. With detector masks it also says how often the chosen box was on
+the goal, on a distractor or missing (IoU 0.5 against ground truth), and splits the
+failures into those where the detector mostly saw the goal (the policy failed) and the
+rest (the detector misled it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from protocol.configuration import ConfigError
+
+log = logging.getLogger("gcrl.eval")
+REAL_DETECTORS = ("grounding_dino", "owlvit")
+Z95 = 1.959963984540054
+
+
+# --- statistics -----------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (0, 1 when there are no trials)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denominator = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate(successes: int, n: int) -> dict[str, float]:
+    low, high = wilson_interval(successes, n)
+    return {"rate": successes / n if n else float("nan"), "ci_low": low, "ci_high": high, "n": n}
+
+
+def summarize(episodes: list[Any]) -> dict[str, Any]:
+    """Both success criteria (overall and per goal), return, length, detector outcomes."""
+    def block(group: list[Any]) -> dict[str, Any]:
+        n = len(group)
+        return {
+            "episodes": n,
+            "success": rate(sum(e.success for e in group), n),
+            "touched": rate(sum(e.touched for e in group), n),
+            "episode_return": sum(e.episode_return for e in group) / n if n else float("nan"),
+            "episode_length": sum(e.length for e in group) / n if n else float("nan"),
+        }
+
+    result = block(episodes)
+    result["per_goal"] = {g: block([e for e in episodes if e.goal == g]) for g in sorted({e.goal for e in episodes})}
+    on_goal = sum(e.detector_on_goal for e in episodes)
+    on_distractor = sum(e.detector_on_distractor for e in episodes)
+    missing = sum(e.detector_missing for e in episodes)
+    judged = on_goal + on_distractor + missing
+    failures = [e for e in episodes if not e.touched]
+
+    def mostly_on_goal(e: Any) -> bool:
+        seen = e.detector_on_goal + e.detector_on_distractor + e.detector_missing
+        return seen > 0 and e.detector_on_goal / seen >= 0.5
+
+    result["detector"] = {
+        "replies_judged": judged,
+        "on_goal": on_goal / judged if judged else float("nan"),
+        "on_distractor": on_distractor / judged if judged else float("nan"),
+        "missing": missing / judged if judged else float("nan"),
+        "failures": len(failures),
+        "failures_detector_on_goal": sum(mostly_on_goal(e) for e in failures),
+        "failures_detector_wrong": sum(not mostly_on_goal(e) for e in failures),
+        "mask_timeouts": sum(e.mask_timeouts for e in episodes),
+    }
+    return result
+
+
+# --- the evaluation's config -------------------------------------------------------------
+def trained_mask_source(config: Any) -> str:
+    """'gt', 'detector' or 'none' (one-hot / goal image): what masks the run trained on."""
+    if config.env.goal_mode != "mask":
+        return "none"
+    if config.actors.mask_sync == "gt_local" or config.detector.backend == "oracle":
+        return "gt"
+    return "detector"
+
+
+def run_dir_of(checkpoint_file: Path) -> Path:
+    return checkpoint_file.parent.parent if checkpoint_file.parent.name == "checkpoints" else checkpoint_file.parent
+
+
+def load_training(checkpoint: str) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    """-> (checkpoint file, checkpoint content, the run's config as a dict)."""
+    from learner.checkpoint import find_checkpoint, load_checkpoint
+    from protocol.configuration import read_toml
+
+    file = find_checkpoint(checkpoint)
+    content = load_checkpoint(file)
+    config = content.get("config")
+    if not config:
+        toml = run_dir_of(file) / "config.toml"
+        if not toml.is_file():
+            raise ConfigError(f"{file} holds no config and {toml} does not exist; give the run's config with --set")
+        config = read_toml(toml)
+    return file, content, config
+
+
+def eval_config(train: dict[str, Any], objects: str, n_objects: int | None, mask_source: str | None,
+                deterministic: bool, actors: int, overrides: list[str], eval_dir: str
+                ) -> tuple[Any, list[str], str, str]:
+    """The training config turned into the evaluation's.
+
+    -> (SystemConfig, notes for the user, the mask source used, the one trained with).
+    """
+    import copy
+
+    from protocol.config import SystemConfig, resolve_objects
+    from protocol.configuration import apply_overrides, from_dict
+
+    trained = from_dict(SystemConfig, copy.deepcopy(train))
+    data = copy.deepcopy(train)
+    notes: list[str] = []
+    names = resolve_objects(objects)
+    n = n_objects if n_objects is not None else min(trained.env.n_objects, len(names))
+    sets = [f"env.objects={json.dumps(objects)}", f"env.n_objects={n}", f"actors.count={actors}",
+            f"actors.deterministic={str(deterministic).lower()}", f"run.dir={json.dumps(eval_dir)}",
+            "run.time_budget_s=0", "zenoh.connect=[]", "zenoh.hub_port=0"]
+    source = trained_mask_source(trained)
+    wanted = mask_source or source
+    if source == "none":
+        if mask_source:
+            notes.append(f"--mask-source {mask_source} ignored: the policy is conditioned on {trained.env.goal_mode}")
+        wanted = "none"
+    else:
+        sync = trained.actors.mask_sync
+        if wanted == "gt" and sync == "gt_local":
+            pass  # ground truth in the actor, as in training
+        else:
+            if sync == "gt_local" or (deterministic and sync == "latest"):
+                sync = "block"
+                if deterministic:
+                    notes.append("masks: synchronous (mask_sync=block) so the episodes do not depend on timing")
+            sets.append(f"actors.mask_sync={sync}")
+            if wanted == "gt":
+                sets.append("detector.backend=oracle")
+            elif trained.detector.backend not in REAL_DETECTORS:
+                sets.append("detector.backend=noisy_oracle")
+    config = from_dict(SystemConfig, apply_overrides(apply_overrides(data, sets), overrides))
+    if wanted != "none" and config.uses_detector_service:
+        backend = config.detector.backend
+        if backend == "noisy_oracle":
+            notes.append("detector: noisy_oracle stands in for G.DINO (no detector model available: "
+                         "set detector.backend=grounding_dino and detector.model_dir for the real one)")
+        elif backend in REAL_DETECTORS and not config.detector.model_dir:
+            raise ConfigError(f"detector.backend = {backend!r} needs detector.model_dir (a local model "
+                              "directory); or evaluate with --set detector.backend=noisy_oracle")
+    return config, notes, wanted, source
+
+
+# --- running it ------------------------------------------------------------------------
+class WeightsAnswer:
+    """Answers ``latest_weights`` queries of every shard with the checkpoint's policy."""
+
+    def __init__(self, session: Any, shard_ids: list[str], state: bytes, version: int, architecture: dict) -> None:
+        from protocol import keys
+        from protocol.messages import PolicyWeights
+
+        self.payloads = {k: PolicyWeights(run_id=k, version=version, state=state,
+                                          architecture={a: int(v) for a, v in architecture.items()}).encode()
+                         for k in shard_ids}
+        self.queryables = {k: session.declare_queryable(keys.latest_weights(k), complete=True) for k in shard_ids}
+        self.closing = threading.Event()
+        self.thread = threading.Thread(target=self._answer, name="eval-weights", daemon=True)
+        self.thread.start()
+
+    def _answer(self) -> None:
+        from protocol import keys
+
+        while not self.closing.is_set():
+            answered = False
+            for shard, queryable in self.queryables.items():
+                query = queryable.try_recv()
+                if query is not None:
+                    with query:  # every query must be dropped, or its asker waits for the timeout
+                        query.reply(keys.latest_weights(shard), self.payloads[shard])
+                    answered = True
+            if not answered:
+                time.sleep(0.01)
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(timeout=5)
+        for queryable in self.queryables.values():
+            queryable.undeclare()
+
+
+def episode_targets(total: int, actors: int, envs: int) -> list[list[int]]:
+    """Episodes per (actor, env): as even as possible, fixed by the flags alone."""
+    per_actor = [total // actors + (k < total % actors) for k in range(actors)]
+    return [[q // envs + (i < q % envs) for i in range(envs)] for q in per_actor]
+
+
+class EvalError(RuntimeError):
+    """The evaluation could not finish (a process died, or it ran out of time)."""
+
+
+def run_episodes(config: Any, state: bytes, version: int, architecture: dict, episodes: int,
+                 timeout_s: float, progress: Any = None) -> list[Any]:
+    """Spawn the shards, serve weights, collect exactly ``episodes`` episodes, stop everything."""
+    import copy
+
+    from deploy.launch import free_port
+    from deploy.processes import ManagedProcess
+    from protocol import keys
+    from protocol.messages import Control, EpisodeReport
+    from protocol.session import open_session
+
+    actors, envs = config.actors.count, config.actors.envs_per_actor
+    targets = episode_targets(episodes, actors, envs)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    logs = Path(config.run_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    shards = []
+    for k in range(actors):
+        shard = copy.deepcopy(config)
+        shard.run.id = f"{config.run.id}-a{k}"
+        shard.detector.seed = config.detector.seed + k
+        shard.zenoh.connect = [hub]
+        shards.append(shard)
+    ids = [s.run.id for s in shards]
+    session = open_session(config.zenoh, listen=[hub], connect=[])
+    inbox: queue.Queue[bytes] = queue.Queue()
+    subs = [session.declare_subscriber(keys.episodes(i), lambda s: inbox.put(s.payload.to_bytes())) for i in ids]
+    controls = [session.declare_publisher(keys.control(i)) for i in ids]
+    weights = WeightsAnswer(session, ids, state, version, architecture)
+    detectors = [ManagedProcess("detector", f"detector{k}", {"name": f"detector{k}"}, str(logs / f"detector{k}.log"))
+                 for k in range(actors) if config.uses_detector_service]
+    workers = [ManagedProcess("actor", f"actor{k}", {"actor_id": k, "is_eval": True,
+                                                     "max_episodes": sum(targets[k]) if envs == 1 else 0},
+                              str(logs / f"actor{k}.log")) for k in range(actors)]
+    kept: dict[tuple[int, int, int], Any] = {}
+    stopped: set[int] = set()
+    exited: dict[str, float] = {}
+    started = time.monotonic()
+    previous = signal.getsignal(signal.SIGTERM)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        for proc, shard in zip(detectors, shards):
+            proc.start(shard)
+        _wait_for_detectors(session, ids, detectors, deadline=started + min(timeout_s, 180.0))
+        for proc, shard in zip(workers, shards):
+            proc.start(shard)
+        last_arrival = last_print = time.monotonic()
+        stall_s = max(180.0, config.env.max_steps * 1.0)
+        while len(kept) < episodes:
+            try:
+                payload = inbox.get(timeout=0.5)
+            except queue.Empty:
+                payload = None
+            now = time.monotonic()
+            if payload is not None:
+                summary = EpisodeReport.decode(payload).summary
+                k, i = summary.actor_id, summary.env_id
+                if 0 <= k < actors and 0 <= i < envs and summary.episode < targets[k][i] and summary.eval:
+                    kept[(k, i, summary.episode)] = summary
+                    last_arrival = now
+                for k in range(actors):
+                    done = sum(1 for key in kept if key[0] == k)
+                    if done >= sum(targets[k]) and k not in stopped:
+                        controls[k].put(Control(command="stop", reason="evaluation episodes done").encode())
+                        stopped.add(k)
+                continue
+            for k, proc in [(k, p) for k, p in enumerate(detectors)] + [(k, p) for k, p in enumerate(workers)]:
+                if proc.exitcode is None or k in stopped:
+                    continue
+                # A clean exit may come just before its last reports arrive: give those a moment.
+                exited.setdefault(proc.name, now)
+                if proc.exitcode != 0 or now - exited[proc.name] > 10.0:
+                    raise EvalError(f"{proc.name} exited with code {proc.exitcode} before its episodes were done; "
+                                    f"last lines of {proc.log_path}:\n{proc.log_tail()}")
+            if now - started > timeout_s:
+                raise EvalError(f"evaluation timed out after {timeout_s:.0f} s with {len(kept)}/{episodes} "
+                                f"episodes; raise --timeout-s or see the logs in {logs}")
+            if now - last_arrival > stall_s:
+                raise EvalError(f"no episode finished for {stall_s:.0f} s ({len(kept)}/{episodes} done); "
+                                f"see the logs in {logs}")
+            if progress is not None and now - last_print > 10.0:
+                last_print = now
+                progress(f"eval: {len(kept)}/{episodes} episodes ({now - started:.0f} s)")
+    finally:
+        for control in controls:
+            try:
+                control.put(Control(command="stop", reason="evaluation over").encode())
+            except Exception as exc:  # the session may be closing; SIGTERM follows anyway
+                log.warning("could not publish stop: %s", exc)
+        for proc in workers + detectors:
+            proc.stop(timeout_s=10.0)
+        signal.signal(signal.SIGTERM, previous)
+        weights.close()
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    return [kept[key] for key in sorted(kept)]
+
+
+def _wait_for_detectors(session: Any, ids: list[str], detectors: list[Any], deadline: float) -> None:
+    """Actors must not act before their detector serves (an empty first mask would change episodes)."""
+    from protocol import keys
+
+    waiting = {i for i, _ in zip(ids, detectors)}
+    while waiting:
+        for run_id in list(waiting):
+            if list(session.liveliness().get(keys.liveliness(run_id, "detector", "*"), timeout=1.0)):
+                waiting.discard(run_id)
+        for proc in detectors:
+            if proc.exitcode is not None:
+                raise EvalError(f"{proc.name} exited with code {proc.exitcode}; last lines of "
+                                f"{proc.log_path}:\n{proc.log_tail()}")
+        if waiting and time.monotonic() > deadline:
+            raise EvalError(f"detector service(s) for {sorted(waiting)} did not come up; see their logs")
+        if waiting:
+            time.sleep(0.2)
+
+
+def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = None, mask_source: str | None = None,
+             episodes: int = 100, deterministic: bool = False, actors: int = 2, overrides: list[str] | None = None,
+             out_dir: str | None = None, timeout_s: float = 0.0, progress: Any = None) -> dict[str, Any]:
+    """Evaluate a checkpoint -> the result dict (also written to ``<eval dir>/result.json``)."""
+    from protocol.configuration import to_dict
+    from protocol.policy import state_to_bytes
+
+    if episodes < 1 or actors < 1:
+        raise ConfigError(f"--episodes ({episodes}) and --actors ({actors}) must be at least 1")
+    file, content, train = load_training(checkpoint)
+    tag = f"{objects}-n{n_objects or 'trained'}-{mask_source or 'trained'}-{'det' if deterministic else 'sto'}-{episodes}"
+    eval_dir = out_dir or str(run_dir_of(file) / "eval" / tag)
+    config, notes, source, trained_source = eval_config(train, objects, n_objects, mask_source, deterministic, actors,
+                                        list(overrides or []), eval_dir)
+    config.run.id = f"{config.run.id}-eval-{uuid.uuid4().hex[:8]}"
+    from learner.checkpoint import load_policy
+
+    policy, _ = load_policy(file)
+    budget = timeout_s or 180.0 + 0.1 * episodes * config.env.max_steps / actors
+    started = time.monotonic()
+    found = run_episodes(config, state_to_bytes(policy), int(content["progress"]["version"]),
+                         dict(content["architecture"]), episodes, budget, progress)
+    result = {
+        "checkpoint": str(file), "train_run_id": train.get("run", {}).get("id", ""), "eval_run_id": config.run.id,
+        "env_steps_trained": int(content["progress"]["env_steps"]), "policy_version": int(content["progress"]["version"]),
+        "goal_mode": config.env.goal_mode, "trained_mask_source": trained_source,
+        "objects": objects, "n_objects": config.env.n_objects, "mask_source": source,
+        "detector_backend": config.detector.backend if config.uses_detector_service else "",
+        "mask_sync": config.actors.mask_sync if config.env.goal_mode == "mask" else "",
+        "deterministic": deterministic, "actors": actors, "seconds": time.monotonic() - started,
+        "eval_dir": eval_dir, "notes": notes, **summarize(found),
+        "episode_list": [{"actor": e.actor_id, "env": e.env_id, "episode": e.episode, "seed": e.seed, "goal": e.goal,
+                          "success": e.success, "touched": e.touched, "return": e.episode_return, "length": e.length}
+                         for e in found],
+    }
+    Path(eval_dir).mkdir(parents=True, exist_ok=True)
+    with open(os.path.join(eval_dir, "result.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    with open(os.path.join(eval_dir, "eval_config.json"), "w") as f:
+        json.dump(to_dict(config), f, indent=1)
+    return result
+
+
+def format_result(r: dict[str, Any]) -> str:
+    def pct(block: dict[str, float]) -> str:
+        return f"{block['rate']:.2f} [{block['ci_low']:.2f}, {block['ci_high']:.2f}]"
+
+    lines = [f"checkpoint {r['checkpoint']} (v{r['policy_version']}, {r['env_steps_trained']} env steps trained)",
+             f"goal {r['goal_mode']}; objects {r['objects']}, {r['n_objects']} on the table; masks {r['mask_source']}"
+             + (f" via {r['detector_backend']} ({r['mask_sync']})" if r["detector_backend"] else "")
+             + f"; {'mean' if r['deterministic'] else 'sampled'} actions; {r['episodes']} episodes in {r['seconds']:.0f} s"]
+    lines += [f"note: {n}" for n in r["notes"]]
+    lines.append(f"{'goal':<14}{'n':>5}  {'both pads (95% CI)':<22}{'single pad (95% CI)':<22}{'return':>8}{'length':>8}")
+    for name, block in [("all", r)] + list(r["per_goal"].items()):
+        lines.append(f"{name:<14}{block['episodes']:>5}  {pct(block['success']):<22}{pct(block['touched']):<22}"
+                     f"{block['episode_return']:>8.1f}{block['episode_length']:>8.1f}")
+    d = r["detector"]
+    if d["replies_judged"]:
+        lines.append(f"detector boxes vs ground truth ({d['replies_judged']} replies): on goal {d['on_goal']:.2f}, "
+                     f"on a distractor {d['on_distractor']:.2f}, missing {d['missing']:.2f}")
+        lines.append(f"failures (no pad on goal): {d['failures']}; detector mostly on the goal (policy failed) "
+                     f"{d['failures_detector_on_goal']}, detector mostly wrong {d['failures_detector_wrong']}")
+    if d["mask_timeouts"]:
+        lines.append(f"warning: {d['mask_timeouts']} mask requests timed out (episodes may not reproduce)")
+    lines.append(f"results: {os.path.join(r['eval_dir'], 'result.json')}")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", help="checkpoint .pt file, a run directory or its checkpoints/ directory")
+    parser.add_argument("--objects", choices=["train", "ood"], default="train", help="object set on the table")
+    parser.add_argument("--n-objects", type=int, choices=[1, 2, 3, 4, 5], default=None,
+                        help="objects on the table (default: as trained, at most the set's size)")
+    parser.add_argument("--mask-source", choices=["gt", "detector"], default=None,
+                        help="goal masks from ground truth or the detector (default: as trained)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes to evaluate (default 100)")
+    parser.add_argument("--deterministic", action="store_true",
+                        help="act with the policy mean and synchronous masks: a reproducible evaluation")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
+    parser.add_argument("--out", default=None, help="evaluation directory (default <run dir>/eval/<settings>)")
+    parser.add_argument("--timeout-s", type=float, default=0.0, help="give up after this long (default: from the size)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a setting of the evaluation's config (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level="WARNING", format="%(asctime)s %(name)s %(message)s")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        result = evaluate(args.checkpoint, args.objects, args.n_objects, args.mask_source, args.episodes,
+                          args.deterministic, args.actors, args.overrides, args.out, args.timeout_s,
+                          progress=lambda text: print(text, file=sys.stderr, flush=True))
+    except EvalError as exc:
+        print(f"gcrl eval: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "episode_list"}, indent=1))
+    else:
+        print(format_result(result))
+    return 0
