@@ -169,11 +169,13 @@ class Launcher:
             with monitor.lock:
                 alive = monitor.alive.get(key)
                 changed = monitor.alive_changed.get(key, 0.0)
-            # A drop within 2 s of this start is the previous incarnation's token ending.
-            if proc.alive and alive is False and changed - proc.started > 2.0:
-                self._event(f"{proc.name} (pid {proc.process.pid}) stopped answering: its liveliness lease "
-                            f"({self.config.zenoh.lease_s:.0f} s) expired while the process exists - hung or "
-                            "stopped; killing it to restart")
+            # A drop within 2 s of this start is the previous incarnation's token ending; a
+            # process that dropped its token to exit gets another lease period to do so.
+            overdue = time.monotonic() - changed > self.config.zenoh.lease_s
+            if proc.alive and alive is False and changed - proc.started > 2.0 and overdue:
+                self._event(f"{proc.name} (pid {proc.process.pid}) stopped answering: its liveliness token "
+                            f"went {time.monotonic() - changed:.0f} s ago (lease {self.config.zenoh.lease_s:.0f} s) "
+                            "and the process neither recovered nor exited - hung or stopped; killing it to restart")
                 with monitor.lock:
                     monitor.alive[key] = None
                 proc.process.kill()
