@@ -61,6 +61,9 @@ class EnvConfig:
     image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.")
     detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.")
     detector_frame: bool = setting(False, "Render the detector-resolution frame into info['detector_frame'] every step.")
+    camera: bool = setting(
+        True, "Render the wrist camera into obs['rgb'] each step; False leaves it black (state-only experts, physics benchmarks)."
+    )
     control: Control = setting(
         "joint_velocity", "'joint_velocity' (the paper: 7 joint velocity targets) or 'ee_delta' (xyz + gripper, IK)."
     )

@@ -30,20 +30,15 @@ def project_boxes(
     f = (size / 2) / math.tan(math.radians(fovy_deg) / 2)
     p_cam = (corners_world - cam_pos) @ cam_mat  # R^T (p - c) for every corner
     depth = -p_cam[..., 2]
-    boxes = np.full((corners_world.shape[0], 4), np.nan)
-    for k in range(corners_world.shape[0]):
-        d = depth[k]
-        if np.all(d < NEAR):
-            continue  # wholly behind the camera
-        if np.any(d < NEAR):
-            boxes[k] = (0, 0, size, size)  # straddles the camera plane: it fills the view
-            continue
-        u = size / 2 + f * p_cam[k, :, 0] / d
-        v = size / 2 - f * p_cam[k, :, 1] / d
-        x0, x1 = max(u.min(), 0.0), min(u.max(), float(size))
-        y0, y1 = max(v.min(), 0.0), min(v.max(), float(size))
-        if x1 > x0 and y1 > y0:
-            boxes[k] = (x0, y0, x1, y1)
+    near = depth < NEAR
+    safe = np.where(near, NEAR, depth)
+    u = size / 2 + f * p_cam[..., 0] / safe
+    v = size / 2 - f * p_cam[..., 1] / safe
+    boxes = np.stack([u.min(1), v.min(1), u.max(1), v.max(1)], axis=1).clip(0.0, float(size))
+    straddles = near.any(1)
+    boxes[straddles] = (0.0, 0.0, size, size)  # reaches behind the camera: it fills the view
+    empty = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1]) | near.all(1)
+    boxes[empty] = np.nan
     return boxes
 
 

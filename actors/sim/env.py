@@ -107,8 +107,7 @@ class ReachGraspEnv(gym.Env):
         self.box_bodies = np.array([m.body(n).id for n in ("link4", "link5", "link6", "gripper")])
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
         self.ray_points = [m.geom_pos[m.geom_bodyid == b].copy() for b in self.obj_body]
-        most = max(len(p) for p in self.ray_points)
-        self._ray_geom, self._ray_dist = np.zeros(most, np.int32), np.zeros(most)
+        self._ray_geom, self._ray_dist = np.zeros(0, np.int32), np.zeros(0)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
 
@@ -279,24 +278,29 @@ class ReachGraspEnv(gym.Env):
         for k, name in enumerate(self.names):
             if name not in self.on_table:
                 boxes[k] = np.nan
-        for k in np.flatnonzero(np.isfinite(boxes[:, 0])):
-            if not self._unoccluded(k, cam_pos):
-                boxes[k] = np.nan
+        in_view = np.flatnonzero(np.isfinite(boxes[:, 0]))
+        if len(in_view):
+            boxes[in_view[~self._unoccluded(in_view, cam_pos)]] = np.nan
         return boxes
 
-    def _unoccluded(self, k: int, cam_pos: np.ndarray) -> bool:
-        """Whether any ray from the camera to a point inside object ``k`` meets ``k`` first.
+    def _unoccluded(self, ks: np.ndarray, cam_pos: np.ndarray) -> np.ndarray:
+        """For each object in ``ks``: does a ray from the camera to a point inside it meet it first?
 
         Much cheaper than a segmentation render; the points are its geoms' centres.
         """
-        b = self.obj_body[k]
-        points = self.ray_points[k] @ self.data.xmat[b].reshape(3, 3).T + self.data.xpos[b]
-        vec = (points - cam_pos).ravel()
-        n = len(points)
-        mujoco.mj_multiRay(self.model, self.data, cam_pos, vec, None, True, -1,
+        d = self.data
+        rot = d.xmat[self.obj_body[ks]].reshape(-1, 3, 3)
+        points = [self.ray_points[k] @ rot[i].T + d.xpos[self.obj_body[k]] for i, k in enumerate(ks)]
+        owner = np.concatenate([np.full(len(p), k) for p, k in zip(points, ks)])
+        vec = (np.concatenate(points) - cam_pos).ravel()
+        n = len(owner)
+        if len(self._ray_geom) < n:
+            self._ray_geom, self._ray_dist = np.zeros(n, np.int32), np.zeros(n)
+        mujoco.mj_multiRay(self.model, d, cam_pos, vec, None, True, -1,
                            self._ray_geom[:n], self._ray_dist[:n], None, n, 10.0)
-        hits = self._ray_geom[:n]
-        return bool(np.any(self.obj_of_geom[hits[hits >= 0]] == k))
+        hit = self._ray_geom[:n]
+        own = (hit >= 0) & (self.obj_of_geom[np.maximum(hit, 0)] == owner)
+        return np.array([own[owner == k].any() for k in ks])
 
     def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
         size = self.cfg.image_size
@@ -316,8 +320,9 @@ class ReachGraspEnv(gym.Env):
 
     def _observe(self) -> tuple[dict, dict]:
         cfg, d = self.cfg, self.data
-        self._rgb.update_scene(d, camera=self.cam)
-        self._rgb.render(out=self._rgb_hwc)
+        if cfg.camera:
+            self._rgb.update_scene(d, camera=self.cam)
+            self._rgb.render(out=self._rgb_hwc)
         obs: dict = {"rgb": np.ascontiguousarray(self._rgb_hwc.transpose(2, 0, 1))}
         fingers = d.qpos[self.finger_qpos].mean() / robot.FINGER_STROKE * robot.GRIPPER_DRIVER_MAX
         finger_v = d.qvel[self.finger_dof].mean() / robot.FINGER_STROKE * robot.GRIPPER_DRIVER_MAX
@@ -333,7 +338,7 @@ class ReachGraspEnv(gym.Env):
             obs["goal_onehot"] = np.zeros(len(ALL_OBJECTS), np.float32)
             obs["goal_onehot"][ALL_OBJECTS.index(self.goal)] = 1.0
         elif cfg.goal_mode == "image":
-            obs["goal_image"] = self.goal_image(self.goal)
+            obs["goal_image"] = self.goal_image(self.goal).copy()
         else:
             obs["goal_mask"] = self._goal_mask(goal_box)
 
@@ -366,7 +371,7 @@ class ReachGraspEnv(gym.Env):
         p = d.site_xpos[self.pinch]
         wanted = np.clip(p + pinch_velocity * dt, EE_BOX[0], EE_BOX[1])
         rot = d.site_xmat[self.pinch].reshape(3, 3)
-        rot_err = 0.5 * sum(np.cross(rot[:, i], DOWN[:, i]) for i in range(3))
+        rot_err = 0.5 * np.cross(rot.T, DOWN.T).sum(axis=0)
         err = np.concatenate([(wanted - p) / dt, 2.0 * rot_err / max(dt, 1e-6) * 0.2])
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         mujoco.mj_jacSite(m, d, jacp, jacr, self.pinch)

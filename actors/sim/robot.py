@@ -169,7 +169,9 @@ def scene_xml(world_bodies: str, offscreen_size: int, timestep: float) -> str:
     return f"""
 <mujoco model="ur10e_reach_grasp">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep:.6g}" integrator="implicitfast" cone="elliptic" solver="Newton"/>
+  <option timestep="{timestep:.6g}" integrator="implicitfast" cone="elliptic" solver="Newton">
+    <flag sleep="enable"/>
+  </option>
   <visual>
     <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8" numquads="1"/>
     <global offwidth="{offscreen_size}" offheight="{offscreen_size}"/>

@@ -13,9 +13,9 @@ import numpy as np
 from actors.sim import robot
 from actors.sim.objects import OBJECTS
 
-HOVER_M = 0.12  # height above the grasp point to line up at
-GAIN = 6.0  # 1/s: pinch speed per metre of error
-MAX_SPEED = 0.8  # m/s
+HOVER_M = 0.08  # height above the grasp point to line up at
+GAIN = 8.0  # 1/s: pinch speed per metre of error
+MAX_SPEED = 1.0  # m/s
 
 
 class ScriptedGrasper:
@@ -37,7 +37,7 @@ class ScriptedGrasper:
         self.phase_steps += 1
         if self.phase == "hover":
             target, width = above, open_width
-            if np.linalg.norm(pinch - above) < 0.015:
+            if np.linalg.norm((pinch - above)[:2]) < 0.006 and abs(pinch[2] - above[2]) < 0.03:
                 self._next("descend")
         elif self.phase == "descend":
             target, width = grasp, open_width
