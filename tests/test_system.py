@@ -3,78 +3,12 @@
 from __future__ import annotations
 
 import csv
-import json
 import os
 import re
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import pytest
-
-ROOT = Path(__file__).resolve().parent.parent
-TINY = [
-    "env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.control='ee_delta'",
-    "actors.envs_per_actor=1", "actors.chunk_steps=32", "actors.mask_sync='latest'",
-    "learner.steps_per_update=128", "learner.minibatch_size=64", "learner.epochs=1",
-    "learner.hidden=32", "learner.checkpoint_interval_s=5", "detector.backend='oracle'",
-    "archive.rotate_episodes=5",
-]
-
-
-def launch(tmp_path: Path, run_id: str, extra: list[str]) -> subprocess.Popen:
-    args = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/local.toml"), "--no-live"]
-    for item in TINY + [f"run.id='{run_id}'", f"run.dir='{tmp_path / run_id}'"] + extra:
-        args += ["--set", item]
-    env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
-    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
-
-
-def finish(proc: subprocess.Popen, timeout: float) -> str:
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate()
-        pytest.fail(f"launch did not finish in {timeout} s:\n{out[-4000:]}")
-    return out
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is as good as gone
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def read_processes(run_dir: Path) -> dict:
-    for _ in range(100):
-        try:
-            return json.loads((run_dir / "processes.json").read_text())
-        except (OSError, ValueError):
-            time.sleep(0.1)
-    raise AssertionError("launcher never wrote processes.json")
-
-
-def log_text(path: Path) -> str:
-    return path.read_text() if path.exists() else ""
-
-
-def wait_for(predicate, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
+from launching import finish, launch, log_text, pid_alive, read_processes, wait_for
 
 
 def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
@@ -86,9 +20,9 @@ def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert len(rows) >= 4, "expected several PPO updates"
     for actor in (0, 1):
-        log_text = (run_dir / "logs" / f"actor{actor}.log").read_text()
-        versions = [int(v) for v in re.findall(r"now acting with policy version (\d+)", log_text)]
-        assert versions and max(versions) >= 2, f"actor{actor} never switched to a newer policy:\n{log_text[-2000:]}"
+        actor_log = (run_dir / "logs" / f"actor{actor}.log").read_text()
+        versions = [int(v) for v in re.findall(r"now acting with policy version (\d+)", actor_log)]
+        assert versions and max(versions) >= 2, f"actor{actor} never switched to a newer policy:\n{actor_log[-2000:]}"
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     assert (run_dir / "learning_curves.png").stat().st_size > 0
     assert list((run_dir / "checkpoints").glob("*")), learner_log[-2000:]
