@@ -135,8 +135,9 @@ def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> 
         return (np.array([p[0] for p in points]), np.array([p[1] for p in points])) if points else (
             np.zeros(0), np.zeros(0))
 
+    by_goal = sorted({k for r in rows for k in r if k.startswith("recent_success_rate/")})
     panels = [
-        ("success rate (last 100 episodes)", ["recent_success_rate", "recent_touched_rate"]),
+        ("success rate (last 100 episodes)", ["recent_success_rate", "recent_touched_rate", *by_goal]),
         ("episode return (last 100)", ["recent_episode_return"]),
         ("losses", ["policy_loss", "value_loss", "entropy"]),
         ("approx KL / clip fraction", ["approx_kl", "clip_fraction"]),

@@ -356,9 +356,9 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
             weights.publish(policy, progress["version"])
 
             figures = {
-                **losses,
                 "update": float(progress["updates"]), "version": float(progress["version"]),
-                "env_steps": float(progress["env_steps"]),
+                "env_steps": float(progress["env_steps"]), "wall_s": time.monotonic() - started,
+                **losses,
                 "collect_steps_per_s": batch_steps / max(collect_s, 1e-9),
                 "learn_steps_per_s": len(batch) / max(update_s, 1e-9),
                 "update_s": update_s,
@@ -366,7 +366,6 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 "lag_max": float(np.max(batch.lags)),
                 "samples_dropped_stale": float(batch.dropped_samples),
                 "chunks_in_batch": float(len(batch_chunks)),
-                "wall_s": time.monotonic() - started,
                 **chunk_figures(batch_chunks), **episode_figures(episodes), **metrics.recent(),
             }
             metrics.log(figures)

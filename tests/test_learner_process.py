@@ -23,7 +23,14 @@ from learner.process import main as learner_main
 from protocol import keys
 from protocol.config import SystemConfig, ZenohConfig
 from protocol.configuration import load_config
-from protocol.messages import ChunkAck, Control, PolicyWeights, Stats, TrajectoryChunk
+from protocol.messages import (
+    ChunkAck,
+    Control,
+    EpisodeSummary,
+    PolicyWeights,
+    Stats,
+    TrajectoryChunk,
+)
 from protocol.session import open_session
 from protocol.spaces import action_dim, observation_shapes
 
@@ -97,10 +104,20 @@ class FakeActors:
             rewards=self.rng.standard_normal(steps).astype(np.float32), terminated=np.zeros(steps, bool),
             truncated=truncated, policy_versions=np.full(steps, version, np.int64),
             mask_age=np.ones(steps, np.int32), truncation_values=truncated.astype(np.float32),
-            obs=obs, next_value=0.5,
+            obs=obs, next_value=0.5, episodes=[self.episode(actor_id)],
         )
         self.session.put(keys.trajectories(self.run, actor_id), chunk.encode())
         self.sent[actor_id] += 1
+
+    def episode(self, actor_id: int) -> EpisodeSummary:
+        """Every chunk ends an episode: actor 0 always grasps the apple, actor 1 misses the block."""
+        goal, success = ("apple", True) if actor_id == 0 else ("block", False)
+        return EpisodeSummary(
+            actor_id=actor_id, env_id=0, episode=self.sent[actor_id], seed=0, goal=goal, prompt=goal,
+            objects=[goal], n_objects=1, episode_return=10.0 if success else -5.0, length=16,
+            success=success, touched=success, terminated=success, policy_version_first=0,
+            policy_version_last=0,
+        )
 
     def newest_version(self) -> int:
         with self.lock:
@@ -161,7 +178,12 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         assert figures["chunks_dropped/actor1"] == 1
         assert figures["chunks_received/actor0"] == 3 and figures["chunks_received/actor1"] == 4
         assert figures["chunks_used"] == 6 and figures["env_steps"] == 3 * 64
+        # Episodes of used chunks (the stale chunk's too: it ended an episode all the same).
+        assert figures["recent_episodes"] == 7 and figures["recent_success_rate"] == pytest.approx(3 / 7)
+        assert figures["recent_success_rate/apple"] == 1.0 and figures["recent_success_rate/block"] == 0.0
         assert learner.is_alive()
+        with actors.lock:
+            assert actors.versions == sorted(actors.versions) and actors.versions[-1] == 3
 
         learner.terminate()  # SIGTERM
         learner.join(30)
@@ -174,7 +196,9 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         assert policy.architecture["hidden"] == 32
         assert (run_dir / "learning_curves.png").stat().st_size > 10_000
         rows = (run_dir / "metrics.csv").read_text().splitlines()
-        assert len(rows) == 1 + 3 and "lag_mean" in rows[0] and "explained_variance" in rows[0]
+        assert len(rows) == 1 + 3 and rows[0].startswith("update,version,env_steps,")
+        for column in ("lag_mean", "explained_variance", "approx_kl", "success_rate/apple", "mask_age_mean"):
+            assert column in rows[0].split(","), column
         assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
 
         # --resume: the version count goes on from the checkpoint.
