@@ -45,9 +45,10 @@ class Collector:
         self.episode, self.step_in_episode, self.ret = 0, 0, 0.0
         self.obs, self.info = env.reset(seed=seed)
 
-    def run(self, steps: int, writer: RolloutWriter | None) -> tuple[float, float, float]:
-        """Collect ``steps`` steps; return (wall s, process CPU s incl. the writer thread, s inside writer calls)."""
-        env, archive_s = self.env, 0.0
+    def run(self, steps: int, writer: RolloutWriter | None) -> tuple[float, float, float, float]:
+        """Collect ``steps`` steps; return (wall s, process CPU s incl. the writer thread, s inside writer
+        calls, s of those spent waiting for the writer thread's backlog at the end)."""
+        env, archive_s, flush_s = self.env, 0.0, 0.0
         start, cpu_start = time.perf_counter(), time.process_time()
         for _ in range(steps):
             log_prob = value = 0.0
@@ -89,8 +90,9 @@ class Collector:
         if writer is not None:
             t0 = time.perf_counter()
             writer.flush()  # the thread's backlog is part of the cost of this round
-            archive_s += time.perf_counter() - t0
-        return time.perf_counter() - start, time.process_time() - cpu_start, archive_s
+            flush_s = time.perf_counter() - t0
+            archive_s += flush_s
+        return time.perf_counter() - start, time.process_time() - cpu_start, archive_s, flush_s
 
 
 def bytes_on_disk(directory: Path) -> int:
@@ -122,19 +124,21 @@ def main() -> None:
         torch.set_num_threads(1)
         policy = build_policy(observation_shapes(env_cfg), action_dim(env_cfg), LearnerConfig())
     collector = Collector(env, policy=policy)
-    collector.run(20, None)  # warm up the renderer
+    collector.run(20, None)  # warm up the renderer and the policy
     tmp = Path(tempfile.mkdtemp(prefix="archive-bench-"))
     modes = {"off": None, "thread": True, "sync": False}
     wall = dict.fromkeys(modes, 0.0)
     cpu = dict.fromkeys(modes, 0.0)
     inside = dict.fromkeys(modes, 0.0)
+    backlog = dict.fromkeys(modes, 0.0)
     try:
         writers = {m: RolloutWriter(tmp / m, "bench", 0, {}, ArchiveConfig(image_encoding=args.encoding),
                                       background=bg)
                    for m, bg in modes.items() if bg is not None}
         for _ in range(args.rounds):
             for mode in modes:
-                seconds, cpu_s, archive_s = collector.run(args.steps, writers.get(mode))
+                seconds, cpu_s, archive_s, flush_s = collector.run(args.steps, writers.get(mode))
+                backlog[mode] += flush_s
                 wall[mode] += seconds
                 cpu[mode] += cpu_s
                 inside[mode] += archive_s
@@ -153,6 +157,7 @@ def main() -> None:
             "cpu_ms_per_step_archive_on_thread": 1e3 * cpu["thread"] / n,
             "cpu_ms_per_step_archive_on_sync": 1e3 * cpu["sync"] / n,
             "ms_per_step_in_actor_thread": 1e3 * inside["thread"] / n,
+            "ms_per_step_thread_backlog_wait": 1e3 * backlog["thread"] / n,
             "ms_per_step_sync_write": 1e3 * inside["sync"] / n,
         }
         results["throughput_ratio_thread"] = results["steps_per_s_archive_on_thread"] / results["steps_per_s_archive_off"]

@@ -362,7 +362,7 @@ def test_rotation_with_interleaved_envs_never_splits_an_episode(tmp_path):
     rng = np.random.default_rng(5)
     lengths = {0: 3, 1: 7}
     written = {}
-    with RolloutWriter(tmp_path, "rot", 0, {}, ArchiveConfig(rotate_episodes=1)) as writer:
+    with RolloutWriter(tmp_path, "rot", 0, {}, ArchiveConfig(rotate_episodes=1), background=True) as writer:
         episode, step = {0: 0, 1: 0}, {0: 0, 1: 0}
         for _ in range(21):
             for env_id in (0, 1):

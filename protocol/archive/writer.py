@@ -11,24 +11,30 @@ Usage, in the actor's loop (one writer per actor process, for all its envs)::
                       frame_size=(800, 800), detector_latency_ms=ms)
     # when the episode ends (terminated or truncated):
     writer.end_episode(summary, final_obs=obs_next)        # summary: EpisodeSummary
-    writer.close()                                          # at exit: finishes every file
+    writer.close()                                          # in a finally: finishes every file
 
 - ``obs`` is the env's observation dict: ``rgb`` (3,H,W) uint8, ``goal_mask`` (1,H,W) uint8
   or ``goal_image`` (3,H,W) uint8, ``proprio`` float32 (stored in the step record).
 - ``boxes``: the detector's boxes ``[x0, y0, x1, y1]`` in pixels of a ``frame_size``
   (H, W) frame; drawn over the camera image (rescaled) as ``foxglove.ImageAnnotations``.
-- ``episode`` is the env's own episode counter (0, 1, 2, ...): sampling with
+- ``episode`` is the env's own episode counter (0, 1, 2, ...), the same number as the
+  summary's ``episode``; ``step`` counts from 0 within it. Sampling with
   ``ArchiveConfig.every_k_episodes = k`` keeps episodes with ``episode % k == 0``;
   ``only_eval`` keeps nothing unless the writer was made with ``evaluation=True``. Calls for
-  an episode that is not kept return at once.
+  an episode that is not kept return at once (``writer.keeps(episode)`` tells in advance,
+  e.g. to skip rendering boxes for it).
+- ``flush()`` waits until everything queued is written; ``steps_written``,
+  ``episodes_written`` and ``files_written`` are there for the actor's Stats.
 - Files go to ``directory/actor{a}-{train|eval}-{n:04d}.mcap``. A file holds whole episodes:
   once it has ``rotate_episodes`` finished episodes or ``rotate_mib`` MiB, new episodes go
   to the next file and the old one is finished when its last episode ends.
-- Writing happens on a background thread by default (``background=True``): the call copies
-  the arrays and queues them (a bounded queue: a slow disk slows the actor, never drops
-  steps). Errors of the thread are raised by the next call. The stream is flushed to the OS
-  after every step, so a SIGKILL loses only the queued steps and the unfinished chunk;
-  ``gcrl recover`` rebuilds such a file.
+- Writing happens in the caller by default: about 0.5-0.7 ms of CPU a step, ~5% of a
+  collection step with policy inference (docs/archive.md). ``background=True`` moves the
+  encoding to a thread (the call copies the frames and queues them, 64 steps at most: a
+  slow disk slows the actor, never drops steps; errors of the thread are raised by the
+  next call): worth it where the actor has a free core, a little more CPU in total.
+- The stream is flushed to the OS after every step, so a SIGKILL loses only the unfinished
+  chunk (and, with the thread, the queued steps); ``gcrl recover`` rebuilds such a file.
 
 Layout, schemas and the step alignment convention: ``protocol/archive/format.py`` and
 docs/archive.md.
@@ -171,7 +177,7 @@ class RolloutWriter:
     """Archives one actor's episodes to MCAP files; see the module docstring."""
 
     def __init__(self, directory: str | os.PathLike, run_id: str, actor_id: int, resolved_config: dict,
-                 cfg: ArchiveConfig | None = None, *, evaluation: bool = False, background: bool = True):
+                 cfg: ArchiveConfig | None = None, *, evaluation: bool = False, background: bool = False):
         self.cfg = cfg or ArchiveConfig()
         self.directory = Path(directory)
         self.run_id, self.actor_id, self.evaluation = run_id, int(actor_id), evaluation
