@@ -30,10 +30,8 @@ from protocol.messages import EpisodeSummary, StepRecord  # noqa: E402
 
 
 def make_env(cfg: EnvConfig):
-    try:
-        from actors.sim import ReachGraspEnv
-    except ImportError:
-        from actors.sim.env import ReachGraspEnv
+    from actors.sim import ReachGraspEnv
+
     return ReachGraspEnv(cfg)
 
 

@@ -309,10 +309,7 @@ def test_foreign_corrupt_and_missing_files_give_clear_errors(tmp_path, capsys):
 def test_real_env_rollout_reads_back_exactly(tmp_path):
     """A MuJoCo rollout, archived as an actor does, equals what the stock reader and ours return."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        from actors.sim import ReachGraspEnv
-    except ImportError:  # until actors/sim/__init__.py re-exports it
-        from actors.sim.env import ReachGraspEnv
+    from actors.sim import ReachGraspEnv
     from protocol.config import EnvConfig
 
     env = ReachGraspEnv(EnvConfig(image_size=64, max_steps=12, n_objects=2))
