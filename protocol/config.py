@@ -121,6 +121,15 @@ class ZenohConfig:
     tls_root_ca: str = setting("", "Root CA certificate file for TLS endpoints (tls/host:port).")
     tls_cert: str = setting("", "This process's TLS certificate file (listen side).")
     tls_key: str = setting("", "This process's TLS private key file (listen side).")
+    auth_dictionary_file: str = setting(
+        "", "Router side of user/password auth: file of 'user:password' lines it accepts (empty: none checked)."
+    )
+    tls_verify_name: bool = setting(
+        True, "Check that the TLS certificate of the endpoint connected to names its host (or IP)."
+    )
+    tls_mutual: bool = setting(
+        False, "Mutual TLS: also present tls_cert / tls_key when connecting, and require it of others."
+    )
 
 
 @dataclass

@@ -37,28 +37,50 @@ def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: 
             "transport/shared_memory/transport_optimization/pool_size",
             json.dumps(cfg.shm_pool_mib * 1024 * 1024),
         )
+    _check_security_files(cfg)
+    # Keys as in Zenoh 1.x's config schema (transport/auth/usrpwd, transport/link/tls).
     if cfg.user:
-        conf.insert_json5(
-            "transport/auth/usrpwd",
-            json.dumps({"user": cfg.user, "password": cfg.password}),
-        )
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(cfg.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(cfg.password))
+    if cfg.auth_dictionary_file:
+        # The side that checks others' credentials (the router): one "user:password" a line.
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(cfg.auth_dictionary_file))
     if cfg.tls_root_ca or cfg.tls_cert:
-        tls: dict[str, Any] = {}
+        tls: dict[str, Any] = {"verify_name_on_connect": cfg.tls_verify_name}
         if cfg.tls_root_ca:
             tls["root_ca_certificate"] = cfg.tls_root_ca
         if cfg.tls_cert:
             tls["listen_certificate"] = cfg.tls_cert
             tls["listen_private_key"] = cfg.tls_key
+        if cfg.tls_mutual:
+            # mTLS: the router also checks each connecting process's certificate.
+            tls["enable_mtls"] = True
+            tls["connect_certificate"] = cfg.tls_cert
+            tls["connect_private_key"] = cfg.tls_key
         conf.insert_json5("transport/link/tls", json.dumps(tls))
     return conf
+
+
+def _check_security_files(cfg: ZenohConfig) -> None:
+    from protocol.configuration import ConfigError
+
+    if bool(cfg.tls_cert) != bool(cfg.tls_key):
+        raise ConfigError("zenoh.tls_cert and zenoh.tls_key go together: set both or neither")
+    if cfg.password and not cfg.user:
+        raise ConfigError("zenoh.password is set but zenoh.user is empty: set both for user/password auth")
+    for key in ("auth_dictionary_file", "tls_root_ca", "tls_cert", "tls_key"):
+        path = getattr(cfg, key)
+        if path and not os.path.isfile(path):
+            raise ConfigError(f"zenoh.{key} = {path!r}: no such file on this host")
 
 
 def open_session(cfg: ZenohConfig, **kwargs: Any) -> Any:
     """Open a session; the caller must ``close()`` it (an unclosed one can hang exit)."""
     import zenoh
 
+    conf = zenoh_config(cfg, **kwargs)  # a ConfigError here names the setting to fix
     try:
-        return zenoh.open(zenoh_config(cfg, **kwargs))
+        return zenoh.open(conf)
     except Exception as exc:  # zenoh raises its own ZError
         raise RuntimeError(
             f"could not open a Zenoh session (mode={cfg.mode}, connect={cfg.connect}, "
