@@ -165,7 +165,7 @@ def lookat_xyaxes(eye, target) -> str:
 
 def scene_xml(world_bodies: str, offscreen_size: int, timestep: float) -> str:
     """The whole scene: options, assets, lights, the robot and ``world_bodies`` (table, objects)."""
-    scene_eye, scene_target = (1.75, -1.35, 1.75), (0.55, 0.0, TABLE_Z + 0.05)
+    scene_eye, scene_target = (2.0, -1.45, 1.85), (0.5, 0.0, TABLE_Z + 0.2)
     return f"""
 <mujoco model="ur10e_reach_grasp">
   <compiler angle="radian" autolimits="true"/>
@@ -173,7 +173,7 @@ def scene_xml(world_bodies: str, offscreen_size: int, timestep: float) -> str:
     <flag sleep="enable"/>
   </option>
   <visual>
-    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8" numquads="1"/>
+    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
     <global offwidth="{offscreen_size}" offheight="{offscreen_size}"/>
     <headlight ambient=".35 .35 .35" diffuse=".5 .5 .5" specular="0 0 0"/>
   </visual>
@@ -181,7 +181,7 @@ def scene_xml(world_bodies: str, offscreen_size: int, timestep: float) -> str:
   <asset>{ASSETS}</asset>
   <worldbody>
     <light pos="0.5 -0.5 3" dir="0 0.2 -1" diffuse=".5 .5 .5" castshadow="false"/>
-    <geom name="floor" type="plane" size="4 4 1" material="floor" contype="1" conaffinity="3"/>
+    <geom name="floor" type="plane" size="12 12 3" material="floor" contype="1" conaffinity="3"/>
     <camera name="scene" pos="{_fmt(scene_eye)}" xyaxes="{lookat_xyaxes(scene_eye, scene_target)}" fovy="45"/>
     {arm_xml(gripper_xml())}
     {world_bodies}

@@ -1,0 +1,108 @@
+"""Steps per second of one ReachGraspEnv process, each beside the bare MuJoCo cost of the same work.
+
+Four settings: physics only (camera off), the 224 wrist camera, the camera plus the GT
+goal mask, and the camera plus the GT mask plus an 800x800 detector frame every step.
+Beside each: a bare loop of ``mj_step`` (the same substeps) plus one render of the same
+scene at the same size(s), measured in the same run, rounds interleaved so that other
+load on the machine hits both alike. Target: >= 400 steps/s with the 224 camera and GT mask.
+
+    .venv/bin/python benchmarks/env_speed.py [--steps 300] [--rounds 3] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from actors.sim import ReachGraspEnv  # noqa: E402
+
+SETTINGS = {
+    "physics": dict(camera=False, goal_mode="onehot"),
+    "camera224": dict(camera=True, goal_mode="onehot"),
+    "camera224_gtmask": dict(camera=True, goal_mode="mask", mask_source="gt"),
+    "camera224_gtmask_det800": dict(camera=True, goal_mode="mask", mask_source="gt", detector_frame=True),
+}
+
+
+def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> float:
+    env.reset(seed=int(rng.integers(1 << 30)))
+    actions = rng.uniform(-0.3, 0.3, (steps, env.action_space.shape[0]))
+    start = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def bare_rate(env: ReachGraspEnv, renderers: list, steps: int) -> float:
+    """mj_step x substeps + one render per renderer: what the env costs at the very least."""
+    m, d = env.model, env.data
+    env.reset(seed=0)
+    start = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(m, d, nstep=env.cfg.substeps)
+        for r in renderers:
+            r.update_scene(d, camera=env.cam)
+            r.render()
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=300, help="env steps per measurement")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the median is reported")
+    parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--detector-size", type=int, default=800)
+    parser.add_argument("--json", metavar="PATH", help="write the figures as one flat JSON object")
+    args = parser.parse_args()
+
+    envs = {k: ReachGraspEnv(image_size=args.image_size, detector_size=args.detector_size, **v)
+            for k, v in SETTINGS.items()}
+    any_env = envs["physics"]
+    cam = mujoco.Renderer(any_env.model, args.image_size, args.image_size)
+    det = mujoco.Renderer(any_env.model, args.detector_size, args.detector_size)
+    bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_det800": [cam, det]}
+    rng = np.random.default_rng(0)
+    env_runs: dict[str, list[float]] = {k: [] for k in SETTINGS}
+    bare_runs: dict[str, list[float]] = {k: [] for k in SETTINGS}
+    for _ in range(args.rounds):
+        for k, env in envs.items():
+            env_runs[k].append(env_rate(env, args.steps, rng))
+            bare_runs[k].append(bare_rate(env, bare[k], args.steps))
+
+    figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
+                                 "image_size": args.image_size, "detector_size": args.detector_size}
+    print(f"{'setting':<26}{'env steps/s':>12}{'bare steps/s':>14}{'env/bare':>10}")
+    for k in SETTINGS:
+        e, b = statistics.median(env_runs[k]), statistics.median(bare_runs[k])
+        figures[f"{k}_env_steps_per_s"] = round(e, 1)
+        figures[f"{k}_bare_steps_per_s"] = round(b, 1)
+        figures[f"{k}_env_over_bare"] = round(e / b, 3)
+        print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}")
+    target = figures["camera224_gtmask_env_steps_per_s"]
+    figures["target_400_met"] = float(target >= 400)
+    print(f"target >= 400 steps/s with the {args.image_size} camera and GT mask: "
+          f"{'met' if target >= 400 else 'NOT met'} ({target:.0f}); load average {os.getloadavg()[0]:.1f}")
+    figures["load_average_1min"] = round(os.getloadavg()[0], 2)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(figures, f, indent=1)
+        print(f"wrote {args.json}")
+    for env in envs.values():
+        env.close()
+    cam.close()
+    det.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
