@@ -93,7 +93,7 @@ def write_output(frames: list[np.ndarray], out: Path, fps: float, sheet_frames: 
         images[0].save(out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     elif suffix == ".mp4":
         h, w = frames[0].shape[:2]
-        video = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        video = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
         if not video.isOpened():
             raise OSError(f"could not open an mp4 writer for {out}")
         for f in frames:

@@ -12,6 +12,7 @@ import os
 import struct
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +29,8 @@ def recover_file(src: Path, dst: Path) -> dict[str, object]:
 
     from protocol.archive.reader import ArchiveError
 
-    counts = {"messages": 0, "metadata": 0, "attachments": 0, "finished_before": False, "stopped_by": ""}
+    counts: dict[str, Any] = {"messages": 0, "metadata": 0, "attachments": 0, "finished_before": False,
+                              "stopped_by": ""}
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     size = src.stat().st_size

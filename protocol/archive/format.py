@@ -3,17 +3,14 @@
 One MCAP file holds whole episodes of one actor process (every env it steps). Per env
 ``e`` of actor ``a`` there are these channels (``{p}`` = ``/actor{a}/env{e}``):
 
-=========================  ==============================================  ==========
-topic                      schema (encoding)                               one per
-=========================  ==============================================  ==========
-``{p}/camera``             foxglove.CompressedImage (png/jpeg) or          observation
-                           foxglove.RawImage (rgb8) (protobuf)
-``{p}/goal_mask``          same, mono8 / png (never jpeg: masks are binary) observation
-``{p}/goal_image``         same as camera                                  observation
-``{p}/detections``         foxglove.ImageAnnotations (protobuf)            step
-``{p}/step``               gcrl.StepRecord (JSON, JSON schema)             step
-``{p}/episode``            foxglove.Event (protobuf)                       episode
-=========================  ==============================================  ==========
+- ``{p}/camera``: foxglove.RawImage (rgb8) or foxglove.CompressedImage (png / jpeg), protobuf;
+  one per observation
+- ``{p}/goal_mask``: foxglove.RawImage (mono8) or foxglove.CompressedImage (png, never jpeg:
+  masks are binary); one per observation
+- ``{p}/goal_image``: as camera; one per observation (goal_mode 'image')
+- ``{p}/detections``: foxglove.ImageAnnotations (protobuf), boxes in camera pixels; one per step
+- ``{p}/step``: gcrl.StepRecord (JSON with a JSON schema); one per step
+- ``{p}/episode``: foxglove.Event (protobuf) with the EpisodeSummary as metadata; one per episode
 
 Every message of one env step has the same log time, and ``sequence`` = the step number.
 Step alignment (Minari style, T+1 observations for T actions) is in ``STEP_ALIGNMENT``.

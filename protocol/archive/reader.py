@@ -109,7 +109,7 @@ def decode_image(schema_name: str, data: bytes) -> np.ndarray:
 
         raw = RawImage.FromString(data)
         channels = 3 if raw.encoding == "rgb8" else 1
-        hwc = np.frombuffer(raw.data, np.uint8).reshape(raw.height, raw.width, channels)
+        hwc: np.ndarray = np.frombuffer(raw.data, np.uint8).reshape(raw.height, raw.width, channels)
     else:
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
