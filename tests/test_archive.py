@@ -235,6 +235,11 @@ def test_sigkilled_writer_keeps_completed_chunks_and_recover_makes_the_file_whol
     recovered = read_infos(path, include_incomplete=True)
     assert [(i.episode, i.steps) for i in recovered] == [(i.episode, i.steps) for i in infos]
     assert (path.parent / (path.name + ".cutoff")).exists()
+    again = tmp_path / "again.mcap"  # recovering a finished file changes nothing
+    assert gcrl(["recover", str(path), "--out", str(again)]) == 0
+    assert "already finished" in capsys.readouterr().out
+    assert [(i.episode, i.steps) for i in read_infos(again, include_incomplete=True)] == \
+        [(i.episode, i.steps) for i in infos]
     capsys.readouterr()
     assert gcrl(["inspect", str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
