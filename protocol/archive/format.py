@@ -1,4 +1,5 @@
-"""What a gcrl rollout archive file holds: topics, schemas, metadata and how steps align.
+"""What a gcrl rollout archive file holds: topics, schemas, metadata, how steps align, and
+the encoders of its Foxglove messages.
 
 One MCAP file holds whole episodes of one actor process (every env it steps). Per env
 ``e`` of actor ``a`` there are these channels (``{p}`` = ``/actor{a}/env{e}``):
@@ -23,6 +24,18 @@ import json
 import typing
 from typing import Any
 
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from protocol.codec import encode_image
 from protocol.messages import EpisodeSummary, StepRecord
 
 FORMAT_VERSION = "1"
@@ -31,6 +44,8 @@ STEP_SCHEMA_NAME = "gcrl.StepRecord"
 IMAGE_TOPICS = {"rgb": "camera", "goal_mask": "goal_mask", "goal_image": "goal_image"}
 # Archive-only fields of a step message, beside StepRecord's own.
 STEP_EXTRA_FIELDS = {"detector_latency_ms": "number"}
+
+_BOX_COLOR = Color(r=1.0, g=0.2, b=0.1, a=1.0)
 
 STEP_ALIGNMENT = (
     "Minari-style: an episode of T steps stores T+1 observations and T actions. The step "
@@ -106,3 +121,48 @@ def summary_from_metadata(pairs: dict[str, str]) -> EpisodeSummary:
     data = json.loads(pairs["summary_json"])
     names = {f.name for f in dataclasses.fields(EpisodeSummary)}
     return EpisodeSummary(**{k: v for k, v in data.items() if k in names})
+
+
+def stamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def to_hwc(image_chw: np.ndarray) -> np.ndarray:
+    """(C,H,W) uint8 -> a new contiguous (H,W,C) array. cv2.merge is ~100x faster than a
+    numpy transpose copy here, and the copy is what lets the background thread own it."""
+    image = np.asarray(image_chw, dtype=np.uint8)
+    if image.shape[0] == 3:
+        return cv2.merge([image[0], image[1], image[2]])
+    return image.transpose(1, 2, 0).copy()  # one channel: already contiguous rows
+
+
+def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
+    """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
+    channels = hwc.shape[2]
+    if channels == 1 and encoding == "jpeg":
+        encoding = "png"
+    if encoding == "raw":
+        msg = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
+                       encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels,
+                       data=hwc.tobytes())
+        return "foxglove.RawImage", msg.SerializeToString()
+    # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
+    data = encode_image(cv2.cvtColor(hwc, cv2.COLOR_RGB2BGR) if channels == 3 else hwc[..., 0], encoding)
+    msg = CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding)
+    return "foxglove.CompressedImage", msg.SerializeToString()
+
+
+def annotations_message(boxes: np.ndarray, labels: list[str], scale: tuple[float, float], ns: int) -> bytes:
+    when = stamp(ns)
+    points, texts = [], []
+    for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 4)):
+        sx, sy = scale
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+        points.append(PointsAnnotation(timestamp=when, type=PointsAnnotation.LINE_LOOP, thickness=2.0,
+                                       outline_color=_BOX_COLOR,
+                                       points=[Point2(x=x * sx, y=y * sy) for x, y in corners]))
+        if i < len(labels):
+            texts.append(TextAnnotation(timestamp=when, position=Point2(x=x0 * sx, y=max(y0 * sy - 2, 0)),
+                                        text=labels[i], font_size=12.0, text_color=_BOX_COLOR,
+                                        background_color=Color(r=0, g=0, b=0, a=0.6)))
+    return ImageAnnotations(points=points, texts=texts).SerializeToString()

@@ -52,28 +52,20 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
-from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Event_pb2 import Event
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
-from foxglove_schemas_protobuf.Point2_pb2 import Point2
-from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
-from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from protocol.archive import format as fmt
-from protocol.codec import encode_image
 from protocol.config import ArchiveConfig
 from protocol.messages import EpisodeSummary, StepRecord
 
 _COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
-_BOX_COLOR = Color(r=1.0, g=0.2, b=0.1, a=1.0)
 _QUEUE_STEPS = 64  # steps a SIGKILL can take beyond the open chunk; the thread keeps it near empty
 _STEP_FIELDS = [f.name for f in fields(StepRecord)]
 
@@ -101,51 +93,6 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (np.ndarray, np.generic)):
         return value.tolist()
     raise TypeError(f"a StepRecord field holds a {type(value).__name__}, which JSON cannot store")
-
-
-def _stamp(ns: int) -> Timestamp:
-    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
-
-
-def to_hwc(image_chw: np.ndarray) -> np.ndarray:
-    """(C,H,W) uint8 -> a new contiguous (H,W,C) array. cv2.merge is ~100x faster than a
-    numpy transpose copy here, and the copy is what lets the background thread own it."""
-    image = np.asarray(image_chw, dtype=np.uint8)
-    if image.shape[0] == 3:
-        return cv2.merge([image[0], image[1], image[2]])
-    return image.transpose(1, 2, 0).copy()  # one channel: already contiguous rows
-
-
-def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
-    """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
-    channels = hwc.shape[2]
-    if channels == 1 and encoding == "jpeg":
-        encoding = "png"
-    if encoding == "raw":
-        msg = RawImage(timestamp=_stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
-                       encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels,
-                       data=hwc.tobytes())
-        return "foxglove.RawImage", msg.SerializeToString()
-    # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
-    data = encode_image(cv2.cvtColor(hwc, cv2.COLOR_RGB2BGR) if channels == 3 else hwc[..., 0], encoding)
-    msg = CompressedImage(timestamp=_stamp(ns), frame_id=frame_id, data=data, format=encoding)
-    return "foxglove.CompressedImage", msg.SerializeToString()
-
-
-def annotations_message(boxes: np.ndarray, labels: list[str], scale: tuple[float, float], ns: int) -> bytes:
-    stamp = _stamp(ns)
-    points, texts = [], []
-    for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 4)):
-        sx, sy = scale
-        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
-        points.append(PointsAnnotation(timestamp=stamp, type=PointsAnnotation.LINE_LOOP, thickness=2.0,
-                                       outline_color=_BOX_COLOR,
-                                       points=[Point2(x=x * sx, y=y * sy) for x, y in corners]))
-        if i < len(labels):
-            texts.append(TextAnnotation(timestamp=stamp, position=Point2(x=x0 * sx, y=max(y0 * sy - 2, 0)),
-                                        text=labels[i], font_size=12.0, text_color=_BOX_COLOR,
-                                        background_color=Color(r=0, g=0, b=0, a=0.6)))
-    return ImageAnnotations(points=points, texts=texts).SerializeToString()
 
 
 @dataclass
@@ -216,7 +163,7 @@ class RolloutWriter:
             return
         self._check_usable()
         ns = self._next_ns(env_id)
-        images = {k: to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+        images = {k: fmt.to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
         boxes = None if boxes is None else np.array(boxes, dtype=np.float32).reshape(-1, 4)
         self._submit(self._write_step, env_id, episode, step, ns, images, record, boxes, list(box_labels),
                      frame_size, detector_latency_ms)
@@ -227,7 +174,7 @@ class RolloutWriter:
         self._check_usable()
         final_obs = final_obs or {}
         ns = self._next_ns(summary.env_id)
-        images = {k: to_hwc(v) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
+        images = {k: fmt.to_hwc(v) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
         proprio = np.asarray(final_obs.get("proprio", []), dtype=np.float32).ravel().tolist()
         self._submit(self._end_episode, summary, ns, images, proprio)
 
@@ -373,7 +320,7 @@ class RolloutWriter:
     def _write_images(self, f: _File, env_id: int, images: dict[str, np.ndarray], ns: int, seq: int) -> None:
         frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
         for key, image in images.items():
-            schema, data = image_message(image, self.cfg.image_encoding, ns, frame_id)
+            schema, data = fmt.image_message(image, self.cfg.image_encoding, ns, frame_id)
             f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
                                data=data, publish_time=ns, sequence=seq)
 
@@ -398,7 +345,7 @@ class RolloutWriter:
             src_hw = frame_size or cam_hw
             scale = (cam_hw[1] / src_hw[1], cam_hw[0] / src_hw[0])
             f.mcap.add_message(self._channel(f, env_id, "detections", "foxglove.ImageAnnotations"), log_time=ns,
-                               data=annotations_message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
+                               data=fmt.annotations_message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
         f.stream.flush()  # completed chunks reach the OS now: a SIGKILL cannot take them
         self.steps_written += 1
 
@@ -413,7 +360,7 @@ class RolloutWriter:
         pairs["final_proprio"] = json.dumps(final_proprio)
         mean_latency = state.latency_sum / state.latency_count if state.latency_count else -1.0
         pairs["mean_detector_latency_ms"] = f"{mean_latency:.3f}"
-        event = Event(start_time=_stamp(state.first_ns), end_time=_stamp(ns),
+        event = Event(start_time=fmt.stamp(state.first_ns), end_time=fmt.stamp(ns),
                       metadata=[KeyValuePair(key=k, value=v) for k, v in pairs.items()])
         f.mcap.add_message(self._channel(f, summary.env_id, "episode", "foxglove.Event"), log_time=ns,
                            data=event.SerializeToString(), publish_time=ns, sequence=summary.episode)
