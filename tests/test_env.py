@@ -259,3 +259,8 @@ def test_gymnasium_make_from_a_fresh_interpreter():
                          env={**os.environ, "MUJOCO_GL": "egl"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+def test_robot_assets_dir_that_lacks_the_models_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="ur10e.xml"):
+        ReachGraspEnv(robot_assets_dir=str(tmp_path))

@@ -83,3 +83,18 @@ def test_one_pad_is_touched_but_not_success():
             break
         assert not terminated
     assert touched_only
+
+
+def test_gcrl_demo_writes_a_video_and_a_strip(tmp_path, capsys):
+    from deploy.cli import main
+
+    assert main(["demo", "--episodes", "2", "--image-size", "64", "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "episode 0" in printed and "episode 1" in printed and "success" in printed
+    import cv2
+
+    strip = cv2.imread(str(tmp_path / "wrist_strip.png"))
+    assert strip.shape == (2 * 64, 6 * 64, 3)
+    videos = list(tmp_path.glob("wrist_camera.*"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+    assert str(videos[0]) in printed
