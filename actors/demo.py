@@ -29,7 +29,7 @@ def annotate(rgb_chw, mask_chw, box, prompt: str):
     import cv2
     import numpy as np
 
-    frame = np.array(rgb_chw.transpose(1, 2, 0))  # a copy: never draw on the caller's image
+    frame = rgb_chw.transpose(1, 2, 0).copy(order="C")  # never draw on the caller's image
     inside = mask_chw[0] > 0
     frame[inside] = (0.55 * frame[inside] + 0.45 * np.array([40, 220, 60])).astype(np.uint8)
     if box is not None:
