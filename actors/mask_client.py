@@ -44,7 +44,9 @@ class MaskClient:
         self.key = keys.mask_requests(run_id)
         self.timeout_s = timeout_s
         self.frame_encoding = frame_encoding
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()
+        # One condition per env, all on one lock: a reply wakes only its own env's waiter.
+        self._env_cond: dict[int, threading.Condition] = {}
         self._inbox: list[tuple[int, MaskReply]] = []  # (env_id as given to request, reply)
         self._in_flight: dict[int, _InFlight] = {}  # by request_id
         self.counts: Counter[str] = Counter()
@@ -56,7 +58,7 @@ class MaskClient:
 
         payload = request.encode(self.frame_encoding)
         entry = _InFlight(env_id, request.request_id, request.actor_id, time.monotonic())
-        with self._cond:
+        with self._lock:
             if request.request_id in self._in_flight:
                 raise ValueError(f"request_id {request.request_id} is already in flight; use a new id per request")
             self._in_flight[request.request_id] = entry
@@ -67,12 +69,12 @@ class MaskClient:
         self.session.get(self.key, handler, payload=payload, timeout=self.timeout_s)
 
     def in_flight(self, env_id: int) -> bool:
-        with self._cond:
+        with self._lock:
             return any(e.env_id == env_id for e in self._in_flight.values())
 
     def poll(self) -> list[tuple[int, MaskReply]]:
         """``(env_id, reply)`` for every reply that has arrived since the last poll (never waits)."""
-        with self._cond:
+        with self._lock:
             self._expire_overdue()
             replies, self._inbox = self._inbox, []
             return replies
@@ -80,7 +82,7 @@ class MaskClient:
     def wait(self, env_id: int, timeout_s: float | None = None) -> MaskReply | None:
         """The next reply for ``env_id``, waiting at most ``timeout_s`` (default: the client's)."""
         give_up = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
-        with self._cond:
+        with self._lock:
             while True:
                 self._expire_overdue()
                 for i, (reply_env, _) in enumerate(self._inbox):
@@ -89,11 +91,12 @@ class MaskClient:
                 left = give_up - time.monotonic()
                 if left <= 0:
                     return None
-                self._cond.wait(min(left, 0.05))
+                cond = self._env_cond.setdefault(env_id, threading.Condition(self._lock))
+                cond.wait(min(left, 0.05))
 
     def stats(self) -> dict[str, float]:
         """Counters since the start: sent, ok, each error kind, in flight, latency p50/p99."""
-        with self._cond:
+        with self._lock:
             figures = {f"mask_{k}": float(v) for k, v in self.counts.items()}
             figures["mask_in_flight"] = float(len(self._in_flight))
             if self.latencies_ms:
@@ -127,7 +130,7 @@ class MaskClient:
                          actor_id=entry.actor_id, error_kind=kind, error=text)
 
     def _deliver(self, entry: _InFlight, message: MaskReply) -> None:
-        with self._cond:
+        with self._lock:
             if entry.replied or self._in_flight.get(entry.request_id) is not entry:
                 return  # a second reply, or one for a request already given up
             entry.replied = True
@@ -137,7 +140,8 @@ class MaskClient:
                 self.latencies_ms.append((time.monotonic() - entry.sent_s) * 1000)
                 del self.latencies_ms[:-10_000]
             self._inbox.append((entry.env_id, message))
-            self._cond.notify_all()
+            if entry.env_id in self._env_cond:
+                self._env_cond[entry.env_id].notify_all()
 
     def _expire_overdue(self) -> None:
         # Called with the lock held.

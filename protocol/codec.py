@@ -15,6 +15,7 @@ else: the decoders are fuzzed to hold that promise.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import struct
 import typing
@@ -295,6 +296,12 @@ def _decode_array(cls: type, name: Any, desc: Any, body: memoryview) -> np.ndarr
     raise ProtocolError(f"{where}: unknown array encoding {enc!r}")
 
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict[str, Any]:
+    # Resolving string annotations costs ~0.5 ms; a message class's never change.
+    return typing.get_type_hints(cls)
+
+
 _SCALARS: dict[Any, tuple[type, ...]] = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
 
 
@@ -346,7 +353,7 @@ def _check(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ProtocolError(f"{where} must be an object, got {type(value).__name__}")
-        hints = typing.get_type_hints(tp)
+        hints = _hints(tp)
         names = {f.name for f in dataclasses.fields(tp)}
         extra = set(value) - names
         if extra:
@@ -360,7 +367,7 @@ def _check(value: Any, tp: Any, where: str) -> Any:
 
 
 def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> M:
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     kwargs: dict[str, Any] = {}
     dict_fields = {f.name: f for f in dataclasses.fields(cls) if "arrays" in f.metadata}  # type: ignore[arg-type]
     binary_fields = {
