@@ -39,7 +39,7 @@ class _InFlight:
 
 
 class MaskClient:
-    def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, frame_encoding: str = "jpeg"):
+    def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, frame_encoding: str = "raw"):
         self.session = session
         self.key = keys.mask_requests(run_id)
         self.timeout_s = timeout_s

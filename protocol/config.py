@@ -183,7 +183,9 @@ class DetectorConfig:
     queue_size: int = setting(256, "Requests held waiting; beyond this new ones are refused with 'overloaded'.")
     deadline_ms: float = setting(5000.0, "Requests queued longer than this are answered with an error, not run.")
     frame_encoding: Literal["raw", "png", "jpeg"] = setting(
-        "jpeg", "How actors encode detector frames on the wire (see protocol/README.md for measured sizes)."
+        "raw",
+        "How actors encode detector frames: 'raw' is cheapest on one host (3 ms vs 15 ms jpeg for 800x800); "
+        "'jpeg' is ~90x smaller, for a detector across a network (figures in protocol/README.md).",
     )
     model_dir: str = setting("", "Local directory of the transformers model (grounding_dino / owlvit); never downloaded.")
     box_threshold: float = setting(0.55, "Minimum box score.")
