@@ -85,6 +85,7 @@ class ReachGraspEnv(gym.Env):
         self._mask_age = -1
         self.goal = self.names[0]
         self.on_table: tuple[str, ...] = ()
+        self.on_table_idx = np.zeros(0, np.int64)
         self.episode_seed = 0
         self.steps = 0
         self.gripper_cmd = 0.0
@@ -106,8 +107,11 @@ class ReachGraspEnv(gym.Env):
         self.cam = m.camera("wrist").id
         self.box_bodies = np.array([m.body(n).id for n in ("link4", "link5", "link6", "gripper")])
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
-        self.ray_points = [m.geom_pos[m.geom_bodyid == b].copy() for b in self.obj_body]
-        self._ray_geom, self._ray_dist = np.zeros(0, np.int32), np.zeros(0)
+        ray_points = [m.geom_pos[m.geom_bodyid == b] for b in self.obj_body]
+        self.ray_local = np.concatenate(ray_points)
+        self.ray_owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(ray_points)])
+        self._ray_geom, self._ray_dist = np.zeros(len(self.ray_owner), np.int32), np.zeros(len(self.ray_owner))
+        self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
 
@@ -128,6 +132,7 @@ class ReachGraspEnv(gym.Env):
             if wanted not in self.on_table:
                 self.on_table = (wanted,) + self.on_table[1:]
             self.goal = wanted
+        self.on_table_idx = np.array([self.names.index(o) for o in self.on_table])
         slots = objs.slot_positions()[rng.permutation(objs.N_SLOTS)[:n]]
         offset = rng.uniform(-self.cfg.layout_offset_m, self.cfg.layout_offset_m, size=2)
 
@@ -249,8 +254,7 @@ class ReachGraspEnv(gym.Env):
 
     def object_centres(self) -> np.ndarray:
         d = self.data
-        centre_local = self.local_corners.mean(axis=1)
-        return np.einsum("kij,kj->ki", d.xmat[self.obj_body].reshape(-1, 3, 3), centre_local) + d.xpos[self.obj_body]
+        return np.einsum("kij,kj->ki", d.xmat[self.obj_body].reshape(-1, 3, 3), self.centre_local) + d.xpos[self.obj_body]
 
     def grasp_point(self, name: str) -> np.ndarray:
         k = self.names.index(name)
@@ -271,14 +275,13 @@ class ReachGraspEnv(gym.Env):
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
         d = self.data
-        corners = np.einsum("kij,kcj->kci", d.xmat[self.obj_body].reshape(-1, 3, 3), self.local_corners)
-        corners += d.xpos[self.obj_body][:, None, :]
+        ks = self.on_table_idx
+        rot = d.xmat[self.obj_body[ks]].reshape(-1, 3, 3)
+        corners = np.einsum("kij,kcj->kci", rot, self.local_corners[ks]) + d.xpos[self.obj_body[ks]][:, None, :]
         cam_pos, cam_mat = d.cam_xpos[self.cam], d.cam_xmat[self.cam].reshape(3, 3)
-        boxes = project_boxes(corners, cam_pos, cam_mat, robot.CAMERA_FOVY, size)
-        for k, name in enumerate(self.names):
-            if name not in self.on_table:
-                boxes[k] = np.nan
-        in_view = np.flatnonzero(np.isfinite(boxes[:, 0]))
+        boxes = np.full((len(self.names), 4), np.nan)
+        boxes[ks] = project_boxes(corners, cam_pos, cam_mat, robot.CAMERA_FOVY, size)
+        in_view = ks[np.isfinite(boxes[ks, 0])]
         if len(in_view):
             boxes[in_view[~self._unoccluded(in_view, cam_pos)]] = np.nan
         return boxes
@@ -289,18 +292,16 @@ class ReachGraspEnv(gym.Env):
         Much cheaper than a segmentation render; the points are its geoms' centres.
         """
         d = self.data
-        rot = d.xmat[self.obj_body[ks]].reshape(-1, 3, 3)
-        points = [self.ray_points[k] @ rot[i].T + d.xpos[self.obj_body[k]] for i, k in enumerate(ks)]
-        owner = np.concatenate([np.full(len(p), k) for p, k in zip(points, ks)])
-        vec = (np.concatenate(points) - cam_pos).ravel()
+        pick = np.isin(self.ray_owner, ks)
+        owner, local = self.ray_owner[pick], self.ray_local[pick]
+        bodies = self.obj_body[owner]
+        points = np.einsum("pij,pj->pi", d.xmat[bodies].reshape(-1, 3, 3), local) + d.xpos[bodies]
         n = len(owner)
-        if len(self._ray_geom) < n:
-            self._ray_geom, self._ray_dist = np.zeros(n, np.int32), np.zeros(n)
-        mujoco.mj_multiRay(self.model, d, cam_pos, vec, None, True, -1,
-                           self._ray_geom[:n], self._ray_dist[:n], None, n, 10.0)
-        hit = self._ray_geom[:n]
+        hit, dist = self._ray_geom[:n], self._ray_dist[:n]
+        mujoco.mj_multiRay(self.model, d, cam_pos, (points - cam_pos).ravel(), None, True, -1,
+                           hit, dist, None, n, 10.0)
         own = (hit >= 0) & (self.obj_of_geom[np.maximum(hit, 0)] == owner)
-        return np.array([own[owner == k].any() for k in ks])
+        return np.bincount(owner[own], minlength=len(self.names))[ks] > 0
 
     def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
         size = self.cfg.image_size
@@ -324,8 +325,9 @@ class ReachGraspEnv(gym.Env):
             self._rgb.update_scene(d, camera=self.cam)
             self._rgb.render(out=self._rgb_hwc)
         obs: dict = {"rgb": np.ascontiguousarray(self._rgb_hwc.transpose(2, 0, 1))}
-        fingers = d.qpos[self.finger_qpos].mean() / robot.FINGER_STROKE * robot.GRIPPER_DRIVER_MAX
-        finger_v = d.qvel[self.finger_dof].mean() / robot.FINGER_STROKE * robot.GRIPPER_DRIVER_MAX
+        to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
+        fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
+        finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
         parts = [d.qpos[self.arm_qpos], [fingers], d.qvel[self.arm_dof], [finger_v]]
         if cfg.proprio_time:
             parts.insert(0, [self.steps / cfg.max_steps])
