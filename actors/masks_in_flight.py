@@ -34,6 +34,10 @@ class EnvMasks:
     size: int
     mask: np.ndarray = field(init=False)
     mask_step: int = 0
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))  # chosen, frame pixels
+    labels: list[str] = field(default_factory=list)
+    frame_size: tuple[int, int] = (0, 0)
+    latency_ms: float = 0.0
     pending: PendingRequest | None = None
     timeouts: int = 0
     replies: int = 0
@@ -46,6 +50,8 @@ class EnvMasks:
         self.mask = np.zeros_like(self.mask)
         self.mask_step = 0
         self.pending = None
+        self.boxes = np.zeros((0, 4), np.float32)
+        self.labels = []
 
     def age(self, step: int) -> int:
         return max(0, step - self.mask_step)
@@ -106,8 +112,12 @@ class MaskExchange:
             return
         state.mask = mask_from_reply(reply, state.size)
         state.mask_step = pending.step
+        state.boxes = reply.chosen_boxes()
+        state.labels = [reply.labels[c] for c in reply.chosen if c >= 0]
+        state.frame_size = (int(reply.frame_size[0]), int(reply.frame_size[1]))
+        state.latency_ms = reply.queue_ms + reply.inference_ms
         state.replies += 1
-        state.latency_ms_sum += reply.queue_ms + reply.inference_ms
+        state.latency_ms_sum += state.latency_ms
         if tracker is not None:
             verdict = judge_detection(reply, pending.goal_box, pending.other_boxes)
             if verdict in tracker.detections:

@@ -142,8 +142,9 @@ class Actor:
         from protocol.archive.writer import RolloutWriter
         from protocol.configuration import to_dict
 
-        directory = os.path.join(self.config.run_dir, "rollouts" if not self.is_eval else "eval_rollouts")
-        return RolloutWriter(directory, self.config.run.id, self.actor_id, to_dict(self.config), cfg)
+        directory = os.path.join(self.config.run_dir, "rollouts")
+        return RolloutWriter(directory, self.config.run.id, self.actor_id, to_dict(self.config), cfg,
+                             evaluation=self.is_eval)
 
     # --- weights and flow control -------------------------------------------------------
     def fetch_initial_weights(self, timeout_s: float = 600.0) -> bool:
@@ -338,7 +339,12 @@ class Actor:
                 policy_version=self.version, log_prob=log_prob, value=value, mask_age=mask_age,
                 success=bool(info["success"]), touched=bool(info["touched"]), distance=float(info["distance"]),
             )
-            self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record)
+            detection: dict[str, Any] = {}
+            if self.masks is not None:
+                state = self.masks.envs[i]
+                detection = dict(boxes=state.boxes, box_labels=state.labels, frame_size=state.frame_size,
+                                 detector_latency_ms=state.latency_ms)
+            self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
         tracker.length += 1
         truncation_value = 0.0
         if truncated and not terminated:

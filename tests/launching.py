@@ -12,6 +12,11 @@ from pathlib import Path
 
 import pytest
 
+from deploy.launch import free_port
+from deploy.live_view import RunMonitor
+from protocol.config import ZenohConfig
+from protocol.session import open_session
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [
     "env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.control='ee_delta'",
@@ -74,3 +79,39 @@ def wait_for(predicate, timeout: float, what: str) -> None:
             return
         time.sleep(0.2)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+class Run:
+    """A launched run plus a Zenoh session watching its stats, stopped with Ctrl-C at the end."""
+
+    def __init__(self, tmp_path: Path, name: str, extra: list[str]) -> None:
+        self.port = free_port()
+        self.run_dir = tmp_path / name
+        self.proc = launch(tmp_path, name, [f"zenoh.hub_port={self.port}"] + extra)
+        self.session = None
+        for _ in range(50):
+            try:
+                self.session = open_session(ZenohConfig(), listen=[], connect=[f"tcp/127.0.0.1:{self.port}"])
+                break
+            except RuntimeError:
+                time.sleep(0.2)
+        assert self.session is not None, "could not connect to the launcher's hub"
+        self.monitor = RunMonitor(self.session, name)
+        self.subscribers: list = []
+
+    def pid(self, name: str) -> int:
+        return next(p["pid"] for p in read_processes(self.run_dir)["processes"] if p["name"] == name)
+
+    def restarts(self, name: str) -> int:
+        return next(p["restarts"] for p in read_processes(self.run_dir)["processes"] if p["name"] == name)
+
+    def log(self, name: str) -> str:
+        return log_text(self.run_dir / "logs" / f"{name}.log")
+
+    def stop(self) -> str:
+        for sub in self.subscribers:
+            sub.undeclare()
+        self.monitor.close()
+        self.session.close()
+        os.killpg(self.proc.pid, signal.SIGINT)
+        return finish(self.proc, 90)

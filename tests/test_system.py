@@ -8,7 +8,7 @@ import re
 import signal
 from pathlib import Path
 
-from launching import finish, launch, log_text, pid_alive, read_processes, wait_for
+from launching import Run, finish, launch, log_text, pid_alive, read_processes, wait_for
 
 
 def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
@@ -53,3 +53,56 @@ def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
     table = read_processes(run_dir)
     pids = [p["pid"] for p in table["processes"] if p["pid"]] + [table["launcher_pid"]]
     wait_for(lambda: not any(pid_alive(pid) for pid in pids), 10, "every process to exit")
+
+
+def test_archive_of_a_real_launch_matches_what_actors_sent(tmp_path: Path) -> None:
+    """Read with the stock mcap reader: steps, actions and rewards equal the chunks on the wire."""
+    import json as jsonlib
+    from collections import defaultdict
+
+    import numpy as np
+    from mcap.reader import make_reader
+
+    from protocol import keys
+    from protocol.messages import EpisodeReport, TrajectoryChunk
+
+    chunks: dict[tuple[int, int], dict[int, TrajectoryChunk]] = defaultdict(dict)
+    reports: list = []
+    run = Run(tmp_path, "archived", ["actors.count=2", "run.total_steps=512", "run.time_budget_s=150"])
+    run.subscribers.append(run.session.declare_subscriber(
+        keys.trajectories("archived"),
+        lambda s: (lambda c: chunks[(c.actor_id, c.env_id)].__setitem__(c.chunk_index, c))(
+            TrajectoryChunk.decode(s.payload.to_bytes()))))
+    run.subscribers.append(run.session.declare_subscriber(
+        keys.episodes("archived"), lambda s: reports.append(EpisodeReport.decode(s.payload.to_bytes()).summary)))
+    out = finish(run.proc, 200)
+    run.stop()
+    assert run.proc.returncode == 0, out[-3000:]
+
+    archived: dict[tuple[int, int], list[dict]] = defaultdict(list)
+    for path in sorted((run.run_dir / "rollouts").glob("*.mcap")):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for schema, _channel, message in reader.iter_messages():
+                if schema is not None and schema.name == "gcrl.StepRecord":
+                    record = jsonlib.loads(message.data)
+                    archived[(record["actor_id"], record["env_id"])].append(record)
+    assert set(archived) == {(0, 0), (1, 0)}
+    compared = 0
+    for key, records in archived.items():
+        records.sort(key=lambda r: (r["episode"], r["step"]))
+        got = chunks[key]
+        assert 0 in got, f"the test missed the first chunk of {key}"
+        sent = [got[i] for i in range(len(got)) if i in got]
+        actions = np.concatenate([c.actions for c in sent])
+        rewards = np.concatenate([c.rewards for c in sent])
+        n = min(len(actions), len(records))
+        assert n >= 64
+        np.testing.assert_allclose([r["action"] for r in records[:n]], actions[:n], rtol=1e-6)
+        np.testing.assert_allclose([r["reward"] for r in records[:n]], rewards[:n], rtol=1e-6)
+        compared += n
+    for summary in reports:  # every finished episode is in the archive with its full length
+        steps = [r for r in archived[(summary.actor_id, summary.env_id)] if r["episode"] == summary.episode]
+        assert len(steps) == summary.length
+        assert abs(sum(r["reward"] for r in steps) - summary.episode_return) < 1e-3
+    assert reports and compared > 0

@@ -1,0 +1,82 @@
+"""Faults on real processes: each role dies or hangs; the run goes on and says what it kept."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+from launching import Run, wait_for
+
+FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
+               "learner.checkpoint_interval_s=2", "actors.mask_timeout_s=0.5"]
+
+
+def test_detector_death_actors_continue_then_use_it_again(tmp_path: Path) -> None:
+    run = Run(tmp_path, "detdeath", FAST_FAULTS + ["actors.count=1"])
+    try:
+        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
+        os.kill(run.pid("detector"), signal.SIGKILL)
+        steps_at_kill = run.monitor.figure("actor", "actor0", "steps")
+        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_timeouts") > 0, 30,
+                 "the actor to count masks it did not get")
+        wait_for(lambda: run.restarts("detector") == 1, 30, "the detector restart")
+        replies_after_restart = run.monitor.figure("actor", "actor0", "mask_replies")
+        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > replies_after_restart + 20, 90,
+                 "masks from the restarted detector")
+        assert run.monitor.figure("actor", "actor0", "steps") > steps_at_kill, "the actor stopped stepping"
+    finally:
+        out = run.stop()
+    assert "restarting (1/3) detector exited with code -9" in out
+
+
+def test_detector_death_pauses_actors_when_asked(tmp_path: Path) -> None:
+    run = Run(tmp_path, "detpause", FAST_FAULTS + ["actors.count=1", "actors.on_detector_loss='pause'"])
+    try:
+        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
+        os.kill(run.pid("detector"), signal.SIGKILL)
+        wait_for(lambda: "paused: detector gone" in run.log("actor0"), 30, "the actor to pause")
+        wait_for(lambda: "resumed after" in run.log("actor0").split("paused: detector gone")[-1], 90,
+                 "the actor to resume once the detector is back")
+    finally:
+        run.stop()
+
+
+def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None:
+    run = Run(tmp_path, "learnerdeath", FAST_FAULTS + ["actors.count=2", "actors.max_chunks_in_flight=2"])
+    try:
+        wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= 3, 150, "a few updates")
+        wait_for(lambda: any((run.run_dir / "checkpoints").glob("*")), 30, "a checkpoint")
+        os.kill(run.pid("learner"), signal.SIGKILL)
+        wait_for(lambda: "paused: learner behind" in run.log("actor0"), 60, "actor0 to pause (bounded buffer)")
+        sent = run.monitor.figure("actor", "actor0", "chunks_sent")
+        time.sleep(3)
+        assert run.monitor.figure("actor", "actor0", "chunks_sent") <= sent + 1, "a paused actor kept sending"
+        wait_for(lambda: run.restarts("learner") == 1, 30, "the learner restart")
+        wait_for(lambda: "resumed from" in run.log("learner"), 90, "the learner to resume from its checkpoint")
+        for actor in ("actor0", "actor1"):
+            wait_for(lambda a=actor: "learner restarted" in run.log(a), 90, f"{actor} to take the new learner's weights")
+        version_after = run.monitor.figure("learner", "learner", "version")
+        wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= version_after + 2, 150,
+                 "training to continue after the restart")
+    finally:
+        out = run.stop()
+    assert "restarting (1/3) learner exited with code -9" in out
+
+
+def test_hung_actor_is_noticed_by_name_and_replaced(tmp_path: Path) -> None:
+    run = Run(tmp_path, "hang", FAST_FAULTS + ["actors.count=1"])
+    try:
+        wait_for(lambda: "collecting with policy version" in run.log("actor0"), 120, "actor0 to collect")
+        victim = run.pid("actor0")
+        stopped_at = time.monotonic()
+        os.kill(victim, signal.SIGSTOP)
+        wait_for(lambda: run.restarts("actor0") == 1, 40, "the hung actor to be noticed")
+        noticed_after = time.monotonic() - stopped_at
+        assert noticed_after < 3.0 + 3.0 + 15.0, noticed_after  # lease to notice + lease grace + polling
+        wait_for(lambda: run.log("actor0").count("collecting with policy version") >= 2, 90,
+                 "the replacement actor to collect")
+    finally:
+        out = run.stop()
+    assert "actor0 (pid" in out and "hung or stopped" in out, out[-3000:]
