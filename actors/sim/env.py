@@ -453,7 +453,8 @@ def render_goal_image(env: ReachGraspEnv, name: str) -> np.ndarray:
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = centre
-    cam.distance, cam.azimuth, cam.elevation = 0.35, 90.0, -35.0
+    extent = float(np.ptp(env.local_corners[k], axis=0).max())
+    cam.distance, cam.azimuth, cam.elevation = 0.1 + 1.8 * extent, -120.0, -35.0  # object fills the view
     env._rgb.update_scene(d, camera=cam)
     image = env._rgb.render().transpose(2, 0, 1).copy()
     d.qpos[:], d.qvel[:] = saved
