@@ -16,6 +16,7 @@ from protocol.codec import ProtocolError, decode
 from protocol.messages import (
     ChunkAck,
     Control,
+    EpisodeReport,
     EpisodeSummary,
     MaskReply,
     MaskRequest,
@@ -66,14 +67,16 @@ def samples() -> list:
                  "proprio": np.zeros((steps, 15), np.float32)},
             next_value=0.25, episodes=[episode], collect_s=0.5,
         ),
-        PolicyWeights(run_id="run-a", version=3, state=bytes(range(256)) * 4, architecture={"hidden": 512}),
-        ChunkAck(actor_id=1, chunks_received=10, policy_version=3),
+        PolicyWeights(run_id="run-a", version=3, state=bytes(range(256)) * 4, architecture={"hidden": 512},
+                      learner_id="l1"),
+        ChunkAck(actor_id=1, chunks_received=10, policy_version=3, learner_id="l1"),
         Stats(role="detector", name="detector", pid=123, unix_time=2.0, status="serving",
               figures={"requests_per_s": 10.0}, notes=["ok"]),
         StepRecord(actor_id=1, env_id=0, episode=2, step=3, action=[0.1] * 7, reward=0.5, terminated=False,
                    truncated=False, proprio=[0.0] * 15, policy_version=3, log_prob=-1.0, value=0.2,
                    mask_age=1, success=True, distance=0.1),
         Control(command="stop", reason="budget"),
+        EpisodeReport(run_id="run-a", summary=episode),
     ]
 
 
@@ -320,7 +323,13 @@ def test_keys_start_with_the_run_id():
         keys.weights(run), keys.latest_weights(run), keys.stats(run), keys.stats(run, "detector", "d0"),
         keys.liveliness(run), keys.liveliness(run, "actor", "a1"), keys.control(run),
     ]
-    assert all(k.split("/")[0] == run for k in built)
+    import inspect
+
+    # and every key builder there is, including ones added later
+    for name, builder in inspect.getmembers(keys, inspect.isfunction):
+        if builder.__module__ == keys.__name__ and not name.startswith(("_", "parse")):
+            built.append(builder(run))
+    assert len(built) > 11 and all(k.split("/")[0] == run for k in built)
     assert keys.parse_liveliness(keys.liveliness(run, "detector", "d0")) == ("detector", "d0")
     from protocol.configuration import ConfigError
 
