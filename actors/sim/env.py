@@ -19,7 +19,8 @@ import mujoco  # noqa: E402
 
 from actors.sim import objects as objs  # noqa: E402
 from actors.sim import robot  # noqa: E402
-from actors.sim.camera import box_corners, project_boxes, project_points  # noqa: E402
+from actors.sim.camera import project_boxes, project_points  # noqa: E402
+from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
 from protocol import config as pconfig  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.configuration import ConfigError  # noqa: E402
@@ -380,83 +381,3 @@ class ReachGraspEnv(gym.Env):
         jac = np.vstack([jacp, jacr])[:, self.arm_dof]
         qdot = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
         return qdot / max(1.0, float(np.max(np.abs(qdot) / robot.VMAX)))  # within vmax, same direction
-
-
-def object_local_box(model, body: int) -> np.ndarray:
-    """(8, 3) corners of a body's bounding box in its own frame, tight around its primitive geoms."""
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    g_type = mujoco.mjtGeom
-    for g in np.flatnonzero(model.geom_bodyid == body):
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-        rot = rot.reshape(3, 3)
-        size, kind = model.geom_size[g], model.geom_type[g]
-        if kind == g_type.mjGEOM_SPHERE:
-            half = np.full(3, size[0])
-        elif kind == g_type.mjGEOM_CAPSULE:
-            half = np.abs(rot[:, 2]) * size[1] + size[0]
-        elif kind == g_type.mjGEOM_CYLINDER:
-            half = np.abs(rot[:, 2]) * size[1] + size[0] * np.sqrt(np.clip(1 - rot[:, 2] ** 2, 0, 1))
-        elif kind == g_type.mjGEOM_ELLIPSOID:
-            half = np.sqrt(((rot * size[:3]) ** 2).sum(axis=1))
-        else:  # boxes and anything else: the rotated box of MuJoCo's own geom bounds
-            centre, aabb_half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
-            pts = box_corners(aabb_half, centre) @ rot.T + model.geom_pos[g]
-            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
-            continue
-        lo, hi = np.minimum(lo, model.geom_pos[g] - half), np.maximum(hi, model.geom_pos[g] + half)
-    return box_corners((hi - lo) / 2, (hi + lo) / 2)
-
-
-def build_model(names: tuple[str, ...], cfg: EnvConfig) -> mujoco.MjModel:
-    bodies = objs.table_xml() + "".join(objs.object_xml(n, objs.parked_position(i)) for i, n in enumerate(names))
-    offscreen = max(cfg.detector_size, cfg.image_size, 640)
-    if cfg.robot_assets_dir:
-        check_robot_assets(cfg.robot_assets_dir)
-    xml = robot.scene_xml(bodies, offscreen, cfg.control_period_s / cfg.substeps)
-    model = mujoco.MjModel.from_xml_string(xml)
-    objs.scale_object_masses(model, [model.body(n).id for n in names])
-    return model
-
-
-MENAGERIE_FILES = ("universal_robots_ur10e/ur10e.xml", "robotiq_2f85/2f85.xml")
-
-
-def check_robot_assets(directory: str) -> None:
-    """``robot_assets_dir``: say what is missing, or that this build cannot load them yet."""
-    from pathlib import Path
-
-    missing = [f for f in MENAGERIE_FILES if not (Path(directory) / f).is_file()]
-    if missing:
-        raise ConfigError(
-            f"robot_assets_dir = {directory!r} lacks {', '.join(missing)}; point it at a MuJoCo Menagerie "
-            "checkout, or leave it empty for the built-in UR10e + 2F-85-like model"
-        )
-    raise ConfigError(
-        f"robot_assets_dir = {directory!r} holds the Menagerie models, but loading them is not implemented "
-        "in this build; leave robot_assets_dir empty for the built-in model (same DH geometry and limits)"
-    )
-
-
-def render_goal_image(env: ReachGraspEnv, name: str) -> np.ndarray:
-    """Render ``name`` alone on the table from above-front, the rest of the scene left as it was."""
-    d = env.data
-    saved = (d.qpos.copy(), d.qvel.copy())
-    for k in range(len(env.names)):
-        adr = env.obj_qpos[k]
-        d.qpos[adr:adr + 7] = (*objs.parked_position(k), 1, 0, 0, 0)
-    k = env.names.index(name)
-    adr = env.obj_qpos[k]
-    d.qpos[adr:adr + 7] = (objs.SLOT_LINE_X, -0.55, robot.TABLE_Z + 0.001, 1, 0, 0, 0)
-    mujoco.mj_forward(env.model, d)
-    centre = env.object_centres()[k]
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.lookat[:] = centre
-    extent = float(np.ptp(env.local_corners[k], axis=0).max())
-    cam.distance, cam.azimuth, cam.elevation = 0.1 + 1.8 * extent, -120.0, -35.0  # object fills the view
-    env._rgb.update_scene(d, camera=cam)
-    image = env._rgb.render().transpose(2, 0, 1).copy()
-    d.qpos[:], d.qvel[:] = saved
-    mujoco.mj_forward(env.model, d)
-    return image
