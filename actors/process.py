@@ -64,6 +64,9 @@ class Actor:
         self.paused_s = 0.0
         self.recent: list[EpisodeSummary] = []
         self.bad_messages = 0
+        self.chunks_written_off = 0  # unacknowledged when the learner came back in reach: lost on the way
+        self._learner_present: bool | None = None
+        self._learner_back = False  # set by Zenoh's thread, handled on the acting thread
         self._declare(session)
         self.masks = self._mask_exchange()
         self.writer = self._archive_writer()
@@ -86,6 +89,8 @@ class Actor:
             keys.episodes(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.token = session.liveliness().declare_token(keys.liveliness(run, "actor", self.name))
+        self._subs.append(session.liveliness().declare_subscriber(
+            keys.liveliness(run, "learner", "*"), self._on_learner_liveliness, history=True))
         if self.config.uses_detector_service:
             self._subs.append(session.liveliness().declare_subscriber(
                 keys.liveliness(run, "detector", "*"), self._on_detector_liveliness, history=True))
@@ -99,6 +104,26 @@ class Actor:
             self.detector_seen = True
         else:
             self.detectors_alive.discard(name)
+
+    def _on_learner_liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        present = sample.kind == zenoh.SampleKind.PUT
+        if present and self._learner_present is False:
+            self._learner_back = True
+        self._learner_present = present
+
+    def _write_off_lost_chunks(self) -> None:
+        """Chunks sent while the learner was out of reach (a cut link) went nowhere and will
+        never be acknowledged: once it is back, stop waiting for them (and count them)."""
+        if not self._learner_back:
+            return
+        self._learner_back = False
+        lost = max(self._unacknowledged(), 0)
+        if lost:
+            self.chunks_written_off += lost
+            self._sent_before_learner += lost
+            log.warning("%s: the learner is back in reach; %d chunks sent meanwhile were lost", self.name, lost)
 
     def _on_weights(self, sample: Any) -> None:
         try:
@@ -193,6 +218,7 @@ class Actor:
         return self.chunks_sent - self._sent_before_learner - self._acked
 
     def _must_pause(self) -> str:
+        self._write_off_lost_chunks()
         if not self.is_eval and self._unacknowledged() > self.config.actors.max_chunks_in_flight:
             return "paused: learner behind"
         if (self.config.actors.on_detector_loss == "pause" and self.config.uses_detector_service
@@ -226,6 +252,7 @@ class Actor:
             "policy_version": float(self.version), "paused_s": self.paused_s,
             "bad_messages": float(self.bad_messages), "learner_restarts": float(self.learner_restarts),
             "chunks_unacknowledged": float(self._unacknowledged()),
+            "chunks_written_off": float(self.chunks_written_off),
             "detectors_alive": float(len(self.detectors_alive)),
             "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
             "steps_per_s": self._rate(),
