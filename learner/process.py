@@ -53,8 +53,10 @@ class ChunkInbox:
     makes actors pause instead of filling the learner's memory.
     """
 
-    def __init__(self, session: Any, run_id: str, backlog_steps: int) -> None:
+    def __init__(self, session: Any, run_id: str, backlog_steps: int,
+                 obs_shapes: dict[str, tuple[int, ...]], action_dim: int) -> None:
         self.session, self.run_id, self.backlog_steps = session, run_id, backlog_steps
+        self.obs_shapes, self.action_dim = obs_shapes, action_dim
         self.raw: queue.Queue[bytes] = queue.Queue()
         self.lock = threading.Lock()
         self.pending: list[Any] = []
@@ -88,9 +90,11 @@ class ChunkInbox:
                     raise ProtocolError(f"chunk of run {chunk.run_id!r} on run {self.run_id!r}'s key")
                 if chunk.steps == 0:
                     raise ProtocolError("chunk has no steps")
+                self._check_shapes(chunk)
             except ProtocolError as exc:
                 reason = "wrong_run" if "chunk of run" in str(exc) else (
-                    "empty" if "no steps" in str(exc) else "malformed")
+                    "empty" if "no steps" in str(exc) else
+                    "wrong_shape" if "config" in str(exc) else "malformed")
                 with self.lock:
                     self.rejected[reason] += 1
                 log.warning("rejected a trajectory payload (%d bytes): %s", len(payload), exc)
@@ -102,6 +106,17 @@ class ChunkInbox:
                 self.steps_received += chunk.steps
                 self.last_arrival = time.monotonic()
             self._send_acks()
+
+    def _check_shapes(self, chunk: Any) -> None:
+        from protocol.codec import ProtocolError
+
+        shapes = {k: tuple(v.shape[1:]) for k, v in chunk.obs.items()}
+        if shapes != self.obs_shapes or chunk.actions.shape[1] != self.action_dim:
+            raise ProtocolError(
+                f"chunk from actor {chunk.actor_id} has obs {shapes} and {chunk.actions.shape[1]} action "
+                f"dims; this learner's env config gives {self.obs_shapes} and {self.action_dim}: "
+                "start actors and learner with the same config"
+            )
 
     def _send_acks(self) -> None:
         from protocol.messages import ChunkAck
@@ -228,11 +243,14 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
 
+    bad_messages = collections.Counter[str]()
+
     def on_control(sample: Any) -> None:
         try:
             if Control.decode(sample.payload.to_bytes()).command == "stop":
                 request_stop("control stop")
         except ValueError:
+            bad_messages["control"] += 1
             log.warning("ignored a malformed control message")
 
     session = open_session(config.zenoh)
@@ -241,7 +259,8 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         control_sub = session.declare_subscriber(keys.control(run_id), on_control)
         stats_pub = session.declare_publisher(keys.stats(run_id, "learner", "learner"))
         weights = WeightsServer(session, run_id)
-        inbox = ChunkInbox(session, run_id, backlog_steps=cfg.steps_per_update)
+        inbox = ChunkInbox(session, run_id, cfg.steps_per_update, observation_shapes(config.env),
+                           action_dim(config.env))
         inbox.version = progress["version"]
         metrics = MetricsLog(run_dir)
         weights.publish(policy, progress["version"])
@@ -280,6 +299,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 **{f"chunks_used/actor{a}": float(n) for a, n in used.items()},
                 **{f"chunks_dropped/actor{a}": float(n) for a, n in dropped.items()},
                 "samples_dropped_stale": float(dropped_samples),
+                **{f"bad_messages/{kind}": float(n) for kind, n in bad_messages.items()},
             },
         )
         stats_pub.put(stats.encode())

@@ -91,8 +91,11 @@ class FakeActors:
                 return PolicyWeights.decode(reply.ok.payload.to_bytes()).version
         return None
 
-    def send_chunk(self, actor_id: int, version: int, steps: int = 32) -> None:
-        obs = {k: (self.rng.integers(0, 256, (steps, *s), dtype=np.uint8) if len(s) == 3
+    def send_chunk(self, actor_id: int, version: int, steps: int = 32, image_size: int | None = None) -> None:
+        def shape(s):  # image_size: pretend this actor runs another config
+            return (s[0], image_size, image_size) if image_size and len(s) == 3 else s
+
+        obs = {k: (self.rng.integers(0, 256, (steps, *shape(s)), dtype=np.uint8) if len(s) == 3
                    else self.rng.standard_normal((steps, *s)).astype(np.float32))
                for k, s in self.shapes.items()}
         truncated = np.zeros(steps, bool)
@@ -167,13 +170,15 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
 
         # Garbage on the trajectory key is rejected and counted; the learner carries on.
         actors.session.put(keys.trajectories(run_id, 0), b"not a chunk at all")
+        # A chunk of another image size (an actor on another config) is rejected too.
+        actors.send_chunk(0, version, image_size=40)
         # A chunk from version 0 is 2 versions behind: past max_policy_lag = 1, dropped.
         actors.send_chunk(1, version=0)
         version = train_one_update(actors, version)
         assert version == 3
         wait_until(lambda: actors.last_figures().get("chunks_dropped", 0) >= 1, 10, "stats with the drop")
         figures = actors.last_figures()
-        assert figures["chunks_rejected/malformed"] == 1
+        assert figures["chunks_rejected/malformed"] == 1 and figures["chunks_rejected/wrong_shape"] == 1
         assert figures["samples_dropped_stale"] == 32
         assert figures["chunks_dropped/actor1"] == 1
         assert figures["chunks_received/actor0"] == 3 and figures["chunks_received/actor1"] == 4
