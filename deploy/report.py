@@ -1,0 +1,334 @@
+"""``gcrl report RUNS... [--out DIR]``: the paper's figure and tables from run directories.
+
+RUNS are run directories, or directories holding them (an experiment's output dir).
+Runs are grouped by the experiment's mode (``experiment_run.json``) or, for runs started
+by hand, by goal conditioning read from their config; seeds are the runs of a group.
+
+- ``curves.png`` (and ``return.png``, ``length.png``, ``success.png``): mean and standard
+  error over seeds of the episode return, episode length and success rate (last 100
+  episodes, as the learner logs them) against environment steps. Seeds are put on one
+  step grid (the union of their logged steps, inside the range every seed reached) by
+  linear interpolation.
+- ``README.md``: Table 1 (goal conditioning x in / out of distribution) and Table 2
+  (trained with GT or detector masks, evaluated with detector masks: in distribution, and
+  out of distribution with 1, 2, 3 objects), ours as mean +- standard error over seeds of
+  each seed's evaluation success rate, with the paper's numbers beside them; and the
+  detector's box outcomes for the detector-mask evaluations. ``report.json`` has it all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# The paper's grasp success (single-pad contact), ../shared/reference/facts.md section 1.
+PAPER_TABLE1 = {"onehot": (0.13, 0.20), "image": (0.62, 0.28), "gt_mask": (0.89, 0.90)}
+PAPER_TABLE2 = {"gt_mask": (0.90, 0.82, 0.79, 0.67), "detector_mask": (0.21, 0.28, 0.22, 0.24)}
+ROW_NAMES = {"onehot": "one-hot vector", "image": "goal image", "gt_mask": "GT mask",
+             "detector_mask": "detector mask"}
+CURVES = [("return", "episode return", ["recent_episode_return", "episode_return"]),
+          ("length", "episode length (steps)", ["recent_episode_length", "episode_length"]),
+          ("success", "success rate, single pad (both pads dashed)", ["recent_touched_rate", "touched_rate"])]
+
+
+# --- reading runs -----------------------------------------------------------------------
+def find_runs(paths: list[str | Path]) -> list[Path]:
+    runs: list[Path] = []
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise FileNotFoundError(f"{path} is not a directory (give run directories or an experiment's output dir)")
+        if (path / "metrics.csv").is_file() or (path / "config.toml").is_file():
+            runs.append(path)
+        else:
+            runs.extend(sorted(p for p in path.iterdir() if p.is_dir() and (p / "config.toml").is_file()))
+    if not runs:
+        raise FileNotFoundError(f"no run directories (with config.toml) under {', '.join(map(str, paths))}")
+    return runs
+
+
+def read_metrics(path: Path) -> list[dict[str, float]]:
+    """Rows of metrics.csv; after a resume from an older checkpoint, the later rows win."""
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        rows = [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    kept: list[dict[str, float]] = []
+    for row in rows:
+        while kept and kept[-1].get("env_steps", -1) >= row.get("env_steps", 0):
+            kept.pop()
+        kept.append(row)
+    return kept
+
+
+def _number(text: Any) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def goal_kind(config: dict[str, Any]) -> str:
+    """onehot, image, gt_mask or detector_mask, from a run's config."""
+    mode = config.get("env", {}).get("goal_mode", "mask")
+    if mode != "mask":
+        return mode
+    sync = config.get("actors", {}).get("mask_sync", "latest")
+    backend = config.get("detector", {}).get("backend", "oracle")
+    return "gt_mask" if sync == "gt_local" or backend == "oracle" else "detector_mask"
+
+
+def load_run(path: Path) -> dict[str, Any]:
+    from protocol.configuration import read_toml
+
+    config = read_toml(path / "config.toml") if (path / "config.toml").is_file() else {}
+    mark = json.loads((path / "experiment_run.json").read_text()) if (path / "experiment_run.json").is_file() else {}
+    kind = goal_kind(config)
+    evals = [json.loads(p.read_text()) for p in sorted(path.glob("eval/*/result.json"))]
+    return {"path": path, "kind": kind, "group": mark.get("group", kind), "seed": config.get("run", {}).get("seed", 0),
+            "metrics": read_metrics(path / "metrics.csv"), "evals": evals, "mark": mark}
+
+
+# --- statistics -----------------------------------------------------------------------
+def mean_se(values: list[float]) -> tuple[float, float, int]:
+    """Mean and standard error (sample std / sqrt n; NaN for one value) of finite values."""
+    v = np.array([x for x in values if x is not None and math.isfinite(x)], float)
+    if len(v) == 0:
+        return float("nan"), float("nan"), 0
+    se = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
+    return float(v.mean()), se, len(v)
+
+
+def series(rows: list[dict[str, float]], keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(env_steps, value) of the first key the rows carry, NaN rows dropped."""
+    for key in keys:
+        points = [(r["env_steps"], r[key]) for r in rows
+                  if math.isfinite(r.get(key, math.nan)) and math.isfinite(r.get("env_steps", math.nan))]
+        if points:
+            return np.array([p[0] for p in points]), np.array([p[1] for p in points])
+    return np.zeros(0), np.zeros(0)
+
+
+def aggregate_curves(curves: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Mean and standard error over seeds on a common step grid -> {steps, mean, se, n}."""
+    curves = [(x, y) for x, y in curves if len(x)]
+    if not curves:
+        return {"steps": np.zeros(0), "mean": np.zeros(0), "se": np.zeros(0), "n": np.zeros(0)}
+    low, high = max(x.min() for x, _ in curves), min(x.max() for x, _ in curves)
+    grid = np.unique(np.concatenate([x for x, _ in curves]))
+    grid = grid[(grid >= low) & (grid <= high)]
+    values = np.stack([np.interp(grid, x, y) for x, y in curves])
+    n = len(curves)
+    se = values.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full(len(grid), np.nan)
+    return {"steps": grid, "mean": values.mean(axis=0), "se": se, "n": np.full(len(grid), n)}
+
+
+def pick_eval(run: dict[str, Any], objects: str, mask_source: str | None, n_objects: int | None) -> dict | None:
+    """The run's evaluation with these settings (``None``: any; largest n_objects when n is None).
+
+    Several matches: stochastic actions first (the paper's protocol), then most episodes.
+    """
+    found = [e for e in run["evals"] if e["objects"] == objects
+             and (mask_source is None or e["mask_source"] == mask_source)
+             and (n_objects is None or e["n_objects"] == n_objects)]
+    if n_objects is None and found:
+        top = max(e["n_objects"] for e in found)
+        found = [e for e in found if e["n_objects"] == top]
+    found.sort(key=lambda e: (not e["deterministic"], e["episodes"]), reverse=True)
+    return found[0] if found else None
+
+
+def cell(runs: list[dict[str, Any]], objects: str, mask_source: str | None, n_objects: int | None,
+         criterion: str = "touched") -> dict[str, Any]:
+    """One table cell: per-seed success rates -> mean, SE, best seed, episodes, the evals used."""
+    evals = [(r, pick_eval(r, objects, mask_source, n_objects)) for r in runs]
+    evals = [(r, e) for r, e in evals if e is not None]
+    rates = [e[criterion]["rate"] for _, e in evals]
+    mean, se, n = mean_se(rates)
+    return {"mean": mean, "se": se, "seeds": n, "best": max(rates) if rates else float("nan"),
+            "episodes": sum(e["episodes"] for _, e in evals), "evals": [e for _, e in evals],
+            "n_objects": sorted({e["n_objects"] for _, e in evals})}
+
+
+def fmt(c: dict[str, Any]) -> str:
+    if c["seeds"] == 0:
+        return "-"
+    se = f" ± {c['se']:.2f}" if math.isfinite(c["se"]) else ""
+    return f"{c['mean']:.2f}{se} (best {c['best']:.2f}, {c['seeds']} seeds)"
+
+
+# --- tables -----------------------------------------------------------------------------
+def groups_of(runs: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    order = ["onehot", "image", "gt_mask", "detector_mask"]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for run in sorted(runs, key=lambda r: (order.index(r["kind"]) if r["kind"] in order else 9, r["group"], r["seed"])):
+        groups.setdefault(run["group"], []).append(run)
+    return groups
+
+
+def table1(groups: dict[str, list[dict[str, Any]]]) -> tuple[str, list[dict[str, Any]]]:
+    lines = ["| Goal conditioning | In distribution: ours | both pads | paper | Out of distribution: ours "
+             "| both pads | paper |", "|---|---|---|---|---|---|---|"]
+    rows = []
+    for group, runs in groups.items():
+        kind = runs[0]["kind"]
+        trained = {"gt_mask": "gt", "detector_mask": "detector"}.get(kind, "none")
+        cells = [cell(runs, "train", trained, None), cell(runs, "train", trained, None, "success"),
+                 cell(runs, "ood", trained, None), cell(runs, "ood", trained, None, "success")]
+        paper = PAPER_TABLE1.get(kind, (None, None))
+        name = ROW_NAMES.get(kind, kind) + ("" if group == kind else f" ({group})")
+        lines.append(f"| {name} | {fmt(cells[0])} | {fmt(cells[1])} | {_paper(paper[0])} | {fmt(cells[2])} "
+                     f"| {fmt(cells[3])} | {_paper(paper[1])} |")
+        rows.append({"group": group, "kind": kind, "in": cells[0], "in_both_pads": cells[1],
+                     "ood": cells[2], "ood_both_pads": cells[3], "paper": paper})
+    return "\n".join(lines), rows
+
+
+def table2(groups: dict[str, list[dict[str, Any]]]) -> tuple[str, list[dict[str, Any]]]:
+    lines = ["| Policy trained with | In distribution | OOD, 1 object | OOD, 2 objects | OOD, 3 objects |",
+             "|---|---|---|---|---|"]
+    rows = []
+    for group, runs in groups.items():
+        kind = runs[0]["kind"]
+        if kind not in PAPER_TABLE2:
+            continue
+        cells = [cell(runs, "train", "detector", None)] + [cell(runs, "ood", "detector", n) for n in (1, 2, 3)]
+        paper = PAPER_TABLE2[kind]
+        name = {"gt_mask": "GT masks", "detector_mask": "detector masks"}[kind] + (
+            "" if group == kind else f" ({group})")
+        lines.append(f"| {name} | " + " | ".join(f"{fmt(c)}; paper {p:.2f}" for c, p in zip(cells, paper)) + " |")
+        rows.append({"group": group, "kind": kind, "cells": cells, "paper": paper})
+    return "\n".join(lines), rows
+
+
+def detector_table(rows2: list[dict[str, Any]]) -> str:
+    lines = ["| Policy trained with | evaluation | replies | box on goal | on a distractor | missing "
+             "| failures: detector on goal / wrong |", "|---|---|---|---|---|---|---|"]
+    labels = ["in distribution", "OOD, 1 object", "OOD, 2 objects", "OOD, 3 objects"]
+    for row in rows2:
+        for label, c in zip(labels, row["cells"]):
+            det = [e["detector"] for e in c["evals"]]
+            replies = sum(d["replies_judged"] for d in det)
+            if not replies:
+                continue
+
+            def share(key: str, det: list = det, replies: int = replies) -> float:
+                return sum(d[key] * d["replies_judged"] for d in det) / replies
+
+            lines.append(f"| {row['group']} | {label} | {replies} | {share('on_goal'):.2f} | "
+                         f"{share('on_distractor'):.2f} | {share('missing'):.2f} | "
+                         f"{sum(d['failures_detector_on_goal'] for d in det)} / "
+                         f"{sum(d['failures_detector_wrong'] for d in det)} |")
+    return "\n".join(lines)
+
+
+def _paper(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+# --- plots ------------------------------------------------------------------------------
+def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str, Any]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures: dict[str, Any] = {}
+    combined, axes = plt.subplots(1, 3, figsize=(16, 4.5))
+    for (name, label, keys), ax_all in zip(CURVES, axes):
+        single, ax = plt.subplots(figsize=(6.5, 4.5))
+        for group, runs in groups.items():
+            agg = aggregate_curves([series(r["metrics"], keys) for r in runs])
+            figures[f"{name}/{group}"] = {k: v.tolist() for k, v in agg.items()}
+            if not len(agg["steps"]):
+                continue
+            for target in (ax, ax_all):
+                line, = target.plot(agg["steps"], agg["mean"], label=f"{group} (n={int(agg['n'][0])})")
+                if np.isfinite(agg["se"]).any():
+                    target.fill_between(agg["steps"], agg["mean"] - agg["se"], agg["mean"] + agg["se"],
+                                        color=line.get_color(), alpha=0.25)
+                if name == "success":
+                    both = aggregate_curves([series(r["metrics"], ["recent_success_rate", "success_rate"])
+                                             for r in runs])
+                    target.plot(both["steps"], both["mean"], color=line.get_color(), linestyle="--")
+        for target in (ax, ax_all):
+            target.set_xlabel("environment steps")
+            target.set_ylabel(label)
+            target.grid(alpha=0.3)
+            if target.get_legend_handles_labels()[0]:
+                target.legend(fontsize=8)
+        ax.set_title(f"{label}: mean ± s.e. over seeds")
+        single.tight_layout()
+        single.savefig(out / f"{name}.png", dpi=100)
+        plt.close(single)
+    combined.suptitle("mean ± standard error over seeds (last 100 episodes at each update)")
+    combined.tight_layout()
+    combined.savefig(out / "curves.png", dpi=100)
+    plt.close(combined)
+    return figures
+
+
+# --- the report ---------------------------------------------------------------------------
+def make_report(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [load_run(p) for p in find_runs(paths)]
+    groups = groups_of(runs)
+    curves = plot_curves(groups, out)
+    t1, rows1 = table1(groups)
+    t2, rows2 = table2(groups)
+    backends = sorted({e["detector_backend"] for r in runs for e in r["evals"]
+                       if e["mask_source"] == "detector" and e["detector_backend"]})
+    stand_in = ("Detector masks come from the **noisy oracle** (ground-truth boxes with misses, confusion with "
+                "distractors and jitter), standing in for G.DINO, which cannot run on this machine; "
+                "the paper's detector rows used G.DINO.") if "noisy_oracle" in backends else (
+                f"Detector masks from {', '.join(backends) or 'no detector'}.")
+    listing = ["| run | group | seed | env steps trained | train s | evaluations |", "|---|---|---|---|---|---|"]
+    for r in runs:
+        steps = r["metrics"][-1].get("env_steps", 0) if r["metrics"] else 0
+        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {steps:.0f} | "
+                       f"{r['mark'].get('train_seconds', float('nan')):.0f} | {len(r['evals'])} |")
+    text = "\n".join([
+        "# Report", "",
+        f"{len(runs)} runs in {len(groups)} groups. Success rates: mean ± standard error over seeds of each "
+        "seed's evaluation (best seed in brackets; the paper's tables report its best seed's policy). "
+        "'ours' uses the paper's evaluation criterion, one pad touching the goal; 'both pads' is the "
+        "training criterion. 95% Wilson intervals per evaluation are in each run's eval/*/result.json.", "",
+        "![curves](curves.png)", "",
+        "## Table 1: goal conditioning, in and out of distribution", "",
+        "Evaluated with the masks the policy trained with; in distribution on the training objects, out of "
+        "distribution on banana, alarm clock and cup, with the most objects evaluated on the table.", "", t1, "",
+        "## Table 2: evaluated with detector masks", "", stand_in, "", t2, "",
+        "## Detector box outcomes in the Table 2 evaluations (IoU 0.5 against ground truth)", "",
+        detector_table(rows2), "", "## Runs", "", *listing, ""])
+    (out / "README.md").write_text(text)
+
+    def plain(x: Any) -> Any:
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items() if k != "evals"}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, Path):
+            return str(x)
+        return x
+
+    summary = {"runs": [str(r["path"]) for r in runs], "table1": plain(rows1), "table2": plain(rows2),
+               "curves": curves, "detector_backends": backends}
+    (out / "report.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("runs", nargs="+", help="run directories, or directories holding them")
+    parser.add_argument("--out", default="report", help="output directory (default ./report)")
+
+
+def run(args: argparse.Namespace) -> int:
+    make_report(args.runs, args.out)
+    print(f"report: {Path(args.out) / 'README.md'} (plots curves.png, return.png, length.png, success.png)")
+    return 0
