@@ -64,6 +64,7 @@ class Actor:
         self.paused_s = 0.0
         self.recent: list[EpisodeSummary] = []
         self.bad_messages = 0
+        self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
         self.chunks_written_off = 0  # unacknowledged when the learner came back in reach: lost on the way
         self._learner_present: bool | None = None
         self._learner_back = False  # set by Zenoh's thread, handled on the acting thread
@@ -125,20 +126,26 @@ class Actor:
             self._sent_before_learner += lost
             log.warning("%s: the learner is back in reach; %d chunks sent meanwhile were lost", self.name, lost)
 
+    def _count_bad(self, kind: str) -> None:
+        self.bad_messages += 1
+        self.bad_by_kind[kind] = self.bad_by_kind.get(kind, 0) + 1
+
     def _on_weights(self, sample: Any) -> None:
         try:
             weights = PolicyWeights.decode(sample.payload.to_bytes())
         except ValueError:
-            self.bad_messages += 1
+            self._count_bad("weights")
             return
         if weights.run_id == self.config.run.id:
             self._pending_weights = weights
+        else:
+            self._count_bad("weights_wrong_run")
 
     def _on_ack(self, sample: Any) -> None:
         try:
             ack = ChunkAck.decode(sample.payload.to_bytes())
         except ValueError:
-            self.bad_messages += 1
+            self._count_bad("ack")
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
             self._acked = max(self._acked, ack.chunks_received)
@@ -148,7 +155,7 @@ class Actor:
             if Control.decode(sample.payload.to_bytes()).command == "stop":
                 self.stop_event.set()
         except ValueError:
-            self.bad_messages += 1
+            self._count_bad("control")
 
     def _mask_exchange(self) -> Any:
         if not self.config.uses_detector_service:
@@ -181,7 +188,7 @@ class Actor:
                     try:
                         self._pending_weights = PolicyWeights.decode(reply.ok.payload.to_bytes())
                     except ValueError:
-                        self.bad_messages += 1
+                        self._count_bad("weights")
             if self._swap_weights():
                 return True
             if self._pending_weights is None:
@@ -199,7 +206,12 @@ class Actor:
             return False
         from protocol.policy import load_state_bytes
 
-        load_state_bytes(self.policy, weights.state)
+        try:
+            load_state_bytes(self.policy, weights.state)
+        except Exception as exc:  # a well-formed envelope around unloadable tensors: keep acting as before
+            self._count_bad("weights_state")
+            log.warning("%s ignored weights version %d that do not load: %s", self.name, weights.version, exc)
+            return False
         if new_learner:
             if self.learner_id is not None:
                 # A restarted learner resumes from its checkpoint: its versions may be
@@ -251,6 +263,7 @@ class Actor:
             "chunks_sent": float(self.chunks_sent), "chunks_acked": float(self._acked),
             "policy_version": float(self.version), "paused_s": self.paused_s,
             "bad_messages": float(self.bad_messages), "learner_restarts": float(self.learner_restarts),
+            **{f"bad_messages/{kind}": float(n) for kind, n in self.bad_by_kind.items()},
             "chunks_unacknowledged": float(self._unacknowledged()),
             "chunks_written_off": float(self.chunks_written_off),
             "detectors_alive": float(len(self.detectors_alive)),

@@ -116,6 +116,8 @@ class Launcher:
             session.close()
         self._event(f"run ended ({self.stop_reason}); metrics: {os.path.join(self.run_dir, 'metrics.csv')}; "
                     f"curves: {os.path.join(self.run_dir, 'learning_curves.png')}")
+        if monitor.bad_messages:
+            self._event(f"the launcher ignored {monitor.bad_messages} malformed stats messages")
         return code
 
     def _watch(self, monitor: Any, start: float) -> int:

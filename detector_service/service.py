@@ -254,7 +254,7 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
     service = DetectorService(session, config, backend)
     run_id = config.run.id
     try:
-        control = session.declare_subscriber(keys.control(run_id), lambda sample: _on_control(sample, stop))
+        control = session.declare_subscriber(keys.control(run_id), lambda sample: _on_control(sample, stop, service.stats))
         service.start()
         token = session.liveliness().declare_token(keys.liveliness(run_id, "detector", name))
         stats_key = keys.stats(run_id, "detector", name)
@@ -276,12 +276,15 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
     return 0
 
 
-def _on_control(sample: Any, stop: threading.Event) -> None:
+def _on_control(sample: Any, stop: threading.Event, stats: ServiceStats) -> None:
     try:
         if Control.decode(sample.payload.to_bytes()).command == "stop":
             stop.set()
     except ProtocolError as exc:
-        log.warning("ignoring a malformed control message: %s", exc)
+        stats.error("bad_control")  # published as total_errors_bad_control
+        count = stats.totals["errors_bad_control"]
+        if count <= 10 or count % 1000 == 0:  # a flood must not fill the disk with logs
+            log.warning("ignoring a malformed control message (%d so far): %s", count, exc)
 
 
 def _install_signal_handlers(stop: threading.Event) -> Any:

@@ -97,7 +97,10 @@ class ChunkInbox:
                     "wrong_shape" if "config" in str(exc) else "malformed")
                 with self.lock:
                     self.rejected[reason] += 1
-                log.warning("rejected a trajectory payload (%d bytes): %s", len(payload), exc)
+                total = sum(self.rejected.values())
+                if total <= 10 or total % 1000 == 0:  # a flood of garbage must not fill the disk with logs
+                    log.warning("rejected a trajectory payload (%d bytes; %d rejected so far): %s",
+                                len(payload), total, exc)
                 continue
             with self.lock:
                 self.pending.append(chunk)
@@ -251,7 +254,8 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 request_stop("control stop")
         except ValueError:
             bad_messages["control"] += 1
-            log.warning("ignored a malformed control message")
+            if bad_messages["control"] <= 10 or bad_messages["control"] % 1000 == 0:
+                log.warning("ignored a malformed control message (%d so far)", bad_messages["control"])
 
     session = open_session(config.zenoh)
     try:
