@@ -143,8 +143,6 @@ class Watcher:
             with self.lock:
                 self.bad_stats += 1
             return
-        if stats.pid == 1 and stats.status == "x":
-            return  # our own template, mutated into something valid: not a process's report
         with self.lock:
             self.latest[(stats.role, stats.name)] = dict(stats.figures)
 
