@@ -203,7 +203,9 @@ class DetectorService:
                 self._refuse(pending.item[0], pending.item[1], "backend", f"{type(exc).__name__}: {exc}")
             return
         inference_ms = (time.monotonic() - started) * 1000
-        latencies = []
+        # Encode every reply before sending any: the answers then leave together, the
+        # clients' next requests arrive close together and fill the next batch.
+        replies = []
         for pending, request, det in zip(ready, requests, detections):
             reply = MaskReply(
                 request_id=request.request_id, ok=True, env_id=request.env_id, actor_id=request.actor_id,
@@ -214,7 +216,10 @@ class DetectorService:
                 queue_ms=(started - pending.arrived_s) * 1000, inference_ms=inference_ms,
                 batch_size=len(requests),
             )
-            self._answer(pending.item[0], reply)
+            replies.append(reply.encode())
+        latencies = []
+        for pending, payload in zip(ready, replies):
+            self._answer(pending.item[0], payload)
             latencies.append((time.monotonic() - pending.arrived_s) * 1000)
         self.stats.batch(len(requests), latencies)
 
@@ -225,11 +230,11 @@ class DetectorService:
             env_id=request.env_id if request else -1, actor_id=request.actor_id if request else -1,
             error_kind=kind, error=text, backend=self.backend.name,
         )
-        self._answer(query, reply)
+        self._answer(query, reply.encode())
 
-    def _answer(self, query: Any, reply: MaskReply) -> None:
+    def _answer(self, query: Any, payload: bytes) -> None:
         try:
-            query.reply(query.key_expr, reply.encode())
+            query.reply(query.key_expr, payload)
         except Exception as exc:  # the querier may have timed out and gone away
             log.debug("could not reply to a query: %s", exc)
         finally:
