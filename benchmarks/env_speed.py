@@ -32,28 +32,41 @@ SETTINGS = {
 }
 
 
-def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> float:
+def timed(loop) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process, all its threads) of ``loop()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    loop()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float]:
     env.reset(seed=int(rng.integers(1 << 30)))
     actions = rng.uniform(-0.3, 0.3, (steps, env.action_space.shape[0]))
-    start = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    return steps / (time.perf_counter() - start)
+
+    def loop() -> None:
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+
+    wall, cpu = timed(loop)
+    return steps / wall, steps / cpu
 
 
-def bare_rate(env: ReachGraspEnv, renderers: list, steps: int) -> float:
+def bare_rate(env: ReachGraspEnv, renderers: list, steps: int) -> tuple[float, float]:
     """mj_step x substeps + one render per renderer: what the env costs at the very least."""
     m, d = env.model, env.data
     env.reset(seed=0)
-    start = time.perf_counter()
-    for _ in range(steps):
-        mujoco.mj_step(m, d, nstep=env.cfg.substeps)
-        for r in renderers:
-            r.update_scene(d, camera=env.cam)
-            r.render()
-    return steps / (time.perf_counter() - start)
+
+    def loop() -> None:
+        for _ in range(steps):
+            mujoco.mj_step(m, d, nstep=env.cfg.substeps)
+            for r in renderers:
+                r.update_scene(d, camera=env.cam)
+                r.render()
+
+    wall, cpu = timed(loop)
+    return steps / wall, steps / cpu
 
 
 def main() -> int:
@@ -72,27 +85,31 @@ def main() -> int:
     det = mujoco.Renderer(any_env.model, args.detector_size, args.detector_size)
     bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_det800": [cam, det]}
     rng = np.random.default_rng(0)
-    env_runs: dict[str, list[float]] = {k: [] for k in SETTINGS}
-    bare_runs: dict[str, list[float]] = {k: [] for k in SETTINGS}
+    runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
     for _ in range(args.rounds):
         for k, env in envs.items():
-            env_runs[k].append(env_rate(env, args.steps, rng))
-            bare_runs[k].append(bare_rate(env, bare[k], args.steps))
+            runs[k].append(env_rate(env, args.steps, rng) + bare_rate(env, bare[k], args.steps))
 
     figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
                                  "image_size": args.image_size, "detector_size": args.detector_size}
-    print(f"{'setting':<26}{'env steps/s':>12}{'bare steps/s':>14}{'env/bare':>10}")
+    # Wall-clock rates suffer from whatever else runs on the machine; steps per CPU-second
+    # (this process's threads only) estimate the rate with the cores to ourselves.
+    print(f"{'setting':<26}{'env steps/s':>12}{'bare steps/s':>14}{'env/bare':>10}"
+          f"{'env steps/cpu-s':>17}{'bare steps/cpu-s':>18}{'env/bare':>10}")
     for k in SETTINGS:
-        e, b = statistics.median(env_runs[k]), statistics.median(bare_runs[k])
-        figures[f"{k}_env_steps_per_s"] = round(e, 1)
-        figures[f"{k}_bare_steps_per_s"] = round(b, 1)
-        figures[f"{k}_env_over_bare"] = round(e / b, 3)
-        print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}")
+        e, e_cpu, b, b_cpu = (statistics.median(r[i] for r in runs[k]) for i in range(4))
+        for name, value in (("env_steps_per_s", e), ("bare_steps_per_s", b), ("env_over_bare", e / b),
+                            ("env_steps_per_cpu_s", e_cpu), ("bare_steps_per_cpu_s", b_cpu),
+                            ("env_over_bare_cpu", e_cpu / b_cpu)):
+            figures[f"{k}_{name}"] = round(value, 3 if "over" in name else 1)
+        print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}{e_cpu:>17.0f}{b_cpu:>18.0f}{e_cpu / b_cpu:>10.2f}")
     target = figures["camera224_gtmask_env_steps_per_s"]
+    target_cpu = figures["camera224_gtmask_env_steps_per_cpu_s"]
     figures["target_400_met"] = float(target >= 400)
-    print(f"target >= 400 steps/s with the {args.image_size} camera and GT mask: "
-          f"{'met' if target >= 400 else 'NOT met'} ({target:.0f}); load average {os.getloadavg()[0]:.1f}")
     figures["load_average_1min"] = round(os.getloadavg()[0], 2)
+    print(f"target >= 400 steps/s with the {args.image_size} camera and GT mask: "
+          f"{'met' if target >= 400 else 'NOT met'} ({target:.0f} wall, {target_cpu:.0f} per CPU-second); "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(figures, f, indent=1)

@@ -270,8 +270,10 @@ class ReachGraspEnv(gym.Env):
             return np.zeros(2, bool)
         goal = self.names.index(self.goal)
         on_goal = self.obj_of_geom[g] == goal
-        return np.array([np.any((g[:, 0] == p) & on_goal[:, 1]) or np.any((g[:, 1] == p) & on_goal[:, 0])
-                         for p in self.pads])
+        pads = self.pads[:, None]
+        # (2 pads, n contacts): the pad is one side of the contact and the goal the other.
+        touching = ((g[:, 0] == pads) & on_goal[:, 1]) | ((g[:, 1] == pads) & on_goal[:, 0])
+        return touching.any(axis=1)
 
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
@@ -293,7 +295,9 @@ class ReachGraspEnv(gym.Env):
         Much cheaper than a segmentation render; the points are its geoms' centres.
         """
         d = self.data
-        pick = np.isin(self.ray_owner, ks)
+        wanted = np.zeros(len(self.names), bool)
+        wanted[ks] = True
+        pick = wanted[self.ray_owner]
         owner, local = self.ray_owner[pick], self.ray_local[pick]
         bodies = self.obj_body[owner]
         points = np.einsum("pij,pj->pi", d.xmat[bodies].reshape(-1, 3, 3), local) + d.xpos[bodies]
@@ -325,7 +329,8 @@ class ReachGraspEnv(gym.Env):
         if cfg.camera:
             self._rgb.update_scene(d, camera=self.cam)
             self._rgb.render(out=self._rgb_hwc)
-        obs: dict = {"rgb": np.ascontiguousarray(self._rgb_hwc.transpose(2, 0, 1))}
+        obs: dict = {"rgb": np.ascontiguousarray(self._rgb_hwc.transpose(2, 0, 1)) if cfg.camera
+                     else np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)}
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
         fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
         finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
