@@ -254,8 +254,13 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
     except (ConfigError, FileNotFoundError, ImportError) as exc:
         log.error("cannot start the %s backend: %s", config.detector.backend, exc)
         return 2
+    try:
+        session = open_session(config.zenoh)
+    except RuntimeError as exc:
+        log.error("%s", exc)
+        backend.close()
+        return 2
     restore = _install_signal_handlers(stop)
-    session = open_session(config.zenoh)
     service = DetectorService(session, config, backend)
     run_id = config.run.id
     try:

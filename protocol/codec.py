@@ -23,6 +23,8 @@ from typing import Any, ClassVar, Literal, TypeVar, Union, get_args, get_origin
 
 import numpy as np
 
+from protocol.images import decode_image, encode_image
+
 MAGIC = b"GCRL"
 WIRE_VERSION = 1
 _PREFIX = struct.Struct("<4sBHHI")
@@ -35,81 +37,6 @@ ImageEncoding = Literal["raw", "png", "jpeg"]
 
 class ProtocolError(ValueError):
     """A payload is not a valid message of the expected kind; the text says what is wrong."""
-
-
-def _cv2() -> Any:
-    import cv2  # imported lazily: only image-bearing messages need it
-
-    return cv2
-
-
-def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> bytes:
-    cv2 = _cv2()
-    if encoding == "png":
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    elif encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    else:
-        raise ValueError(f"unknown image encoding {encoding!r}")
-    if not ok:
-        raise ValueError(f"could not encode a {image.shape} {image.dtype} array as {encoding}")
-    return bytes(buf)
-
-
-def decode_image(data: bytes | memoryview, shape: tuple[int, ...]) -> np.ndarray:
-    """PNG / JPEG bytes -> the array of ``shape`` (channels as stored); ProtocolError otherwise.
-
-    The image's own size is read from its header first, so a small file that claims a
-    huge image is refused before anything is allocated for it.
-    """
-    cv2 = _cv2()
-    data = bytes(data)
-    declared = _image_size(data)
-    if declared is None:
-        raise ProtocolError("image bytes do not decode as PNG or JPEG")
-    if declared != tuple(shape[:2]):
-        raise ProtocolError(f"image is {declared[0]}x{declared[1]} pixels, header says {tuple(shape)}")
-    try:
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:
-        raise ProtocolError(f"image bytes do not decode as PNG or JPEG: {exc}") from None
-    if image is None:
-        raise ProtocolError("image bytes do not decode as PNG or JPEG")
-    if image.ndim == 2 and len(shape) == 3 and shape[2] == 1:
-        image = image[..., None]
-    if tuple(image.shape) != tuple(shape) or image.dtype != np.uint8:
-        raise ProtocolError(f"image decodes to {image.dtype} {image.shape}, header says uint8 {tuple(shape)}")
-    return image
-
-
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def _image_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) from a PNG's IHDR or a JPEG's start-of-frame, or None."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
-        width, height = struct.unpack(">II", data[16:24])
-        return height, width
-    if data[:2] != b"\xff\xd8":
-        return None
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if marker in _JPEG_SOF:
-            if i + 9 > len(data):
-                return None
-            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return height, width
-        if length < 2:
-            return None
-        i += 2 + length
-    return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,12 +218,15 @@ def _decode_array(cls: type, name: Any, desc: Any, body: memoryview) -> np.ndarr
     if enc in ("png", "jpeg"):
         if dtype != "uint8" or len(shape) not in (2, 3) or count > 64 * 1024 * 1024:
             raise ProtocolError(f"{where}: {enc} is only for uint8 images, not {dtype} {shape}")
-        image = decode_image(data, tuple(shape))
+        try:
+            image = decode_image(data, tuple(shape))
+        except ValueError as exc:
+            raise ProtocolError(f"{where}: {exc}") from None
         return np.ascontiguousarray(image[..., ::-1]) if image.ndim == 3 and image.shape[2] == 3 else image
     raise ProtocolError(f"{where}: unknown array encoding {enc!r}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     # Resolving string annotations costs ~0.5 ms; a message class's never change.
     return typing.get_type_hints(cls)

@@ -256,3 +256,37 @@ def test_signal_shuts_the_process_down_cleanly_and_quickly(sig):
             process.kill()
             process.join()
         session.close()
+
+
+# ---- the batching queue on its own -------------------------------------------------------
+
+
+def test_batcher_releases_full_batches_at_once_and_partial_ones_after_max_wait():
+    from detector_service.batcher import Batcher
+
+    batcher = Batcher(max_batch=4, max_wait_s=0.2, capacity=10)
+    for i in range(6):
+        assert batcher.put(i)
+    started = time.monotonic()
+    assert [p.item for p in batcher.take(timeout_s=1).ready] == [0, 1, 2, 3]
+    assert time.monotonic() - started < 0.1  # full: no waiting
+    batch = batcher.take(timeout_s=1)
+    waited = time.monotonic() - started
+    assert [p.item for p in batch.ready] == [4, 5] and 0.15 < waited < 0.6  # max_wait from the first
+    assert not batcher.take(timeout_s=0.05)  # nothing queued: an empty batch at the timeout
+
+
+def test_batcher_bounds_the_queue_expires_old_requests_and_closes():
+    from detector_service.batcher import Batcher
+
+    batcher = Batcher(max_batch=8, max_wait_s=0.0, capacity=3, deadline_s=0.1)
+    assert [batcher.put(i) for i in range(5)] == [True, True, True, False, False]
+    time.sleep(0.15)
+    batcher.put("late")  # refused: the queue is still full of the expired three
+    batch = batcher.take(timeout_s=1)
+    assert [p.item for p in batch.expired] == [0, 1, 2] and batch.ready == []
+    assert batcher.put("fresh")
+    assert [p.item for p in batcher.take(timeout_s=1).ready] == ["fresh"]
+    batcher.put("left")
+    assert [p.item for p in batcher.close()] == ["left"]
+    assert not batcher.put("after close") and not batcher.take(timeout_s=1)
