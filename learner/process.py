@@ -31,7 +31,6 @@ from protocol.config import SystemConfig
 from protocol.configuration import add_config_arguments, config_from_args, to_dict
 
 log = logging.getLogger("gcrl.learner")
-WAITING_LOG_S = 10.0
 POLL_S = 0.05
 
 
@@ -312,6 +311,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         save_checkpoint(run_dir, policy, optimizer, progress, to_dict(config))
 
     batch_chunks: list[Any] = []
+    late_episodes: list[Any] = []  # from chunks dropped whole as stale
     batch_steps = 0
     gather_started = time.monotonic()
     try:
@@ -335,35 +335,35 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
             new_chunks = inbox.take()
             if not new_chunks:
                 silent_s = now - inbox.last_arrival
-                if silent_s >= WAITING_LOG_S and now - last_waiting_log >= WAITING_LOG_S:
+                if silent_s >= cfg.waiting_log_s and now - last_waiting_log >= cfg.waiting_log_s:
                     log.info("waiting for actors: none seen for %.0f s", silent_s)
                     status = f"waiting for actors ({silent_s:.0f} s)"
                     last_waiting_log = now
                 stopping.wait(POLL_S)
                 continue
             status = "gathering"
-            batch_chunks.extend(new_chunks)
-            batch_steps += sum(c.steps for c in new_chunks)
+            for chunk in new_chunks:
+                # Only samples young enough to train on count towards the batch; a chunk
+                # with none is dropped now (its episodes still count: they happened).
+                lags = progress["version"] - chunk.policy_versions
+                fresh = int((lags <= cfg.max_policy_lag).sum())
+                if fresh == 0:
+                    dropped[chunk.actor_id] += 1
+                    dropped_samples += chunk.steps
+                    late_episodes.extend(chunk.episodes)
+                    continue
+                batch_chunks.append(chunk)
+                batch_steps += fresh
             if batch_steps < cfg.steps_per_update:
                 continue
 
             # --- one update -------------------------------------------------------------
             collect_s = time.monotonic() - gather_started
-            version = progress["version"]
-            try:
-                batch = assemble_batch(batch_chunks, version, cfg.max_policy_lag, cfg.gamma,
-                                       cfg.gae_lambda, device)
-            except ValueError as exc:  # every sample too stale: drop them, gather afresh
-                log.warning("%s; dropping the batch", exc)
-                dropped.update(c.actor_id for c in batch_chunks)
-                dropped_samples += batch_steps
-                batch_chunks, batch_steps, gather_started = [], 0, time.monotonic()
-                continue
-            stale_ids = {id(c) for c in batch.stale_chunks}
-            dropped.update(c.actor_id for c in batch.stale_chunks)
-            used.update(c.actor_id for c in batch_chunks if id(c) not in stale_ids)
+            batch = assemble_batch(batch_chunks, progress["version"], cfg.max_policy_lag, cfg.gamma,
+                                   cfg.gae_lambda, device)
+            used.update(c.actor_id for c in batch_chunks)
             dropped_samples += batch.dropped_samples
-            episodes = [e for c in batch_chunks for e in c.episodes]
+            episodes = late_episodes + [e for c in batch_chunks for e in c.episodes]
             metrics.add_episodes(episodes)
 
             status = "updating"
@@ -388,21 +388,21 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 "update_s": update_s,
                 "lag_min": float(np.min(batch.lags)), "lag_mean": float(np.mean(batch.lags)),
                 "lag_max": float(np.max(batch.lags)),
-                "samples_dropped_stale": float(batch.dropped_samples),
+                "samples_dropped_stale": float(dropped_samples),
                 "chunks_in_batch": float(len(batch_chunks)),
                 **chunk_figures(batch_chunks), **episode_figures(episodes), **metrics.recent(),
             }
             metrics.log(figures)
             success = figures.get("recent_success_rate")
             log.info(
-                "update %d (v%d): %d steps trained, lag %.1f (max %d), %d stale dropped, "
+                "update %d (v%d): %d steps trained, lag %.1f (max %d), %d stale samples dropped so far, "
                 "%.0f steps/s learning, policy %.4f value %.4f kl %.4f, success %s",
                 progress["updates"], progress["version"], progress["env_steps"], figures["lag_mean"],
-                figures["lag_max"], batch.dropped_samples, figures["learn_steps_per_s"],
+                figures["lag_max"], dropped_samples, figures["learn_steps_per_s"],
                 losses["policy_loss"], losses["value_loss"], losses["approx_kl"],
                 "n/a (no episode ended yet)" if success is None else f"{success:.2f}",
             )
-            batch_chunks, batch_steps, gather_started = [], 0, time.monotonic()
+            batch_chunks, batch_steps, late_episodes, gather_started = [], 0, [], time.monotonic()
             status = "gathering"
     finally:
         log.info("stopping (%s): final checkpoint at version %d", stop_reason[0], progress["version"])

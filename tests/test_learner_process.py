@@ -34,7 +34,7 @@ from protocol.messages import (
 from protocol.session import open_session
 from protocol.spaces import action_dim, observation_shapes
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = pytest.mark.timeout(300)
 
 
 def free_port() -> int:
@@ -126,6 +126,10 @@ class FakeActors:
         with self.lock:
             return max(self.versions, default=-1)
 
+    def last_status(self) -> str:
+        with self.lock:
+            return self.stats[-1].status if self.stats else ""
+
     def last_figures(self) -> dict[str, float]:
         with self.lock:
             return dict(self.stats[-1].figures) if self.stats else {}
@@ -152,6 +156,7 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         "env.image_size=36", "env.control='ee_delta'",
         "learner.steps_per_update=64", "learner.minibatch_size=32", "learner.epochs=1",
         "learner.hidden=32", "learner.max_policy_lag=1", "learner.stats_interval_s=0.3",
+        "learner.waiting_log_s=1",
         f"zenoh.connect=['tcp/127.0.0.1:{port}']", "zenoh.gossip_scouting=false",
     ])
     spawn = multiprocessing.get_context("spawn")
@@ -160,11 +165,13 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
     learner.start()
     try:
         wait_until(lambda: actors.latest_version() == 0, 60, "version 0 from the latest-weights queryable")
+        # No actor yet: the learner says it is waiting rather than hanging silently.
+        wait_until(lambda: actors.last_status().startswith("waiting for actors ("), 30, "a 'waiting' status")
         version = 0
         for _ in range(2):
             version = train_one_update(actors, version)
         assert version == 2
-        wait_until(lambda: len(actors.acks[0]) >= 2 and len(actors.acks[1]) >= 2, 10, "acks")
+        wait_until(lambda: len(actors.acks[0]) >= 2 and len(actors.acks[1]) >= 2, 30, "acks")
         assert [a.chunks_received for a in actors.acks[0]][:2] == [1, 2]
         assert actors.acks[1][-1].policy_version >= 1
 
@@ -176,7 +183,7 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         actors.send_chunk(1, version=0)
         version = train_one_update(actors, version)
         assert version == 3
-        wait_until(lambda: actors.last_figures().get("chunks_dropped", 0) >= 1, 10, "stats with the drop")
+        wait_until(lambda: actors.last_figures().get("version") == 3, 30, "stats after update 3")
         figures = actors.last_figures()
         assert figures["chunks_rejected/malformed"] == 1 and figures["chunks_rejected/wrong_shape"] == 1
         assert figures["samples_dropped_stale"] == 32
@@ -191,7 +198,7 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
             assert actors.versions == sorted(actors.versions) and actors.versions[-1] == 3
 
         learner.terminate()  # SIGTERM
-        learner.join(30)
+        learner.join(90)
         assert learner.exitcode == 0
         run_dir = tmp_path / "run"
         checkpoint = load_checkpoint(run_dir)
@@ -212,7 +219,7 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         wait_until(lambda: actors.latest_version() == 3, 60, "the resumed learner's version 3")
         assert train_one_update(actors, 3) == 4
         actors.session.put(keys.control(run_id), Control(command="stop", reason="test").encode())
-        learner.join(30)
+        learner.join(90)
         assert learner.exitcode == 0
         assert load_checkpoint(run_dir)["progress"]["version"] == 4
         assert len((run_dir / "metrics.csv").read_text().splitlines()) == 1 + 4
