@@ -158,10 +158,13 @@ def eval_config(train: dict[str, Any], objects: str, n_objects: int | None, mask
         if wanted == "gt" and sync == "gt_local":
             pass  # ground truth in the actor, as in training
         else:
-            if sync == "gt_local" or (deterministic and sync == "latest"):
+            if sync == "gt_local":
                 sync = "block"
-                if deterministic:
-                    notes.append("masks: synchronous (mask_sync=block) so the episodes do not depend on timing")
+                notes.append("masks: synchronous (mask_sync=block), fresh each step like the in-actor "
+                             "ground truth this policy trained with")
+            elif deterministic and sync == "latest":
+                sync = "block"
+                notes.append("masks: synchronous (mask_sync=block) so the episodes do not depend on timing")
             sets.append(f"actors.mask_sync={sync}")
             if wanted == "gt":
                 sets.append("detector.backend=oracle")

@@ -117,11 +117,12 @@ def load_spec(path: str | Path) -> Spec:
     output = Path(exp.get("output_dir", f"experiments/{exp['name']}"))
     runs = []
     axis_keys = list(axes)
-    for mode, mode_data in modes.items():
-        for values in itertools.product(*[axes[k] for k in axis_keys]):
-            axis_sets = [f"{k}={json.dumps(v)}" for k, v in zip(axis_keys, values)]
-            suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in zip(axis_keys, values))
-            for seed in seeds:
+    # Seeds outermost: a grid cut short still has every mode, with fewer seeds.
+    for seed in seeds:
+        for mode, mode_data in modes.items():
+            for values in itertools.product(*[axes[k] for k in axis_keys]):
+                axis_sets = [f"{k}={json.dumps(v)}" for k, v in zip(axis_keys, values)]
+                suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in zip(axis_keys, values))
                 name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{mode}{suffix}-s{seed}")
                 run_dir = output / name
                 overrides = [*exp.get("set", []), *mode_data.get("set", []), *axis_sets,
