@@ -1,0 +1,167 @@
+"""The learner's side of the wire: chunks in (validated, counted, acknowledged), weights out.
+
+Zenoh callbacks here only queue payloads (calling Zenoh inside a callback can deadlock);
+each class does its Zenoh calls from its own thread, so actors are acknowledged and late
+actors get the newest weights while the learner's main thread is busy in an update.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+from protocol import keys
+
+log = logging.getLogger("gcrl.learner")
+POLL_S = 0.05
+
+
+class ChunkInbox:
+    """Receives, validates, counts and acknowledges chunks, off the training thread.
+
+    Chunks are acknowledged on arrival while fewer than ``backlog_steps`` steps wait to
+    be trained on; past that, acks wait until the trainer takes chunks, which is what
+    makes actors pause instead of filling the learner's memory.
+    """
+
+    def __init__(self, session: Any, run_id: str, backlog_steps: int,
+                 obs_shapes: dict[str, tuple[int, ...]], action_dim: int) -> None:
+        self.session, self.run_id, self.backlog_steps = session, run_id, backlog_steps
+        self.obs_shapes, self.action_dim = obs_shapes, action_dim
+        self.raw: queue.Queue[bytes] = queue.Queue()
+        self.lock = threading.Lock()
+        self.pending: list[Any] = []
+        self.pending_steps = 0
+        self.received: collections.Counter[int] = collections.Counter()
+        self.acked: collections.Counter[int] = collections.Counter()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.steps_received = 0
+        self.last_arrival = time.monotonic()
+        self.version = 0  # the learner's, sent back with each ack
+        self.closing = threading.Event()
+        self.subscriber = session.declare_subscriber(
+            keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes())
+        )
+        self.thread = threading.Thread(target=self._loop, name="chunk-inbox", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        from protocol.codec import ProtocolError
+        from protocol.messages import TrajectoryChunk
+
+        while not self.closing.is_set():
+            try:
+                payload = self.raw.get(timeout=POLL_S)
+            except queue.Empty:
+                self._send_acks()
+                continue
+            try:
+                chunk = TrajectoryChunk.decode(payload)
+                if chunk.run_id != self.run_id:
+                    raise ProtocolError(f"chunk of run {chunk.run_id!r} on run {self.run_id!r}'s key")
+                if chunk.steps == 0:
+                    raise ProtocolError("chunk has no steps")
+                self._check_shapes(chunk)
+            except ProtocolError as exc:
+                reason = "wrong_run" if "chunk of run" in str(exc) else (
+                    "empty" if "no steps" in str(exc) else
+                    "wrong_shape" if "config" in str(exc) else "malformed")
+                with self.lock:
+                    self.rejected[reason] += 1
+                total = sum(self.rejected.values())
+                if total <= 10 or total % 1000 == 0:  # a flood of garbage must not fill the disk with logs
+                    log.warning("rejected a trajectory payload (%d bytes; %d rejected so far): %s",
+                                len(payload), total, exc)
+                continue
+            with self.lock:
+                self.pending.append(chunk)
+                self.pending_steps += chunk.steps
+                self.received[chunk.actor_id] += 1
+                self.steps_received += chunk.steps
+                self.last_arrival = time.monotonic()
+            self._send_acks()
+
+    def _check_shapes(self, chunk: Any) -> None:
+        from protocol.codec import ProtocolError
+
+        shapes = {k: tuple(v.shape[1:]) for k, v in chunk.obs.items()}
+        if shapes != self.obs_shapes or chunk.actions.shape[1] != self.action_dim:
+            raise ProtocolError(
+                f"chunk from actor {chunk.actor_id} has obs {shapes} and {chunk.actions.shape[1]} action "
+                f"dims; this learner's env config gives {self.obs_shapes} and {self.action_dim}: "
+                "start actors and learner with the same config"
+            )
+
+    def _send_acks(self) -> None:
+        from protocol.messages import ChunkAck
+
+        with self.lock:
+            if self.pending_steps > self.backlog_steps:
+                return
+            due = {a: n for a, n in self.received.items() if n > self.acked[a]}
+            self.acked.update({a: n - self.acked[a] for a, n in due.items()})
+            version = self.version
+        for actor_id, count in due.items():
+            ack = ChunkAck(actor_id=actor_id, chunks_received=count, policy_version=version)
+            self.session.put(keys.chunk_acks(self.run_id, actor_id), ack.encode())
+
+    def take(self) -> list[Any]:
+        with self.lock:
+            chunks, self.pending, self.pending_steps = self.pending, [], 0
+        return chunks
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(timeout=5)
+        self.subscriber.undeclare()
+
+
+class WeightsServer:
+    """Publishes each new version and answers queries for the newest (late actors)."""
+
+    def __init__(self, session: Any, run_id: str) -> None:
+        import zenoh
+
+        self.run_id = run_id
+        self.latest: bytes = b""
+        self.lock = threading.Lock()
+        self.publisher = session.declare_publisher(
+            keys.weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.queryable = session.declare_queryable(keys.latest_weights(run_id), complete=True)
+        self.closing = threading.Event()
+        self.thread = threading.Thread(target=self._answer, name="latest-weights", daemon=True)
+        self.thread.start()
+
+    def publish(self, policy: Any, version: int) -> None:
+        from protocol.messages import PolicyWeights
+        from protocol.policy import state_to_bytes
+
+        message = PolicyWeights(run_id=self.run_id, version=version, state=state_to_bytes(policy),
+                                architecture=dict(policy.architecture))
+        payload = message.encode()
+        with self.lock:
+            self.latest = payload
+        self.publisher.put(payload)
+
+    def _answer(self) -> None:
+        while not self.closing.is_set():
+            query = self.queryable.try_recv()
+            if query is None:
+                time.sleep(0.01)
+                continue
+            with query:  # a query must always be dropped, or its asker waits for the timeout
+                with self.lock:
+                    payload = self.latest
+                if payload:
+                    query.reply(keys.latest_weights(self.run_id), payload)
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(timeout=5)
+        self.queryable.undeclare()
+        self.publisher.undeclare()
