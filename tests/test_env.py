@@ -264,3 +264,45 @@ def test_gymnasium_make_from_a_fresh_interpreter():
 def test_robot_assets_dir_that_lacks_the_models_is_named(tmp_path):
     with pytest.raises(ConfigError, match="ur10e.xml"):
         ReachGraspEnv(robot_assets_dir=str(tmp_path))
+
+
+def test_ee_delta_moves_the_pinch_point_as_commanded_and_keeps_the_tool_down():
+    env = ReachGraspEnv(control="ee_delta", camera=False, **SMALL)
+    env.reset(seed=0)
+    for _ in range(5):  # let the servos settle
+        env.step(np.zeros(4))
+    for axis in range(3):
+        action = np.zeros(4)
+        action[axis] = -1.0 if axis == 2 else 1.0
+        for _ in range(4):  # get going: the arm has inertia
+            env.step(action)
+        start = env.pinch_position()
+        for _ in range(8):
+            env.step(action)
+        moved = env.pinch_position() - start
+        # Full action: up to ee_step_m per step once moving (less where a joint is at vmax).
+        assert 0.5 * 8 * env.cfg.ee_step_m < abs(moved[axis]) < 1.1 * 8 * env.cfg.ee_step_m, (axis, moved)
+        assert np.sign(moved[axis]) == action[axis]
+        assert np.delete(np.abs(moved), axis).max() < 0.3 * abs(moved[axis])
+    tool_z = env.data.site_xmat[env.pinch].reshape(3, 3)[:, 2]
+    assert tool_z[2] < -0.99
+
+
+def test_joint_velocity_action_turns_the_joint_at_the_servo_speed():
+    env = ReachGraspEnv(camera=False, **SMALL)
+    env.reset(seed=0)
+    q0 = env.data.qpos[env.arm_qpos[0]]
+    action = np.zeros(7)
+    action[0] = 1.0
+    for _ in range(20):
+        env.step(action)
+    speed = (env.data.qpos[env.arm_qpos[0]] - q0) / (20 * env.cfg.control_period_s)
+    # target = q + a vmax dt: the kp 5000 / kv 500 servo settles at kp/kv * dt * vmax
+    assert speed == pytest.approx(robot.VMAX[0] * env.cfg.control_period_s * robot.SERVO_KP / robot.SERVO_KV, rel=0.15)
+
+
+def test_render_mode_rgb_array_shows_the_scene():
+    env = ReachGraspEnv(render_mode="rgb_array", **SMALL)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8 and frame.std() > 10
