@@ -1,0 +1,302 @@
+"""Fault report: a run of several minutes with faults injected on a schedule.
+
+It starts ``gcrl launch --no-live`` on a small CPU config with the hub on a known port,
+watches every process's Stats, liveliness and EpisodeReports over Zenoh, and injects, in
+turn: SIGKILL of an actor, of the detector, of the learner; SIGSTOP of an actor (the
+launcher must notice the hang within ``zenoh.lease_s`` and kill and restart it; SIGCONT
+follows in case it did not); and a burst of malformed messages on every key
+(benchmarks/fuzz_stress.py). Each fault counts as survived when the role came back and
+the run went on (named below). At the end it stops the run with Ctrl-C and prints:
+
+* faults injected / survived;
+* chunks accepted by the learner vs used in updates (dropped stale, and what was
+  still waiting in a batch when a learner died or the run stopped), summed over every
+  learner process of the run;
+* episodes the actors finished (EpisodeReports) vs complete episodes in the MCAP
+  archive (protocol.archive.reader), and episodes cut off by a kill;
+* bad messages sent vs rejected (counted by name by their receivers).
+
+    python benchmarks/faults.py --minutes 4 --json faults.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = [
+    "env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.control='ee_delta'",
+    "actors.envs_per_actor=1", "actors.chunk_steps=32", "actors.mask_sync='latest'", "actors.count=2",
+    "actors.mask_timeout_s=0.5", "learner.steps_per_update=128", "learner.minibatch_size=64",
+    "learner.epochs=1", "learner.hidden=32", "learner.checkpoint_interval_s=5", "learner.stats_interval_s=1",
+    "detector.backend='oracle'", "detector.stats_interval_s=1", "archive.rotate_episodes=20",
+    "zenoh.lease_s=3.0", "run.total_steps=100000000",
+]
+
+
+class Observer:
+    """Stats of every process incarnation (keyed by pid), liveliness, EpisodeReports."""
+
+    def __init__(self, session: Any, run_id: str) -> None:
+        from protocol import keys
+
+        self.lock = threading.Lock()
+        self.stats: dict[tuple[str, str, int], dict[str, float]] = {}
+        self.episodes: Counter[int] = Counter()
+        self.bad_episode_reports = 0
+        self.subs = [
+            session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
+            session.declare_subscriber(keys.episodes(run_id, "*"), self._on_episode),
+        ]
+
+    def _on_stats(self, sample: Any) -> None:
+        from protocol.messages import Stats
+
+        try:
+            s = Stats.decode(sample.payload.to_bytes())
+        except ValueError:
+            return  # the fuzz burst's garbage (only malformed ones are sent); fuzz_stress counts it
+        with self.lock:
+            self.stats[(s.role, s.name, s.pid)] = dict(s.figures)
+
+    def _on_episode(self, sample: Any) -> None:
+        from protocol.messages import EpisodeReport
+
+        try:
+            report = EpisodeReport.decode(sample.payload.to_bytes())
+        except ValueError:
+            with self.lock:
+                self.bad_episode_reports += 1
+            return
+        with self.lock:
+            self.episodes[report.summary.actor_id] += 1
+
+    def figure(self, role: str, name: str, key: str, pid: int | None = None) -> float:
+        """The figure of the given incarnation (default: the one reporting most recently)."""
+        with self.lock:
+            items = [(p, f) for (r, n, p), f in self.stats.items() if r == role and n == name]
+        if pid is not None:
+            items = [(p, f) for p, f in items if p == pid]
+        return float(items[-1][1].get(key, 0.0)) if items else 0.0
+
+    def summed(self, role: str, name: str, key: str) -> float:
+        with self.lock:
+            return sum(f.get(key, 0.0) for (r, n, _), f in self.stats.items() if r == role and n == name)
+
+    def largest(self, role: str, name: str, key: str) -> float:
+        with self.lock:
+            return max((f.get(key, 0.0) for (r, n, _), f in self.stats.items() if r == role and n == name),
+                       default=0.0)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.25)
+    return False
+
+
+def processes(run_dir: Path) -> dict[str, dict]:
+    for _ in range(50):
+        try:
+            table = json.loads((run_dir / "processes.json").read_text())
+            return {p["name"]: p for p in table["processes"]}
+        except (OSError, ValueError):
+            time.sleep(0.1)
+    raise RuntimeError(f"{run_dir}/processes.json never appeared: did gcrl launch start?")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def restarted(run_dir: Path, name: str, before: int) -> Callable[[], bool]:
+    return lambda: processes(run_dir)[name]["restarts"] > before
+
+
+def kill_and_recover(run_dir: Path, obs: Observer, name: str, role: str, progress_key: str,
+                     sig: int = signal.SIGKILL, recover_s: float = 120.0) -> dict[str, Any]:
+    """Send ``sig`` to ``name``; survived when the launcher restarted it and its new
+    incarnation reports progress (``progress_key`` above zero)."""
+    table = processes(run_dir)[name]
+    pid, restarts = table["pid"], table["restarts"]
+    injected = time.monotonic()
+    os.kill(pid, sig)
+    noticed = wait_until(restarted(run_dir, name, restarts), 60.0)
+    noticed_s = time.monotonic() - injected
+    if sig == signal.SIGSTOP:
+        try:
+            os.kill(pid, signal.SIGCONT)  # in case the launcher never noticed: let it go on
+        except ProcessLookupError:
+            pass
+    new_pid = processes(run_dir)[name]["pid"]
+    recovered = noticed and wait_until(lambda: obs.figure(role, name, progress_key, pid=new_pid) > 0, recover_s)
+    return {"noticed_s": round(noticed_s, 1), "survived": bool(recovered), "new_pid": new_pid}
+
+
+def learner_flow(obs: Observer) -> dict[str, float]:
+    """Chunk counts summed over every learner process of the run."""
+    s = {k: obs.summed("learner", "learner", k) for k in
+         ("chunks_received", "chunks_used", "chunks_dropped", "chunks_rejected")}
+    s["version"] = obs.largest("learner", "learner", "version")  # a resumed learner goes on counting
+    s["chunks_pending_or_lost_in_kill"] = s["chunks_received"] - s["chunks_used"] - s["chunks_dropped"]
+    return s
+
+
+def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from fuzz_stress import fuzz
+
+    from protocol.archive.reader import read_infos
+    from protocol.config import ZenohConfig
+    from protocol.session import open_session
+
+    run_id, run_dir, port = "faults", workdir / "faults", free_port()
+    duration = minutes * 60.0
+    args = [sys.executable, "-m", "deploy.cli", "launch", config, "--no-live"]
+    for item in SMALL + [f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
+                         f"run.time_budget_s={duration + 600:.0f}"]:
+        args += ["--set", item]
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+    launcher_log = open(workdir / "launcher.out", "w")
+    launcher = subprocess.Popen(args, cwd=ROOT, env=env, stdout=launcher_log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    time.sleep(2.0)
+    session = open_session(ZenohConfig(), listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    obs = Observer(session, run_id)
+    faults: dict[str, dict[str, Any]] = {}
+    bad: dict[str, Any] = {}
+    try:
+        if not wait_until(lambda: obs.figure("learner", "learner", "version") >= 1, 240):
+            raise RuntimeError(f"the run did not start training; see {run_dir}/logs")
+        start = time.monotonic()
+
+        def at(fraction: float) -> None:
+            time.sleep(max(0.0, start + fraction * duration - time.monotonic()))
+
+        at(0.10)
+        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL actor0", flush=True)
+        faults["kill_actor"] = kill_and_recover(run_dir, obs, "actor0", "actor", "chunks_sent")
+        at(0.27)
+        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL detector", flush=True)
+        faults["kill_detector"] = kill_and_recover(run_dir, obs, "detector", "detector", "total_served")
+        at(0.44)
+        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL learner", flush=True)
+        version_before = obs.figure("learner", "learner", "version")
+        faults["kill_learner"] = kill_and_recover(run_dir, obs, "learner", "learner", "update")
+        new_pid = faults["kill_learner"]["new_pid"]
+        # The new learner resumed from its checkpoint and both actors' chunks reach it again.
+        faults["kill_learner"]["survived"] &= wait_until(
+            lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) > 0
+                        for a in (0, 1)), 90)
+        faults["kill_learner"]["version_before"] = version_before
+        at(0.62)
+        print(f"[{time.monotonic() - start:4.0f} s] SIGSTOP actor1", flush=True)
+        faults["stop_actor"] = kill_and_recover(run_dir, obs, "actor1", "actor", "chunks_sent", sig=signal.SIGSTOP)
+        at(0.80)
+        print(f"[{time.monotonic() - start:4.0f} s] burst of bad messages (10 s)", flush=True)
+        bad = fuzz(session, run_id, 10.0, seed=7)
+        faults["bad_burst"] = {"survived": bool(bad["all_malformed_counted"] and bad["learner_kept_updating"]
+                                                and bad["detector_kept_serving"])}
+        at(1.0)
+        end_flow = learner_flow(obs)
+    finally:
+        os.killpg(launcher.pid, signal.SIGINT)
+        try:
+            launcher.wait(120)
+        except subprocess.TimeoutExpired:
+            os.killpg(launcher.pid, signal.SIGKILL)
+            launcher.wait()
+        time.sleep(1.0)
+        obs.close()
+        session.close()
+    flow = learner_flow(obs)  # with the final stats of the stopped learner
+    if flow["chunks_received"] < end_flow["chunks_received"]:
+        flow = end_flow
+    complete = read_infos(run_dir)
+    everything = read_infos(run_dir, include_incomplete=True)
+    table = processes(run_dir)
+    # A malformed control message is counted by every role that hears it: count receptions.
+    receivers = [k[9:] for k in bad if k.startswith("expected_")]
+    expected = sum(bad[f"expected_{k}"] for k in receivers)
+    rejected = sum(min(bad[f"counted_{k}"], bad[f"expected_{k}"]) for k in receivers)
+    launcher_out = (workdir / "launcher.out").read_text()
+    stats_line = re.search(r"the launcher ignored (\d+) malformed stats messages", launcher_out)
+    by_actor_archived = Counter(info.actor_id for info in complete)
+    report: dict[str, Any] = {
+        "minutes": minutes,
+        "faults_injected": len(faults),
+        "faults_survived": sum(bool(f["survived"]) for f in faults.values()),
+        **{f"{name}_survived": bool(f["survived"]) for name, f in faults.items()},
+        **{f"{name}_noticed_s": f["noticed_s"] for name, f in faults.items() if "noticed_s" in f},
+        "restarts_total": sum(p["restarts"] for p in table.values()),
+        "learner_last_version": flow["version"],
+        "chunks_accepted": flow["chunks_received"], "chunks_used": flow["chunks_used"],
+        "chunks_dropped_stale": flow["chunks_dropped"], "chunks_rejected": flow["chunks_rejected"],
+        "chunks_pending_or_lost_in_kill": flow["chunks_pending_or_lost_in_kill"],
+        "episodes_finished": sum(obs.episodes.values()),
+        "episodes_archived": len(complete),
+        "episodes_cut_off_in_archive": len(everything) - len(complete),
+        **{f"episodes_finished_actor{a}": obs.episodes[a] for a in sorted(obs.episodes)},
+        **{f"episodes_archived_actor{a}": by_actor_archived[a] for a in sorted(obs.episodes)},
+        "bad_messages_sent": bad.get("sent_total", 0),
+        "bad_receptions_to_count": expected,
+        "bad_receptions_counted": rejected,
+        "bad_mask_requests_sent": bad.get("sent_mask_malformed", 0),
+        "bad_mask_requests_refused_bad_request": bad.get("reply_mask_malformed_to_bad_request", 0),
+        "bad_stats_sent": bad.get("sent_stats", 0),
+        "bad_stats_counted_by_launcher": int(stats_line.group(1)) if stats_line else 0,
+        "bad_episode_reports_sent": bad.get("sent_episodes", 0),
+        "bad_episode_reports_counted_here": obs.bad_episode_reports,
+        "launcher_exit_code": launcher.returncode,
+    }
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=4.0, help="length of the faulted run (default 4)")
+    parser.add_argument("--config", default=str(ROOT / "deploy/configs/local.toml"))
+    parser.add_argument("--dir", help="keep the run here (default: a temporary directory)")
+    parser.add_argument("--json", metavar="PATH", help="write the report as one flat JSON object")
+    args = parser.parse_args(argv)
+    if args.dir:
+        workdir = Path(args.dir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        report = run_report(args.minutes, args.config, workdir)
+    else:
+        with tempfile.TemporaryDirectory(prefix="gcrl-faults-") as tmp:
+            report = run_report(args.minutes, args.config, Path(tmp))
+    width = max(len(k) for k in report)
+    print("\nfault report")
+    for key, value in report.items():
+        print(f"  {key:<{width}}  {value}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0 if report["faults_survived"] == report["faults_injected"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
