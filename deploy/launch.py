@@ -96,6 +96,8 @@ class Launcher:
         control = session.declare_publisher(keys.control(self.config.run.id))
         previous = signal.getsignal(signal.SIGTERM)
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        # A shell starts background jobs with SIGINT ignored; Ctrl-C / kill -INT must still stop us.
+        previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
         start = time.monotonic()
         code = 0
         try:
@@ -112,6 +114,7 @@ class Launcher:
             self._stop_all(control)
             self._write_process_table()
             signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGINT, previous_int)
             monitor.close()
             session.close()
         self._event(f"run ended ({self.stop_reason}); metrics: {os.path.join(self.run_dir, 'metrics.csv')}; "
