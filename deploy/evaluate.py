@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import queue
 import signal
@@ -40,61 +39,6 @@ from protocol.configuration import ConfigError
 
 log = logging.getLogger("gcrl.eval")
 REAL_DETECTORS = ("grounding_dino", "owlvit")
-Z95 = 1.959963984540054
-
-
-# --- statistics -----------------------------------------------------------------------
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (0, 1 when there are no trials)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denominator = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denominator
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def rate(successes: int, n: int) -> dict[str, float]:
-    low, high = wilson_interval(successes, n)
-    return {"rate": successes / n if n else float("nan"), "ci_low": low, "ci_high": high, "n": n}
-
-
-def summarize(episodes: list[Any]) -> dict[str, Any]:
-    """Both success criteria (overall and per goal), return, length, detector outcomes."""
-    def block(group: list[Any]) -> dict[str, Any]:
-        n = len(group)
-        return {
-            "episodes": n,
-            "success": rate(sum(e.success for e in group), n),
-            "touched": rate(sum(e.touched for e in group), n),
-            "episode_return": sum(e.episode_return for e in group) / n if n else float("nan"),
-            "episode_length": sum(e.length for e in group) / n if n else float("nan"),
-        }
-
-    result = block(episodes)
-    result["per_goal"] = {g: block([e for e in episodes if e.goal == g]) for g in sorted({e.goal for e in episodes})}
-    on_goal = sum(e.detector_on_goal for e in episodes)
-    on_distractor = sum(e.detector_on_distractor for e in episodes)
-    missing = sum(e.detector_missing for e in episodes)
-    judged = on_goal + on_distractor + missing
-    failures = [e for e in episodes if not e.touched]
-
-    def mostly_on_goal(e: Any) -> bool:
-        seen = e.detector_on_goal + e.detector_on_distractor + e.detector_missing
-        return seen > 0 and e.detector_on_goal / seen >= 0.5
-
-    result["detector"] = {
-        "replies_judged": judged,
-        "on_goal": on_goal / judged if judged else float("nan"),
-        "on_distractor": on_distractor / judged if judged else float("nan"),
-        "missing": missing / judged if judged else float("nan"),
-        "failures": len(failures),
-        "failures_detector_on_goal": sum(mostly_on_goal(e) for e in failures),
-        "failures_detector_wrong": sum(not mostly_on_goal(e) for e in failures),
-        "mask_timeouts": sum(e.mask_timeouts for e in episodes),
-    }
-    return result
 
 
 # --- the evaluation's config -------------------------------------------------------------
@@ -237,6 +181,7 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
     from deploy.launch import free_port
     from deploy.processes import ManagedProcess
     from protocol import keys
+    from protocol.codec import ProtocolError
     from protocol.messages import Control, EpisodeReport
     from protocol.session import open_session
 
@@ -285,7 +230,11 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
                 payload = None
             now = time.monotonic()
             if payload is not None:
-                summary = EpisodeReport.decode(payload).summary
+                try:
+                    summary = EpisodeReport.decode(payload).summary
+                except ProtocolError as exc:
+                    log.warning("ignored a malformed episode report: %s", exc)
+                    continue
                 k, i = summary.actor_id, summary.env_id
                 if 0 <= k < actors and 0 <= i < envs and summary.episode < targets[k][i] and summary.eval:
                     kept[(k, i, summary.episode)] = summary
@@ -352,6 +301,7 @@ def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = No
              episodes: int = 100, deterministic: bool = False, actors: int = 2, overrides: list[str] | None = None,
              out_dir: str | None = None, timeout_s: float = 0.0, progress: Any = None) -> dict[str, Any]:
     """Evaluate a checkpoint -> the result dict (also written to ``<eval dir>/result.json``)."""
+    from deploy.report import summarize
     from protocol.configuration import to_dict
     from protocol.policy import state_to_bytes
 

@@ -1,5 +1,8 @@
 """``gcrl report RUNS... [--out DIR]``: the paper's figure and tables from run directories.
 
+(It also holds the statistics of a single evaluation that ``gcrl eval`` prints: Wilson
+intervals and the per-goal / detector-outcome summary of a list of episodes.)
+
 RUNS are run directories, or directories holding them (an experiment's output dir).
 Runs are grouped by the experiment's mode (``experiment_run.json``) or, for runs started
 by hand, by goal conditioning read from their config; seeds are the runs of a group.
@@ -94,7 +97,61 @@ def load_run(path: Path) -> dict[str, Any]:
             "metrics": read_metrics(path / "metrics.csv"), "evals": evals, "mark": mark}
 
 
-# --- statistics -----------------------------------------------------------------------
+# --- statistics of one evaluation (what gcrl eval prints) -------------------------------
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (0, 1 when there are no trials)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denominator = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate(successes: int, n: int) -> dict[str, float]:
+    low, high = wilson_interval(successes, n)
+    return {"rate": successes / n if n else float("nan"), "ci_low": low, "ci_high": high, "n": n}
+
+
+def summarize(episodes: list[Any]) -> dict[str, Any]:
+    """Both success criteria (overall and per goal), return, length, detector outcomes."""
+    def block(group: list[Any]) -> dict[str, Any]:
+        n = len(group)
+        return {
+            "episodes": n,
+            "success": rate(sum(e.success for e in group), n),
+            "touched": rate(sum(e.touched for e in group), n),
+            "episode_return": sum(e.episode_return for e in group) / n if n else float("nan"),
+            "episode_length": sum(e.length for e in group) / n if n else float("nan"),
+        }
+
+    result = block(episodes)
+    result["per_goal"] = {g: block([e for e in episodes if e.goal == g]) for g in sorted({e.goal for e in episodes})}
+    on_goal = sum(e.detector_on_goal for e in episodes)
+    on_distractor = sum(e.detector_on_distractor for e in episodes)
+    missing = sum(e.detector_missing for e in episodes)
+    judged = on_goal + on_distractor + missing
+    failures = [e for e in episodes if not e.touched]
+
+    def mostly_on_goal(e: Any) -> bool:
+        seen = e.detector_on_goal + e.detector_on_distractor + e.detector_missing
+        return seen > 0 and e.detector_on_goal / seen >= 0.5
+
+    result["detector"] = {
+        "replies_judged": judged,
+        "on_goal": on_goal / judged if judged else float("nan"),
+        "on_distractor": on_distractor / judged if judged else float("nan"),
+        "missing": missing / judged if judged else float("nan"),
+        "failures": len(failures),
+        "failures_detector_on_goal": sum(mostly_on_goal(e) for e in failures),
+        "failures_detector_wrong": sum(not mostly_on_goal(e) for e in failures),
+        "mask_timeouts": sum(e.mask_timeouts for e in episodes),
+    }
+    return result
+
+
+# --- statistics over seeds -------------------------------------------------------------
 def mean_se(values: list[float]) -> tuple[float, float, int]:
     """Mean and standard error (sample std / sqrt n; NaN for one value) of finite values."""
     v = np.array([x for x in values if x is not None and math.isfinite(x)], float)

@@ -15,8 +15,15 @@ from pathlib import Path
 
 import pytest
 
-from deploy.evaluate import EvalError, evaluate, summarize, wilson_interval
-from deploy.report import aggregate_curves, make_report, mean_se, read_metrics
+from deploy.evaluate import EvalError, evaluate
+from deploy.report import (
+    aggregate_curves,
+    make_report,
+    mean_se,
+    read_metrics,
+    summarize,
+    wilson_interval,
+)
 from protocol.config import OOD_OBJECTS
 from protocol.messages import EpisodeSummary
 
