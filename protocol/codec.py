@@ -246,12 +246,12 @@ def _check(value: Any, tp: Any, where: str) -> Any:
             raise ProtocolError(f"{where} must be {tp.__name__}, got {type(value).__name__}")
         if tp is str:
             try:
-                value.encode("utf-8")
+                str(value).encode("utf-8")
             except UnicodeEncodeError:
                 raise ProtocolError(f"{where} is not valid text (lone surrogate characters)") from None
         if tp is float:
             try:
-                return float(value)
+                return float(value)  # type: ignore[arg-type]
             except OverflowError:
                 raise ProtocolError(f"{where} = {value} is too large for a float") from None
         return value
@@ -283,7 +283,7 @@ def _check(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ProtocolError(f"{where} must be an object, got {type(value).__name__}")
-        hints = _hints(tp)
+        hints = _hints(tp)  # type: ignore[arg-type]
         names = {f.name for f in dataclasses.fields(tp)}
         extra = set(value) - names
         if extra:
@@ -292,12 +292,12 @@ def _check(value: Any, tp: Any, where: str) -> Any:
                    and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
         if missing:
             raise ProtocolError(f"{where} is missing fields {missing}")
-        return tp(**{k: _check(v, hints[k], f"{where}.{k}") for k, v in value.items()})
+        return tp(**{k: _check(v, hints[k], f"{where}.{k}") for k, v in value.items()})  # type: ignore[operator]
     raise ProtocolError(f"{where}: unsupported field type {tp!r}")
 
 
 def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> M:
-    hints = _hints(cls)
+    hints = _hints(cls)  # type: ignore[arg-type]
     kwargs: dict[str, Any] = {}
     dict_fields = {f.name: f for f in dataclasses.fields(cls) if "arrays" in f.metadata}  # type: ignore[arg-type]
     binary_fields = {

@@ -56,7 +56,7 @@ class GoalConditionedPolicy(nn.Module):
             flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
         # Channels-last conv weights run the CNN about 10-15% faster on CPU (measured in
         # benchmarks/ppo_update.py); the values, state dict keys and shapes are unchanged.
-        self.cnn.to(memory_format=torch.channels_last)
+        self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
         self.vector_head = nn.Sequential(nn.Linear(vector_size, vector_features), nn.ReLU())
@@ -65,8 +65,9 @@ class GoalConditionedPolicy(nn.Module):
         self.value_head = _mlp(features, hidden, 1)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
         # Small initial actions, as SB3 initialises its action head.
-        nn.init.orthogonal_(self.policy_head[-1].weight, gain=0.01)
-        nn.init.zeros_(self.policy_head[-1].bias)
+        last_layer: nn.Linear = self.policy_head[-1]  # type: ignore[assignment]
+        nn.init.orthogonal_(last_layer.weight, gain=0.01)
+        nn.init.zeros_(last_layer.bias)
 
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         images = torch.cat([obs[k].float() / 255.0 for k in self.image_keys], dim=1)
