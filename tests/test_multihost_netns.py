@@ -168,7 +168,7 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
             return probe.figure("learner", f"chunks_received/actor{i}")
 
         try:
-            wait_for(lambda: received(0) >= 3 and received(1) >= 3 and probe.figure("learner", "version") >= 2,
+            wait_for(lambda: received(0) >= 3 and received(1) >= 3 and probe.figure("learner", "version") >= 3,
                      90, "both actors' chunks to reach the learner and two updates")
         except AssertionError:
             pytest.fail(f"training did not start across namespaces:\n{dump()}")
@@ -176,10 +176,14 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
         # Cut actor1's host off for 10 s: actor0 must keep going meanwhile.
         before_cut = {i: received(i) for i in (0, 1)}
         hosts.set_link("cpu1", up=False)
-        time.sleep(10.0)
+        timeline = []  # (s since the cut, actor0's chunks, actor1's chunks, learner version)
+        for second in range(10):
+            time.sleep(1.0)
+            timeline.append((second + 1, received(0), received(1), probe.figure("learner", "version")))
         during = {i: received(i) for i in (0, 1)}
         hosts.set_link("cpu1", up=True)
-        assert during[0] > before_cut[0], "actor0 stopped while actor1's link was down"
+        print("during the cut (s, actor0 chunks, actor1 chunks, version):", timeline)
+        assert during[0] > before_cut[0], f"actor0 stopped while actor1's link was down: {timeline}\n{dump()}"
         restored_from = during[1]
         try:
             wait_for(lambda: received(1) >= restored_from + 3, 40, "actor1's chunks to flow again after restore")
