@@ -155,12 +155,16 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=2, help="epochs per update (paper: 10)")
     parser.add_argument("--hidden", type=int, default=512, help="head width (paper: 512)")
     parser.add_argument("--repeats", type=int, default=5, help="alternating runs of each; the fastest reported")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (0: torch's default); 1 is steadier on a loaded machine")
     parser.add_argument("--device", default="auto", help="'auto' (CUDA when present), 'cpu' or 'cuda'")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as one flat JSON object")
     args = parser.parse_args()
     if args.steps % CHUNK_STEPS:
         parser.error(f"--steps must be a multiple of {CHUNK_STEPS} (the chunk size)")
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if args.device == "auto" else args.device))
     env = EnvConfig(image_size=args.image_size, goal_mode="mask")

@@ -172,8 +172,9 @@ def ppo_update(
     # Whole minibatches only (a 1-sample minibatch cannot standardise its advantages);
     # a fresh permutation each epoch still visits every sample.
     n_minibatches = n_samples // minibatch_size
-    sums = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-                             "ratio_clamped_fraction", "grad_norm")}
+    names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
+             "ratio_clamped_fraction", "grad_norm")
+    totals = torch.zeros(len(names), device=batch.actions.device)  # summed on the device: no sync per step
     gradient_steps = 0
     policy.train()
     for _epoch in range(cfg.epochs):
@@ -205,16 +206,16 @@ def ppo_update(
             optimizer.step()
 
             with torch.no_grad():
-                sums["policy_loss"] += policy_loss.item()
-                sums["value_loss"] += value_loss.item()
-                sums["entropy"] += -entropy_loss.item()
-                sums["approx_kl"] += ((ratio - 1) - log_ratio).mean().item()
-                sums["clip_fraction"] += ((ratio - 1).abs() > clip_range).float().mean().item()
-                sums["ratio_clamped_fraction"] += (ratio != clamped_ratio).float().mean().item()
-                sums["grad_norm"] += float(grad_norm)
+                totals += torch.stack([
+                    policy_loss, value_loss, -entropy_loss,
+                    ((ratio - 1) - log_ratio).mean(),  # approx KL, the low-variance estimator
+                    ((ratio - 1).abs() > clip_range).float().mean(),
+                    (ratio != clamped_ratio).float().mean(),
+                    grad_norm.to(totals.device),
+                ])
             gradient_steps += 1
 
-    metrics = {key: total / max(gradient_steps, 1) for key, total in sums.items()}
+    metrics = dict(zip(names, (totals / max(gradient_steps, 1)).tolist()))
     metrics.update(
         explained_variance=explained_variance(batch.values, batch.returns),
         learning_rate=learning_rate,

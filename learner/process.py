@@ -70,6 +70,8 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
     cfg, run_id, run_dir = config.learner, config.run.id, config.run_dir
     os.makedirs(run_dir, exist_ok=True)
     torch.manual_seed(config.run.seed)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     device = pick_device(cfg.device)
     policy = build_policy(observation_shapes(config.env), action_dim(config.env), cfg).to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)

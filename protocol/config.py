@@ -230,6 +230,9 @@ class LearnerConfig:
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
     checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
     stats_interval_s: float = setting(2.0, "Seconds between published stats.")
+    torch_threads: int = setting(
+        0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors."
+    )
     waiting_log_s: float = setting(10.0, "Log 'waiting for actors' (and say so in stats) after this long without a chunk.")
 
 

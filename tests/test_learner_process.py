@@ -156,7 +156,7 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         "env.image_size=36", "env.control='ee_delta'",
         "learner.steps_per_update=64", "learner.minibatch_size=32", "learner.epochs=1",
         "learner.hidden=32", "learner.max_policy_lag=1", "learner.stats_interval_s=0.3",
-        "learner.waiting_log_s=1",
+        "learner.waiting_log_s=1", "learner.torch_threads=1",
         f"zenoh.connect=['tcp/127.0.0.1:{port}']", "zenoh.gossip_scouting=false",
     ])
     spawn = multiprocessing.get_context("spawn")

@@ -13,6 +13,9 @@ from protocol.messages import TrajectoryChunk
 from protocol.policy import build_policy
 from protocol.spaces import action_dim, observation_shapes
 
+# One thread: these nets are tiny, and on a shared, loaded machine torch's thread pool spins
+# against other processes and makes the tests many times slower.
+torch.set_num_threads(1)
 ENV = EnvConfig(image_size=36, control="ee_delta")
 SHAPES = observation_shapes(ENV)
 ACTION_DIM = action_dim(ENV)
