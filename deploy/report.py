@@ -92,7 +92,12 @@ def load_run(path: Path) -> dict[str, Any]:
     config = read_toml(path / "config.toml") if (path / "config.toml").is_file() else {}
     mark = json.loads((path / "experiment_run.json").read_text()) if (path / "experiment_run.json").is_file() else {}
     kind = goal_kind(config)
-    evals = [json.loads(p.read_text()) for p in sorted(path.glob("eval/*/result.json"))]
+    evals = []
+    for result in sorted(path.glob("eval/*/result.json")):
+        evaluation = json.loads(result.read_text())
+        settings = result.parent / "eval_config.json"  # for the detector's error settings in the caption
+        evaluation["detector_config"] = json.loads(settings.read_text()).get("detector", {}) if settings.is_file() else {}
+        evals.append(evaluation)
     return {"path": path, "kind": kind, "group": mark.get("group", kind), "seed": config.get("run", {}).get("seed", 0),
             "metrics": read_metrics(path / "metrics.csv"), "evals": evals, "mark": mark}
 
@@ -216,7 +221,7 @@ def fmt(c: dict[str, Any]) -> str:
     if c["seeds"] == 0:
         return "-"
     se = f" ± {c['se']:.2f}" if math.isfinite(c["se"]) else ""
-    return f"{c['mean']:.2f}{se} (best {c['best']:.2f}, {c['seeds']} seeds)"
+    return f"{c['mean']:.2f}{se} (best {c['best']:.2f}, {c['seeds']} seed{'s' if c['seeds'] > 1 else ''})"
 
 
 # --- tables -----------------------------------------------------------------------------
@@ -341,9 +346,15 @@ def make_report(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
     t2, rows2 = table2(groups)
     backends = sorted({e["detector_backend"] for r in runs for e in r["evals"]
                        if e["mask_source"] == "detector" and e["detector_backend"]})
+    noise = sorted({(d.get("miss_prob"), d.get("confusion_prob_per_distractor"), d.get("jitter_frac"))
+                    for r in runs for e in r["evals"] for d in [e.get("detector_config", {})]
+                    if e["detector_backend"] == "noisy_oracle" and d})
+    noise_text = "; ".join(f"miss {m}, confusion {c} per visible distractor, jitter {j} of the box size"
+                           for m, c, j in noise)
     stand_in = ("Detector masks come from the **noisy oracle** (ground-truth boxes with misses, confusion with "
-                "distractors and jitter), standing in for G.DINO, which cannot run on this machine; "
-                "the paper's detector rows used G.DINO.") if "noisy_oracle" in backends else (
+                f"distractors and jitter{': ' + noise_text if noise_text else ''}), standing in for G.DINO, "
+                "which cannot run on this machine; the paper's detector rows used G.DINO."
+                ) if "noisy_oracle" in backends else (
                 f"Detector masks from {', '.join(backends) or 'no detector'}.")
     listing = ["| run | group | seed | env steps trained | train s | evaluations |", "|---|---|---|---|---|---|"]
     for r in runs:
