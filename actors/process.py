@@ -68,6 +68,7 @@ class Actor:
         self.chunks_written_off = 0  # unacknowledged when the learner came back in reach: lost on the way
         self._learner_present: bool | None = None
         self._learner_back = False  # set by Zenoh's thread, handled on the acting thread
+        self._learner_checked = 0.0
         self._declare(session)
         self.masks = self._mask_exchange()
         self.writer = self._archive_writer()
@@ -116,10 +117,24 @@ class Actor:
 
     def _write_off_lost_chunks(self) -> None:
         """Chunks sent while the learner was out of reach (a cut link) went nowhere and will
-        never be acknowledged: once it is back, stop waiting for them (and count them)."""
-        if not self._learner_back:
+        never be acknowledged: once it is back and serving weights, stop waiting for them
+        (and count them). A restarted learner (new learner_id) resets the counts itself."""
+        if not self._learner_back or time.monotonic() - self._learner_checked < 0.5:
             return
+        self._learner_checked = time.monotonic()
+        latest = None
+        for reply in self.session.get(keys.latest_weights(self.config.run.id), timeout=1.0):
+            if reply.ok is not None:
+                try:
+                    latest = PolicyWeights.decode(reply.ok.payload.to_bytes())
+                except ValueError:
+                    self._count_bad("weights")
+        if latest is None:
+            return  # its token is back but it does not serve weights yet: still starting
         self._learner_back = False
+        if latest.learner_id != self.learner_id:
+            self._pending_weights = latest
+            return
         lost = max(self._unacknowledged(), 0)
         if lost:
             self.chunks_written_off += lost
