@@ -29,8 +29,9 @@ class ChunkInbox:
     """
 
     def __init__(self, session: Any, run_id: str, backlog_steps: int,
-                 obs_shapes: dict[str, tuple[int, ...]], action_dim: int) -> None:
+                 obs_shapes: dict[str, tuple[int, ...]], action_dim: int, learner_id: str = "") -> None:
         self.session, self.run_id, self.backlog_steps = session, run_id, backlog_steps
+        self.learner_id = learner_id
         self.obs_shapes, self.action_dim = obs_shapes, action_dim
         self.raw: queue.Queue[bytes] = queue.Queue()
         self.lock = threading.Lock()
@@ -106,7 +107,8 @@ class ChunkInbox:
             self.acked.update({a: n - self.acked[a] for a, n in due.items()})
             version = self.version
         for actor_id, count in due.items():
-            ack = ChunkAck(actor_id=actor_id, chunks_received=count, policy_version=version)
+            ack = ChunkAck(actor_id=actor_id, chunks_received=count, policy_version=version,
+                           learner_id=self.learner_id)
             self.session.put(keys.chunk_acks(self.run_id, actor_id), ack.encode())
 
     def take(self) -> list[Any]:
@@ -123,10 +125,10 @@ class ChunkInbox:
 class WeightsServer:
     """Publishes each new version and answers queries for the newest (late actors)."""
 
-    def __init__(self, session: Any, run_id: str) -> None:
+    def __init__(self, session: Any, run_id: str, learner_id: str = "") -> None:
         import zenoh
 
-        self.run_id = run_id
+        self.run_id, self.learner_id = run_id, learner_id
         self.latest: bytes = b""
         self.lock = threading.Lock()
         self.publisher = session.declare_publisher(
@@ -142,6 +144,7 @@ class WeightsServer:
         from protocol.policy import state_to_bytes
 
         message = PolicyWeights(run_id=self.run_id, version=version, state=state_to_bytes(policy),
+                                learner_id=self.learner_id,
                                 architecture=dict(policy.architecture))
         payload = message.encode()
         with self.lock:

@@ -23,6 +23,7 @@ import os
 import signal
 import threading
 import time
+import uuid
 from typing import Any
 
 from learner.exchange import POLL_S, ChunkInbox, WeightsServer
@@ -115,9 +116,12 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         token = session.liveliness().declare_token(keys.liveliness(run_id, "learner", "learner"))
         control_sub = session.declare_subscriber(keys.control(run_id), on_control)
         stats_pub = session.declare_publisher(keys.stats(run_id, "learner", "learner"))
-        weights = WeightsServer(session, run_id)
+        # Each learner process has its own id: actors that outlive it know a restarted
+        # learner's versions and ack counts start afresh.
+        learner_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        weights = WeightsServer(session, run_id, learner_id)
         inbox = ChunkInbox(session, run_id, cfg.steps_per_update, observation_shapes(config.env),
-                           action_dim(config.env))
+                           action_dim(config.env), learner_id)
         inbox.version = progress["version"]
         metrics = MetricsLog(run_dir)
         weights.publish(policy, progress["version"])
