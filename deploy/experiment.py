@@ -201,6 +201,13 @@ class Runner:
                     self.children.discard(child)
 
     def job(self, run: RunSpec) -> None:
+        try:
+            self._job(run)
+        except Exception as exc:  # one broken run must not hide until the whole grid ends
+            self.failures.append(f"{run.name}: {type(exc).__name__}: {exc}")
+            self.say(self.failures[-1])
+
+    def _job(self, run: RunSpec) -> None:
         status = run_status(run)
         if status != "done" and not self.stopping.is_set():
             self.say(f"{run.name}: {'resuming' if status == 'resume' else 'starting'} training")
