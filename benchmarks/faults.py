@@ -136,10 +136,15 @@ def restarted(run_dir: Path, name: str, before: int) -> Callable[[], bool]:
     return lambda: processes(run_dir)[name]["restarts"] > before
 
 
+# Progress that proves a role is back: beyond what an actor may send unacknowledged
+# (actors.max_chunks_in_flight, 4 by default), so flow control works again too.
+ENOUGH = 10
+
+
 def kill_and_recover(run_dir: Path, obs: Observer, name: str, role: str, progress_key: str,
                      sig: int = signal.SIGKILL, recover_s: float = 120.0) -> dict[str, Any]:
     """Send ``sig`` to ``name``; survived when the launcher restarted it and its new
-    incarnation reports progress (``progress_key`` above zero)."""
+    incarnation reports progress (``progress_key`` at least ENOUGH)."""
     table = processes(run_dir)[name]
     pid, restarts = table["pid"], table["restarts"]
     injected = time.monotonic()
@@ -152,7 +157,8 @@ def kill_and_recover(run_dir: Path, obs: Observer, name: str, role: str, progres
         except ProcessLookupError:
             pass
     new_pid = processes(run_dir)[name]["pid"]
-    recovered = noticed and wait_until(lambda: obs.figure(role, name, progress_key, pid=new_pid) > 0, recover_s)
+    recovered = noticed and wait_until(lambda: obs.figure(role, name, progress_key, pid=new_pid) >= ENOUGH,
+                                          recover_s)
     return {"noticed_s": round(noticed_s, 1), "survived": bool(recovered), "new_pid": new_pid}
 
 
@@ -207,9 +213,10 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
         version_before = obs.figure("learner", "learner", "version")
         faults["kill_learner"] = kill_and_recover(run_dir, obs, "learner", "learner", "update")
         new_pid = faults["kill_learner"]["new_pid"]
-        # The new learner resumed from its checkpoint and both actors' chunks reach it again.
+        # The new learner resumed from its checkpoint and both actors' chunks flow to it
+        # again, past the flow-control window (their acks from it count).
         faults["kill_learner"]["survived"] &= wait_until(
-            lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) > 0
+            lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) >= ENOUGH
                         for a in (0, 1)), 90)
         faults["kill_learner"]["version_before"] = version_before
         at(0.62)
