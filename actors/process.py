@@ -18,10 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from actors.learner_link import LearnerLink
 from protocol import keys
 from protocol.config import SystemConfig
 from protocol.configuration import add_config_arguments, config_from_args
-from protocol.messages import ChunkAck, Control, EpisodeReport, EpisodeSummary, PolicyWeights, Stats
+from protocol.messages import Control, EpisodeReport, EpisodeSummary, Stats
 
 log = logging.getLogger("gcrl.actor")
 
@@ -50,13 +51,6 @@ class Actor:
         self.envs = [ReachGraspEnv(config.env) for _ in range(self.n_envs)]
         self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
         self.policy.eval()
-        self.version = -1
-        self.learner_id: str | None = None
-        self._pending_weights: PolicyWeights | None = None
-        self._acked = 0
-        self._sent_before_learner = 0  # chunks sent to earlier learner processes
-        self.chunks_sent = 0
-        self.learner_restarts = 0
         self.detectors_alive: set[str] = set()
         self.detector_seen = False
         self.steps = 0
@@ -65,11 +59,8 @@ class Actor:
         self.recent: list[EpisodeSummary] = []
         self.bad_messages = 0
         self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
-        self.chunks_written_off = 0  # unacknowledged when the learner came back in reach: lost on the way
-        self._learner_present: bool | None = None
-        self._learner_back = False  # set by Zenoh's thread, handled on the acting thread
-        self._learner_checked = 0.0
         self._declare(session)
+        self.learner = LearnerLink(session, config.run.id, actor_id, self.name, self.policy, self._count_bad)
         self.masks = self._mask_exchange()
         self.writer = self._archive_writer()
 
@@ -79,20 +70,13 @@ class Actor:
 
         run = self.config.run.id
         self._subs = [
-            session.declare_subscriber(keys.weights(run), self._on_weights),
-            session.declare_subscriber(keys.chunk_acks(run, self.actor_id), self._on_ack),
             session.declare_subscriber(keys.control(run), self._on_control),
         ]
-        self.chunk_pub = session.declare_publisher(
-            keys.trajectories(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
-        )
         self.stats_pub = session.declare_publisher(keys.stats(run, "actor", self.name))
         self.episode_pub = session.declare_publisher(
             keys.episodes(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.token = session.liveliness().declare_token(keys.liveliness(run, "actor", self.name))
-        self._subs.append(session.liveliness().declare_subscriber(
-            keys.liveliness(run, "learner", "*"), self._on_learner_liveliness, history=True))
         if self.config.uses_detector_service:
             self._subs.append(session.liveliness().declare_subscriber(
                 keys.liveliness(run, "detector", "*"), self._on_detector_liveliness, history=True))
@@ -107,63 +91,9 @@ class Actor:
         else:
             self.detectors_alive.discard(name)
 
-    def _on_learner_liveliness(self, sample: Any) -> None:
-        import zenoh
-
-        present = sample.kind == zenoh.SampleKind.PUT
-        if present and self._learner_present is False:
-            self._learner_back = True
-        self._learner_present = present
-
-    def _write_off_lost_chunks(self) -> None:
-        """Chunks sent while the learner was out of reach (a cut link) went nowhere and will
-        never be acknowledged: once it is back and serving weights, stop waiting for them
-        (and count them). A restarted learner (new learner_id) resets the counts itself."""
-        if not self._learner_back or time.monotonic() - self._learner_checked < 0.5:
-            return
-        self._learner_checked = time.monotonic()
-        latest = None
-        for reply in self.session.get(keys.latest_weights(self.config.run.id), timeout=1.0):
-            if reply.ok is not None:
-                try:
-                    latest = PolicyWeights.decode(reply.ok.payload.to_bytes())
-                except ValueError:
-                    self._count_bad("weights")
-        if latest is None:
-            return  # its token is back but it does not serve weights yet: still starting
-        self._learner_back = False
-        if latest.learner_id != self.learner_id:
-            self._pending_weights = latest
-            return
-        lost = max(self._unacknowledged(), 0)
-        if lost:
-            self.chunks_written_off += lost
-            self._sent_before_learner += lost
-            log.warning("%s: the learner is back in reach; %d chunks sent meanwhile were lost", self.name, lost)
-
     def _count_bad(self, kind: str) -> None:
         self.bad_messages += 1
         self.bad_by_kind[kind] = self.bad_by_kind.get(kind, 0) + 1
-
-    def _on_weights(self, sample: Any) -> None:
-        try:
-            weights = PolicyWeights.decode(sample.payload.to_bytes())
-        except ValueError:
-            self._count_bad("weights")
-            return
-        if weights.run_id == self.config.run.id:
-            self._pending_weights = weights
-        else:
-            self._count_bad("weights_wrong_run")
-
-    def _on_ack(self, sample: Any) -> None:
-        try:
-            ack = ChunkAck.decode(sample.payload.to_bytes())
-        except ValueError:
-            self._count_bad("ack")
-            return
-        if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
-            self._acked = max(self._acked, ack.chunks_received)
 
     def _on_control(self, sample: Any) -> None:
         try:
@@ -193,60 +123,20 @@ class Actor:
         return RolloutWriter(directory, self.config.run.id, self.actor_id, to_dict(self.config), cfg,
                              evaluation=self.is_eval)
 
-    # --- weights and flow control -------------------------------------------------------
+    # --- flow control -----------------------------------------------------------------
     def fetch_initial_weights(self, timeout_s: float = 600.0) -> bool:
-        """Ask the learner for its newest weights; log while waiting, give up at the timeout."""
-        start = time.monotonic()
-        while not self.stop_event.is_set() and time.monotonic() - start < timeout_s:
-            for reply in self.session.get(keys.latest_weights(self.config.run.id), timeout=2.0):
-                if reply.ok is not None:
-                    try:
-                        self._pending_weights = PolicyWeights.decode(reply.ok.payload.to_bytes())
-                    except ValueError:
-                        self._count_bad("weights")
-            if self._swap_weights():
-                return True
-            if self._pending_weights is None:
-                log.info("%s waiting for the learner's weights (%.0f s)", self.name, time.monotonic() - start)
-                self.publish_stats("waiting for learner")
-                time.sleep(0.5)
-        return False
+        def waiting(seconds: float) -> None:
+            log.info("%s waiting for the learner's weights (%.0f s)", self.name, seconds)
+            self.publish_stats("waiting for learner")
 
-    def _swap_weights(self) -> bool:
-        weights, self._pending_weights = self._pending_weights, None
-        if weights is None:
-            return False
-        new_learner = weights.learner_id != self.learner_id
-        if not new_learner and weights.version <= self.version:
-            return False
-        from protocol.policy import load_state_bytes
+        return self.learner.fetch_initial_weights(self.stop_event, waiting, timeout_s)
 
-        try:
-            load_state_bytes(self.policy, weights.state)
-        except Exception as exc:  # a well-formed envelope around unloadable tensors: keep acting as before
-            self._count_bad("weights_state")
-            log.warning("%s ignored weights version %d that do not load: %s", self.name, weights.version, exc)
-            return False
-        if new_learner:
-            if self.learner_id is not None:
-                # A restarted learner resumes from its checkpoint: its versions may be
-                # older than ours, and it counts our chunks from zero.
-                self.learner_restarts += 1
-                log.warning("%s: learner restarted (%s); taking its weights, version %d",
-                            self.name, weights.learner_id, weights.version)
-            self.learner_id = weights.learner_id
-            self._sent_before_learner = self.chunks_sent
-            self._acked = 0
-        log.info("%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
-        self.version = weights.version
-        return True
-
-    def _unacknowledged(self) -> int:
-        return self.chunks_sent - self._sent_before_learner - self._acked
+    @property
+    def version(self) -> int:
+        return self.learner.version
 
     def _must_pause(self) -> str:
-        self._write_off_lost_chunks()
-        if not self.is_eval and self._unacknowledged() > self.config.actors.max_chunks_in_flight:
+        if not self.is_eval and self.learner.unacknowledged() > self.config.actors.max_chunks_in_flight:
             return "paused: learner behind"
         if (self.config.actors.on_detector_loss == "pause" and self.config.uses_detector_service
                 and self.detector_seen and not self.detectors_alive):
@@ -259,13 +149,13 @@ class Actor:
         if not reason:
             return
         start, last_report = time.monotonic(), 0.0
-        log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self._unacknowledged())
+        log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self.learner.unacknowledged())
         while reason and not self.stop_event.is_set():
             if time.monotonic() - last_report > 2.0:
                 self.publish_stats(reason)
                 last_report = time.monotonic()
             time.sleep(0.01)
-            self._swap_weights()
+            self.learner.swap_weights()
             reason = self._must_pause()
         self.paused_s += time.monotonic() - start
         log.info("%s resumed after %.1f s", self.name, time.monotonic() - start)
@@ -275,12 +165,9 @@ class Actor:
         recent = self.recent[-50:]
         figures = {
             "steps": float(self.steps), "episodes": float(self.episodes_done),
-            "chunks_sent": float(self.chunks_sent), "chunks_acked": float(self._acked),
-            "policy_version": float(self.version), "paused_s": self.paused_s,
-            "bad_messages": float(self.bad_messages), "learner_restarts": float(self.learner_restarts),
+            **self.learner.figures(), "paused_s": self.paused_s,
+            "bad_messages": float(self.bad_messages),
             **{f"bad_messages/{kind}": float(n) for kind, n in self.bad_by_kind.items()},
-            "chunks_unacknowledged": float(self._unacknowledged()),
-            "chunks_written_off": float(self.chunks_written_off),
             "detectors_alive": float(len(self.detectors_alive)),
             "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
             "steps_per_s": self._rate(),
@@ -303,6 +190,7 @@ class Actor:
         for env in self.envs:
             env.close()
         self.token.undeclare()
+        self.learner.close()
         for sub in self._subs:
             sub.undeclare()
 
@@ -347,7 +235,7 @@ class Actor:
                 break
             loop_start = time.monotonic()
             if cfg.actors.weights_poll:
-                self._swap_weights()
+                self.learner.swap_weights()
             self._pause_while_needed()
             if self.masks is not None:
                 self.masks.poll(self.trackers)
@@ -421,8 +309,7 @@ class Actor:
         return self._reset(i)
 
     def _send(self, buffer: Any, next_value: float) -> None:
-        self.chunk_pub.put(buffer.to_chunk(next_value).encode())
-        self.chunks_sent += 1
+        self.learner.send(buffer.to_chunk(next_value).encode())
 
 
 def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eval: bool = False,
