@@ -84,11 +84,14 @@ def assemble_batch(
     gamma: float,
     gae_lambda: float,
     device: torch.device | str = "cpu",
+    reward_scale: float = 1.0,
 ) -> Batch:
     """TrajectoryChunks -> one Batch; samples older than ``max_policy_lag`` are left out.
 
     GAE runs over each whole chunk first (its steps are consecutive), then stale samples
     are dropped, so the fresh samples of a partly stale chunk keep correct advantages.
+    Rewards are multiplied by ``reward_scale`` first: the value head then learns returns
+    of that scale (the values in the chunks are its own outputs, so they already are).
     """
     kept: dict[str, list[np.ndarray]] = {
         "actions": [], "log_probs": [], "values": [], "advantages": [], "returns": [], "lags": [],
@@ -97,7 +100,7 @@ def assemble_batch(
     dropped, stale_chunks = 0, []
     for chunk in chunks:
         advantages, returns = chunk_advantages(
-            chunk.rewards, chunk.values, chunk.terminated, chunk.truncated,
+            chunk.rewards * np.float32(reward_scale), chunk.values, chunk.terminated, chunk.truncated,
             chunk.truncation_values, chunk.next_value, gamma, gae_lambda,
         )
         lags = learner_version - np.asarray(chunk.policy_versions, dtype=np.int64)

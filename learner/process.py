@@ -218,7 +218,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
             # --- one update -------------------------------------------------------------
             collect_s = time.monotonic() - gather_started
             batch = assemble_batch(batch_chunks, progress["version"], cfg.max_policy_lag, cfg.gamma,
-                                   cfg.gae_lambda, device)
+                                   cfg.gae_lambda, device, reward_scale=cfg.reward_scale)
             used.update(c.actor_id for c in batch_chunks)
             dropped_samples += batch.dropped_samples
             episodes = late_episodes + [e for c in batch_chunks for e in c.episodes]

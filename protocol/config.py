@@ -219,6 +219,11 @@ class LearnerConfig:
     clip_schedule: Literal["linear", "constant"] = setting("linear", "Clip-range schedule over total_steps.")
     gamma: float = setting(0.99, "Discount factor.")
     gae_lambda: float = setting(0.95, "GAE lambda.")
+    reward_scale: float = setting(
+        1.0, "Rewards are multiplied by this before GAE. Returns of -20 and more (the paper's reward over "
+        "long episodes) make the value loss swamp the policy's gradient under grad-norm clipping and "
+        "saturate the value head; 0.1 keeps them near 1.",
+    )
     entropy_coef: float = setting(0.01, "Entropy bonus.")
     value_coef: float = setting(0.5, "Value-loss weight.")
     max_grad_norm: float = setting(0.5, "Gradient-norm clip.")

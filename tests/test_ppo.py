@@ -169,3 +169,16 @@ def test_updates_move_the_mean_action_towards_the_rewarded_one():
         assert np.isfinite(metrics["policy_loss"]) and metrics["gradient_steps"] == 16
     assert distance_to_target() < 0.5 * start, (start, distance_to_target())
     assert 0.0 <= metrics["clip_fraction"] <= 1.0 and metrics["approx_kl"] >= -1e-6
+
+
+def test_reward_scale_shrinks_value_targets_in_the_batch():
+    chunk = make_chunk(32, seed=3)
+    plain = assemble_batch([chunk], 0, 8, 0.99, 0.95)
+    scaled = assemble_batch([chunk], 0, 8, 0.99, 0.95, reward_scale=0.1)
+    # returns = rewards folded with the chunk's own values: only the reward part shrinks
+    reward_part_plain = plain.returns - plain.values
+    reward_part_scaled = scaled.returns - scaled.values
+    assert not torch.allclose(reward_part_plain, reward_part_scaled)
+    values_only = assemble_batch([make_chunk(32, seed=3, rewards=np.zeros(32, np.float32))], 0, 8, 0.99, 0.95)
+    torch.testing.assert_close((plain.returns - values_only.returns) * 0.1,
+                               scaled.returns - values_only.returns, rtol=1e-4, atol=1e-5)
