@@ -110,6 +110,8 @@ def eval_config(train: dict[str, Any], objects: str, n_objects: int | None, mask
                 sync = "block"
                 notes.append("masks: synchronous (mask_sync=block) so the episodes do not depend on timing")
             sets.append(f"actors.mask_sync={sync}")
+            if deterministic:  # a reply late on a loaded machine would change the episode: wait longer
+                sets.append(f"actors.mask_timeout_s={max(30.0, trained.actors.mask_timeout_s)}")
             if wanted == "gt":
                 sets.append("detector.backend=oracle")
             elif trained.detector.backend not in REAL_DETECTORS:

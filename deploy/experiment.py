@@ -4,9 +4,12 @@ Every run is a normal run directory (``<output_dir>/<mode>-s<seed>[-<axis values
 started with ``gcrl launch``; evaluations go through ``gcrl eval`` into the run's
 ``eval/<settings>/``. The grid is resumable: a run whose launch finished is skipped, one
 that was interrupted (a checkpoint but no finish mark) is continued with ``--resume``, one
-never started is started, and an evaluation whose ``result.json`` exists is not redone.
+never started is started, and an evaluation whose ``result.json`` is newer than the run's
+checkpoint is not redone.
 Runs go one after another, or ``--parallel P`` at once. At the end ``gcrl report`` is made
-into ``<output_dir>/report``. A spec (see ``deploy/experiments/``)::
+into ``<output_dir>/report``. The first start copies the base config to
+``<output_dir>/base_config.toml`` and every later launch uses that copy, so editing the
+original never splits a grid into two experiments (delete the copy to pick up changes). A spec (see ``deploy/experiments/``)::
 
     [experiment]
     name = "cpu_grid"                      # run ids are <name>-<run name>
@@ -36,6 +39,7 @@ import itertools
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -49,6 +53,7 @@ from typing import Any
 from protocol.configuration import ConfigError, read_toml
 
 MARK = "experiment_run.json"
+SNAPSHOT = "base_config.toml"
 
 
 @dataclass
@@ -115,6 +120,10 @@ def load_spec(path: str | Path) -> Spec:
         if set(e.modes) - set(modes):
             raise ConfigError(f"{path}: [[eval]] names unknown modes {sorted(set(e.modes) - set(modes))}")
     output = Path(exp.get("output_dir", f"experiments/{exp['name']}"))
+    # The grid's first start copies its base config: later edits of that file (others keep
+    # improving deploy/configs/) must not split one grid into two experiments.
+    if (output / SNAPSHOT).is_file():
+        base = output / SNAPSHOT
     runs = []
     axis_keys = list(axes)
     # Seeds outermost: a grid cut short still has every mode, with fewer seeds.
@@ -139,6 +148,12 @@ def run_status(run: RunSpec) -> str:
     if mark.is_file() and json.loads(mark.read_text()).get("finished"):
         return "done"
     return "resume" if (run.run_dir / "checkpoints" / "latest.pt").is_file() else "new"
+
+
+def eval_done(run: RunSpec, out: Path) -> bool:
+    """An evaluation counts only if it is newer than the run's checkpoint (a longer run redoes it)."""
+    result, checkpoint = out / "result.json", run.run_dir / "checkpoints" / "latest.pt"
+    return result.is_file() and (not checkpoint.is_file() or result.stat().st_mtime >= checkpoint.stat().st_mtime)
 
 
 def launch_command(spec: Spec, run: RunSpec, resume: bool) -> list[str]:
@@ -226,7 +241,7 @@ class Runner:
         for out, cmd in eval_plan(self.spec, run):
             if self.stopping.is_set():
                 return
-            if (out / "result.json").is_file():
+            if eval_done(run, out):
                 continue
             started = time.monotonic()
             code = self._call(cmd, out.with_suffix(".log"))
@@ -252,6 +267,11 @@ class Runner:
         (run.run_dir / MARK).write_text(json.dumps(content, indent=1))
 
     def run_all(self, parallel: int) -> int:
+        snapshot = self.spec.output_dir / SNAPSHOT
+        if not snapshot.is_file():
+            snapshot.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(self.spec.base_config, snapshot)
+            self.spec.base_config = snapshot
         previous = signal.getsignal(signal.SIGTERM)
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
         started = time.monotonic()
@@ -316,7 +336,7 @@ def dry_run(spec: Spec) -> None:
         if status != "done":
             print("    gcrl " + " ".join(launch_command(spec, run, status == "resume")[3:]))
         for out, cmd in eval_plan(spec, run):
-            mark = "done" if (out / "result.json").is_file() else "todo"
+            mark = "done" if eval_done(run, out) else "todo"
             print(f"    [{mark}] gcrl " + " ".join(cmd[3:]))
 
 

@@ -241,6 +241,8 @@ def test_experiment_skips_finished_runs_and_resumes_interrupted_ones(grid):
     plan = subprocess.run([sys.executable, "-m", "deploy.cli", "experiment", str(grid["spec"]), "--dry-run"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert "onehot-s0 [done]" in plan.stdout and "gt_mask-s0 [resume]" in plan.stdout and "--resume" in plan.stdout
+    (grid["spec"].parent / "tiny.toml").write_text("not = [valid toml")  # the grid keeps its own copy
+    assert f"launch {out / 'base_config.toml'}" in plan.stdout
     again = subprocess.run([sys.executable, "-m", "deploy.cli", "experiment", str(grid["spec"])], cwd=ROOT,
                            capture_output=True, text=True, timeout=240)
     assert again.returncode == 0, again.stdout + again.stderr
@@ -248,6 +250,7 @@ def test_experiment_skips_finished_runs_and_resumes_interrupted_ones(grid):
     assert (out / "onehot-s0" / "metrics.csv").stat().st_mtime == onehot_metrics
     assert "gt_mask-s0: resuming training" in again.stdout
     assert "resumed from" in (out / "gt_mask-s0" / "logs" / "learner.log").read_text()
+    assert "gt_mask-s0: eval train-n2-gt-sto-2" in again.stdout  # a newer checkpoint: evaluated again
     assert json.loads(mark.read_text())["finished"]
 
 
