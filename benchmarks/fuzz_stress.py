@@ -210,13 +210,15 @@ def fuzz(session: Any, run_id: str, seconds: float, seed: int = 0, query_threads
     lock = threading.Lock()
     stop_at = time.monotonic() + seconds
 
+    # Queries wait up to 15 s: on a loaded machine a flood can hold answers back for seconds,
+    # and a late answer is still an answer (every malformed request must get 'bad_request').
     def query_loop(thread_seed: int) -> None:
         qrng = np.random.default_rng(thread_seed)
         cls, valid = tmpl["detector/mask"]
         while time.monotonic() < stop_at:
             if qrng.random() < 0.1:  # the learner's queryable ignores payloads: it must still answer
                 got = sum(r.ok is not None for r in session.get(keys.latest_weights(run_id),
-                                                               payload=mutate(qrng, valid, all_valid), timeout=5.0))
+                                                               payload=mutate(qrng, valid, all_valid), timeout=15.0))
                 with lock:
                     sent["latest_weights_queries"] += 1
                     replies["latest_weights_answered"] += int(got > 0)
@@ -224,7 +226,7 @@ def fuzz(session: Any, run_id: str, seconds: float, seed: int = 0, query_threads
             payload = mutate(qrng, valid, all_valid)
             verdict = decodes(cls, payload)
             outcome = "no_reply"
-            for reply in session.get(keys.mask_requests(run_id), payload=payload, timeout=5.0):
+            for reply in session.get(keys.mask_requests(run_id), payload=payload, timeout=15.0):
                 if reply.ok is None:
                     outcome = "error_reply"
                     continue
