@@ -171,7 +171,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
     batch_chunks: list[Any] = []
     late_episodes: list[Any] = []  # from chunks dropped whole as stale
     batch_steps = 0
-    gather_started = time.monotonic()
+    cycle_started, steps_at_cycle_start = time.monotonic(), 0
     try:
         while True:
             if stop_event is not None and stop_event.is_set():
@@ -216,7 +216,11 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 continue
 
             # --- one update -------------------------------------------------------------
-            collect_s = time.monotonic() - gather_started
+            # Collection runs on while we update, so its rate is what arrived per second
+            # over the whole cycle since the last update, not over the gathering alone.
+            cycle_s = time.monotonic() - cycle_started
+            arrived = inbox.steps_received - steps_at_cycle_start
+            cycle_started, steps_at_cycle_start = time.monotonic(), inbox.steps_received
             batch = assemble_batch(batch_chunks, progress["version"], cfg.max_policy_lag, cfg.gamma,
                                    cfg.gae_lambda, device, reward_scale=cfg.reward_scale)
             used.update(c.actor_id for c in batch_chunks)
@@ -241,7 +245,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 "update": float(progress["updates"]), "version": float(progress["version"]),
                 "env_steps": float(progress["env_steps"]), "wall_s": time.monotonic() - started,
                 **losses,
-                "collect_steps_per_s": batch_steps / max(collect_s, 1e-9),
+                "collect_steps_per_s": arrived / max(cycle_s, 1e-9),
                 "learn_steps_per_s": len(batch) / max(update_s, 1e-9),
                 "update_s": update_s,
                 "lag_min": float(np.min(batch.lags)), "lag_mean": float(np.mean(batch.lags)),
@@ -260,7 +264,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 losses["policy_loss"], losses["value_loss"], losses["approx_kl"],
                 "n/a (no episode ended yet)" if success is None else f"{success:.2f}",
             )
-            batch_chunks, batch_steps, late_episodes, gather_started = [], 0, [], time.monotonic()
+            batch_chunks, batch_steps, late_episodes = [], 0, []
             status = "gathering"
     finally:
         log.info("stopping (%s): final checkpoint at version %d", stop_reason[0], progress["version"])
