@@ -43,6 +43,8 @@ class Actor:
         from protocol.spaces import action_dim, observation_shapes
 
         torch.set_num_threads(1)  # many actors share the cores; one thread each scales best
+        # Sampled actions are reproducible too: evaluation draws from its own stream.
+        torch.manual_seed(env_seed(config.run.seed, actor_id, 0, "eval" if is_eval else "train") % 2**63)
         self.config, self.actor_id, self.session = config, actor_id, session
         self.name = f"actor{actor_id}"
         self.stop_event = stop_event or threading.Event()
