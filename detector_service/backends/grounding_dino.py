@@ -13,12 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from detector_service.backends import Detection, register_backend
-from detector_service.backends.transformers_common import (
-    model_dir,
-    offline,
-    pick_device,
-    to_detection,
-)
+from detector_service.backends.transformers_common import load_local_model, to_detection
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
@@ -33,17 +28,13 @@ class GroundingDinoBackend:
     name = "grounding_dino"
 
     def __init__(self, config: DetectorConfig):
-        offline()
-        path = model_dir(config, "IDEA-Research/grounding-dino-tiny")
         import torch
-        from transformers import AutoProcessor, GroundingDinoForObjectDetection
+        from transformers import GroundingDinoForObjectDetection
 
         self.torch = torch
         self.config = config
-        self.device, self.dtype = pick_device(config)
-        self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
-        model = GroundingDinoForObjectDetection.from_pretrained(path, local_files_only=True, dtype=self.dtype)
-        self.model = model.to(self.device).eval()
+        self.processor, self.model, self.device, self.dtype = load_local_model(
+            config, "IDEA-Research/grounding-dino-tiny", GroundingDinoForObjectDetection)
 
     def detect(self, batch: list[MaskRequest]) -> list[Detection]:
         torch = self.torch

@@ -12,12 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from detector_service.backends import Detection, register_backend
-from detector_service.backends.transformers_common import (
-    model_dir,
-    offline,
-    pick_device,
-    to_detection,
-)
+from detector_service.backends.transformers_common import load_local_model, to_detection
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
@@ -26,19 +21,18 @@ class OwlVitBackend:
     name = "owlvit"
 
     def __init__(self, config: DetectorConfig):
-        offline()
-        path = model_dir(config, "google/owlvit-base-patch32 or google/owlv2-base-patch16-ensemble")
         import torch
-        from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
+        from transformers import AutoModelForZeroShotObjectDetection
 
         self.torch = torch
         self.config = config
-        self.device, self.dtype = pick_device(config)
-        self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
-        model = AutoModelForZeroShotObjectDetection.from_pretrained(path, local_files_only=True, dtype=self.dtype)
+        self.processor, model, self.device, self.dtype = load_local_model(
+            config, "google/owlvit-base-patch32 or google/owlv2-base-patch16-ensemble",
+            AutoModelForZeroShotObjectDetection)
         if model.config.model_type not in ("owlvit", "owlv2"):
-            raise ValueError(f"{path} holds a {model.config.model_type!r} model; the owlvit backend needs OWL-ViT or OWLv2")
-        self.model = model.to(self.device).eval()
+            raise ValueError(f"{config.model_dir} holds a {model.config.model_type!r} model; "
+                             "the owlvit backend needs OWL-ViT or OWLv2")
+        self.model = model
         self.max_text_len = model.config.text_config.max_position_embeddings
 
     def detect(self, batch: list[MaskRequest]) -> list[Detection]:

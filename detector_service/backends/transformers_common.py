@@ -59,6 +59,18 @@ def pick_device(config: DetectorConfig) -> tuple[Any, Any]:
     return device, dtype
 
 
+def load_local_model(config: DetectorConfig, example: str, model_class: Any) -> tuple[Any, Any, Any, Any]:
+    """(processor, model, device, dtype) from ``detector.model_dir``, offline, ready for inference."""
+    offline()
+    path = model_dir(config, example)
+    from transformers import AutoProcessor
+
+    device, dtype = pick_device(config)
+    processor = AutoProcessor.from_pretrained(path, local_files_only=True)
+    model = model_class.from_pretrained(path, local_files_only=True, dtype=dtype)
+    return processor, model.to(device).eval(), device, dtype
+
+
 def to_detection(result: dict, frame_hw: tuple[int, int], fallback_label: str, config: DetectorConfig) -> Detection:
     """One post-processed transformers result (scores, boxes, text_labels) -> a Detection."""
     h, w = frame_hw
