@@ -291,9 +291,10 @@ class Actor:
                                  detector_latency_ms=state.latency_ms)
             self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
         tracker.length += 1
+        final_seen = self._observe(i, next_obs)[0] if terminated or truncated else None
         truncation_value = 0.0
-        if truncated and not terminated:
-            truncation_value = float(self.policy.value({k: v[None] for k, v in self._observe(i, next_obs)[0].items()})[0])
+        if final_seen is not None and truncated and not terminated:
+            truncation_value = float(self.policy.value({k: v[None] for k, v in final_seen.items()})[0])
         buffer.add_outcome(float(reward), bool(terminated), bool(truncated), truncation_value)
         if not (terminated or truncated):
             return next_obs, info
@@ -304,7 +305,7 @@ class Actor:
         self.recent = self.recent[-200:]
         self.episodes_done += 1
         if self.writer is not None:
-            self.writer.end_episode(summary, self._observe(i, next_obs)[0])
+            self.writer.end_episode(summary, final_seen)
         self.episode_pub.put(EpisodeReport(run_id=self.config.run.id, summary=summary).encode())
         if self.on_episode is not None:
             self.on_episode(summary)

@@ -13,7 +13,11 @@ from __future__ import annotations
 from typing import Any
 
 from detector_service.backends import Detection, register_backend
-from detector_service.backends.transformers_common import load_local_model, to_detection
+from detector_service.backends.transformers_common import (
+    TransformersBackend,
+    load_local_model,
+    to_detection,
+)
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
@@ -24,7 +28,7 @@ def grounding_prompt(prompt: str) -> str:
     return text if text.endswith(".") else text + "."
 
 
-class GroundingDinoBackend:
+class GroundingDinoBackend(TransformersBackend):
     name = "grounding_dino"
 
     def __init__(self, config: DetectorConfig):
@@ -54,11 +58,6 @@ class GroundingDinoBackend:
             text_threshold=self.config.text_threshold, target_sizes=sizes,
         )
         return [to_detection(res, size, r.prompt, self.config) for res, size, r in zip(results, sizes, batch)]
-
-    def close(self) -> None:
-        self.model = None
-        if self.device.type == "cuda":
-            self.torch.cuda.empty_cache()
 
 
 @register_backend("grounding_dino")

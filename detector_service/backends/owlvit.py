@@ -12,12 +12,16 @@ from __future__ import annotations
 from typing import Any
 
 from detector_service.backends import Detection, register_backend
-from detector_service.backends.transformers_common import load_local_model, to_detection
+from detector_service.backends.transformers_common import (
+    TransformersBackend,
+    load_local_model,
+    to_detection,
+)
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
 
-class OwlVitBackend:
+class OwlVitBackend(TransformersBackend):
     name = "owlvit"
 
     def __init__(self, config: DetectorConfig):
@@ -52,11 +56,6 @@ class OwlVitBackend:
             outputs, threshold=self.config.box_threshold, target_sizes=sizes, text_labels=queries,
         )
         return [to_detection(res, size, r.prompt, self.config) for res, size, r in zip(results, sizes, batch)]
-
-    def close(self) -> None:
-        self.model = None
-        if self.device.type == "cuda":
-            self.torch.cuda.empty_cache()
 
 
 @register_backend("owlvit")

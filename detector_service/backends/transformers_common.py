@@ -59,6 +59,19 @@ def pick_device(config: DetectorConfig) -> tuple[Any, Any]:
     return device, dtype
 
 
+class TransformersBackend:
+    """What the transformers backends share beyond loading: letting go of the model."""
+
+    model: Any
+    device: Any
+    torch: Any
+
+    def close(self) -> None:
+        self.model = None
+        if self.device.type == "cuda":
+            self.torch.cuda.empty_cache()
+
+
 def load_local_model(config: DetectorConfig, example: str, model_class: Any) -> tuple[Any, Any, Any, Any]:
     """(processor, model, device, dtype) from ``detector.model_dir``, offline, ready for inference."""
     offline()
