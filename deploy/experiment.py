@@ -272,8 +272,10 @@ class Runner:
             snapshot.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(self.spec.base_config, snapshot)
             self.spec.base_config = snapshot
-        previous = signal.getsignal(signal.SIGTERM)
+        previous = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
         signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        # A shell starts background jobs with SIGINT ignored; `kill -INT` must still stop the grid.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         started = time.monotonic()
         for run in self.spec.runs:  # the grouping is known before training, for the report
             if run_status(run) != "done":
@@ -293,7 +295,8 @@ class Runner:
             return 130
         finally:
             pool.shutdown(wait=True)
-            signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGTERM, previous[0])
+            signal.signal(signal.SIGINT, previous[1])
         total = time.monotonic() - started
         self.say(f"grid finished in {total:.0f} s; {len(self.failures)} failure(s)")
         for failure in self.failures:

@@ -16,6 +16,7 @@ import pytest
 
 from actors.mask_client import MaskClient, reply_to_mask, wait_for_service
 from detector_service import service
+from detector_service.backends.noisy_oracle import NoisyOracleBackend
 from protocol import keys
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig
 from protocol.masks import boxes_to_mask
@@ -117,6 +118,20 @@ def test_noisy_oracle_jitters_confuses_and_costs_time():
     with serving(config) as session:
         reply = ask(session, config, request(config, 1).encode())
         assert reply.ok and len(reply.boxes) == 0
+
+
+def test_noisy_oracle_errors_belong_to_the_request_not_to_its_batch():
+    """Evaluations with detector masks replay: a request's errors do not depend on arrival order."""
+    config = make_config(backend="noisy_oracle", miss_prob=0.3, confusion_prob_per_distractor=0.2, jitter_frac=0.1)
+    backend = NoisyOracleBackend(config.detector)
+    requests = [request(config, i, env_id=i % 3) for i in range(40)]
+    alone = [backend.detect([r])[0] for r in requests]
+    batched = backend.detect(list(reversed(requests)))[::-1]
+    for a, b in zip(alone, batched):
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+    assert len({d.boxes.tobytes() for d in alone}) > 10, "every request got the same error"
+    other_seed = NoisyOracleBackend(DetectorConfig(**{**config.detector.__dict__, "seed": 1}))
+    assert any(not np.array_equal(a.boxes, b.boxes) for a, b in zip(alone, other_seed.detect(requests)))
 
 
 def test_concurrent_clients_are_batched():

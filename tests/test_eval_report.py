@@ -7,6 +7,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -252,6 +253,29 @@ def test_experiment_skips_finished_runs_and_resumes_interrupted_ones(grid):
     assert "resumed from" in (out / "gt_mask-s0" / "logs" / "learner.log").read_text()
     assert "gt_mask-s0: eval train-n2-gt-sto-2" in again.stdout  # a newer checkpoint: evaluated again
     assert json.loads(mark.read_text())["finished"]
+
+
+def test_a_background_grid_stops_on_sigint_and_resumes_later(grid, tmp_path):
+    """A shell starts background jobs with SIGINT ignored; `kill -INT` must still stop the grid."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(grid["spec"].read_text().replace(str(grid["out"]), str(tmp_path / "out"))
+                    .replace('base_config = "tiny.toml"', f'base_config = "{grid["spec"].parent / "tiny.toml"}"'))
+    runner = subprocess.Popen([sys.executable, "-m", "deploy.cli", "experiment", str(spec)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    assert runner.stdout is not None
+    first = runner.stdout.readline()
+    assert "onehot-s0: starting training" in first, first
+    time.sleep(3)
+    runner.send_signal(signal.SIGINT)
+    output = first + runner.communicate(timeout=90)[0]
+    assert runner.returncode == 130, output
+    assert "interrupted" in output and "gt_mask-s0" not in output
+    mark = json.loads((tmp_path / "out" / "onehot-s0" / "experiment_run.json").read_text())
+    assert mark["finished"] is False
+    plan = subprocess.run([sys.executable, "-m", "deploy.cli", "experiment", str(spec), "--dry-run"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert "onehot-s0 [new]" in plan.stdout or "onehot-s0 [resume]" in plan.stdout, plan.stdout
 
 
 def test_eval_is_reproducible_and_leaves_nothing_behind(grid, tmp_path):

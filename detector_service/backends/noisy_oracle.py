@@ -17,8 +17,10 @@ Per image, with the settings of :class:`protocol.config.DetectorConfig`:
    which makes it a stand-in for a real model's cost (the benchmark runs it with no
    errors, 20 ms a call and 2 ms an image).
 
-Scores are drawn uniformly between ``box_threshold`` and 1. The random stream is
-seeded by ``seed``, so a service replays the same errors for the same request order.
+Scores are drawn uniformly between ``box_threshold`` and 1. Each request draws its
+errors from its own random stream, seeded by ``seed`` and the request's (actor, env,
+request id): the same request gets the same errors whether it arrives alone or in a
+batch, early or late, so an evaluation with synchronous masks is reproducible.
 """
 
 from __future__ import annotations
@@ -37,7 +39,6 @@ class NoisyOracleBackend:
 
     def __init__(self, config: DetectorConfig):
         self.config = config
-        self.rng = np.random.default_rng(config.seed)
 
     def detect(self, batch: list[MaskRequest]) -> list[Detection]:
         started = time.perf_counter()
@@ -49,7 +50,8 @@ class NoisyOracleBackend:
         return detections
 
     def _one(self, request: MaskRequest) -> Detection:
-        cfg, rng = self.config, self.rng
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, request.actor_id, request.env_id, request.request_id])
         goal = goal_box(request)
         distractors = [
             np.asarray(box, np.float32)
@@ -63,17 +65,17 @@ class NoisyOracleBackend:
             box = distractors[int(rng.integers(len(distractors)))]
         if box is None:
             return Detection()
-        box = self._jitter(box, request.frame.shape[:2])
+        box = self._jitter(box, request.frame.shape[:2], rng)
         score = float(rng.uniform(min(cfg.box_threshold, 1.0), 1.0))
         return Detection(
             boxes=box.reshape(1, 4), scores=np.array([score], np.float32), labels=[request.prompt], chosen=[0]
         )
 
-    def _jitter(self, box: np.ndarray, frame_hw: tuple[int, int]) -> np.ndarray:
+    def _jitter(self, box: np.ndarray, frame_hw: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
         if self.config.jitter_frac <= 0:
             return box.astype(np.float32)
         w, h = box[2] - box[0], box[3] - box[1]
-        noise = self.rng.normal(0.0, self.config.jitter_frac, 4) * np.array([w, h, w, h])
+        noise = rng.normal(0.0, self.config.jitter_frac, 4) * np.array([w, h, w, h])
         out = box + noise
         out[[0, 2]] = np.clip(np.sort(out[[0, 2]]), 0, frame_hw[1])
         out[[1, 3]] = np.clip(np.sort(out[[1, 3]]), 0, frame_hw[0])
