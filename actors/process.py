@@ -27,15 +27,21 @@ from protocol.messages import Control, EpisodeReport, EpisodeSummary, Stats
 log = logging.getLogger("gcrl.actor")
 
 
-def env_seed(run_seed: int, actor_id: int, env_index: int, purpose: str = "train") -> int:
-    """Distinct, reproducible seeds per (run, actor, env); evaluation draws from another stream."""
+def env_seed(run_seed: int, actor_id: int, env_index: int, purpose: str = "train", incarnation: int = 0) -> int:
+    """Distinct, reproducible seeds per (run, actor, env); evaluation draws from another stream.
+
+    ``incarnation`` counts the actor's restarts and the run's resumptions, so a restarted
+    actor plays new episodes instead of replaying its first life's.
+    """
     stream = 0 if purpose == "train" else 1
-    return int(np.random.SeedSequence([run_seed, stream, actor_id, env_index]).generate_state(1)[0])
+    entropy = [run_seed, stream, actor_id, env_index] + ([incarnation] if incarnation else [])
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 class Actor:
     def __init__(self, config: SystemConfig, actor_id: int, session: Any, stop_event: Any = None,
-                 is_eval: bool = False, on_episode: Callable[[EpisodeSummary], None] | None = None) -> None:
+                 is_eval: bool = False, on_episode: Callable[[EpisodeSummary], None] | None = None,
+                 incarnation: int = 0) -> None:
         import torch
 
         from actors.sim import ReachGraspEnv
@@ -44,8 +50,10 @@ class Actor:
 
         torch.set_num_threads(1)  # many actors share the cores; one thread each scales best
         # Sampled actions are reproducible too: evaluation draws from its own stream.
-        torch.manual_seed(env_seed(config.run.seed, actor_id, 0, "eval" if is_eval else "train") % 2**63)
+        purpose = "eval" if is_eval else "train"
+        torch.manual_seed(env_seed(config.run.seed, actor_id, 0, purpose, incarnation) % 2**63)
         self.config, self.actor_id, self.session = config, actor_id, session
+        self.incarnation = incarnation
         self.name = f"actor{actor_id}"
         self.stop_event = stop_event or threading.Event()
         self.is_eval, self.on_episode = is_eval, on_episode
@@ -202,7 +210,7 @@ class Actor:
 
         self.episode_index[i] += 1
         purpose = "eval" if self.is_eval else "train"
-        seed = env_seed(self.config.run.seed, self.actor_id, i, purpose) + self.episode_index[i]
+        seed = env_seed(self.config.run.seed, self.actor_id, i, purpose, self.incarnation) + self.episode_index[i]
         obs, info = self.envs[i].reset(seed=seed % 2**31)
         self.trackers[i] = EpisodeTracker(seed=seed % 2**31, goal=info["goal"], prompt=info["prompt"],
                                           objects=list(info["objects"]))
@@ -316,11 +324,12 @@ class Actor:
 
 
 def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eval: bool = False,
-         max_episodes: int = 0) -> int:
+         max_episodes: int = 0, incarnation: int = 0) -> int:
     """Entry point the launcher spawns: one actor until a stop command or signal.
 
     With ``is_eval`` it sends no chunks (episodes are reported on ``keys.episodes``), seeds
-    its envs from the evaluation stream, and stops after ``max_episodes`` episodes.
+    its envs from the evaluation stream, and stops after ``max_episodes`` episodes. The
+    launcher gives each restart and resumption its own ``incarnation`` (new env seeds).
     """
     import signal
 
@@ -332,12 +341,12 @@ def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eva
     session = open_session(config.zenoh)
     actor = None
     try:
-        actor = Actor(config, actor_id, session, stop, is_eval=is_eval)
+        actor = Actor(config, actor_id, session, stop, is_eval=is_eval, incarnation=incarnation)
         if not actor.fetch_initial_weights():
             log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
                       actor.name, config.run.id)
             return 0 if stop.is_set() else 3
-        log.info("%s collecting with policy version %d", actor.name, actor.version)
+        log.info("%s collecting with policy version %d (incarnation %d)", actor.name, actor.version, incarnation)
         actor.run(max_episodes=max_episodes)
         return 0
     finally:
@@ -349,6 +358,8 @@ def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eva
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--id", type=int, default=0, help="actor id (distinct per actor of a run)")
+    parser.add_argument("--incarnation", type=int, default=0,
+                        help="raise it when restarting an actor by hand, so it plays new episodes (new env seeds)")
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
 
@@ -358,4 +369,6 @@ def run(args: argparse.Namespace) -> int:
     if args.connect:
         config.zenoh.connect = list(args.connect)
     logging.basicConfig(level=config.run.log_level, format="%(asctime)s %(name)s %(message)s")
-    return main(config, args.id)
+    if args.incarnation < 0:
+        raise SystemExit(f"--incarnation {args.incarnation} must be 0 or more")
+    return main(config, args.id, incarnation=args.incarnation)

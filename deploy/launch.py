@@ -41,6 +41,20 @@ def write_resolved_config(config: SystemConfig, run_dir: str) -> str:
     return path
 
 
+ACTOR_RESTARTS_PER_LAUNCH = 1000  # incarnation = launch number x this + restarts: never reused
+
+
+def previous_launch_number(run_dir: str) -> int:
+    """The launch number the run's last processes.json recorded (-1 when there is none)."""
+    import json
+
+    try:
+        with open(os.path.join(run_dir, "processes.json")) as f:
+            return int(json.load(f).get("launch", 0))
+    except (OSError, ValueError, AttributeError):
+        return -1
+
+
 class Launcher:
     def __init__(self, config: SystemConfig, resume: bool = False, live: bool | None = None) -> None:
         from deploy.processes import ManagedProcess
@@ -56,16 +70,22 @@ class Launcher:
             self.hub_endpoint = ""
         self.config_path = write_resolved_config(config, self.run_dir)
         logs = os.path.join(self.run_dir, "logs")
+        # Each launch of a run gets a number, so a resumed run's actors play new episodes.
+        self.launch_number = max(1, previous_launch_number(self.run_dir) + 1) if resume else 0
         self.processes: list[ManagedProcess] = []
         if config.uses_detector_service:
             self.processes.append(ManagedProcess("detector", "detector", {}, os.path.join(logs, "detector.log")))
         self.processes.append(ManagedProcess("learner", "learner", {"resume": resume}, os.path.join(logs, "learner.log")))
         for i in range(config.actors.count):
-            self.processes.append(ManagedProcess("actor", f"actor{i}", {"actor_id": i}, os.path.join(logs, f"actor{i}.log")))
+            self.processes.append(ManagedProcess("actor", f"actor{i}", {"actor_id": i, "incarnation": self._incarnation(0)},
+                                                 os.path.join(logs, f"actor{i}.log")))
         self.live = sys.stdout.isatty() if live is None else live
         self.stopping = False
         self.stop_reason = ""
         self.events: list[str] = []
+
+    def _incarnation(self, restarts: int) -> int:
+        return self.launch_number * ACTOR_RESTARTS_PER_LAUNCH + restarts
 
     def _event(self, text: str) -> None:
         self.events.append(text)
@@ -79,7 +99,7 @@ class Launcher:
                   "restarts": p.restarts, "exit_codes": p.exit_codes} for p in self.processes]
         path = os.path.join(self.run_dir, "processes.json")
         with open(path + ".tmp", "w") as f:
-            json.dump({"launcher_pid": os.getpid(), "processes": table}, f, indent=1)
+            json.dump({"launcher_pid": os.getpid(), "launch": self.launch_number, "processes": table}, f, indent=1)
         os.replace(path + ".tmp", path)
 
     def _open_hub(self) -> Any:
@@ -201,6 +221,8 @@ class Launcher:
             proc.restarts += 1
             if proc.role == "learner":
                 proc.kwargs["resume"] = True
+            if proc.role == "actor":
+                proc.kwargs["incarnation"] = self._incarnation(proc.restarts)
             self._event(f"restarting ({proc.restarts}/{self.config.actors.restart_limit}) {reason}")
             with monitor.lock:
                 monitor.alive[(proc.role, proc.name)] = None  # the old token's end is not the new one's

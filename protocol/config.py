@@ -289,6 +289,8 @@ class SystemConfig:
             raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
         if self.detector.queue_size < 1:
             raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
+        if not 0 <= self.actors.restart_limit < 1000:
+            raise ConfigError(f"actors.restart_limit = {self.actors.restart_limit} must be between 0 and 999")
         if self.detector.seed < 0:
             raise ConfigError(f"detector.seed = {self.detector.seed} must be 0 or more")
         if self.env.goal_mode == "mask":

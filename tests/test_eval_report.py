@@ -251,6 +251,8 @@ def test_experiment_skips_finished_runs_and_resumes_interrupted_ones(grid):
     assert (out / "onehot-s0" / "metrics.csv").stat().st_mtime == onehot_metrics
     assert "gt_mask-s0: resuming training" in again.stdout
     assert "resumed from" in (out / "gt_mask-s0" / "logs" / "learner.log").read_text()
+    assert json.loads((out / "gt_mask-s0" / "processes.json").read_text())["launch"] == 1
+    assert "(incarnation 1000)" in (out / "gt_mask-s0" / "logs" / "actor0.log").read_text()  # new episodes
     assert "gt_mask-s0: eval train-n2-gt-sto-2" in again.stdout  # a newer checkpoint: evaluated again
     assert json.loads(mark.read_text())["finished"]
 

@@ -77,6 +77,7 @@ def test_hung_actor_is_noticed_by_name_and_replaced(tmp_path: Path) -> None:
         assert noticed_after < 3.0 + 3.0 + 15.0, noticed_after  # lease to notice + lease grace + polling
         wait_for(lambda: run.log("actor0").count("collecting with policy version") >= 2, 90,
                  "the replacement actor to collect")
+        assert "(incarnation 1)" in run.log("actor0"), "the replacement must play new episodes (new env seeds)"
     finally:
         out = run.stop()
     assert "actor0 (pid" in out and "hung or stopped" in out, out[-3000:]

@@ -30,6 +30,16 @@ def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
     assert not any(pid_alive(p["pid"]) for p in table["processes"] if p["pid"])
 
 
+def test_env_seeds_are_new_for_every_incarnation_and_stable_for_the_first() -> None:
+    from actors.process import env_seed
+
+    first = {env_seed(0, a, e) for a in range(3) for e in range(4)}
+    assert len(first) == 12 and env_seed(0, 1, 2) == env_seed(0, 1, 2, "train", 0)
+    later = {env_seed(0, a, e, "train", k) for a in range(3) for e in range(4) for k in (1, 2, 1000)}
+    assert len(later) == 36 and not later & first
+    assert env_seed(0, 0, 0, "eval") not in first | later
+
+
 def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
     run_dir = tmp_path / "three"
     proc = launch(tmp_path, "three", ["actors.count=3", "run.total_steps=1000000", "run.time_budget_s=300"])
@@ -46,6 +56,7 @@ def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
         assert restarted["pid"] != victim and pid_alive(restarted["pid"])
         wait_for(lambda: log_text(run_dir / "logs/actor1.log").count("collecting with policy version") >= 2,
                  90, "restarted actor1 to collect again")
+        assert "(incarnation 1)" in log_text(run_dir / "logs/actor1.log"), "a restart must play new episodes"
     finally:
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
     out = finish(proc, 60)
