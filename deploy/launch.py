@@ -55,6 +55,18 @@ def previous_launch_number(run_dir: str) -> int:
         return -1
 
 
+def previous_training_seconds(run_dir: str) -> float:
+    """Seconds the run has trained in earlier launches: the learner's last ``wall_s`` in metrics.csv."""
+    import csv
+
+    try:
+        with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+            rows = list(csv.DictReader(f))
+        return float(rows[-1]["wall_s"]) if rows else 0.0
+    except (OSError, KeyError, ValueError):
+        return 0.0
+
+
 class Launcher:
     def __init__(self, config: SystemConfig, resume: bool = False, live: bool | None = None) -> None:
         from deploy.processes import ManagedProcess
@@ -72,6 +84,7 @@ class Launcher:
         logs = os.path.join(self.run_dir, "logs")
         # Each launch of a run gets a number, so a resumed run's actors play new episodes.
         self.launch_number = max(1, previous_launch_number(self.run_dir) + 1) if resume else 0
+        self.seconds_before = previous_training_seconds(self.run_dir) if resume else 0.0
         self.processes: list[ManagedProcess] = []
         if config.uses_detector_service:
             self.processes.append(ManagedProcess("detector", "detector", {}, os.path.join(logs, "detector.log")))
@@ -162,7 +175,7 @@ class Launcher:
                 if learner.exitcode == 0:
                     self.stop_reason = "learner reached its step budget"
                     return 0
-                if self.config.run.time_budget_s and elapsed > self.config.run.time_budget_s:
+                if self.config.run.time_budget_s and elapsed + self.seconds_before > self.config.run.time_budget_s:
                     self.stop_reason = f"time budget of {self.config.run.time_budget_s:.0f} s"
                     return 0
                 self._kill_hung(monitor)

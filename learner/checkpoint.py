@@ -10,7 +10,8 @@ Format (format_version 1): one ``torch.save`` file holding a plain dict, loadabl
   network without the env (:func:`load_policy`)
 - ``optimizer``: the Adam ``state_dict``
 - ``progress``: ``version`` (policy version of these weights), ``updates``,
-  ``env_steps`` (environment steps trained on), ``saved_unix_s``
+  ``env_steps`` (environment steps trained on), ``wall_s`` (seconds trained, over every
+  launch; absent before December 2026, read as 0), ``saved_unix_s``
 - ``config``: the run's whole ``SystemConfig`` as a dict (``protocol.configuration.to_dict``)
 
 Files live in ``<run_dir>/checkpoints/``: ``ckpt_<version, 8 digits>.pt`` (the newest
@@ -41,7 +42,7 @@ def save_checkpoint(
     run_dir: str | Path,
     policy: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
-    progress: dict[str, int],
+    progress: dict[str, Any],
     config: dict[str, Any],
 ) -> Path:
     """Write ``ckpt_<version>.pt`` and ``latest.pt``; returns the numbered file's path."""
@@ -55,7 +56,8 @@ def save_checkpoint(
         "action_dim": int(policy.architecture["action_dim"]),
         "architecture": dict(policy.architecture),
         "optimizer": optimizer.state_dict(),
-        "progress": {**{k: int(v) for k, v in progress.items()}, "saved_unix_s": time.time()},
+        "progress": {**{k: float(v) if isinstance(v, float) else int(v) for k, v in progress.items()},
+                     "saved_unix_s": time.time()},
         "config": config,
     }
     numbered = folder / f"ckpt_{int(progress['version']):08d}.pt"

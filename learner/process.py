@@ -76,12 +76,14 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
     device = pick_device(cfg.device)
     policy = build_policy(observation_shapes(config.env), action_dim(config.env), cfg).to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    progress = {"version": 0, "updates": 0, "env_steps": 0}
+    progress: dict[str, Any] = {"version": 0, "updates": 0, "env_steps": 0}
+    seconds_before = 0.0  # trained in earlier launches: a resumed run's clock and time budget go on
     if resume:
         checkpoint = load_checkpoint(run_dir)
         policy.load_state_dict(checkpoint["policy"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         progress.update({k: int(checkpoint["progress"][k]) for k in progress})
+        seconds_before = float(checkpoint["progress"].get("wall_s", 0.0))
         log.info("resumed from %s/checkpoints at version %d, %d env steps",
                  run_dir, progress["version"], progress["env_steps"])
 
@@ -134,7 +136,8 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
     dropped = collections.Counter[int]()
     dropped_samples = 0
     figures: dict[str, float] = {}
-    started = last_checkpoint = last_stats = last_waiting_log = time.monotonic()
+    launched = last_checkpoint = last_stats = last_waiting_log = time.monotonic()
+    started = last_checkpoint - seconds_before
     steps_at_start = inbox.steps_received
     status = "waiting for actors"
     generator = torch.Generator().manual_seed(config.run.seed)
@@ -148,7 +151,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
                 **{f"chunks_received/actor{a}": float(n) for a, n in inbox.received.items()},
                 **{f"chunks_rejected/{r}": float(n) for r, n in inbox.rejected.items()},
             }
-        elapsed = max(time.monotonic() - started, 1e-9)
+        elapsed = max(time.monotonic() - launched, 1e-9)
         stats = Stats(
             role="learner", name="learner", pid=os.getpid(), unix_time=time.time(), status=status,
             figures={
@@ -166,7 +169,8 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         stats_pub.put(stats.encode())
 
     def save() -> None:
-        save_checkpoint(run_dir, policy, optimizer, progress, to_dict(config))
+        save_checkpoint(run_dir, policy, optimizer, {**progress, "wall_s": time.monotonic() - started},
+                        to_dict(config))
 
     batch_chunks: list[Any] = []
     late_episodes: list[Any] = []  # from chunks dropped whole as stale

@@ -140,7 +140,10 @@ class RunConfig:
     dir: str = setting("", "Run directory; empty means runs/<id>.")
     seed: int = setting(0, "Base seed; each env's seed derives from it, its actor id and env index.")
     total_steps: int = setting(200_000, "Stop after this many environment steps have been trained on.")
-    time_budget_s: float = setting(0.0, "Stop after this many seconds of wall-clock time (0: no limit).")
+    time_budget_s: float = setting(
+        0.0, "Stop after this many seconds of wall-clock time, counted over the run's launches "
+        "(a resumed run goes on with what is left; 0: no limit)."
+    )
     log_level: str = setting("INFO", "Logging level of every process.")
 
 

@@ -7,6 +7,7 @@ with SIGTERM, checks the checkpoint, resumes, and stops it with a Control messag
 
 from __future__ import annotations
 
+import csv
 import json
 import multiprocessing
 import socket
@@ -221,8 +222,12 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
         actors.session.put(keys.control(run_id), Control(command="stop", reason="test").encode())
         learner.join(90)
         assert learner.exitcode == 0
-        assert load_checkpoint(run_dir)["progress"]["version"] == 4
-        assert len((run_dir / "metrics.csv").read_text().splitlines()) == 1 + 4
+        resumed = load_checkpoint(run_dir)["progress"]
+        assert resumed["version"] == 4
+        # The clock goes on too: time_budget_s counts over launches, curves do not restart at 0.
+        assert resumed["wall_s"] > checkpoint["progress"]["wall_s"] > 0
+        rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
+        assert len(rows) == 4 and float(rows[3]["wall_s"]) > float(rows[2]["wall_s"])
     finally:
         if learner.is_alive():
             learner.kill()

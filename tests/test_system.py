@@ -40,6 +40,22 @@ def test_env_seeds_are_new_for_every_incarnation_and_stable_for_the_first() -> N
     assert env_seed(0, 0, 0, "eval") not in first | later
 
 
+def test_a_resumed_launch_counts_its_launches_and_the_time_already_spent(tmp_path: Path) -> None:
+    from deploy.launch import Launcher
+    from protocol.config import SystemConfig
+    from protocol.configuration import load_config
+
+    config = load_config(SystemConfig, overrides=[f"run.dir='{tmp_path}'", "run.time_budget_s=600"])
+    first = Launcher(config)
+    assert (first.launch_number, first.seconds_before) == (0, 0.0)
+    (tmp_path / "processes.json").write_text('{"launch": 2, "processes": []}')
+    (tmp_path / "metrics.csv").write_text("update,wall_s\n1,50.5\n2,120.25\n")
+    resumed = Launcher(config, resume=True)
+    assert resumed.launch_number == 3 and resumed.seconds_before == 120.25
+    actor_kwargs = [p.kwargs for p in resumed.processes if p.role == "actor"]
+    assert actor_kwargs and all(k["incarnation"] == 3000 for k in actor_kwargs)
+
+
 def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
     run_dir = tmp_path / "three"
     proc = launch(tmp_path, "three", ["actors.count=3", "run.total_steps=1000000", "run.time_budget_s=300"])
