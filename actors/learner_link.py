@@ -7,6 +7,11 @@ may be older than ours and it counts our chunks from zero: its weights replace o
 the counts start afresh. Chunks sent while a learner was out of reach (a cut link) will
 never be acknowledged: once it is back and serving weights they are written off, and
 counted.
+
+Weights are published best-effort; every ``actors.weights_check_s`` the link asks the
+learner for weights newer than its own (answered only when there are some), so a version
+that a congested link dropped still arrives, a few seconds late. Such catch-ups are counted
+(``weights_caught_up``).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ log = logging.getLogger("gcrl.actor")
 
 class LearnerLink:
     def __init__(self, session: Any, run_id: str, actor_id: int, name: str, policy: Any,
-                 count_bad: Callable[[str], None]) -> None:
+                 count_bad: Callable[[str], None], check_every_s: float = 5.0) -> None:
         import zenoh
 
         self.session, self.run_id, self.name = session, run_id, name
@@ -34,7 +39,11 @@ class LearnerLink:
         self.chunks_sent = 0
         self.learner_restarts = 0
         self.chunks_written_off = 0
+        self.weights_caught_up = 0
+        self.check_every_s = check_every_s
+        self._last_check = time.monotonic()
         self._pending: PolicyWeights | None = None  # set by Zenoh's thread, taken by the actor's
+        self._asked: PolicyWeights | None = None  # the last weights an ask (not the subscription) brought
         self._acked = 0
         self._sent_before_learner = 0  # chunks sent to earlier learner processes
         self._present: bool | None = None
@@ -71,6 +80,19 @@ class LearnerLink:
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
             self._acked = max(self._acked, ack.chunks_received)
 
+    def _on_newer(self, reply: Any) -> None:
+        if reply.ok is None:
+            return
+        try:
+            weights = PolicyWeights.decode(reply.ok.payload.to_bytes())
+        except ValueError:
+            self.count_bad("weights")
+            return
+        pending = self._pending
+        if weights.run_id == self.run_id and (pending is None or weights.version > pending.version
+                                              or weights.learner_id != pending.learner_id):
+            self._asked = self._pending = weights
+
     def _on_liveliness(self, sample: Any) -> None:
         import zenoh
 
@@ -102,9 +124,20 @@ class LearnerLink:
                 time.sleep(0.5)
         return False
 
+    def ask_for_newer(self) -> None:
+        """Every ``check_every_s``, ask (without waiting) for weights newer than ours."""
+        now = time.monotonic()
+        if not self.check_every_s or self.learner_id is None or now - self._last_check < self.check_every_s:
+            return
+        self._last_check = now
+        self.session.get(keys.newer_weights(self.run_id, self.learner_id, self.version),
+                         handler=self._on_newer, timeout=max(1.0, self.check_every_s))
+
     def swap_weights(self) -> bool:
         """Load the newest published weights into the policy, if any; True when it changed."""
+        self.ask_for_newer()
         weights, self._pending = self._pending, None
+        caught_up = weights is not None and weights is self._asked
         if weights is None:
             return False
         new_learner = weights.learner_id != self.learner_id
@@ -126,6 +159,9 @@ class LearnerLink:
             self.learner_id = weights.learner_id
             self._sent_before_learner = self.chunks_sent
             self._acked = 0
+        if caught_up and not new_learner:
+            self.weights_caught_up += 1
+            log.info("%s caught up on weights version %d, which its subscription missed", self.name, weights.version)
         log.info("%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
         self.version = weights.version
         return True
@@ -161,6 +197,7 @@ class LearnerLink:
             "policy_version": float(self.version), "learner_restarts": float(self.learner_restarts),
             "chunks_unacknowledged": float(self.chunks_sent - self._sent_before_learner - self._acked),
             "chunks_written_off": float(self.chunks_written_off),
+            "weights_caught_up": float(self.weights_caught_up),
         }
 
     def close(self) -> None:

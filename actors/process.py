@@ -70,7 +70,8 @@ class Actor:
         self.bad_messages = 0
         self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
         self._declare(session)
-        self.learner = LearnerLink(session, config.run.id, actor_id, self.name, self.policy, self._count_bad)
+        self.learner = LearnerLink(session, config.run.id, actor_id, self.name, self.policy, self._count_bad,
+                                   check_every_s=0.0 if is_eval else config.actors.weights_check_s)
         self.masks = self._mask_exchange()
         self.writer = self._archive_writer()
 

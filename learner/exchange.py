@@ -123,16 +123,23 @@ class ChunkInbox:
 
 
 class WeightsServer:
-    """Publishes each new version and answers queries for the newest (late actors)."""
+    """Publishes each new version and answers queries for the newest (late actors).
+
+    Publication is best-effort (DROP congestion control): with BLOCK, a router holding a
+    version for a host whose link just died stalls every other host until Zenoh gives the
+    link up. An actor that missed a version gets it by asking :func:`keys.newer_weights`,
+    which is answered only when there is something newer, so asking costs a few bytes.
+    """
 
     def __init__(self, session: Any, run_id: str, learner_id: str = "") -> None:
         import zenoh
 
         self.run_id, self.learner_id = run_id, learner_id
         self.latest: bytes = b""
+        self.latest_version = -1
         self.lock = threading.Lock()
         self.publisher = session.declare_publisher(
-            keys.weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK
+            keys.weights(run_id), congestion_control=zenoh.CongestionControl.DROP
         )
         self.queryable = session.declare_queryable(keys.latest_weights(run_id), complete=True)
         self.closing = threading.Event()
@@ -148,7 +155,7 @@ class WeightsServer:
                                 architecture=dict(policy.architecture))
         payload = message.encode()
         with self.lock:
-            self.latest = payload
+            self.latest, self.latest_version = payload, version
         self.publisher.put(payload)
 
     def _answer(self) -> None:
@@ -159,9 +166,17 @@ class WeightsServer:
                 continue
             with query:  # a query must always be dropped, or its asker waits for the timeout
                 with self.lock:
-                    payload = self.latest
-                if payload:
+                    payload, version = self.latest, self.latest_version
+                if payload and not self._asker_is_current(query.parameters, version):
                     query.reply(keys.latest_weights(self.run_id), payload)
+
+    def _asker_is_current(self, parameters: Any, version: int) -> bool:
+        """A :func:`keys.newer_weights` ask from an actor that already holds our newest version."""
+        after, learner = parameters.get("after"), parameters.get("learner")
+        try:
+            return after is not None and learner == self.learner_id and int(after) >= version
+        except ValueError:
+            return False
 
     def close(self) -> None:
         self.closing.set()

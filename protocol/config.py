@@ -167,6 +167,11 @@ class ActorsConfig:
         4, "Chunks an actor may send beyond what the learner acknowledged before it pauses."
     )
     weights_poll: bool = setting(True, "Swap in newly published policy weights between steps (never waits).")
+    weights_check_s: float = setting(
+        5.0, "Seconds between an actor's asks for weights newer than its own. Weights are published "
+        "best-effort, so that a dead link cannot stall the others; this recovers a version a congested "
+        "link dropped. 0: never ask.",
+    )
     deterministic: bool = setting(False, "Act with the policy mean instead of sampling.")
     restart_limit: int = setting(3, "Times the launcher restarts a crashed (or hung) process before giving up on it.")
     on_detector_loss: Literal["continue", "pause"] = setting(
@@ -292,6 +297,8 @@ class SystemConfig:
             raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
         if self.detector.queue_size < 1:
             raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
+        if self.actors.weights_check_s < 0:
+            raise ConfigError(f"actors.weights_check_s = {self.actors.weights_check_s} must be 0 (never) or more")
         if not 0 <= self.actors.restart_limit < 1000:
             raise ConfigError(f"actors.restart_limit = {self.actors.restart_limit} must be between 0 and 999")
         if self.detector.seed < 0:

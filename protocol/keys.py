@@ -38,6 +38,12 @@ def latest_weights(run_id: str) -> str:
     return f"{_check_id(run_id)}/weights/latest"
 
 
+def newer_weights(run_id: str, learner_id: str, version: int) -> str:
+    """Selector on :func:`latest_weights` that the learner answers only when it holds weights
+    newer than ``version`` (or is another learner process than ``learner_id``)."""
+    return f"{latest_weights(run_id)}?learner={learner_id};after={int(version)}"
+
+
 def stats(run_id: str, role: str = "*", name: str = "*") -> str:
     return f"{_check_id(run_id)}/stats/{role}/{name}"
 
