@@ -299,6 +299,7 @@ def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str,
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     figures: dict[str, Any] = {}
     combined, axes = plt.subplots(1, 3, figsize=(16, 4.5))
@@ -320,6 +321,7 @@ def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str,
                     target.plot(both["steps"], both["mean"], color=line.get_color(), linestyle="--")
         for target in (ax, ax_all):
             target.set_xlabel("environment steps")
+            target.xaxis.set_major_formatter(EngFormatter(sep=""))
             target.set_ylabel(label)
             target.grid(alpha=0.3)
             if target.get_legend_handles_labels()[0]:

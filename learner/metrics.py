@@ -129,6 +129,7 @@ def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     def series(key: str) -> tuple[np.ndarray, np.ndarray]:
         points = [(r["env_steps"], r[key]) for r in rows if key in r and math.isfinite(r.get(key, math.nan))]
@@ -152,6 +153,7 @@ def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> 
                 ax.plot(x, y, label=key)
         ax.set_title(title)
         ax.set_xlabel("env steps trained")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 150k, not 150000 running into its neighbour
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
