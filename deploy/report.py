@@ -358,11 +358,20 @@ def make_report(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
                 "which cannot run on this machine; the paper's detector rows used G.DINO."
                 ) if "noisy_oracle" in backends else (
                 f"Detector masks from {', '.join(backends) or 'no detector'}.")
-    listing = ["| run | group | seed | env steps trained | train s | evaluations |", "|---|---|---|---|---|---|"]
+    listing = ["| run | group | seed | env steps trained | training success (last 100 episodes) | train s "
+               "| evaluations | eval s |", "|---|---|---|---|---|---|---|---|"]
+    train_total = eval_total = 0.0
     for r in runs:
-        steps = r["metrics"][-1].get("env_steps", 0) if r["metrics"] else 0
-        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {steps:.0f} | "
-                       f"{r['mark'].get('train_seconds', float('nan')):.0f} | {len(r['evals'])} |")
+        last = r["metrics"][-1] if r["metrics"] else {}
+        train_s = float(r["mark"].get("train_seconds", math.nan))
+        eval_s = sum(float(e.get("seconds", math.nan)) for e in r["evals"])
+        train_total += train_s if math.isfinite(train_s) else 0.0
+        eval_total += eval_s if math.isfinite(eval_s) else 0.0
+        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {last.get('env_steps', 0):.0f} | "
+                       f"{last.get('recent_success_rate', math.nan):.2f} | {train_s:.0f} | {len(r['evals'])} | "
+                       f"{eval_s:.0f} |")
+    listing += ["", f"In all: {train_total / 60:.1f} minutes of training and {eval_total / 60:.1f} minutes of "
+                "evaluation (the runner's own start-up and waits come on top)."]
     text = "\n".join([
         "# Report", "",
         f"{len(runs)} runs in {len(groups)} groups. Success rates: mean ± standard error over seeds of each "

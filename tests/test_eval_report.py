@@ -91,6 +91,7 @@ def write_run(root: Path, name: str, goal_mode: str, seed: int, steps: list[int]
         result = {"objects": e["objects"], "n_objects": e["n"], "mask_source": e["mask"],
                   "deterministic": e.get("det", False),
                   "episodes": 20, "touched": {"rate": e["touched"]}, "success": {"rate": e["success"]},
+                  "seconds": 30.0,
                   "detector_backend": backend if e["mask"] == "detector" else "",
                   "detector": {"replies_judged": e.get("replies", 0), "on_goal": 0.5, "on_distractor": 0.25,
                                "missing": 0.25, "failures_detector_on_goal": 1, "failures_detector_wrong": 2}}
@@ -155,6 +156,8 @@ def test_report_tables_and_curves_from_synthetic_runs(tmp_path):
             "paper 0.28 | 0.40 ± 0.00 (best 0.40, 2 seeds); paper 0.22 | 0.20 ± 0.00 (best 0.20, 2 seeds); "
             "paper 0.24 |") in readme
     assert "noisy oracle" in readme and "standing in for G.DINO" in readme
+    # 3 one-hot runs x 2 evaluations, 3 GT-mask runs x 6, 2 detector runs x 5; 30 s each
+    assert "0.0 minutes of training and 17.0 minutes of evaluation" in readme
     assert "| gt_mask | OOD, 3 objects | 300 | 0.50 | 0.25 | 0.25 | 3 / 6 |" in readme
     rows = {r["kind"]: r for r in summary["table1"]}
     assert rows["gt_mask"]["in"]["mean"] == pytest.approx(0.6) and rows["gt_mask"]["in"]["se"] == pytest.approx(se3)
