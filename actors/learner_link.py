@@ -8,10 +8,11 @@ the counts start afresh. Chunks sent while a learner was out of reach (a cut lin
 never be acknowledged: once it is back and serving weights they are written off, and
 counted.
 
-Weights are published best-effort; every ``actors.weights_check_s`` the link asks the
-learner for weights newer than its own (answered only when there are some), so a version
-that a congested link dropped still arrives, a few seconds late. Such catch-ups are counted
-(``weights_caught_up``).
+Weights are published best-effort; the link asks the learner for weights newer than its
+own (answered only when there are some) every ``actors.weights_check_s``, and sooner when
+an ack names a version whose weights have not come within a second. So a version that a
+congested link dropped (Zenoh drops large messages under DROP on slow links) still arrives,
+about a second late. Such catch-ups are counted (``weights_caught_up``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights
 
 log = logging.getLogger("gcrl.actor")
+ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
 
 
 class LearnerLink:
@@ -42,6 +44,8 @@ class LearnerLink:
         self.weights_caught_up = 0
         self.check_every_s = check_every_s
         self._last_check = time.monotonic()
+        self._learner_version = -1  # the newest version the learner's acks mention
+        self._behind_since: float | None = None  # when an ack first showed a version we lack
         self._pending: PolicyWeights | None = None  # set by Zenoh's thread, taken by the actor's
         self._asked: PolicyWeights | None = None  # the last weights an ask (not the subscription) brought
         self._acked = 0
@@ -79,6 +83,7 @@ class LearnerLink:
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
             self._acked = max(self._acked, ack.chunks_received)
+            self._learner_version = max(self._learner_version, ack.policy_version)
 
     def _on_newer(self, reply: Any) -> None:
         if reply.ok is None:
@@ -125,9 +130,18 @@ class LearnerLink:
         return False
 
     def ask_for_newer(self) -> None:
-        """Every ``check_every_s``, ask (without waiting) for weights newer than ours."""
+        """Ask (without waiting) for weights newer than ours: every ``check_every_s``, and as
+        soon as the acks have named a newer version for a second without its weights arriving."""
         now = time.monotonic()
-        if not self.check_every_s or self.learner_id is None or now - self._last_check < self.check_every_s:
+        if not self.check_every_s or self.learner_id is None:
+            return
+        if self._learner_version <= self.version:
+            self._behind_since = None
+        elif self._behind_since is None:
+            self._behind_since = now
+        overdue = self._behind_since is not None and now - self._behind_since > ACK_GRACE_S
+        since_last = now - self._last_check
+        if not (since_last >= self.check_every_s or (overdue and since_last >= ACK_GRACE_S)):
             return
         self._last_check = now
         self.session.get(keys.newer_weights(self.run_id, self.learner_id, self.version),
@@ -159,6 +173,7 @@ class LearnerLink:
             self.learner_id = weights.learner_id
             self._sent_before_learner = self.chunks_sent
             self._acked = 0
+            self._learner_version, self._behind_since = -1, None
         if caught_up and not new_learner:
             self.weights_caught_up += 1
             log.info("%s caught up on weights version %d, which its subscription missed", self.name, weights.version)

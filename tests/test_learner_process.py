@@ -18,6 +18,7 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+import torch
 
 from learner.checkpoint import load_checkpoint, load_policy
 from learner.process import main as learner_main
@@ -248,50 +249,59 @@ def test_gcrl_learner_command_takes_a_config_overrides_and_resume(tmp_path):
 
 
 def test_an_actor_catches_up_on_weights_its_subscription_missed():
-    """Weights go out best-effort (a dead link must not stall the others); asking recovers a lost one."""
-    import torch
-
+    """Weights go out best-effort (a dead link must not stall the others); asking recovers a lost one,
+    as soon as an ack names the missing version, or at the latest every weights_check_s."""
     from actors.learner_link import LearnerLink
     from learner.exchange import WeightsServer
+    from protocol.policy import build_policy
 
     port = free_port()
     run_id = f"catchup-{uuid.uuid4().hex[:8]}"
-    learner_session = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], gossip_scouting=False))
-    actor_session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"], gossip_scouting=False))
-    from protocol.policy import build_policy
-
     config = load_config(SystemConfig, overrides=["env.image_size=36", "learner.hidden=16"])
     learner_policy, actor_policy = (build_policy(observation_shapes(config.env), action_dim(config.env),
                                                  config.learner) for _ in range(2))
+    learner_session = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], gossip_scouting=False))
+    actor_session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"], gossip_scouting=False))
     server = WeightsServer(learner_session, run_id, learner_id="L1")
     bad: list[str] = []
-    link = LearnerLink(actor_session, run_id, 0, "actor0", actor_policy, bad.append, check_every_s=0.3)
+    link = LearnerLink(actor_session, run_id, 0, "actor0", actor_policy, bad.append, check_every_s=600.0)
+    real_publisher = server.publisher
+
+    class LostOnTheWay:  # what a congested link does to a best-effort publication
+        def put(self, payload: bytes) -> None:
+            pass
+
+        def undeclare(self) -> None:
+            real_publisher.undeclare()
+
+    def publish_lost(version: int) -> None:
+        with torch.no_grad():
+            for parameter in learner_policy.parameters():
+                parameter.fill_(float(version))
+        server.publisher = LostOnTheWay()
+        server.publish(learner_policy, version)
+
     try:
         server.publish(learner_policy, 0)
         assert link.fetch_initial_weights(threading.Event(), lambda s: None, timeout_s=20), bad
-        assert link.version == 0
         # An asker that holds the newest version gets no answer (a few bytes, not the weights).
         current = list(actor_session.get(keys.newer_weights(run_id, "L1", 0), timeout=3.0))
         assert [r for r in current if r.ok is not None] == []
-        # Version 1 is published but never reaches the actor, as on a congested link.
-        with torch.no_grad():
-            for parameter in learner_policy.parameters():
-                parameter.fill_(0.5)
-        real_publisher = server.publisher
-
-        class LostOnTheWay:
-            def put(self, payload: bytes) -> None:
-                pass
-
-            def undeclare(self) -> None:
-                real_publisher.undeclare()
-
-        server.publisher = LostOnTheWay()
-        server.publish(learner_policy, 1)
+        # Version 1 never reaches the actor; the next ack names it, so the actor asks.
+        publish_lost(1)
+        time.sleep(1.5)
+        assert not link.swap_weights() and link.version == 0, "asked before any sign of a newer version"
+        ack = ChunkAck(actor_id=0, chunks_received=0, policy_version=1, learner_id="L1")
+        learner_session.put(keys.chunk_acks(run_id, 0), ack.encode())
+        started = time.monotonic()
         wait_until(lambda: link.swap_weights() or link.version == 1, 10, "the actor to ask for version 1")
-        assert link.version == 1 and link.weights_caught_up == 1
-        assert all(bool((p == 0.5).all()) for p in actor_policy.parameters())
-        assert link.figures()["weights_caught_up"] == 1.0
+        assert time.monotonic() - started < 5.0
+        assert link.weights_caught_up == 1 and all(bool((p == 1.0).all()) for p in actor_policy.parameters())
+        # No ack at all: the periodic ask finds version 2.
+        link.check_every_s = 0.5
+        publish_lost(2)
+        wait_until(lambda: link.swap_weights() or link.version == 2, 10, "the periodic ask to find version 2")
+        assert link.figures()["weights_caught_up"] == 2.0 and not bad
     finally:
         link.close()
         server.close()
