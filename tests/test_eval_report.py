@@ -263,8 +263,8 @@ def test_experiment_skips_finished_runs_and_resumes_interrupted_ones(grid):
 def test_a_background_grid_stops_on_sigint_and_resumes_later(grid, tmp_path):
     """A shell starts background jobs with SIGINT ignored; `kill -INT` must still stop the grid."""
     spec = tmp_path / "spec.toml"
-    spec.write_text(grid["spec"].read_text().replace(str(grid["out"]), str(tmp_path / "out"))
-                    .replace('base_config = "tiny.toml"', f'base_config = "{grid["spec"].parent / "tiny.toml"}"'))
+    (tmp_path / "tiny.toml").write_text(TINY)  # the grid's own copy is spoilt by the resume test
+    spec.write_text(grid["spec"].read_text().replace(str(grid["out"]), str(tmp_path / "out")))
     runner = subprocess.Popen([sys.executable, "-m", "deploy.cli", "experiment", str(spec)], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
