@@ -49,10 +49,19 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
         wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= 3, 150, "a few updates")
         wait_for(lambda: any((run.run_dir / "checkpoints").glob("*")), 30, "a checkpoint")
         os.kill(run.pid("learner"), signal.SIGKILL)
-        wait_for(lambda: "paused: learner behind" in run.log("actor0"), 60, "actor0 to pause (bounded buffer)")
-        sent = run.monitor.figure("actor", "actor0", "chunks_sent")
-        time.sleep(3)
-        assert run.monitor.figure("actor", "actor0", "chunks_sent") <= sent + 1, "a paused actor kept sending"
+        def actor0_stats():
+            with run.monitor.lock:
+                return run.monitor.stats.get(("actor", "actor0"))
+
+        # Stats come every 2 s; judge by what the actor reports while it says it is paused.
+        wait_for(lambda: actor0_stats().status == "paused: learner behind", 60, "actor0 to pause (bounded buffer)")
+        sent = actor0_stats().figures["chunks_sent"]
+        time.sleep(2.5)
+        later = actor0_stats()
+        if later.status == "paused: learner behind":
+            assert later.figures["chunks_sent"] == sent, "a paused actor kept sending"
+        else:  # it went on only because the restarted learner's weights came
+            assert later.figures["learner_restarts"] == 1, later
         wait_for(lambda: run.restarts("learner") == 1, 30, "the learner restart")
         wait_for(lambda: "resumed from" in run.log("learner"), 90, "the learner to resume from its checkpoint")
         for actor in ("actor0", "actor1"):

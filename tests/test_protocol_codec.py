@@ -328,7 +328,8 @@ def test_keys_start_with_the_run_id():
     # and every key builder there is, including ones added later
     for name, builder in inspect.getmembers(keys, inspect.isfunction):
         if builder.__module__ == keys.__name__ and not name.startswith(("_", "parse")):
-            built.append(builder(run))
+            needed = [p for p in inspect.signature(builder).parameters.values() if p.default is p.empty][1:]
+            built.append(builder(run, *[0 if p.annotation in (int, "int") else "x" for p in needed]))
     assert len(built) > 11 and all(k.split("/")[0] == run for k in built)
     assert keys.parse_liveliness(keys.liveliness(run, "detector", "d0")) == ("detector", "d0")
     from protocol.configuration import ConfigError
