@@ -8,11 +8,11 @@ the counts start afresh. Chunks sent while a learner was out of reach (a cut lin
 never be acknowledged: once it is back and serving weights they are written off, and
 counted.
 
-Weights are published best-effort; the link asks the learner for weights newer than its
-own (answered only when there are some) every ``actors.weights_check_s``, and sooner when
-an ack names a version whose weights have not come within a second. So a version that a
-congested link dropped (Zenoh drops large messages under DROP on slow links) still arrives,
-about a second late. Such catch-ups are counted (``weights_caught_up``).
+A published version can miss an actor (dropped under ``learner.weights_congestion =
+"drop"``, or sent while its link was down), so the link also asks the learner for weights
+newer than its own (answered only when there are some) every ``actors.weights_check_s``,
+and sooner when an ack names a version whose weights have not come within a second. Such
+catch-ups are counted (``weights_caught_up``).
 """
 
 from __future__ import annotations

@@ -125,13 +125,15 @@ class ChunkInbox:
 class WeightsServer:
     """Publishes each new version and answers queries for the newest (late actors).
 
-    Publication is best-effort (DROP congestion control): with BLOCK, a router holding a
-    version for a host whose link just died stalls every other host until Zenoh gives the
-    link up. An actor that missed a version gets it by asking :func:`keys.newer_weights`,
-    which is answered only when there is something newer, so asking costs a few bytes.
+    Publication uses ``learner.weights_congestion``: with BLOCK a router holding a version
+    for a host whose link just died can stall every other host until Zenoh gives the link
+    up; with DROP, large weights on a slow link may be lost. Either way an actor that missed
+    a version (dropped, or published while its link was down) gets it by asking
+    :func:`keys.newer_weights`, which is answered only when there is something newer, so
+    asking costs a few bytes.
     """
 
-    def __init__(self, session: Any, run_id: str, learner_id: str = "") -> None:
+    def __init__(self, session: Any, run_id: str, learner_id: str = "", congestion: str = "block") -> None:
         import zenoh
 
         self.run_id, self.learner_id = run_id, learner_id
@@ -139,7 +141,8 @@ class WeightsServer:
         self.latest_version = -1
         self.lock = threading.Lock()
         self.publisher = session.declare_publisher(
-            keys.weights(run_id), congestion_control=zenoh.CongestionControl.DROP
+            keys.weights(run_id),
+            congestion_control=zenoh.CongestionControl.DROP if congestion == "drop" else zenoh.CongestionControl.BLOCK,
         )
         self.queryable = session.declare_queryable(keys.latest_weights(run_id), complete=True)
         self.closing = threading.Event()

@@ -121,7 +121,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
         # Each learner process has its own id: actors that outlive it know a restarted
         # learner's versions and ack counts start afresh.
         learner_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        weights = WeightsServer(session, run_id, learner_id)
+        weights = WeightsServer(session, run_id, learner_id, congestion=cfg.weights_congestion)
         inbox = ChunkInbox(session, run_id, cfg.steps_per_update, observation_shapes(config.env),
                            action_dim(config.env), learner_id)
         inbox.version = progress["version"]

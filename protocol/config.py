@@ -168,9 +168,8 @@ class ActorsConfig:
     )
     weights_poll: bool = setting(True, "Swap in newly published policy weights between steps (never waits).")
     weights_check_s: float = setting(
-        5.0, "Seconds between an actor's asks for weights newer than its own. Weights are published "
-        "best-effort, so that a dead link cannot stall the others; this recovers a version a congested "
-        "link dropped. 0: never ask.",
+        5.0, "Seconds between an actor's asks for weights newer than its own (it also asks a second after "
+        "an ack names a version it lacks): recovers a version its link dropped or missed. 0: never ask.",
     )
     deterministic: bool = setting(False, "Act with the policy mean instead of sampling.")
     restart_limit: int = setting(3, "Times the launcher restarts a crashed (or hung) process before giving up on it.")
@@ -242,6 +241,12 @@ class LearnerConfig:
     log_std_init: float = setting(0.0, "Initial log standard deviation of the Gaussian policy.")
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
     checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
+    weights_congestion: Literal["block", "drop"] = setting(
+        "block", "Zenoh congestion control of published weights. 'block': every version reaches every live "
+        "actor, but a host that drops off can hold the router (and so every host) until Zenoh gives its link "
+        "up, up to zenoh.lease_s. 'drop': no such stall, but large weights on slow links may be dropped "
+        "(actors then fetch them about a second later by asking; see actors.weights_check_s).",
+    )
     stats_interval_s: float = setting(2.0, "Seconds between published stats.")
     torch_threads: int = setting(
         0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors."
