@@ -147,7 +147,8 @@ def run_status(run: RunSpec) -> str:
     mark = run.run_dir / MARK
     if mark.is_file() and json.loads(mark.read_text()).get("finished"):
         return "done"
-    return "resume" if (run.run_dir / "checkpoints" / "latest.pt").is_file() else "new"
+    checkpoints = run.run_dir / "checkpoints"
+    return "resume" if (checkpoints / "latest.pt").is_file() or any(checkpoints.glob("ckpt_*.pt")) else "new"
 
 
 def eval_done(run: RunSpec, out: Path) -> bool:

@@ -233,7 +233,7 @@ class Launcher:
                 continue
             proc.restarts += 1
             if proc.role == "learner":
-                proc.kwargs["resume"] = True
+                proc.kwargs["resume_if_present"] = True
             if proc.role == "actor":
                 proc.kwargs["incarnation"] = self._incarnation(proc.restarts)
             self._event(f"restarting ({proc.restarts}/{self.config.actors.restart_limit}) {reason}")

@@ -71,13 +71,18 @@ def save_checkpoint(
 
 
 def find_checkpoint(path: str | Path) -> Path:
-    """A checkpoint file, or a run dir / checkpoints dir -> its ``latest.pt``."""
+    """A checkpoint file, or a run dir / checkpoints dir -> its ``latest.pt`` (else its newest ``ckpt_*.pt``)."""
     path = Path(path)
     if path.is_file():
         return path
     for candidate in (path / LATEST, checkpoint_dir(path) / LATEST):
         if candidate.is_file():
             return candidate
+    # Killed between writing ckpt_<version>.pt and latest.pt: the numbered file is whole.
+    for folder in (path, checkpoint_dir(path)):
+        numbered = sorted(folder.glob("ckpt_*.pt")) if folder.is_dir() else []
+        if numbered:
+            return numbered[-1]
     raise FileNotFoundError(
         f"no checkpoint at {str(path)!r}: give a .pt file, a run directory or its checkpoints/ "
         f"directory holding {LATEST} (the learner writes one at every interval and at exit)"

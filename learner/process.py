@@ -54,11 +54,14 @@ def pick_device(name: str) -> Any:
     return torch.device(name)
 
 
-def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> int:
+def main(config: SystemConfig, resume: bool = False, stop_event: Any = None, resume_if_present: bool = False) -> int:
+    """The learner until its budget, a stop or a signal. ``resume``: continue from the run's
+    checkpoint (an error without one); ``resume_if_present``: the same when there is one (a
+    restart by the launcher, which may come before the first checkpoint)."""
     import numpy as np
     import torch
 
-    from learner.checkpoint import load_checkpoint, save_checkpoint
+    from learner.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
     from learner.metrics import MetricsLog, chunk_figures, episode_figures
     from learner.ppo import assemble_batch, ppo_update, scheduled
     from protocol.messages import Control, Stats
@@ -78,6 +81,12 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None) -> 
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
     progress: dict[str, Any] = {"version": 0, "updates": 0, "env_steps": 0}
     seconds_before = 0.0  # trained in earlier launches: a resumed run's clock and time budget go on
+    if resume_if_present and not resume:
+        try:
+            find_checkpoint(run_dir)
+            resume = True
+        except FileNotFoundError:
+            log.warning("restarted before the run's first checkpoint: training again from version 0")
     if resume:
         checkpoint = load_checkpoint(run_dir)
         policy.load_state_dict(checkpoint["policy"])

@@ -307,3 +307,21 @@ def test_an_actor_catches_up_on_weights_its_subscription_missed():
         server.close()
         actor_session.close()
         learner_session.close()
+
+
+def test_a_learner_killed_between_its_two_checkpoint_files_resumes_from_the_numbered_one(tmp_path):
+    """SIGKILL after ckpt_<version>.pt but before latest.pt leaves latest.tmp; resuming must work."""
+    from learner.checkpoint import save_checkpoint
+    from protocol.policy import build_policy
+
+    config = load_config(SystemConfig, overrides=["env.image_size=36", "learner.hidden=16"])
+    policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
+    optimizer = torch.optim.Adam(policy.parameters())
+    for version in (3, 4):
+        save_checkpoint(tmp_path, policy, optimizer, {"version": version, "updates": version, "env_steps": 64},
+                        {"run": {}})
+    (tmp_path / "checkpoints" / "latest.pt").unlink()
+    (tmp_path / "checkpoints" / "latest.tmp").write_bytes(b"")  # the half-written one
+    assert load_checkpoint(tmp_path)["progress"]["version"] == 4
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "elsewhere")
