@@ -64,11 +64,16 @@ class LearnerLink:
         ]
 
     # --- Zenoh callbacks: they only record ------------------------------------------------
-    def _on_weights(self, sample: Any) -> None:
+    def _decode_weights(self, payload: Any) -> PolicyWeights | None:
         try:
-            weights = PolicyWeights.decode(sample.payload.to_bytes())
+            return PolicyWeights.decode(payload.to_bytes())
         except ValueError:
             self.count_bad("weights")
+            return None
+
+    def _on_weights(self, sample: Any) -> None:
+        weights = self._decode_weights(sample.payload)
+        if weights is None:
             return
         if weights.run_id == self.run_id:
             self._pending = weights
@@ -86,12 +91,8 @@ class LearnerLink:
             self._learner_version = max(self._learner_version, ack.policy_version)
 
     def _on_newer(self, reply: Any) -> None:
-        if reply.ok is None:
-            return
-        try:
-            weights = PolicyWeights.decode(reply.ok.payload.to_bytes())
-        except ValueError:
-            self.count_bad("weights")
+        weights = None if reply.ok is None else self._decode_weights(reply.ok.payload)
+        if weights is None:
             return
         pending = self._pending
         if weights.run_id == self.run_id and (pending is None or weights.version > pending.version
@@ -111,10 +112,7 @@ class LearnerLink:
         latest = None
         for reply in self.session.get(keys.latest_weights(self.run_id), timeout=timeout_s):
             if reply.ok is not None:
-                try:
-                    latest = PolicyWeights.decode(reply.ok.payload.to_bytes())
-                except ValueError:
-                    self.count_bad("weights")
+                latest = self._decode_weights(reply.ok.payload) or latest
         return latest
 
     def fetch_initial_weights(self, stop: Any, on_wait: Callable[[float], None], timeout_s: float = 600.0) -> bool:

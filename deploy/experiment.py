@@ -147,14 +147,23 @@ def run_status(run: RunSpec) -> str:
     mark = run.run_dir / MARK
     if mark.is_file() and json.loads(mark.read_text()).get("finished"):
         return "done"
-    checkpoints = run.run_dir / "checkpoints"
-    return "resume" if (checkpoints / "latest.pt").is_file() or any(checkpoints.glob("ckpt_*.pt")) else "new"
+    return "resume" if run_checkpoint(run) is not None else "new"
+
+
+def run_checkpoint(run: RunSpec) -> Path | None:
+    """The checkpoint a resumed launch would load (the learner's own rule), or None."""
+    from learner.checkpoint import find_checkpoint
+
+    try:
+        return find_checkpoint(run.run_dir)
+    except FileNotFoundError:
+        return None
 
 
 def eval_done(run: RunSpec, out: Path) -> bool:
     """An evaluation counts only if it is newer than the run's checkpoint (a longer run redoes it)."""
-    result, checkpoint = out / "result.json", run.run_dir / "checkpoints" / "latest.pt"
-    return result.is_file() and (not checkpoint.is_file() or result.stat().st_mtime >= checkpoint.stat().st_mtime)
+    result, checkpoint = out / "result.json", run_checkpoint(run)
+    return result.is_file() and (checkpoint is None or result.stat().st_mtime >= checkpoint.stat().st_mtime)
 
 
 def launch_command(spec: Spec, run: RunSpec, resume: bool) -> list[str]:

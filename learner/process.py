@@ -61,7 +61,7 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None, res
     import numpy as np
     import torch
 
-    from learner.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
+    from learner.checkpoint import load_checkpoint, save_checkpoint
     from learner.metrics import MetricsLog, chunk_figures, episode_figures
     from learner.ppo import assemble_batch, ppo_update, scheduled
     from protocol.messages import Control, Stats
@@ -81,14 +81,15 @@ def main(config: SystemConfig, resume: bool = False, stop_event: Any = None, res
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
     progress: dict[str, Any] = {"version": 0, "updates": 0, "env_steps": 0}
     seconds_before = 0.0  # trained in earlier launches: a resumed run's clock and time budget go on
-    if resume_if_present and not resume:
+    checkpoint = None
+    if resume or resume_if_present:
         try:
-            find_checkpoint(run_dir)
-            resume = True
+            checkpoint = load_checkpoint(run_dir)
         except FileNotFoundError:
+            if resume:
+                raise
             log.warning("restarted before the run's first checkpoint: training again from version 0")
-    if resume:
-        checkpoint = load_checkpoint(run_dir)
+    if checkpoint is not None:
         policy.load_state_dict(checkpoint["policy"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         progress.update({k: int(checkpoint["progress"][k]) for k in progress})
