@@ -46,7 +46,7 @@ class MaskTiming:
         self.masks.send(env_id, env, obs, info, episode, step)
         self.sent_step[env_id] = step
         if self.tracking is not None:
-            self.tracking.sent(env_id, step, obs["rgb"])
+            self.tracking.sent(env_id, step, obs["rgb"], info.get("camera_pose"))
 
     def wait(self, env_id: int, tracker: Any) -> bool:
         """Wait for this env's request in flight. -> True when a new mask came (False: refused or timed out)."""

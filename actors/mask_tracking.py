@@ -175,14 +175,15 @@ class MaskTracking:
     def new_episode(self, env_id: int) -> None:
         self.envs[env_id] = EnvTracking(seen=self.envs[env_id].seen)
 
-    def sent(self, env_id: int, step: int, frame: np.ndarray) -> None:
+    def sent(self, env_id: int, step: int, frame: np.ndarray, pose: np.ndarray | None = None) -> None:
         """Remember the policy frame (3xHxW RGB) of a request: its reply's box belongs to it."""
         frames = self.envs[env_id].frames
         if step not in frames:
             frames[step] = _gray(frame, self.factor)
 
-    def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray) -> np.ndarray:
-        """The goal mask for ``frame`` (3xHxW, this env's camera at ``step``)."""
+    def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray,
+             pose: np.ndarray | None = None) -> np.ndarray:
+        """The goal mask for ``frame`` (3xHxW, this env's camera at ``step``; ``pose`` unused)."""
         started = time.thread_time()  # CPU time: what it takes from the actor, however loaded the machine
         env = self.envs[env_id]
         try:

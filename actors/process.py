@@ -124,11 +124,15 @@ class Actor:
             return None, None
         from actors.mask_timing import MaskTiming
 
-        tracking = None
-        if self.config.actors.mask_tracking != "off":
+        tracking: Any = None
+        if self.config.actors.mask_tracking == "lk":
             from actors.mask_tracking import MaskTracking
 
             tracking = MaskTracking(self.config.env.image_size, self.n_envs)
+        elif self.config.actors.mask_tracking == "pose":
+            from actors.mask_reprojection import MaskReprojection
+
+            tracking = MaskReprojection(self.config.env.image_size, self.n_envs)
         cfg = self.config.actors
         return tracking, MaskTiming(self.masks, cfg.mask_sync, cfg.max_mask_age, tracking)
 
@@ -232,14 +236,15 @@ class Actor:
                 self.timing.wait(i, self.trackers[i])
         return obs, info
 
-    def _observe(self, i: int, obs: dict) -> tuple[dict, int]:
+    def _observe(self, i: int, obs: dict, info: dict) -> tuple[dict, int]:
         """The observation the policy sees, with the newest mask, and that mask's age."""
         if self.masks is None:
             return obs, 0
         state, step = self.masks.envs[i], self.trackers[i].length
         obs = dict(obs)
         # With tracking the box is carried onto this frame; its age stays the detection's.
-        obs["goal_mask"] = state.mask if self.tracking is None else self.tracking.mask(i, state, step, obs["rgb"])
+        obs["goal_mask"] = state.mask if self.tracking is None else self.tracking.mask(
+            i, state, step, obs["rgb"], info.get("camera_pose"))
         return obs, state.age(step)
 
     def run(self, max_episodes: int = 0) -> None:
@@ -262,7 +267,7 @@ class Actor:
             if self.timing is not None:
                 self.timing.exchange(self.envs, current, self.episode_index, [t.length for t in self.trackers],
                                      self.trackers)
-            seen = [self._observe(i, obs) for i, (obs, _) in enumerate(current)]
+            seen = [self._observe(i, obs, info) for i, (obs, info) in enumerate(current)]
             batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
             actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
             for i in range(self.n_envs):
@@ -309,7 +314,7 @@ class Actor:
                                  refusals=state.take_refusals())
             self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
         tracker.length += 1
-        final_seen = self._observe(i, next_obs)[0] if terminated or truncated else None
+        final_seen = self._observe(i, next_obs, info)[0] if terminated or truncated else None
         truncation_value = 0.0
         if final_seen is not None and truncated and not terminated:
             truncation_value = float(self.policy.value({k: v[None] for k, v in final_seen.items()})[0])

@@ -16,6 +16,8 @@ unbatched cost on a GPU (its paper: about 8 images/s). Arms:
 - ``latest``: gcrl, ``mask_sync = "latest"`` (act on the newest mask, never wait);
 - ``latest_tracking``: ``latest`` with ``actors.mask_tracking = "lk"`` (optical flow
   carries the last box between replies);
+- ``latest_pose``: ``latest`` with ``actors.mask_tracking = "pose"`` (the box moved with the
+  camera's pose, from the arm's kinematics: ``actors/mask_reprojection.py``);
 - ``bounded``: ``mask_sync = "bounded"``, ``actors.max_mask_age = 4``;
 - ``gt_local``: ground truth in the actors, no detector: the ceiling.
 
@@ -105,6 +107,8 @@ TIME_ARMS = {
                   ["actors.mask_sync='latest'", *detector(G_DINO_MS)]),
     "latest_tracking": Arm("gcrl, latest + optical-flow tracking between replies (mask_tracking lk)",
                            ["actors.mask_sync='latest'", "actors.mask_tracking='lk'", *detector(G_DINO_MS)]),
+    "latest_pose": Arm("gcrl, latest + the box moved with the camera's pose between replies (mask_tracking pose)",
+                       ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS)]),
     "bounded": Arm("gcrl, mask_sync bounded, max_mask_age 4",
                    ["actors.mask_sync='bounded'", "actors.max_mask_age=4", *detector(G_DINO_MS)]),
     "gt_local": Arm("gcrl, ground truth in the actors, no detector (the ceiling)", ["actors.mask_sync='gt_local'"]),
@@ -122,6 +126,8 @@ STALENESS_ARMS = {
                          ["actors.mask_sync='bounded'", "actors.max_mask_age=4", *detector(G_DINO_MS)]),
     "tracking_120ms": Arm("exact masks, 120 ms, latest + tracking (lk)",
                           ["actors.mask_sync='latest'", "actors.mask_tracking='lk'", *detector(G_DINO_MS)]),
+    "pose_120ms": Arm("exact masks, 120 ms, latest + the box moved by the camera's pose",
+                      ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS)]),
 }
 DEFAULT_ARMS = {"time": list(TIME_ARMS),
                 "staleness": ["exact_0ms", "exact_30ms", "exact_120ms", "noisy_0ms", "noisy_120ms", "gt_local"]}

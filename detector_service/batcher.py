@@ -6,6 +6,14 @@ consumer (the batch worker) ``take``s batches. A batch is released as soon as it
 (the same two knobs as Triton, Ray Serve, TorchServe). Requests that have waited past
 ``deadline_s`` are handed back separately, to be refused rather than run. Nothing here
 knows about Zenoh, so the policy is tested on its own.
+
+With ``gather`` on, a batch is also released early: as soon as every source that is
+expected (each env of each actor sends one request at a time) has a request queued, since
+waiting longer can add nobody. That lets ``max_wait_s`` be long enough to gather the
+next requests of every client a reply just went to (so two actors share one backend call
+instead of taking turns) without costing that wait when everyone is already there. A
+source is expected until it has been missing from ``forget_after`` batches in a row, so
+a client that stopped costs at most that many waits, and nothing here reads a clock.
 """
 
 from __future__ import annotations
@@ -13,7 +21,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +30,7 @@ from typing import Any
 class Pending:
     item: Any
     arrived_s: float
+    source: Hashable = None
 
 
 @dataclass
@@ -41,6 +50,8 @@ class Batcher:
         capacity: int,
         deadline_s: float = float("inf"),
         clock: Callable[[], float] = time.monotonic,
+        gather: bool = False,
+        forget_after: int = 2,
     ):
         if max_batch < 1 or capacity < 1:
             raise ValueError(f"max_batch ({max_batch}) and capacity ({capacity}) must be at least 1")
@@ -49,6 +60,9 @@ class Batcher:
         self.capacity = capacity
         self.deadline_s = deadline_s
         self.clock = clock
+        self.gather = gather
+        self.forget_after = max(1, forget_after)
+        self._missed: dict[Hashable, int] = {}  # expected source -> batches in a row released without it
         self._queue: deque[Pending] = deque()
         self._cond = threading.Condition()
         self._closed = False
@@ -57,14 +71,21 @@ class Batcher:
         with self._cond:
             return len(self._queue)
 
-    def put(self, item: Any, arrived_s: float | None = None) -> bool:
-        """Queue ``item``; False (and nothing queued) when the queue is full or closed."""
+    def put(self, item: Any, arrived_s: float | None = None, source: Hashable = None) -> bool:
+        """Queue ``item`` (from ``source``, for ``gather``); False (nothing queued) when full or closed."""
         with self._cond:
             if self._closed or len(self._queue) >= self.capacity:
                 return False
-            self._queue.append(Pending(item, self.clock() if arrived_s is None else arrived_s))
+            self._queue.append(Pending(item, self.clock() if arrived_s is None else arrived_s, source))
+            if source is not None:
+                self._missed[source] = 0
             self._cond.notify()
             return True
+
+    @property
+    def expected_sources(self) -> int:
+        with self._cond:
+            return len(self._missed)
 
     def close(self) -> list[Pending]:
         """Stop accepting; wake the consumer; return what was still queued."""
@@ -87,9 +108,10 @@ class Batcher:
                 batch = Batch(expired=self._pop_expired())
                 if self._queue:
                     due = self._queue[0].arrived_s + self.max_wait_s
-                    if len(self._queue) >= self.max_batch or self.clock() >= due:
+                    if len(self._queue) >= self.max_batch or self.clock() >= due or self._everyone_queued():
                         n = min(self.max_batch, len(self._queue))
                         batch.ready = [self._queue.popleft() for _ in range(n)]
+                        self._count_missing(batch.ready)
                         return batch
                     wake = due if give_up is None else min(due, give_up)
                 else:
@@ -101,6 +123,21 @@ class Batcher:
                     return batch
                 self._cond.wait(None if wake is None else max(0.0, wake - now))
             return Batch()
+
+    def _everyone_queued(self) -> bool:
+        if not self.gather:
+            return False
+        queued = {p.source for p in self._queue}
+        return all(source in queued for source in self._missed)
+
+    def _count_missing(self, released: list[Pending]) -> None:
+        present = {p.source for p in released} | {p.source for p in self._queue}
+        for source in list(self._missed):
+            if source in present:
+                continue
+            self._missed[source] += 1
+            if self._missed[source] >= self.forget_after:
+                del self._missed[source]
 
     def _pop_expired(self) -> list[Pending]:
         now = self.clock()

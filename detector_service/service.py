@@ -161,7 +161,8 @@ class DetectorService:
         self.backend = backend
         self.stats = ServiceStats()
         self.batcher = Batcher(
-            det.max_batch, det.max_wait_ms / 1000.0, det.queue_size, deadline_s=det.deadline_ms / 1000.0
+            det.max_batch, det.max_wait_ms / 1000.0, det.queue_size, deadline_s=det.deadline_ms / 1000.0,
+            gather=det.gather,
         )
         self.inbox: queue.SimpleQueue[tuple[Any, float] | None] = queue.SimpleQueue()
         self.queryable: Any = None
@@ -209,7 +210,7 @@ class DetectorService:
             except ProtocolError as exc:
                 self._refuse(query, None, "bad_request", f"malformed MaskRequest: {exc}")
                 continue
-            if not self.batcher.put((query, request), arrived):
+            if not self.batcher.put((query, request), arrived, source=(request.actor_id, request.env_id)):
                 self._refuse(
                     query, request, "overloaded",
                     f"the detector queue is full ({self.batcher.capacity} requests); retry later",

@@ -216,9 +216,11 @@ class ActorsConfig(Section):
         4, "mask_sync='bounded': the oldest mask (in env steps since the frame the detector saw) an env may "
         "act on; past it the env waits for its request in flight (0 behaves like 'block').",
     )
-    mask_tracking: Literal["off", "lk"] = setting(
+    mask_tracking: Literal["off", "lk", "pose"] = setting(
         "off", "Between detector replies carry the last detected box forward onto each new camera frame: "
-        "'lk' (pyramidal Lucas-Kanade optical flow on points inside the box, OpenCV); each reply re-anchors "
+        "'lk' (pyramidal Lucas-Kanade optical flow on points inside the box, OpenCV) or 'pose' (the box's "
+        "corners lifted onto the table plane from the camera pose its frame was taken at, the arm's forward "
+        "kinematics, and projected from the current pose: actors/mask_reprojection.py); each reply re-anchors "
         "it. A lost track gives an empty mask (counted: mask_track_lost). mask_age stays the detector's age.",
     )
     first_frame: Literal["wait", "empty"] = setting(
@@ -254,6 +256,11 @@ class DetectorConfig(Section):
     )
     max_batch: int = setting(16, "Most requests run in one backend call.")
     max_wait_ms: float = setting(5.0, "Longest wait for a batch to fill, counted from its first queued request.")
+    gather: bool = setting(
+        True, "Release a batch as soon as every client env expected (one seen in either of the last two "
+        "batches) has a request queued, not only at max_wait_ms: a long max_wait_ms then gathers every actor's "
+        "next requests into one backend call, and costs nothing once all are in."
+    )
     queue_size: int = setting(256, "Requests held waiting; beyond this new ones are refused with 'overloaded'.")
     deadline_ms: float = setting(5000.0, "Requests queued longer than this are answered with an error, not run.")
     frame_encoding: Literal["raw", "png", "jpeg"] = setting(

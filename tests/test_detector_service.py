@@ -314,3 +314,36 @@ def test_batcher_bounds_the_queue_expires_old_requests_and_closes():
     batcher.put("left")
     assert [p.item for p in batcher.close()] == ["left"]
     assert not batcher.put("after close") and not batcher.take(timeout_s=1)
+
+
+def test_batcher_gathering_releases_once_every_expected_source_is_queued_and_forgets_the_silent():
+    from detector_service.batcher import Batcher
+
+    clock = Clock()
+    batcher = Batcher(max_batch=16, max_wait_s=0.06, capacity=32, clock=clock, gather=True)
+    batcher.put("a0", source="a")
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a0"]  # the only source known: nobody to wait for
+    batcher.put("b0", source="b")
+    assert not batcher.take(timeout_s=0)  # a is expected back (its reply just went): wait for it
+    batcher.put("a1", source="a")
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["b0", "a1"]  # everyone in: no waiting out max_wait
+    # b falls silent (its actor died): a's batches wait max_wait for it, twice, then b is forgotten
+    for n in range(2):
+        batcher.put(f"a{n + 2}", source="a")
+        assert not batcher.take(timeout_s=0)
+        clock.now += 0.06
+        assert [p.item for p in batcher.take(timeout_s=0).ready] == [f"a{n + 2}"]
+    assert batcher.expected_sources == 1
+    batcher.put("a4", source="a")
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a4"]  # at once
+
+
+def test_batcher_without_gathering_waits_out_max_wait_as_before():
+    from detector_service.batcher import Batcher
+
+    clock = Clock()
+    batcher = Batcher(max_batch=16, max_wait_s=0.06, capacity=32, clock=clock)
+    batcher.put("a0", source="a")
+    assert not batcher.take(timeout_s=0)
+    clock.now += 0.06
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a0"]

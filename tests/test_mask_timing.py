@@ -121,7 +121,8 @@ def play(envs, timing, steps: int, first_frame_wait: bool = True):
 def test_block_sends_every_envs_request_before_waiting_so_they_share_a_batch():
     # A batch is released when it holds max_batch requests, or after 20 s: only requests sent
     # together (all envs before anyone waits) make batches of four within the test's time.
-    config = make_config("block", max_batch=N_ENVS, max_wait_ms=20_000.0)
+    # (Without gathering, which would release the very first request at once: it knows no other env yet.)
+    config = make_config("block", max_batch=N_ENVS, max_wait_ms=20_000.0, gather=False)
     with actor_side(config) as (envs, client, masks, timing):
         log = play(envs, timing, steps=3, first_frame_wait=False)
     assert [sorted(waited) for waited, _ in log] == [list(range(N_ENVS))] * 3

@@ -352,6 +352,9 @@ class ReachGraspEnv(gym.Env):
             "gt_names": [self.names[k] for k in visible],
             "mask_age": self._mask_age if cfg.mask_source == "external" else 0,
             "step": self.steps,
+            # What the arm's forward kinematics gives a real robot: the wrist camera's position and
+            # rotation (row-major, camera axes as columns; it looks down its -z), for mask_tracking='pose'.
+            "camera_pose": np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]]),
         }
         if cfg.detector_frame:
             info["detector_frame"] = self.render_detector_frame()

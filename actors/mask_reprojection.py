@@ -1,0 +1,157 @@
+"""A mask that keeps up through the arm's own motion: move the box with the camera.
+
+The detector's box belongs to the frame that was sent, ``age`` steps ago. Between that
+frame and now the wrist camera moved, and the robot knows exactly how: the camera's pose
+comes from the arm's forward kinematics every step (here ``info["camera_pose"]``, on a
+real arm the joint encoders and the hand-eye calibration). The objects lie on the table,
+whose height is known. So each corner of the box is lifted, along its camera ray, onto a
+plane just above the table top, from the pose the frame was taken at; every step those
+four points are projected from the current pose, and the mask is the box around them.
+
+Unlike optical flow (:mod:`actors.mask_tracking`) it needs no corners in a 48 px image,
+costs a few microseconds, and does not lose the track when the arm moves fast (measured
+with random actions, 20 steps stale: IoU with the true box 0.88 against 0.18 for optical
+flow, which lost 72% of its tracks). It is exact for a flat object on the table and off
+by the object's height otherwise, so it is weakest very close to a tall object (the
+scripted grasp's approach, 20 steps stale: IoU 0.67 against 0.70 for optical flow).
+A box that leaves the view gives an empty mask while it is out (counted once each time it
+leaves), and comes back with the camera.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from actors.sim.camera import project_points
+from actors.sim.robot import CAMERA_FOVY, TABLE_Z
+from protocol.masks import boxes_to_mask, scale_boxes
+
+# Half the height of a typical object: where a box's corners are lifted to. The best
+# constant over the scripted grasps of the training objects (0.02-0.06 m all within 0.05 IoU).
+PLANE_Z = TABLE_Z + 0.03
+NEAR = 0.01  # m; a lifted corner this close to (or behind) the camera plane has left the view
+
+
+def camera_rays(boxes: np.ndarray, size: int) -> np.ndarray:
+    """(K, 4) boxes in a ``size`` image -> (K, 4, 3) rays through their corners, camera frame."""
+    f = (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
+    x0, y0, x1, y1 = (boxes[:, i] for i in range(4))
+    us = np.stack([x0, x1, x0, x1], axis=1)
+    vs = np.stack([y0, y0, y1, y1], axis=1)
+    return np.stack([(us - size / 2) / f, -(vs - size / 2) / f, -np.ones_like(us)], axis=2)
+
+
+def lift_to_table(boxes: np.ndarray, pose: np.ndarray, size: int) -> np.ndarray | None:
+    """The corners of ``boxes`` (seen from ``pose``: position, then rotation row-major) on the table plane.
+
+    -> (K, 4, 3) world points, or None when a corner's ray does not meet the plane ahead."""
+    position, rotation = pose[:3], pose[3:12].reshape(3, 3)
+    directions = camera_rays(boxes, size) @ rotation.T  # camera frame -> world
+    down = directions[..., 2]
+    if not (down < -1e-6).all():
+        return None
+    reach = (PLANE_Z - position[2]) / down
+    if not (reach > 0).all():
+        return None
+    return position + reach[..., None] * directions
+
+
+def project_to_box(points: np.ndarray, pose: np.ndarray, size: int) -> np.ndarray:
+    """(K, 4, 3) world points seen from ``pose`` -> (K', 4) boxes around each set, those still in view."""
+    uv, depth = project_points(points.reshape(-1, 3), pose[:3], pose[3:12].reshape(3, 3), CAMERA_FOVY, size)
+    uv, depth = uv.reshape(-1, 4, 2), depth.reshape(-1, 4)
+    boxes = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1).clip(0.0, float(size))
+    visible = (depth > NEAR).all(axis=1) & (boxes[:, 2] - boxes[:, 0] >= 1.0) & (boxes[:, 3] - boxes[:, 1] >= 1.0)
+    return boxes[visible].astype(np.float32)
+
+
+@dataclass
+class EnvReprojection:
+    poses: dict[int, np.ndarray] = field(default_factory=dict)  # step -> camera pose, from the request in flight on
+    points: np.ndarray | None = None  # the last detection's corners on the table plane
+    seen: tuple[int, int] = (0, 0)  # (replies, mask_step) of the detection last lifted
+    anchored_step: int = -1
+    in_view: int = 0  # of the lifted boxes, how many the last step saw
+    tracked: bool = False
+
+
+class MaskReprojection:
+    """Per env: keep the camera poses of frames in flight, lift each reply's box, project it every step.
+
+    The same interface as :class:`actors.mask_tracking.MaskTracking` (``frame`` unused)."""
+
+    def __init__(self, image_size: int, n_envs: int) -> None:
+        self.size = image_size
+        self.envs = [EnvReprojection() for _ in range(n_envs)]
+        self.lost: dict[str, int] = {}
+        self.tracked_steps = 0
+        self.steps = 0
+        self.seconds = 0.0
+
+    def new_episode(self, env_id: int) -> None:
+        self.envs[env_id] = EnvReprojection(seen=self.envs[env_id].seen)
+
+    def sent(self, env_id: int, step: int, frame: np.ndarray, pose: np.ndarray | None = None) -> None:
+        """Remember the camera pose of a request's frame: its reply's box was seen from it."""
+        if pose is not None:
+            self.envs[env_id].poses.setdefault(step, np.asarray(pose, np.float64))
+
+    def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray,
+             pose: np.ndarray | None = None) -> np.ndarray:
+        """The goal mask at ``step``, seen from ``pose`` (this env's camera now)."""
+        started = time.thread_time()
+        env = self.envs[env_id]
+        try:
+            return self._mask(env, state, step, pose)
+        finally:
+            self.seconds += time.thread_time() - started
+            self.steps += 1
+            self.tracked_steps += env.tracked
+
+    def _count_lost(self, why: str) -> None:
+        self.lost[why] = self.lost.get(why, 0) + 1
+
+    def _mask(self, env: EnvReprojection, state: Any, step: int, pose: np.ndarray | None) -> np.ndarray:
+        if pose is None:
+            raise ValueError("mask_tracking = 'pose' needs the camera pose of every step (info['camera_pose'])")
+        env.poses.setdefault(step, np.asarray(pose, np.float64))
+        if (state.replies, state.mask_step) != env.seen:  # a new detection (or a refusal that emptied it)
+            env.seen = (state.replies, state.mask_step)
+            env.points, env.anchored_step = None, -1
+            boxes = np.asarray(state.boxes, np.float32).reshape(-1, 4)
+            frame_size = (int(state.frame_size[0]), int(state.frame_size[1]))
+            seen_from = env.poses.get(state.mask_step)
+            if len(boxes) and min(frame_size) > 0 and seen_from is not None:
+                scaled = np.asarray(scale_boxes(boxes, frame_size, (self.size, self.size)), np.float64)
+                env.points = lift_to_table(scaled.reshape(-1, 4), seen_from, self.size)
+                env.in_view = 0 if env.points is None else len(env.points)
+                if env.points is None:
+                    self._count_lost("above_horizon")
+                env.anchored_step = state.mask_step
+        oldest = min(step, state.pending.step) if state.pending is not None else step
+        env.poses = {s: p for s, p in env.poses.items() if s >= oldest}
+        if env.anchored_step < 0 or step <= env.anchored_step:
+            env.tracked = False
+            return state.mask
+        env.tracked = True
+        if env.points is None:
+            return np.zeros((1, self.size, self.size), np.uint8)
+        # Points out of view stay: the object is still on the table, and in view again when the camera turns back.
+        boxes = project_to_box(env.points, np.asarray(pose, np.float64), self.size)
+        if len(boxes) < env.in_view:
+            self._count_lost("left_frame")
+        env.in_view = len(boxes)
+        return boxes_to_mask(boxes, (self.size, self.size))
+
+    def figures(self) -> dict[str, float]:
+        return {
+            "mask_tracked_steps": float(self.tracked_steps),
+            "mask_track_lost": float(sum(self.lost.values())),
+            "mask_track_cpu_ms": 1000.0 * self.seconds / max(1, self.steps),
+            **{f"mask_track_lost/{why}": float(n) for why, n in self.lost.items()},
+        }
