@@ -6,7 +6,8 @@ Three threads, none of which answers inside a Zenoh callback:
 * the intake thread decodes it, refuses malformed ones ('bad_request') and, when the
   bounded queue is full, refuses it ('overloaded'); the rest go to the :class:`Batcher`;
 * the batch worker takes a batch (``max_batch``, or ``max_wait_ms`` after its oldest
-  request arrived), refuses requests older than ``deadline_ms`` ('deadline'), runs one
+  request arrived, or with ``gather`` as soon as every env expected has a request queued:
+  ``batcher.py``), refuses requests older than ``deadline_ms`` ('deadline'), runs one
   backend call and answers every query with a :class:`MaskReply`.
 
 The main thread publishes :class:`Stats` every ``stats_interval_s`` (and logs them) until
