@@ -32,7 +32,9 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +55,11 @@ SMALL = [
 ]
 
 
+def episode_key(summary: Any) -> tuple[int, int, int, int]:
+    """An EpisodeSummary's identity in a run: a restarted actor plays new seeds."""
+    return (summary.actor_id, summary.env_id, summary.episode, summary.seed)
+
+
 class Observer:
     """Stats of every process incarnation (keyed by pid), liveliness, EpisodeReports."""
 
@@ -61,7 +68,9 @@ class Observer:
 
         self.lock = threading.Lock()
         self.stats: dict[tuple[str, str, int], dict[str, float]] = {}
+        self.first: dict[tuple[str, str, int], dict[str, float]] = {}  # each incarnation's first Stats
         self.episodes: Counter[int] = Counter()
+        self.finished: set[tuple[int, int, int, int]] = set()  # episode_key of every EpisodeReport
         self.bad_episode_reports = 0
         self.subs = [
             session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
@@ -77,6 +86,7 @@ class Observer:
             return  # the fuzz burst's garbage (only malformed ones are sent); fuzz_stress counts it
         with self.lock:
             self.stats[(s.role, s.name, s.pid)] = dict(s.figures)
+            self.first.setdefault((s.role, s.name, s.pid), dict(s.figures))
 
     def _on_episode(self, sample: Any) -> None:
         from protocol.messages import EpisodeReport
@@ -89,6 +99,7 @@ class Observer:
             return
         with self.lock:
             self.episodes[report.summary.actor_id] += 1
+            self.finished.add(episode_key(report.summary))
 
     def figure(self, role: str, name: str, key: str, pid: int | None = None) -> float:
         """The figure of the given incarnation (default: the one reporting most recently)."""
@@ -101,6 +112,13 @@ class Observer:
     def summed(self, role: str, name: str, key: str) -> float:
         with self.lock:
             return sum(f.get(key, 0.0) for (r, n, _), f in self.stats.items() if r == role and n == name)
+
+    def progress(self, role: str, name: str, key: str) -> float:
+        """How far ``key`` moved, summed over incarnations, each from its first Stats: the
+        work done here even by a counter a restarted learner resumes from its checkpoint."""
+        with self.lock:
+            return sum(f.get(key, 0.0) - self.first[k].get(key, 0.0)
+                       for k, f in self.stats.items() if k[0] == role and k[1] == name)
 
     def largest(self, role: str, name: str, key: str) -> float:
         with self.lock:
@@ -178,64 +196,49 @@ def learner_flow(obs: Observer) -> dict[str, float]:
     return s
 
 
-def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from fuzz_stress import fuzz
+@dataclass
+class Launched:
+    """A ``gcrl launch --no-live`` under test: where it runs, and how it is watched."""
 
-    from protocol.archive.reader import read_infos
+    run_id: str
+    run_dir: Path
+    workdir: Path
+    launcher: subprocess.Popen
+    session: Any
+    obs: Observer
+
+
+def launch_command(config: str, run_id: str, run_dir: Path, port: int, budget_s: float,
+                   extra: Sequence[str] = ()) -> list[str]:
+    """SMALL, then ``extra`` (later settings win), then this run's own id, directory, port and budget."""
+    args = [sys.executable, "-m", "deploy.cli", "launch", config, "--no-live"]
+    for item in [*SMALL, *extra, f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
+                 f"run.time_budget_s={budget_s:.0f}"]:
+        args += ["--set", item]
+    return args
+
+
+@contextmanager
+def watched_launch(config: str, workdir: Path, run_id: str, minutes: float,
+                   extra: Sequence[str] = ()) -> Iterator[Launched]:
+    """Start the run and watch it; yields once it has trained (version 1). On the way out
+    it stops the run with Ctrl-C; the Observer keeps what it heard, final Stats included."""
     from protocol.config import ZenohConfig
     from protocol.session import open_session
 
-    run_id, run_dir, port = "faults", workdir / "faults", free_port()
-    duration = minutes * 60.0
-    args = [sys.executable, "-m", "deploy.cli", "launch", config, "--no-live"]
-    for item in SMALL + [f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
-                         f"run.time_budget_s={duration + 600:.0f}"]:
-        args += ["--set", item]
+    run_dir, port = workdir / run_id, free_port()
+    args = launch_command(config, run_id, run_dir, port, minutes * 60.0 + 600, extra)
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
     launcher_log = open(workdir / "launcher.out", "w")
     launcher = subprocess.Popen(args, cwd=ROOT, env=env, stdout=launcher_log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     time.sleep(2.0)
     session = open_session(ZenohConfig(), listen=[], connect=[f"tcp/127.0.0.1:{port}"])
-    obs = Observer(session, run_id)
-    faults: dict[str, dict[str, Any]] = {}
-    bad: dict[str, Any] = {}
+    run = Launched(run_id, run_dir, workdir, launcher, session, Observer(session, run_id))
     try:
-        if not wait_until(lambda: obs.figure("learner", "learner", "version") >= 1, 240):
+        if not wait_until(lambda: run.obs.figure("learner", "learner", "version") >= 1, 240):
             raise RuntimeError(f"the run did not start training; see {run_dir}/logs")
-        start = time.monotonic()
-
-        def at(fraction: float) -> None:
-            time.sleep(max(0.0, start + fraction * duration - time.monotonic()))
-
-        at(0.10)
-        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL actor0", flush=True)
-        faults["kill_actor"] = kill_and_recover(run_dir, obs, "actor0", "actor", "chunks_sent")
-        at(0.27)
-        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL detector", flush=True)
-        faults["kill_detector"] = kill_and_recover(run_dir, obs, "detector", "detector", "total_served")
-        at(0.44)
-        print(f"[{time.monotonic() - start:4.0f} s] SIGKILL learner", flush=True)
-        version_before = obs.figure("learner", "learner", "version")
-        faults["kill_learner"] = kill_and_recover(run_dir, obs, "learner", "learner", "update")
-        new_pid = faults["kill_learner"]["new_pid"]
-        # The new learner resumed from its checkpoint and both actors' chunks flow to it
-        # again, past the flow-control window (their acks from it count).
-        faults["kill_learner"]["survived"] &= wait_until(
-            lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) >= ENOUGH
-                        for a in (0, 1)), 90)
-        faults["kill_learner"]["version_before"] = version_before
-        at(0.62)
-        print(f"[{time.monotonic() - start:4.0f} s] SIGSTOP actor1", flush=True)
-        faults["stop_actor"] = kill_and_recover(run_dir, obs, "actor1", "actor", "chunks_sent", sig=signal.SIGSTOP)
-        at(0.80)
-        print(f"[{time.monotonic() - start:4.0f} s] burst of bad messages (10 s)", flush=True)
-        bad = fuzz(session, run_id, 10.0, seed=7)
-        faults["bad_burst"] = {"survived": bool(bad["all_malformed_counted"] and bad["learner_kept_updating"]
-                                                and bad["detector_kept_serving"])}
-        at(1.0)
-        end_flow = learner_flow(obs)
+        yield run
     finally:
         os.killpg(launcher.pid, signal.SIGINT)
         try:
@@ -243,29 +246,58 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
         except subprocess.TimeoutExpired:
             os.killpg(launcher.pid, signal.SIGKILL)
             launcher.wait()
+        launcher_log.close()
         time.sleep(1.0)
-        obs.close()
+        run.obs.close()
         session.close()
-    flow = learner_flow(obs)  # with the final stats of the stopped learner
-    if flow[L.CHUNKS_RECEIVED] < end_flow[L.CHUNKS_RECEIVED]:
-        flow = end_flow
-    complete = read_infos(run_dir)
-    everything = read_infos(run_dir, include_incomplete=True)
-    table = processes(run_dir)
-    # A malformed control message is counted by every role that hears it: count receptions.
-    receivers = [k[9:] for k in bad if k.startswith("expected_")]
-    expected = sum(bad[f"expected_{k}"] for k in receivers)
-    rejected = sum(min(bad[f"counted_{k}"], bad[f"expected_{k}"]) for k in receivers)
-    launcher_out = (workdir / "launcher.out").read_text()
-    stats_line = re.search(r"the launcher ignored (\d+) malformed stats messages", launcher_out)
-    by_actor_archived = Counter(info.actor_id for info in complete)
-    report: dict[str, Any] = {
-        "minutes": minutes,
-        "faults_injected": len(faults),
-        "faults_survived": sum(bool(f["survived"]) for f in faults.values()),
-        **{f"{name}_survived": bool(f["survived"]) for name, f in faults.items()},
-        **{f"{name}_noticed_s": f["noticed_s"] for name, f in faults.items() if "noticed_s" in f},
-        "restarts_total": sum(p["restarts"] for p in table.values()),
+
+
+# The faults, each judged as docs/faults.md says; each returns at least {"survived": bool}.
+def kill_actor(run: Launched, name: str = "actor0") -> dict[str, Any]:
+    return kill_and_recover(run.run_dir, run.obs, name, "actor", "chunks_sent")
+
+
+def kill_detector(run: Launched) -> dict[str, Any]:
+    return kill_and_recover(run.run_dir, run.obs, "detector", "detector", "total_served")
+
+
+def kill_learner(run: Launched) -> dict[str, Any]:
+    obs = run.obs
+    version_before = obs.figure("learner", "learner", "version")
+    fault = kill_and_recover(run.run_dir, obs, "learner", "learner", "update")
+    new_pid = fault["new_pid"]
+    # The new learner resumed from its checkpoint and both actors' chunks flow to it
+    # again, past the flow-control window (their acks from it count).
+    fault["survived"] &= wait_until(
+        lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) >= ENOUGH
+                    for a in (0, 1)), 90)
+    fault["version_before"] = version_before
+    return fault
+
+
+def stop_actor(run: Launched, name: str = "actor1") -> dict[str, Any]:
+    return kill_and_recover(run.run_dir, run.obs, name, "actor", "chunks_sent", sig=signal.SIGSTOP)
+
+
+def bad_burst(run: Launched, seed: int = 7, seconds: float = 10.0) -> dict[str, Any]:
+    """fuzz_stress's burst; what it sent and counted rides along under "fuzz"."""
+    from fuzz_stress import fuzz
+
+    bad = fuzz(run.session, run.run_id, seconds, seed=seed)
+    survived = bad["all_malformed_counted"] and bad["learner_kept_updating"] and bad["detector_kept_serving"]
+    return {"survived": bool(survived), "fuzz": bad}
+
+
+def final_flow(obs: Observer, end_flow: dict[str, float]) -> dict[str, float]:
+    """learner_flow after the stop, with the stopped learner's final Stats (or, should they
+    not have come, the flow read just before the stop)."""
+    flow = learner_flow(obs)
+    return end_flow if flow[L.CHUNKS_RECEIVED] < end_flow[L.CHUNKS_RECEIVED] else flow
+
+
+def chunk_counts(flow: dict[str, float]) -> dict[str, float]:
+    """The report's lines of learner_flow."""
+    return {
         "learner_last_version": flow["version"],
         "chunks_accepted": flow["chunks_accepted"], "chunks_used": flow[L.CHUNKS_USED],
         "chunks_dropped_stale": flow[L.CHUNKS_DROPPED], "chunks_rejected": flow[L.CHUNKS_REJECTED],
@@ -273,11 +305,33 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
         "chunks_duplicate": flow[L.CHUNKS_DUPLICATE],
         "chunks_waiting_at_stop": flow["chunks_waiting_at_stop"],
         "chunks_lost": flow["chunks_lost"],
+    }
+
+
+def episode_counts(run_dir: Path, obs: Observer) -> dict[str, int]:
+    """Episodes the actors announced vs complete in the archive (read once the run stopped)."""
+    from protocol.archive.reader import read_infos
+
+    complete = read_infos(run_dir)
+    everything = read_infos(run_dir, include_incomplete=True)
+    by_actor_archived = Counter(info.actor_id for info in complete)
+    return {
         "episodes_finished": sum(obs.episodes.values()),
         "episodes_archived": len(complete),
         "episodes_cut_off_in_archive": len(everything) - len(complete),
         **{f"episodes_finished_actor{a}": obs.episodes[a] for a in sorted(obs.episodes)},
         **{f"episodes_archived_actor{a}": by_actor_archived[a] for a in sorted(obs.episodes)},
+    }
+
+
+def bad_message_counts(bad: dict[str, Any], launcher_out: str, obs: Observer) -> dict[str, int]:
+    """What the bursts sent vs what their receivers counted (``bad``: fuzz's report)."""
+    # A malformed control message is counted by every role that hears it: count receptions.
+    receivers = [k[9:] for k in bad if k.startswith("expected_")]
+    expected = sum(bad[f"expected_{k}"] for k in receivers)
+    rejected = sum(min(bad[f"counted_{k}"], bad[f"expected_{k}"]) for k in receivers)
+    stats_line = re.search(r"the launcher ignored (\d+) malformed stats messages", launcher_out)
+    return {
         "bad_messages_sent": bad.get("sent_total", 0),
         "bad_receptions_to_count": expected,
         "bad_receptions_counted": rejected,
@@ -287,7 +341,43 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
         "bad_stats_counted_by_launcher": int(stats_line.group(1)) if stats_line else 0,
         "bad_episode_reports_sent": bad.get("sent_episodes", 0),
         "bad_episode_reports_counted_here": obs.bad_episode_reports,
-        "launcher_exit_code": launcher.returncode,
+    }
+
+
+# The fault report's schedule: (name, what is printed, the fault, fraction of the run).
+SCHEDULE: list[tuple[str, str, Callable[[Launched], dict[str, Any]], float]] = [
+    ("kill_actor", "SIGKILL actor0", kill_actor, 0.10),
+    ("kill_detector", "SIGKILL detector", kill_detector, 0.27),
+    ("kill_learner", "SIGKILL learner", kill_learner, 0.44),
+    ("stop_actor", "SIGSTOP actor1", stop_actor, 0.62),
+    ("bad_burst", "burst of bad messages (10 s)", bad_burst, 0.80),
+]
+
+
+def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
+    duration = minutes * 60.0
+    faults: dict[str, dict[str, Any]] = {}
+    with watched_launch(config, workdir, "faults", minutes) as run:
+        start = time.monotonic()
+        for name, label, inject, fraction in SCHEDULE:
+            time.sleep(max(0.0, start + fraction * duration - time.monotonic()))
+            print(f"[{time.monotonic() - start:4.0f} s] {label}", flush=True)
+            faults[name] = inject(run)
+        time.sleep(max(0.0, start + duration - time.monotonic()))
+        end_flow = learner_flow(run.obs)
+    flow = final_flow(run.obs, end_flow)
+    table = processes(run.run_dir)
+    report: dict[str, Any] = {
+        "minutes": minutes,
+        "faults_injected": len(faults),
+        "faults_survived": sum(bool(f["survived"]) for f in faults.values()),
+        **{f"{name}_survived": bool(f["survived"]) for name, f in faults.items()},
+        **{f"{name}_noticed_s": f["noticed_s"] for name, f in faults.items() if "noticed_s" in f},
+        "restarts_total": sum(p["restarts"] for p in table.values()),
+        **chunk_counts(flow),
+        **episode_counts(run.run_dir, run.obs),
+        **bad_message_counts(faults["bad_burst"]["fuzz"], (workdir / "launcher.out").read_text(), run.obs),
+        "launcher_exit_code": run.launcher.returncode,
     }
     return report
 

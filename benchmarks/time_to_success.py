@@ -85,7 +85,9 @@ def detector(latency_ms: float, exact: bool = True) -> list[str]:
     At 120 ms and exact these are deploy/configs/slow_detector.toml's (where the figure's
     source is named); the arms keep cpu_learn.toml as their one base so gt_local shares it.
     """
-    sets = ["detector.backend='noisy_oracle'", f"detector.latency_ms={latency_ms:g}", "detector.latency_per_image_ms=0"]
+    # max_wait_ms 5: the batching the measured runs had (the default then; it is 20 with gather since).
+    sets = ["detector.backend='noisy_oracle'", f"detector.latency_ms={latency_ms:g}", "detector.latency_per_image_ms=0",
+            "detector.max_wait_ms=5"]
     if exact:
         sets += ["detector.miss_prob=0", "detector.confusion_prob_per_distractor=0", "detector.jitter_frac=0"]
     return sets

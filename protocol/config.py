@@ -167,7 +167,12 @@ class ZenohConfig(Section):
     gossip_scouting: bool = setting(True, "Learn about peers from the ones already connected (stays on known links).")
     hub_port: int = setting(0, "Port of the launcher's loopback hub; 0 picks a free one at launch.")
     lease_s: float = setting(10.0, "Seconds after which a silent peer is declared gone.")
-    shm_pool_mib: int = setting(0, "Shared-memory pool size in MiB (0: Zenoh's default, 16).")
+    shared_memory: bool = setting(
+        False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
+        "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "
+        "that read from it (Zenoh 1.10; benchmarks/soak.py saw actors grow 18 MB at every learner restart).",
+    )
+    shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).")
     user: str = setting("", "User name for Zenoh user/password authentication (empty: no auth).")
     password: str = setting("", "Password for Zenoh user/password authentication.")
     tls_root_ca: str = setting("", "Root CA certificate file for TLS endpoints (tls/host:port).")
@@ -255,7 +260,10 @@ class DetectorConfig(Section):
         "('oracle', 'noisy_oracle', 'grounding_dino', 'owlvit'; 'refusing': fault injection, see refuse_kind)."
     )
     max_batch: int = setting(16, "Most requests run in one backend call.")
-    max_wait_ms: float = setting(5.0, "Longest wait for a batch to fill, counted from its first queued request.")
+    max_wait_ms: float = setting(
+        20.0, "Longest wait for a batch to fill, counted from its first queued request (with gather, a batch "
+        "goes sooner, once every client env expected is in: benchmarks/detector_service.py)."
+    )
     gather: bool = setting(
         True, "Release a batch as soon as every client env expected (one seen in either of the last two "
         "batches) has a request queued, not only at max_wait_ms: a long max_wait_ms then gathers every actor's "

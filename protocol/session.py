@@ -40,7 +40,8 @@ def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: 
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.gossip_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(cfg.lease_s * 1000)))
-    if cfg.shm_pool_mib:
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    if cfg.shared_memory and cfg.shm_pool_mib:
         conf.insert_json5(
             "transport/shared_memory/transport_optimization/pool_size",
             json.dumps(cfg.shm_pool_mib * 1024 * 1024),

@@ -1,0 +1,562 @@
+"""Soak: the fault report's run for as long as you like, watching for slow leaks and decay.
+
+It starts ``gcrl launch --no-live`` on the embedded default (deploy/configs/local.toml)
+shrunk as benchmarks/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
+raised: every fault costs a restart), and injects a fault every ``--fault-every-s``
+seconds, cycling through faults.py's faults: SIGKILL actor0, SIGKILL the detector,
+SIGKILL the learner, SIGSTOP actor0, a 10 s burst of malformed messages (``--faults``
+picks and orders them, to find which fault a growth follows). A fault waits for the
+previous one's recovery. Each is judged survived as docs/faults.md says. actor1 is never
+faulted itself, so one actor lives the whole soak through everybody else's deaths (as
+does the launcher): their growth is the soak's length, while a faulted role's is one
+life (a cycle at most).
+
+Every ``--report-every-s`` seconds and at the end it prints one block: per role (the
+launcher and each process in the run's processes.json) resident memory (VmRSS) and open
+file descriptors of the current process, each one's growth since its own warm-up
+(``--warmup-s`` of its life; a restarted role is a new process, and its restart is not
+growth) and the largest growth of any process of that role; the window's throughput
+(env steps/s from the actors' Stats, samples trained/s and updates/s from the learners');
+chunks accepted vs used and lost; episodes finished vs archived; faults injected and
+survived. Then a summary judges the goals of issue 15, each pass or FAIL (or not judged,
+saying why): RSS growth after warm-up under 50 MB and descriptors flat (at most 10 more)
+per role, every window's env steps/s within 20% of the windows' median (every window at
+least half a report interval long is judged, faults and their recoveries included: every
+window has its share of them, and each window lists its own), every fault survived, no
+accepted chunk lost, no finished episode lost.
+
+    python benchmarks/soak.py --minutes N [--config deploy/configs/local.toml] [--fault-every-s 90]
+        [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
+        [--json out.json] [--out-md report.md]
+    python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
+
+``--json`` writes every sample, window and fault with the summary (benchmarks/record.py's
+layout); ``--out-md`` a markdown report of tables. Exit status 0 when every goal passed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from faults import (
+    ROOT,
+    SMALL,
+    Launched,
+    bad_burst,
+    bad_message_counts,
+    chunk_counts,
+    episode_counts,
+    episode_key,
+    final_flow,
+    kill_actor,
+    kill_detector,
+    kill_learner,
+    learner_flow,
+    processes,
+    stop_actor,
+    watched_launch,
+)
+from record import provenance, write_json
+
+from protocol.metric_names import Actor as A
+from protocol.metric_names import Learner as L
+
+RSS_GROWTH_LIMIT_MB = 50.0  # issue 15's goal
+FD_GROWTH_LIMIT = 10  # "flat": a Zenoh link or a log file more is not a leak, one per fault would be
+STEADY_WITHIN = 0.20  # issue 15's goal: each window within 20% of the median
+SAMPLE_EVERY_S = 10.0  # memory and descriptors; fine enough to catch each process soon after warm-up
+LAST_FAULT_BEFORE_END_S = 30.0  # no fault so late that its recovery would be the run's end
+SOAK_SETTINGS = ["actors.restart_limit=999"]  # the default (3) would give up on a role within a cycle
+ROLES = ("launcher", "detector", "learner", "actor0", "actor1")
+
+# The cycle: (name, what is printed, the fault given the run and the fault's number).
+CYCLE: list[tuple[str, str, Callable[[Launched, int], dict[str, Any]]]] = [
+    ("kill_actor", "SIGKILL actor0", lambda run, n: kill_actor(run, "actor0")),
+    ("kill_detector", "SIGKILL detector", lambda run, n: kill_detector(run)),
+    ("kill_learner", "SIGKILL learner", lambda run, n: kill_learner(run)),
+    ("stop_actor", "SIGSTOP actor0", lambda run, n: stop_actor(run, "actor0")),
+    ("bad_burst", "burst of bad messages (10 s)", lambda run, n: bad_burst(run, seed=7 + n)),
+]
+
+
+# --- reading the processes --------------------------------------------------------------------
+def read_proc(pid: int) -> dict[str, float] | None:
+    """RSS (MB), open descriptors and age (s) of a live process; None once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+        fds = len(os.listdir(f"/proc/{pid}/fd"))
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError):
+        return None
+    rss_kb = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")), None)
+    if rss_kb is None:
+        return None  # a zombie: no memory left to measure
+    # Field 22 of stat, the start time in clock ticks since boot; the name (field 2) may hold spaces.
+    started_ticks = int(stat.rsplit(")", 1)[1].split()[19])
+    age_s = uptime_s - started_ticks / os.sysconf("SC_CLK_TCK")
+    return {"rss_mb": round(rss_kb / 1024, 2), "fds": fds, "age_s": round(age_s, 1)}
+
+
+def sample_processes(run: Launched, t_s: float) -> list[dict[str, Any]]:
+    """One sample of every process the launcher runs, and of the launcher."""
+    import json
+
+    try:
+        table = json.loads((run.run_dir / "processes.json").read_text())
+    except (OSError, ValueError):
+        return []  # the launcher is writing it (it replaces it whole, so only at the very start)
+    pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
+    samples = []
+    for name, pid in pids.items():
+        measured = read_proc(pid) if pid else None
+        if measured is not None:
+            samples.append({"t_s": round(t_s, 1), "name": name, "pid": pid, **measured})
+    return samples
+
+
+class ArchivedEpisodes:
+    """The complete episodes in the run's archive so far, by episode_key; a file is read again
+    only when it changed (an hour's archive is hundreds of files; only the open ones change)."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self.files: dict[Path, tuple[tuple[int, int], frozenset[tuple[int, int, int, int]]]] = {}
+
+    def keys(self) -> set[tuple[int, int, int, int]]:
+        from protocol.archive.reader import ArchiveError, archive_files, read_infos
+
+        try:
+            files = archive_files(self.run_dir)
+        except ArchiveError:
+            return set()  # no file yet
+        for file in files:
+            try:
+                st = file.stat()
+            except OSError:
+                continue
+            stamp, cached = (st.st_size, st.st_mtime_ns), self.files.get(file)
+            if cached is None or cached[0] != stamp:
+                try:
+                    self.files[file] = (stamp, frozenset(episode_key(i.summary) for i in read_infos(file)))
+                except (ArchiveError, OSError):
+                    pass  # caught in the middle of a write: the next call reads it again
+        return set().union(*(episodes for _, episodes in self.files.values()))
+
+
+def counters(run: Launched, archive: ArchivedEpisodes) -> dict[str, float]:
+    """The run's totals so far: what the windows' throughput and the blocks' counts come from."""
+    obs, flow = run.obs, learner_flow(run.obs)
+    with obs.lock:  # the Zenoh callback adds to it
+        finished = float(sum(obs.episodes.values()))
+    return {
+        "env_steps": sum(obs.summed("actor", f"actor{a}", A.STEPS) for a in (0, 1)),  # actors count from 0
+        "samples_trained": obs.progress("learner", "learner", L.ENV_STEPS),  # a learner resumes its count
+        "updates": obs.progress("learner", "learner", L.UPDATE),
+        "chunks_accepted": flow["chunks_accepted"], "chunks_used": flow[L.CHUNKS_USED],
+        "chunks_lost": flow["chunks_lost"],
+        "episodes_finished": finished, "episodes_archived": float(len(archive.keys())),
+    }
+
+
+# --- the judgement (pure: tests/test_soak.py) --------------------------------------------------
+def growth_by_process(samples: list[dict[str, Any]], warmup_s: float) -> list[dict[str, Any]]:
+    """Per process (name, pid): its latest RSS and descriptors, and their growth from its first
+    sample at ``warmup_s`` of age or older to its latest (None until it has two such samples)."""
+    lives: dict[tuple[str, int], list[dict[str, Any]]] = defaultdict(list)
+    for s in samples:
+        lives[(s["name"], s["pid"])].append(s)
+    out = []
+    for (name, pid), rows in lives.items():
+        rows.sort(key=lambda s: s["t_s"])
+        warm = [s for s in rows if s["age_s"] >= warmup_s]
+        base, last = (warm[0] if len(warm) >= 2 else None), rows[-1]
+        out.append({
+            "name": name, "pid": pid, "first_t_s": rows[0]["t_s"], "last_t_s": last["t_s"],
+            "rss_mb": last["rss_mb"], "fds": last["fds"],
+            "rss_growth_mb": None if base is None else round(last["rss_mb"] - base["rss_mb"], 2),
+            "fd_growth": None if base is None else last["fds"] - base["fds"],
+            "measured_s": 0.0 if base is None else round(last["age_s"] - base["age_s"], 1),
+        })
+    return sorted(out, key=lambda p: p["first_t_s"])
+
+
+def role_order(name: str) -> tuple[int, str]:
+    return (ROLES.index(name) if name in ROLES else len(ROLES), name)
+
+
+def growth_by_role(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, dict[str, Any]]:
+    """Per role: the current process's figures, and the largest growth of any of its processes."""
+    processes_seen = growth_by_process(samples, warmup_s)
+    roles: dict[str, dict[str, Any]] = {}
+    for name in sorted({p["name"] for p in processes_seen}, key=role_order):
+        lives = [p for p in processes_seen if p["name"] == name]
+        current = max(lives, key=lambda p: p["last_t_s"])
+        measured = [p for p in lives if p["rss_growth_mb"] is not None]
+        worst_rss = max(measured, key=lambda p: p["rss_growth_mb"], default={})
+        worst_fds = max(measured, key=lambda p: p["fd_growth"], default={})
+        roles[name] = {
+            "processes": len(lives), "processes_past_warmup": len(measured),
+            "pid": current["pid"], "rss_mb": current["rss_mb"], "rss_growth_mb": current["rss_growth_mb"],
+            "fds": current["fds"], "fd_growth": current["fd_growth"],
+            "max_rss_growth_mb": worst_rss.get("rss_growth_mb"), "max_rss_growth_pid": worst_rss.get("pid"),
+            "max_rss_growth_over_s": worst_rss.get("measured_s"), "max_fd_growth": worst_fds.get("fd_growth"),
+            "longest_measured_s": max((p["measured_s"] for p in measured), default=0.0),
+        }
+    return roles
+
+
+def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Throughput between consecutive snapshots, with the faults injected in each window."""
+    out = []
+    for before, after in zip(snapshots, snapshots[1:]):
+        span = after["t_s"] - before["t_s"]
+        if span <= 0:
+            continue
+        rate = {k: (after[k] - before[k]) / span for k in ("env_steps", "samples_trained", "updates")}
+        out.append({"from_s": before["t_s"], "to_s": after["t_s"],
+                    "env_steps_per_s": round(rate["env_steps"], 2),
+                    "samples_trained_per_s": round(rate["samples_trained"], 2),
+                    "updates_per_s": round(rate["updates"], 3),
+                    "faults": [f["name"] for f in faults if before["t_s"] <= f["t_s"] < after["t_s"]]})
+    return out
+
+
+def steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
+    """Each window's env steps/s against the median of the windows judged (those at least
+    ``min_span_s`` long; a short last window is shown, not judged). Marks each window."""
+    judged = [w for w in wins if w["to_s"] - w["from_s"] >= min_span_s]
+    median = statistics.median(w["env_steps_per_s"] for w in judged) if judged else 0.0
+    for w in wins:
+        w["ratio_to_median"] = round(w["env_steps_per_s"] / median, 3) if median > 0 else None
+        w["judged"] = w in judged
+        w["steady"] = w["ratio_to_median"] is not None and abs(w["ratio_to_median"] - 1) <= STEADY_WITHIN
+    unsteady = [i for i, w in enumerate(wins) if w["judged"] and not w["steady"]]
+    ratios = [w["ratio_to_median"] for w in judged if w["ratio_to_median"] is not None]
+    return {"windows_judged": len(judged), "median_env_steps_per_s": round(median, 2),
+            "lowest_ratio": min(ratios, default=None), "highest_ratio": max(ratios, default=None),
+            "unsteady_windows": unsteady}
+
+
+def goal(text: str, measured: str, passed: bool | None, why_not_judged: str = "") -> dict[str, str]:
+    verdict = "not judged" if passed is None else "pass" if passed else "FAIL"
+    return {"goal": text, "measured": measured if passed is not None else why_not_judged, "verdict": verdict}
+
+
+def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict[str, str]]:
+    """Memory and descriptors per role; a role none of whose processes got past warm-up is not judged."""
+    goals = []
+    for name, r in roles.items():
+        if r["max_rss_growth_mb"] is None:
+            goals.append(goal(f"{name}: RSS and FDs flat after warm-up", "", None,
+                              f"no process lived {warmup_s:.0f} s plus two samples"))
+            continue
+        goals.append(goal(f"{name}: RSS growth after warm-up < {RSS_GROWTH_LIMIT_MB:.0f} MB",
+                          f"max {r['max_rss_growth_mb']:+.1f} MB (pid {r['max_rss_growth_pid']}, over "
+                          f"{r['max_rss_growth_over_s'] / 60:.1f} min; {r['processes_past_warmup']} of "
+                          f"{r['processes']} processes measured)",
+                          r["max_rss_growth_mb"] < RSS_GROWTH_LIMIT_MB))
+        goals.append(goal(f"{name}: FD growth after warm-up <= {FD_GROWTH_LIMIT}",
+                          f"max {r['max_fd_growth']:+d}", r["max_fd_growth"] <= FD_GROWTH_LIMIT))
+    return goals
+
+
+def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict[str, Any],
+          warmup_s: float) -> list[dict[str, str]]:
+    """Every goal of issue 15's soak, pass / FAIL / not judged."""
+    goals = growth_goals(roles, warmup_s)
+    if steady["windows_judged"] < 2:
+        goals.append(goal("env steps/s within 20% of the median window", "", None, "fewer than 2 full windows"))
+    else:
+        goals.append(goal(f"env steps/s within {STEADY_WITHIN:.0%} of the median window",
+                          f"{steady['windows_judged']} windows, median {steady['median_env_steps_per_s']:.1f}, "
+                          f"ratios {steady['lowest_ratio']:.2f}-{steady['highest_ratio']:.2f}",
+                          not steady["unsteady_windows"]))
+    injected, survived = totals["faults_injected"], totals["faults_survived"]
+    goals.append(goal("every fault survived", f"{survived} of {injected}", injected > 0 and survived == injected))
+    goals.append(goal("0 accepted chunks lost", f"{totals['chunks_lost']:.0f} lost of "
+                      f"{totals['chunks_accepted']:.0f} accepted", totals["chunks_lost"] == 0))
+    goals.append(goal("0 finished episodes lost", f"{totals['episodes_lost']} lost of "
+                      f"{totals['episodes_finished']} finished", totals["episodes_lost"] == 0))
+    return goals
+
+
+def overall(goals: list[dict[str, str]]) -> str:
+    verdicts = {g["verdict"] for g in goals}
+    return "FAIL" if "FAIL" in verdicts else "INCOMPLETE" if "not judged" in verdicts else "PASS"
+
+
+def episodes_lost(finished: set[tuple], archived: set[tuple]) -> dict[str, Any]:
+    """Episodes announced finished that the archive lacks, by identity (so an announcement the
+    soak missed cannot hide a loss), and archived ones it did not hear announced."""
+    lost = sorted(finished - archived)
+    return {"episodes_lost": len(lost), "episodes_lost_first": [list(k) for k in lost[:10]],
+            "episodes_archived_unannounced": len(archived - finished)}
+
+
+def combine_bursts(bursts: list[dict[str, Any]]) -> dict[str, Any]:
+    """fuzz's reports of several bursts as one: counts added, checks held by all."""
+    out: dict[str, Any] = {}
+    for burst in bursts:
+        for k, v in burst.items():
+            out[k] = (out.get(k, True) and v) if isinstance(v, bool) else out.get(k, 0) + v
+    return out
+
+
+# --- printing ------------------------------------------------------------------------------------
+def signed(value: float | None, unit: str = "") -> str:
+    return "warming" if value is None else f"{value:+.1f}{unit}" if isinstance(value, float) else f"{value:+d}"
+
+
+def block(t_s: float, roles: dict[str, dict[str, Any]], window: dict[str, Any] | None,
+          totals: dict[str, float], faults: list[dict[str, Any]]) -> str:
+    """What is printed every report interval and at the end."""
+    lines = [f"--- soak at {t_s:.0f} s" + (f" (window {window['from_s']:.0f}-{window['to_s']:.0f} s)" if window else "")]
+    lines.append(f"  {'role':<9} {'pid':>8} {'RSS MB':>8} {'growth this/max MB':>20} {'FDs':>5} "
+                 f"{'growth this/max':>16} {'procs':>5}")
+    for name, r in roles.items():
+        mem = f"{signed(r['rss_growth_mb'])} / {signed(r['max_rss_growth_mb'])}"
+        fds = f"{signed(r['fd_growth'])} / {signed(r['max_fd_growth'])}"
+        lines.append(f"  {name:<9} {r['pid']:>8} {r['rss_mb']:>8.1f} {mem:>20} {r['fds']:>5} {fds:>16} "
+                     f"{r['processes']:>5}")
+    if window:
+        lines.append(f"  throughput  {window['env_steps_per_s']:.1f} env steps/s, {window['samples_trained_per_s']:.1f} "
+                     f"samples trained/s, {window['updates_per_s']:.2f} updates/s")
+    lines.append(f"  chunks      accepted {totals['chunks_accepted']:.0f}, used {totals['chunks_used']:.0f}, "
+                 f"lost {totals['chunks_lost']:.0f}")
+    lines.append(f"  episodes    finished {totals['episodes_finished']:.0f}, archived {totals['episodes_archived']:.0f}")
+    done = [f for f in faults if f["survived"] is not None]
+    lines.append(f"  faults      injected {len(faults)}, survived {sum(bool(f['survived']) for f in done)}, "
+                 f"recovering {len(faults) - len(done)}")
+    return "\n".join(lines)
+
+
+def summary_text(result: dict[str, Any]) -> str:
+    s = result["summary"]
+    lines = [f"\n=== soak summary: {s['minutes_run']:.1f} min, {s['faults_injected']} faults, "
+             f"warm-up {s['warmup_s']:.0f} s of each process's life ==="]
+    lines.append("  throughput windows (env steps/s, ratio to the median; * = not within 20%, "
+                 "(short) = not judged):")
+    for w in result["windows"]:
+        mark = "" if not w["judged"] else "" if w["steady"] else " *"
+        span = f"{w['from_s']:.0f}-{w['to_s']:.0f} s"
+        lines.append(f"    {span:>13}  {w['env_steps_per_s']:7.1f}  "
+                     f"{w['ratio_to_median'] or 0:5.2f}{mark}{'' if w['judged'] else ' (short)'}  "
+                     f"{', '.join(w['faults']) or '-'}")
+    width = max(len(g["goal"]) for g in result["goals"])
+    lines.append("  goals:")
+    lines += [f"    {'[' + g['verdict'] + ']':<12} {g['goal']:<{width}}  {g['measured']}" for g in result["goals"]]
+    lines.append(f"  verdict: {s['verdict']}")
+    return "\n".join(lines)
+
+
+def md_table(headers: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines + [""]
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The report for results/soak/: goals, roles, windows, faults, the counts."""
+    s, prov = result["summary"], provenance()
+    machine = prov["machine"]
+    lines = [f"# Soak: {s['minutes_run']:.0f} minutes under faults", "",
+             f"{prov['date']}, commit {prov['commit'][:12]}{' (dirty)' if prov['dirty'] else ''}, "
+             f"{machine['host']} ({machine['cpu_count']} CPUs), load average at the end "
+             f"{', '.join(f'{x:.2f}' for x in prov['load_average'])}. `{prov['command']}`", "",
+             f"Verdict: **{s['verdict']}**", "", "## Settings", ""]
+    lines += [f"- {k}: `{v}`" for k, v in result["settings"].items()] + ["", "## Goals", ""]
+    lines += md_table(["goal", "measured", "verdict"], [[g["goal"], g["measured"], g["verdict"]] for g in result["goals"]])
+    lines += ["## Memory and descriptors per role", "",
+              f"Growth is each process's, from its first sample at {s['warmup_s']:.0f} s of its life to its last; "
+              "a restarted role is a new process.", ""]
+    lines += md_table(
+        ["role", "processes (past warm-up)", "current RSS MB", "its growth MB", "max growth MB", "over min",
+         "current FDs", "its growth", "max FD growth"],
+        [[name, f"{r['processes']} ({r['processes_past_warmup']})", f"{r['rss_mb']:.1f}", signed(r["rss_growth_mb"]),
+          signed(r["max_rss_growth_mb"]),
+          "-" if r["max_rss_growth_over_s"] is None else f"{r['max_rss_growth_over_s'] / 60:.1f}", r["fds"],
+          signed(r["fd_growth"]), signed(r["max_fd_growth"])] for name, r in result["roles"].items()])
+    lines += ["## Throughput windows", "", f"Median {result['steadiness']['median_env_steps_per_s']} env steps/s "
+              "over the judged windows (at least half a report interval long).", ""]
+    lines += md_table(
+        ["from s", "to s", "env steps/s", "ratio", "samples trained/s", "updates/s", "faults injected", "judged"],
+        [[w["from_s"], w["to_s"], w["env_steps_per_s"], w["ratio_to_median"], w["samples_trained_per_s"],
+          w["updates_per_s"], ", ".join(w["faults"]) or "-", "yes" if w["judged"] else "no (short)"]
+         for w in result["windows"]])
+    lines += ["## Faults", ""]
+    lines += md_table(["#", "fault", "at s", "noticed after s", "judged at s", "survived"],
+                      [[f["n"], f["name"], f["t_s"], f.get("noticed_s", "-"), f.get("judged_t_s", "-"),
+                        f["survived"]] for f in result["faults"]])
+    lines += ["## Counts", ""]
+    lines += md_table(["count", "value"], [[k, v] for k, v in s.items()])
+    return "\n".join(lines)
+
+
+# --- the run -----------------------------------------------------------------------------------
+class SoakState:
+    """What the fault schedule (the main thread) and the sampler (a thread of its own) share."""
+
+    def __init__(self, run: Launched, warmup_s: float, cycle: list[str]) -> None:
+        self.run, self.warmup_s = run, warmup_s
+        self.cycle = [entry for name in cycle for entry in CYCLE if entry[0] == name]
+        self.start = time.monotonic()
+        self.lock = threading.Lock()
+        self.samples: list[dict[str, Any]] = []  # memory and descriptors, every SAMPLE_EVERY_S
+        self.snapshots: list[dict[str, Any]] = []  # the totals at each report
+        self.faults: list[dict[str, Any]] = []
+        self.archive = ArchivedEpisodes(run.run_dir)
+
+    def now_s(self) -> float:
+        return time.monotonic() - self.start
+
+    def sample(self) -> None:
+        rows = sample_processes(self.run, self.now_s())
+        with self.lock:
+            self.samples += rows
+
+    def report(self) -> None:
+        """Take the totals and print the block of the window since the last report."""
+        snap = {"t_s": round(self.now_s(), 1), **counters(self.run, self.archive)}
+        with self.lock:
+            self.snapshots.append(snap)
+            latest = windows(self.snapshots[-2:], self.faults)
+            text = block(snap["t_s"], growth_by_role(self.samples, self.warmup_s), latest[-1] if latest else None,
+                         snap, self.faults)
+        print(text, flush=True)
+
+    def sample_until(self, stop: threading.Event, report_every_s: float) -> None:
+        next_report = self.start + report_every_s
+        while not stop.wait(SAMPLE_EVERY_S):
+            try:
+                self.sample()
+                if time.monotonic() >= next_report:
+                    next_report += report_every_s
+                    self.report()
+            except Exception as exc:  # a sampler that died would leave an hour without figures
+                print(f"[{self.now_s():5.0f} s] sampling failed, going on: {exc!r}", flush=True)
+
+    def inject(self, n: int) -> None:
+        """Fault number ``n`` of the cycle, recorded; one that raised counts as not survived."""
+        name, label, fault = self.cycle[n % len(self.cycle)]
+        record: dict[str, Any] = {"n": n + 1, "name": name, "t_s": round(self.now_s(), 1), "survived": None}
+        with self.lock:
+            self.faults.append(record)
+        print(f"[{record['t_s']:5.0f} s] fault {n + 1}: {label}", flush=True)
+        try:
+            result = fault(self.run, n)
+        except Exception as exc:  # an hour's soak goes on; the fault is not survived, and says why
+            result = {"survived": False, "error": repr(exc)}
+        with self.lock:
+            record.update(result, survived=bool(result["survived"]), judged_t_s=round(self.now_s(), 1))
+        print(f"[{self.now_s():5.0f} s] fault {n + 1}: {'survived' if record['survived'] else 'NOT SURVIVED'}"
+              + (f" ({result['error']})" if "error" in result else ""), flush=True)
+
+
+def run_schedule(state: SoakState, every_s: float, end_s: float) -> None:
+    """A fault due every ``every_s`` until ``end_s``; a fault waits for the previous one's
+    recovery, and none starts within LAST_FAULT_BEFORE_END_S of the end."""
+    n = 0
+    while (due := max((n + 1) * every_s, state.now_s())) <= end_s - LAST_FAULT_BEFORE_END_S:
+        time.sleep(max(0.0, due - state.now_s()))
+        state.inject(n)
+        n += 1
+    time.sleep(max(0.0, end_s - state.now_s()))
+
+
+def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, Any]) -> dict[str, Any]:
+    """Everything the summary, --json and --out-md show, read once the run has stopped."""
+    run, warmup_s = state.run, settings["warmup_s"]
+    flow = final_flow(run.obs, end_flow)
+    episodes = episode_counts(run.run_dir, run.obs)
+    with run.obs.lock:
+        finished = set(run.obs.finished)
+    bursts = combine_bursts([f["fuzz"] for f in state.faults if "fuzz" in f])
+    wins = windows(state.snapshots, state.faults)
+    steady = steadiness(wins, settings["report_every_s"] / 2)
+    summary: dict[str, Any] = {
+        "minutes_planned": settings["minutes"], "minutes_run": round(state.snapshots[-1]["t_s"] / 60, 2),
+        "warmup_s": warmup_s, "faults_injected": len(state.faults),
+        "faults_survived": sum(bool(f["survived"]) for f in state.faults),
+        **{f"{name}_survived": f"{sum(bool(f['survived']) for f in state.faults if f['name'] == name)} of "
+                               f"{sum(f['name'] == name for f in state.faults)}" for name, _, _ in state.cycle},
+        "restarts_total": sum(p["restarts"] for p in processes(run.run_dir).values()),
+        **chunk_counts(flow), **episodes, **episodes_lost(finished, state.archive.keys()),
+        **bad_message_counts(bursts, (run.workdir / "launcher.out").read_text(), run.obs),
+        "launcher_exit_code": run.launcher.returncode,
+    }
+    roles = growth_by_role(state.samples, warmup_s)
+    goals = judge(roles, steady, summary, warmup_s)
+    summary["verdict"] = overall(goals)
+    return {"settings": settings, "summary": summary, "goals": goals, "roles": roles, "steadiness": steady,
+            "windows": wins, "faults": state.faults, "samples": state.samples}
+
+
+def soak(settings: dict[str, Any], workdir: Path) -> dict[str, Any]:
+    stop = threading.Event()
+    with watched_launch(settings["config"], workdir, "soak", settings["minutes"], SOAK_SETTINGS) as run:
+        state = SoakState(run, settings["warmup_s"], settings["faults"])
+        state.sample()
+        state.report()  # the first window starts here, at the first update
+        sampler = threading.Thread(target=state.sample_until, args=(stop, settings["report_every_s"]), daemon=True)
+        sampler.start()
+        try:
+            run_schedule(state, settings["fault_every_s"], settings["minutes"] * 60.0)
+        finally:
+            stop.set()
+            sampler.join()
+        state.sample()
+        state.report()
+        end_flow = learner_flow(run.obs)
+    return results(state, end_flow, settings)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, required=True, help="length of the soak, from the first update")
+    parser.add_argument("--config", default=str(ROOT / "deploy/configs/local.toml"))
+    parser.add_argument("--fault-every-s", type=float, default=90.0, help="a fault every this many seconds (90)")
+    parser.add_argument("--report-every-s", type=float, default=300.0, help="a block every this many seconds (300)")
+    parser.add_argument("--warmup-s", type=float, default=120.0,
+                        help="a process's growth counts from this age on (120)")
+    parser.add_argument("--faults", default=",".join(name for name, _, _ in CYCLE),
+                        help="the cycle, names separated by commas (default: %(default)s)")
+    parser.add_argument("--dir", help="keep the run here (default: a temporary directory)")
+    parser.add_argument("--json", metavar="PATH", help="every sample, window and fault, and the summary")
+    parser.add_argument("--out-md", metavar="PATH", help="the report as markdown tables")
+    args = parser.parse_args(argv)
+    cycle = args.faults.split(",")
+    if not cycle or any(name not in [c[0] for c in CYCLE] for name in cycle):
+        parser.error(f"--faults takes names among {', '.join(c[0] for c in CYCLE)}")
+    settings = {"minutes": args.minutes, "config": args.config, "fault_every_s": args.fault_every_s,
+                "report_every_s": args.report_every_s, "warmup_s": args.warmup_s,
+                "faults": cycle, "launch_settings": [*SMALL, *SOAK_SETTINGS]}
+    if args.dir:
+        workdir = Path(args.dir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        result = soak(settings, workdir)
+    else:
+        with tempfile.TemporaryDirectory(prefix="gcrl-soak-") as tmp:
+            result = soak(settings, Path(tmp))
+    print(summary_text(result))
+    if args.json:
+        write_json(args.json, "soak", result)
+    if args.out_md:
+        Path(args.out_md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out_md).write_text(markdown(result) + "\n")
+        print(f"wrote {args.out_md}")
+    return 0 if result["summary"]["verdict"] == "PASS" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
