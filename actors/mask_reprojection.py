@@ -9,11 +9,12 @@ plane just above the table top, from the pose the frame was taken at; every step
 four points are projected from the current pose, and the mask is the box around them.
 
 Unlike optical flow (:mod:`actors.mask_tracking`) it needs no corners in a 48 px image,
-costs a few microseconds, and does not lose the track when the arm moves fast (measured
-with random actions, 20 steps stale: IoU with the true box 0.88 against 0.18 for optical
-flow, which lost 72% of its tracks). It is exact for a flat object on the table and off
-by the object's height otherwise, so it is weakest very close to a tall object (the
-scripted grasp's approach, 20 steps stale: IoU 0.67 against 0.70 for optical flow).
+costs about 0.1 ms a step (flow 0.5-0.7), and does not lose the track when the arm moves
+fast. ``benchmarks/mask_tracking.py`` (``results/benchmarks/mask_tracking*.json``): with the
+mask 20 steps stale, on the scripted grasp's path with noise 1.0, the mask shown matches
+the current frame's true mask with IoU 0.54, against 0.45 moved by optical flow and 0.13
+as it is (0.59 / 0.51 / 0.26 with noise 0.3). It is exact for a flat object on the table
+and off by the object's height otherwise, so it is weakest very close to a tall object.
 A box that leaves the view gives an empty mask while it is out (counted once each time it
 leaves), and comes back with the camera.
 """

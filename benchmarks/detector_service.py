@@ -22,8 +22,8 @@
 ``speedup_16_clients`` (batched) and ``gathered_speedup_16_clients``.
 
 Notes.
-* Measured here (2 CPU cores, load average under 1; ``results/benchmarks/detector_service.json``),
-  16 clients: batched 4.85x, gathered 5.29x the unbatched throughput, p99 83 and 78 ms
+* Measured here (2 CPU cores, load average 2.3; ``results/benchmarks/detector_service.json``),
+  16 clients: batched 4.76x, gathered 5.25x the unbatched throughput, p99 85 and 79 ms
   against the 109 ms target; a lone client 25 ms p50 gathered (it is the only client
   expected, so nothing waits) against 30 ms batched. Without gathering, closed-loop
   clients split into two groups that alternate for good (a batch of about 13 and one of
