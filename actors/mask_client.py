@@ -9,6 +9,14 @@ into a thread-safe inbox; ``poll`` collects whatever has finished, as
 answer did not decode or is not a usable answer to it; the kinds are
 ``protocol.messages.REFUSAL_KINDS``). A refusal never carries boxes, and always carries
 its request's ids. Replies arriving after their request was given up are dropped.
+
+Several detector services may serve one run (``detector.replicas``, or services started by
+hand, each with its own ``--name``): each answers on its own key, and the client spreads its
+requests over the live ones, each to the replica with the fewest of this client's requests
+in flight (so a slower replica gets fewer). It learns who is live from their liveliness
+tokens: a replica that dies is dropped from the spread as soon as its token goes (within
+one ``zenoh.lease_s``), and its requests in flight end as refusals. Until a token is seen,
+requests go to any replica.
 """
 
 from __future__ import annotations
@@ -37,13 +45,15 @@ class _InFlight:
     request_id: int
     actor_id: int
     sent_s: float
+    replica: str = ""
     replied: bool = False
 
 
 class MaskClient:
     def __init__(self, session: Any, run_id: str, timeout_s: float = 2.0, frame_encoding: str = "raw"):
         self.session = session
-        self.key = keys.mask_requests(run_id)
+        self.run_id = run_id
+        self.key = keys.mask_requests(run_id)  # any replica: used until a replica's token is seen
         self.timeout_s = timeout_s
         self.frame_encoding = frame_encoding
         self._lock = threading.Lock()
@@ -53,6 +63,11 @@ class MaskClient:
         self._in_flight: dict[int, _InFlight] = {}  # by request_id
         self.counts: Counter[str] = Counter()
         self.latencies_ms: list[float] = []
+        self._replicas: dict[str, int] = {}  # live replica name -> this client's requests in flight to it
+        self._turn = 0  # breaks ties between equally loaded replicas in turn
+        self._replica_watch = session.liveliness().declare_subscriber(
+            keys.liveliness(run_id, "detector", "*"), self._on_replica, history=True
+        )
 
     def request(self, env_id: int, request: MaskRequest) -> None:
         """Send ``request`` for ``env_id`` and return at once (its reply comes via poll/wait)."""
@@ -63,12 +78,30 @@ class MaskClient:
         with self._lock:
             if request.request_id in self._in_flight:
                 raise ValueError(f"request_id {request.request_id} is already in flight; use a new id per request")
+            entry.replica = self._pick_replica()
             self._in_flight[request.request_id] = entry
             self.counts["sent"] += 1
         handler = zenoh.handlers.Callback(
             lambda reply: self._on_reply(entry, reply), lambda: self._on_done(entry)
         )
-        self.session.get(self.key, handler, payload=payload, timeout=self.timeout_s)
+        key = keys.mask_requests(self.run_id, entry.replica) if entry.replica else self.key
+        self.session.get(key, handler, payload=payload, timeout=self.timeout_s)
+
+    def _pick_replica(self) -> str:
+        """With the lock held: the live replica with the fewest of our requests in flight ('' when none is known)."""
+        if not self._replicas:
+            return ""
+        names = sorted(self._replicas)
+        self._turn += 1
+        name = min(names, key=lambda n: (self._replicas[n], (names.index(n) - self._turn) % len(names)))
+        self._replicas[name] += 1
+        return name
+
+    @property
+    def replicas(self) -> list[str]:
+        """The detector replicas this client sees alive now."""
+        with self._lock:
+            return sorted(self._replicas)
 
     def in_flight(self, env_id: int) -> bool:
         with self._lock:
@@ -101,6 +134,7 @@ class MaskClient:
         with self._lock:
             figures = {f"mask_{k}": float(v) for k, v in self.counts.items()}
             figures["mask_in_flight"] = float(len(self._in_flight))
+            figures["mask_replicas"] = float(len(self._replicas))
             if self.latencies_ms:
                 figures["mask_latency_p50_ms"] = float(np.percentile(self.latencies_ms, 50))
                 figures["mask_latency_p99_ms"] = float(np.percentile(self.latencies_ms, 99))
@@ -111,6 +145,16 @@ class MaskClient:
         return self.counts["timeout"]
 
     # -- Zenoh callbacks: they only record, under the lock, and never call Zenoh.
+
+    def _on_replica(self, sample: Any) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._replicas.setdefault(name, 0)
+            else:
+                self._replicas.pop(name, None)
 
     def _on_reply(self, entry: _InFlight, reply: Any) -> None:
         if reply.ok is not None:
@@ -137,6 +181,7 @@ class MaskClient:
                 return  # a second reply, or one for a request already given up
             entry.replied = True
             del self._in_flight[entry.request_id]
+            self._settled(entry)
             self.counts["ok" if message.ok else message.error_kind] += 1
             if message.ok:
                 self.latencies_ms.append((time.monotonic() - entry.sent_s) * 1000)
@@ -151,8 +196,15 @@ class MaskClient:
         for entry in [e for e in self._in_flight.values() if now - e.sent_s > self.timeout_s + _GRACE_S]:
             entry.replied = True
             del self._in_flight[entry.request_id]
+            self._settled(entry)
             self.counts["timeout"] += 1
             self._inbox.append((entry.env_id, self._made_up(entry, "timeout", f"no answer in {self.timeout_s:.2f} s")))
+
+
+    def _settled(self, entry: _InFlight) -> None:
+        # Called with the lock held: one request fewer in flight to its replica (if it is still live).
+        if entry.replica in self._replicas:
+            self._replicas[entry.replica] = max(0, self._replicas[entry.replica] - 1)
 
 
 def _answer_to(entry: _InFlight, message: MaskReply) -> MaskReply:

@@ -52,6 +52,7 @@ from record import write_json  # noqa: E402
 
 from actors.mask_client import MaskClient, wait_for_service  # noqa: E402
 from detector_service import service  # noqa: E402
+from protocol import keys  # noqa: E402
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig  # noqa: E402
 from protocol.messages import MaskReply, MaskRequest  # noqa: E402
 from protocol.session import open_session  # noqa: E402
@@ -245,7 +246,7 @@ def wire_cost(repeats: int) -> dict[str, float]:
         session = open_session(ZenohConfig(connect=config.zenoh.listen, listen=[], gossip_scouting=False))
         if not wait_for_service(session, config.run.id, timeout_s=60):
             raise RuntimeError("the detector service did not come up in 60 s")
-        key = f"{config.run.id}/detector/mask"
+        key = keys.mask_requests(config.run.id)
         for encoding in ("raw", "png", "jpeg"):
             encode_ms, round_ms, decode_ms, size = [], [], [], 0
             for i in range(repeats):

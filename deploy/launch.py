@@ -92,7 +92,10 @@ class Launcher:
         self.seconds_before = previous_training_seconds(self.run_dir) if resume else 0.0
         self.processes: list[ManagedProcess] = []
         if config.uses_detector_service:
-            self.processes.append(ManagedProcess("detector", "detector", {}, os.path.join(logs, "detector.log")))
+            replicas = config.detector.replicas
+            names = ["detector"] if replicas == 1 else [f"detector{k}" for k in range(replicas)]
+            for name in names:
+                self.processes.append(ManagedProcess("detector", name, {"name": name}, os.path.join(logs, f"{name}.log")))
         # --resume continues from the checkpoint when there is one; a run stopped before its
         # first checkpoint trains again from version 0 (what a restarted learner does too).
         self.processes.append(ManagedProcess("learner", "learner", {"resume_if_present": resume},
@@ -141,14 +144,16 @@ class Launcher:
         start = time.monotonic()
         code = 0
         try:
-            detector = next((p for p in self.processes if p.role == "detector"), None)
-            if detector is not None:  # before any actor: a backend that cannot load ends it here
+            detectors = [p for p in self.processes if p.role == "detector"]
+            for detector in detectors:  # before any actor: a backend that cannot load ends it here
                 detector.start(self.config)
-                self._write_process_table()
-                self._wait_for_detector(monitor, detector)
+            self._write_process_table()
+            for detector in detectors:
+                if not self.config_error:
+                    self._wait_for_detector(monitor, detector)
             if not self.config_error:
                 for proc in self.processes:
-                    if proc is not detector:
+                    if proc.role != "detector":
                         proc.start(self.config)
                 self._write_process_table()
                 self._event(f"launched {len(self.processes)} processes; run dir {self.run_dir}; "

@@ -153,11 +153,12 @@ def describe(figures: dict[str, float]) -> str:
 class DetectorService:
     """The queryable, the intake thread and the batch worker; ``stop()`` ends all three."""
 
-    def __init__(self, session: Any, config: SystemConfig, backend: Any):
+    def __init__(self, session: Any, config: SystemConfig, backend: Any, name: str = "detector"):
         from detector_service.batcher import Batcher
 
         det = config.detector
         self.session = session
+        self.key = keys.mask_requests(config.run.id, name)  # its own key: clients spread requests over replicas
         self.run_id = config.run.id
         self.backend = backend
         self.stats = ServiceStats()
@@ -177,7 +178,7 @@ class DetectorService:
             thread.start()
         # The callback must not call Zenoh: it only hands the query to the intake thread.
         self.queryable = self.session.declare_queryable(
-            keys.mask_requests(self.run_id), lambda query: self.inbox.put((query, time.monotonic()))
+            self.key, lambda query: self.inbox.put((query, time.monotonic()))
         )
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -306,7 +307,7 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
         return 2
     try:
         with role:
-            _serve(role, DetectorService(role.session, config, backend), config.detector.stats_interval_s)
+            _serve(role, DetectorService(role.session, config, backend, name), config.detector.stats_interval_s)
     finally:
         backend.close()
     return 0
@@ -318,8 +319,7 @@ def _serve(role: RoleHarness, service: DetectorService, stats_interval_s: float)
     try:
         service.start()
         role.declare_alive()
-        log.info("detector %r serving %s with backend %s", role.name, keys.mask_requests(role.run_id),
-                 service.backend.name)
+        log.info("detector %r serving %s with backend %s", role.name, service.key, service.backend.name)
         while not role.stop.wait(stats_interval_s):
             figures = service.stats.snapshot(len(service.batcher))
             role.publish_stats("serving", figures)

@@ -259,6 +259,11 @@ class DetectorConfig(Section):
         "oracle", "Which detector answers mask requests: a name in protocol.config.DETECTOR_BACKENDS "
         "('oracle', 'noisy_oracle', 'grounding_dino', 'owlvit'; 'refusing': fault injection, see refuse_kind)."
     )
+    replicas: int = setting(
+        1, "Detector services gcrl launch starts for the run, each its own process (one per GPU, say; a "
+        "multi-host run starts them by hand, each with its own --name): actors spread their requests over the "
+        "live ones, and drop one that dies within zenoh.lease_s."
+    )
     max_batch: int = setting(16, "Most requests run in one backend call.")
     max_wait_ms: float = setting(
         20.0, "Longest wait for a batch to fill, counted from its first queued request (with gather, a batch "
@@ -402,6 +407,8 @@ class SystemConfig(Section):
             )
         if self.learner.minibatch_size < 1:
             raise ConfigError("learner.minibatch_size must be at least 1")
+        if self.detector.replicas < 1:
+            raise ConfigError(f"detector.replicas = {self.detector.replicas} must be at least 1")
         if self.detector.max_batch < 1:
             raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
         if self.detector.queue_size < 1:

@@ -16,9 +16,9 @@ def _check_id(run_id: str) -> str:
     return run_id
 
 
-def mask_requests(run_id: str) -> str:
-    """Queryable of the detector service."""
-    return f"{_check_id(run_id)}/detector/mask"
+def mask_requests(run_id: str, replica: str = "*") -> str:
+    """Queryable of the detector service named ``replica`` (its liveliness name); ``*``: any of them."""
+    return f"{_check_id(run_id)}/detector/mask/{replica}"
 
 
 def trajectories(run_id: str, actor_id: int | str = "*") -> str:
