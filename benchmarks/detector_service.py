@@ -14,7 +14,12 @@
    client it expects has a request queued). The table prints requests/s, mean batch,
    latency p50 / p99 (client side, send to reply) and each one's ratio to unbatched.
    Targets: at 16 clients at least 5x, and p99 under 5 ms plus twice one full batch's cost.
-2. Wire cost of one 800x800 frame rendered by the simulator, raw vs PNG vs JPEG: bytes,
+2. Replicas (``--replica-clients``, default 32): that many closed-loop clients against one
+   and against two detector services of one run (``detector.replicas``), both sets
+   running at once and loaded in turn; the clients spread their requests over the live
+   replicas (``actors/mask_client.py``). The backend's cost is a sleep, as a GPU's is to
+   the CPU, so two replicas stand for two GPUs; the clients' CPU is this machine's.
+3. Wire cost of one 800x800 frame rendered by the simulator, raw vs PNG vs JPEG: bytes,
    encode time, Zenoh round trip to a service that decodes it (oracle backend, no
    batching wait), decode time alone.
 
@@ -67,13 +72,13 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def start_service(**detector) -> tuple[SystemConfig, mp.Process]:
+def start_service(run_id: str = "", name: str = "detector", **detector) -> tuple[SystemConfig, mp.Process]:
     config = SystemConfig(
-        run=RunConfig(id=f"bench{uuid.uuid4().hex[:8]}", log_level="WARNING"),
+        run=RunConfig(id=run_id or f"bench{uuid.uuid4().hex[:8]}", log_level="WARNING"),
         zenoh=ZenohConfig(listen=[free_endpoint()], gossip_scouting=False),
         detector=DetectorConfig(stats_interval_s=60.0, **detector),
     )
-    process = mp.get_context("spawn").Process(target=service.main, args=(config,), daemon=True)
+    process = mp.get_context("spawn").Process(target=service.main, args=(config, None, name), daemon=True)
     process.start()
     return config, process
 
@@ -93,8 +98,11 @@ def make_request(run_id: str, env_id: int, request_id: int, frame: np.ndarray) -
 
 
 def client_process(config: SystemConfig, envs: list[int], seconds: float, ready, go, results) -> None:
-    """One actor-like process: a thread per env, each with one request in flight at a time."""
-    session = open_session(ZenohConfig(connect=config.zenoh.listen, listen=[], gossip_scouting=False))
+    """One actor-like process: a thread per env, each with one request in flight at a time.
+
+    It connects to every endpoint in ``config.zenoh.connect`` (each replica's), else to the service's."""
+    endpoints = config.zenoh.connect or config.zenoh.listen
+    session = open_session(ZenohConfig(connect=endpoints, listen=[], gossip_scouting=False))
     client = MaskClient(session, config.run.id, timeout_s=10.0, frame_encoding="raw")
     frame = np.full((224, 224, 3), 120, np.uint8)
     latencies: list[float] = []
@@ -208,6 +216,40 @@ def throughput(seconds: float, max_wait_ms: float, gather_wait_ms: float,
     return figures
 
 
+def replica_throughput(seconds: float, n_clients: int, max_replicas: int = 2) -> dict[str, float]:
+    """``n_clients`` closed-loop clients against 1 .. ``max_replicas`` services of one run, side by
+    side: every replica set runs at once, and the client count loads one set after another."""
+    figures: dict[str, float] = {}
+    sets: dict[int, tuple[SystemConfig, list[mp.Process]]] = {}
+    backend = dict(backend="noisy_oracle", miss_prob=0.0, confusion_prob_per_distractor=0.0, jitter_frac=0.0,
+                   latency_ms=CALL_MS, latency_per_image_ms=IMAGE_MS)
+    try:
+        for n in range(1, max_replicas + 1):
+            run_id = f"bench{uuid.uuid4().hex[:8]}"
+            started = [start_service(run_id, f"detector{k}", **backend) for k in range(n)]
+            config = started[0][0]
+            config.zenoh.connect = [c.zenoh.listen[0] for c, _ in started]
+            sets[n] = (config, [p for _, p in started])
+        for n, (config, _) in sets.items():
+            probe = open_session(ZenohConfig(connect=config.zenoh.connect, listen=[], gossip_scouting=False))
+            for k in range(n):
+                if not wait_for_service(probe, config.run.id, timeout_s=60, name=f"detector{k}"):
+                    raise RuntimeError(f"replica detector{k} of {n} did not come up in 60 s")
+            probe.close()
+            closed_loop(config, 2, 0.5)
+        for n, (config, _) in sets.items():
+            for key, value in closed_loop(config, n_clients, seconds).items():
+                figures[f"replicas_{n}_{n_clients}_clients_{key}"] = value
+    finally:
+        for _, processes in sets.values():
+            for process in processes:
+                stop_service(process)
+    for n in sets:
+        figures[f"replicas_{n}_speedup"] = figures[f"replicas_{n}_{n_clients}_clients_rps"] / figures[
+            f"replicas_1_{n_clients}_clients_rps"]
+    return figures
+
+
 def print_throughput(figures: dict[str, float], clients: tuple[int, ...]) -> None:
     print(f"fixed-cost backend: {CALL_MS:.0f} ms a call + {IMAGE_MS:.0f} ms an image; max_batch "
           f"{figures['max_batch']:.0f}; batched: max_wait_ms {figures['max_wait_ms']:g}; gathered: gather on, "
@@ -285,12 +327,23 @@ def main() -> int:
                         help="the gathering service's max_wait_ms (default: the config's); it releases a batch "
                              "early once every client is queued")
     parser.add_argument("--clients", default=",".join(map(str, CLIENTS)), help="comma-separated client counts")
+    parser.add_argument("--replica-clients", type=int, default=32,
+                        help="client count for one vs two replicas of one run (0: skip)")
     parser.add_argument("--json", help="write every figure to this file as one flat JSON object")
     args = parser.parse_args()
     clients = tuple(int(c) for c in args.clients.split(","))
 
     figures = throughput(args.seconds, args.max_wait_ms, args.gather_wait_ms, clients)
     print_throughput(figures, clients)
+    if args.replica_clients:
+        n = args.replica_clients
+        figures.update(replica_throughput(args.seconds, n))
+        print(f"\nreplicas of one run ({n} clients, spread by the client; the default batching):")
+        for r in (1, 2):
+            f = f"replicas_{r}_{n}_clients_"
+            print(f"  {r} replica(s): {figures[f + 'rps']:.1f} req/s, mean batch {figures[f + 'mean_batch']:.1f}, "
+                  f"p50 {figures[f + 'p50_ms']:.1f} / p99 {figures[f + 'p99_ms']:.1f} ms, "
+                  f"{figures[f'replicas_{r}_speedup']:.2f}x one replica")
 
     figures.update(wire_cost(args.repeats))
     print("\n800x800 rendered frame on the wire (median; round trip includes the service's decode):")
