@@ -14,6 +14,9 @@ next requests of every client a reply just went to (so two actors share one back
 instead of taking turns) without costing that wait when everyone is already there. A
 source is expected until it has been missing from ``forget_after`` batches in a row, so
 a client that stopped costs at most that many waits, and nothing here reads a clock.
+Sources are ``(group, member)`` pairs (actor, env): a source whose group still has a
+request queued is not waited for, since a group may wait for all its answers before any
+member asks again (``mask_sync = "block"``, or an actor's envs split over two batches).
 """
 
 from __future__ import annotations
@@ -128,7 +131,8 @@ class Batcher:
         if not self.gather:
             return False
         queued = {p.source for p in self._queue}
-        return all(source in queued for source in self._missed)
+        waiting_groups = {_group(source) for source in queued}
+        return all(source in queued or _group(source) in waiting_groups for source in self._missed)
 
     def _count_missing(self, released: list[Pending]) -> None:
         present = {p.source for p in released} | {p.source for p in self._queue}
@@ -146,3 +150,8 @@ class Batcher:
         while self._queue and now - self._queue[0].arrived_s > self.deadline_s:
             expired.append(self._queue.popleft())
         return expired
+
+
+def _group(source: Hashable) -> Hashable:
+    """The group of a ``(group, member)`` source; any other source is a group of its own."""
+    return source[0] if isinstance(source, tuple) and source else source

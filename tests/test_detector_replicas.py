@@ -7,13 +7,14 @@ import dataclasses
 import threading
 import time
 
+from test_detector_service import make_config, request
+
 from actors.mask_client import MaskClient
 from detector_service import service
 from protocol import keys
 from protocol.config import ZenohConfig
 from protocol.messages import Stats
 from protocol.session import free_port, open_session
-from test_detector_service import make_config, request
 
 
 @contextlib.contextmanager

@@ -338,6 +338,26 @@ def test_batcher_gathering_releases_once_every_expected_source_is_queued_and_for
     assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a4"]  # at once
 
 
+def test_batcher_gathering_does_not_wait_for_a_group_that_still_has_requests_queued():
+    from detector_service.batcher import Batcher
+
+    # One actor's three envs, two to a batch: the third is queued, and the first two (its
+    # actor waits for all three answers, as 'block' does) will not ask again before it is answered.
+    clock = Clock()
+    batcher = Batcher(max_batch=2, max_wait_s=0.06, capacity=32, clock=clock, gather=True)
+    for env in range(3):
+        batcher.put(f"a{env}", source=(0, env))
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a0", "a1"]  # full
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a2"]  # at once: nobody else can come
+    for env in range(3):  # the next step: all three again, and a second actor appears
+        batcher.put(f"a{env}'", source=(0, env))
+    batcher.put("b0", source=(1, 0))
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a0'", "a1'"]
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a2'", "b0"]
+    batcher.put("b0'", source=(1, 0))
+    assert not batcher.take(timeout_s=0)  # actor 0 has nothing queued: its envs are expected back
+
+
 def test_batcher_without_gathering_waits_out_max_wait_as_before():
     from detector_service.batcher import Batcher
 

@@ -13,7 +13,8 @@ from launching import Run, finish, launch, log_text, pid_alive, read_processes, 
 
 def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
     run_dir = tmp_path / "two"
-    proc = launch(tmp_path, "two", ["actors.count=2", "run.total_steps=640", "run.time_budget_s=150"])
+    proc = launch(tmp_path, "two", ["actors.count=2", "run.total_steps=640", "run.time_budget_s=150",
+                                    "detector.replicas=2", "detector.stats_interval_s=0.5"])
     out = finish(proc, 200)
     assert proc.returncode == 0, out[-4000:]
     assert "learner reached its step budget" in out, out[-3000:]
@@ -23,6 +24,9 @@ def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
         actor_log = (run_dir / "logs" / f"actor{actor}.log").read_text()
         versions = [int(v) for v in re.findall(r"now acting with policy version (\d+)", actor_log)]
         assert versions and max(versions) >= 2, f"actor{actor} never switched to a newer policy:\n{actor_log[-2000:]}"
+    for replica in ("detector0", "detector1"):  # both served: the actors spread their requests
+        served = re.findall(r"([\d.]+) req/s", (run_dir / "logs" / f"{replica}.log").read_text())
+        assert any(float(rate) > 0 for rate in served), f"{replica} served no request"
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     assert (run_dir / "learning_curves.png").stat().st_size > 0
     assert list((run_dir / "checkpoints").glob("*")), learner_log[-2000:]
