@@ -22,12 +22,12 @@ leaves), and comes back with the camera.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from actors.mask_tracking import CarriedMasks
 from actors.sim.camera import project_points
 from actors.sim.robot import CAMERA_FOVY, TABLE_Z
 from protocol.masks import boxes_to_mask, scale_boxes
@@ -81,43 +81,18 @@ class EnvReprojection:
     tracked: bool = False
 
 
-class MaskReprojection:
-    """Per env: keep the camera poses of frames in flight, lift each reply's box, project it every step.
-
-    The same interface as :class:`actors.mask_tracking.MaskTracking` (``frame`` unused)."""
+class MaskReprojection(CarriedMasks):
+    """Per env: keep the camera poses of frames in flight, lift each reply's box, project it every step."""
 
     def __init__(self, image_size: int, n_envs: int) -> None:
-        self.size = image_size
-        self.envs = [EnvReprojection() for _ in range(n_envs)]
-        self.lost: dict[str, int] = {}
-        self.tracked_steps = 0
-        self.steps = 0
-        self.seconds = 0.0
+        super().__init__(image_size, [EnvReprojection() for _ in range(n_envs)])
 
-    def new_episode(self, env_id: int) -> None:
-        self.envs[env_id] = EnvReprojection(seen=self.envs[env_id].seen)
-
-    def sent(self, env_id: int, step: int, frame: np.ndarray, pose: np.ndarray | None = None) -> None:
-        """Remember the camera pose of a request's frame: its reply's box was seen from it."""
+    def _remember(self, env: EnvReprojection, step: int, frame: np.ndarray, pose: np.ndarray | None) -> None:
         if pose is not None:
-            self.envs[env_id].poses.setdefault(step, np.asarray(pose, np.float64))
+            env.poses.setdefault(step, np.asarray(pose, np.float64))
 
-    def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray,
-             pose: np.ndarray | None = None) -> np.ndarray:
-        """The goal mask at ``step``, seen from ``pose`` (this env's camera now)."""
-        started = time.thread_time()
-        env = self.envs[env_id]
-        try:
-            return self._mask(env, state, step, pose)
-        finally:
-            self.seconds += time.thread_time() - started
-            self.steps += 1
-            self.tracked_steps += env.tracked
-
-    def _count_lost(self, why: str) -> None:
-        self.lost[why] = self.lost.get(why, 0) + 1
-
-    def _mask(self, env: EnvReprojection, state: Any, step: int, pose: np.ndarray | None) -> np.ndarray:
+    def _mask(self, env: EnvReprojection, state: Any, step: int, frame: np.ndarray,
+              pose: np.ndarray | None) -> np.ndarray:
         if pose is None:
             raise ValueError("mask_tracking = 'pose' needs the camera pose of every step (info['camera_pose'])")
         env.poses.setdefault(step, np.asarray(pose, np.float64))
@@ -148,11 +123,3 @@ class MaskReprojection:
             self._count_lost("left_frame")
         env.in_view = len(boxes)
         return boxes_to_mask(boxes, (self.size, self.size))
-
-    def figures(self) -> dict[str, float]:
-        return {
-            "mask_tracked_steps": float(self.tracked_steps),
-            "mask_track_lost": float(sum(self.lost.values())),
-            "mask_track_cpu_ms": 1000.0 * self.seconds / max(1, self.steps),
-            **{f"mask_track_lost/{why}": float(n) for why, n in self.lost.items()},
-        }

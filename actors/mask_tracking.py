@@ -153,51 +153,81 @@ class EnvTracking:
     tracked: bool = False  # the mask shown now was carried forward from an older frame
 
 
-class MaskTracking:
-    """Per env: keep recent frames, re-anchor on each reply, give the tracked mask for a step.
+class CarriedMasks:
+    """What every way of carrying a detection forward shares: one state per env (a dataclass
+    with ``seen`` and ``tracked``), the counts, the CPU clock, and the actor's interface:
+    ``sent`` (a request's frame and camera pose), ``mask`` (the mask for this step's frame
+    and pose), ``new_episode``, ``figures``. A subclass says how in ``_remember`` and ``_mask``.
 
     It reads the mask exchange's per-env state (``EnvMasks``: ``replies``, ``mask_step``,
     ``boxes``, ``frame_size``, ``mask``, ``pending``) and never changes it.
     """
 
-    def __init__(self, image_size: int, n_envs: int) -> None:
-        import cv2
-
-        cv2.setNumThreads(1)  # many actors share the cores; like torch in the actor, one thread each
+    def __init__(self, image_size: int, envs: list[Any]) -> None:
         self.size = image_size
-        self.factor = max(1, math.ceil(WORK_SIDE / image_size))
-        self.envs = [EnvTracking() for _ in range(n_envs)]
+        self.envs = envs
         self.lost: dict[str, int] = {}
         self.tracked_steps = 0
         self.steps = 0
         self.seconds = 0.0
 
     def new_episode(self, env_id: int) -> None:
-        self.envs[env_id] = EnvTracking(seen=self.envs[env_id].seen)
+        self.envs[env_id] = type(self.envs[env_id])(seen=self.envs[env_id].seen)
 
     def sent(self, env_id: int, step: int, frame: np.ndarray, pose: np.ndarray | None = None) -> None:
-        """Remember the policy frame (3xHxW RGB) of a request: its reply's box belongs to it."""
-        frames = self.envs[env_id].frames
-        if step not in frames:
-            frames[step] = _gray(frame, self.factor)
+        """A request went with ``frame`` (3xHxW RGB) seen from ``pose``: its reply's box belongs to them."""
+        self._remember(self.envs[env_id], step, frame, pose)
 
     def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray,
              pose: np.ndarray | None = None) -> np.ndarray:
-        """The goal mask for ``frame`` (3xHxW, this env's camera at ``step``; ``pose`` unused)."""
+        """The goal mask for ``frame`` (3xHxW, this env's camera at ``step``, seen from ``pose``)."""
         started = time.thread_time()  # CPU time: what it takes from the actor, however loaded the machine
         env = self.envs[env_id]
         try:
-            return self._mask(env, state, step, frame)
+            return self._mask(env, state, step, frame, pose)
         finally:
             self.seconds += time.thread_time() - started
             self.steps += 1
             self.tracked_steps += env.tracked
 
+    def _count_lost(self, why: str) -> None:
+        self.lost[why] = self.lost.get(why, 0) + 1
+
+    def _remember(self, env: Any, step: int, frame: np.ndarray, pose: np.ndarray | None) -> None:
+        raise NotImplementedError
+
+    def _mask(self, env: Any, state: Any, step: int, frame: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
+        raise NotImplementedError
+
+    def figures(self) -> dict[str, float]:
+        return {
+            "mask_tracked_steps": float(self.tracked_steps),
+            "mask_track_lost": float(sum(self.lost.values())),
+            "mask_track_cpu_ms": 1000.0 * self.seconds / max(1, self.steps),
+            **{f"mask_track_lost/{why}": float(n) for why, n in self.lost.items()},
+        }
+
+
+class MaskTracking(CarriedMasks):
+    """Per env: keep recent frames, re-anchor on each reply, give the tracked mask for a step."""
+
+    def __init__(self, image_size: int, n_envs: int) -> None:
+        import cv2
+
+        cv2.setNumThreads(1)  # many actors share the cores; like torch in the actor, one thread each
+        super().__init__(image_size, [EnvTracking() for _ in range(n_envs)])
+        self.factor = max(1, math.ceil(WORK_SIDE / image_size))
+
+    def _remember(self, env: EnvTracking, step: int, frame: np.ndarray, pose: np.ndarray | None) -> None:
+        if step not in env.frames:
+            env.frames[step] = _gray(frame, self.factor)
+
     def _follow(self, env: EnvTracking, gray: np.ndarray) -> None:
         for why in env.tracker.follow(gray, MIN_SIDE_PX * self.factor):
-            self.lost[why] = self.lost.get(why, 0) + 1
+            self._count_lost(why)
 
-    def _mask(self, env: EnvTracking, state: Any, step: int, frame: np.ndarray) -> np.ndarray:
+    def _mask(self, env: EnvTracking, state: Any, step: int, frame: np.ndarray,
+              pose: np.ndarray | None) -> np.ndarray:
         if step not in env.frames:
             env.frames[step] = _gray(frame, self.factor)
         # A new detection (or, with actors.on_mask_error = 'empty', a refusal that emptied the mask):
@@ -228,11 +258,3 @@ class MaskTracking:
             env.last_step = step
         env.tracked = True
         return boxes_to_mask(env.tracker.boxes / self.factor, (self.size, self.size))
-
-    def figures(self) -> dict[str, float]:
-        return {
-            "mask_tracked_steps": float(self.tracked_steps),
-            "mask_track_lost": float(sum(self.lost.values())),
-            "mask_track_cpu_ms": 1000.0 * self.seconds / max(1, self.steps),
-            **{f"mask_track_lost/{why}": float(n) for why, n in self.lost.items()},
-        }
