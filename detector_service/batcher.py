@@ -14,9 +14,11 @@ next requests of every client a reply just went to (so two actors share one back
 instead of taking turns) without costing that wait when everyone is already there. A
 source is expected until it has been missing from ``forget_after`` batches in a row, so
 a client that stopped costs at most that many waits, and nothing here reads a clock.
-Sources are ``(group, member)`` pairs (actor, env): a source whose group still has a
-request queued is not waited for, since a group may wait for all its answers before any
-member asks again (``mask_sync = "block"``, or an actor's envs split over two batches).
+Sources are ``(group, member)`` pairs (actor, env): a source is not waited for while its
+group has a request that was left behind in the queue when the last batch went (more than
+``max_batch`` were queued), since a group may wait for all its answers before any member
+asks again (``mask_sync = "block"``). Requests a group sends after a release are gathered
+as any others.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class Pending:
     item: Any
     arrived_s: float
     source: Hashable = None
+    left_behind: bool = False  # still queued when a batch was released without it
 
 
 @dataclass
@@ -131,10 +134,12 @@ class Batcher:
         if not self.gather:
             return False
         queued = {p.source for p in self._queue}
-        waiting_groups = {_group(source) for source in queued}
-        return all(source in queued or _group(source) in waiting_groups for source in self._missed)
+        blocked_groups = {_group(p.source) for p in self._queue if p.left_behind}
+        return all(source in queued or _group(source) in blocked_groups for source in self._missed)
 
     def _count_missing(self, released: list[Pending]) -> None:
+        for pending in self._queue:
+            pending.left_behind = True
         present = {p.source for p in released} | {p.source for p in self._queue}
         for source in list(self._missed):
             if source in present:

@@ -338,6 +338,23 @@ def test_batcher_gathering_releases_once_every_expected_source_is_queued_and_for
     assert [p.item for p in batcher.take(timeout_s=0).ready] == ["a4"]  # at once
 
 
+def test_batcher_gathering_waits_for_every_env_of_every_actor_that_was_answered():
+    from detector_service.batcher import Batcher
+
+    clock = Clock()
+    batcher = Batcher(max_batch=16, max_wait_s=0.06, capacity=32, clock=clock, gather=True)
+    sources = [(actor, env) for actor in (0, 1) for env in (0, 1)]
+    for source in sources:
+        batcher.put(source, source=source)
+    clock.now += 0.06
+    assert len(batcher.take(timeout_s=0).ready) == 4  # the first time: nobody is known yet
+    for source in sources[:3]:  # the next step's requests come in one by one
+        batcher.put(source, source=source)
+        assert not batcher.take(timeout_s=0)  # someone answered is still to come
+    batcher.put(sources[3], source=sources[3])
+    assert [p.item for p in batcher.take(timeout_s=0).ready] == sources  # all four: at once
+
+
 def test_batcher_gathering_does_not_wait_for_a_group_that_still_has_requests_queued():
     from detector_service.batcher import Batcher
 
