@@ -168,7 +168,8 @@ def mask_timing(config: Any, episodes: list[Any]) -> dict[str, Any]:
     if not config.uses_detector_service:
         return timing
     timing.update(mask_tracking=config.actors.mask_tracking, detector_backend=config.detector.backend,
-                  max_batch=config.detector.max_batch, max_wait_ms=config.detector.max_wait_ms)
+                  max_batch=config.detector.max_batch, max_wait_ms=config.detector.max_wait_ms,
+                  gather=config.detector.gather)
     if config.actors.mask_sync == "bounded":
         timing["max_mask_age"] = config.actors.max_mask_age
     if config.detector.backend == "noisy_oracle":  # a real model's latency is its own

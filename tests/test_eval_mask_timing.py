@@ -68,7 +68,8 @@ def test_the_recorded_timing_has_the_settings_and_the_mask_age_measured_per_step
     config, _ = config_for(DETECTOR_TRAINED, mask_sync="bounded", detector_latency_ms=120.0)
     timing = mask_timing(config, [episode(10, 1.0), episode(30, 3.0)])
     assert timing == {"mask_sync": "bounded", "mean_mask_age": 2.5, "mask_tracking": "off",
-                      "detector_backend": "noisy_oracle", "max_batch": 16, "max_wait_ms": 5.0, "max_mask_age": 4,
+                      "detector_backend": "noisy_oracle", "max_batch": 16, "max_wait_ms": 20.0, "gather": True,
+                      "max_mask_age": 4,
                       "detector_latency_ms": 120.0, "detector_latency_per_image_ms": 0.0}
     assert timing_text({"mask_timing": timing}) == "bounded (at most 4 steps old), 120 ms a call, mean age 2.5 steps"
     assert timing_text({"mask_sync": "latest"}) == "latest (timing not recorded)"
