@@ -157,14 +157,20 @@ class Watcher:
         self.sub.undeclare()
 
 
-def actor_ids(session: Any, run_id: str) -> list[int]:
-    ids = []
-    for reply in session.liveliness().get(keys.liveliness(run_id, "actor", "*"), timeout=3.0):
-        if reply.ok is not None:
-            _, name = keys.parse_liveliness(str(reply.ok.key_expr))
-            if name.startswith("actor") and name[5:].isdigit():
-                ids.append(int(name[5:]))
-    return sorted(set(ids))
+def actor_ids(session: Any, run_id: str, settle_s: float = 1.5, give_up_s: float = 10.0) -> list[int]:
+    """The actors alive now: asked until no new one has answered for ``settle_s`` (a fresh
+    session reaches the peers gossip tells it of one by one, so a single ask may see only some)."""
+    ids: set[int] = set()
+    started = last_new = time.monotonic()
+    while time.monotonic() - last_new < settle_s and time.monotonic() - started < give_up_s:
+        for reply in session.liveliness().get(keys.liveliness(run_id, "actor", "*"), timeout=1.0):
+            if reply.ok is not None:
+                _, name = keys.parse_liveliness(str(reply.ok.key_expr))
+                if name.startswith("actor") and name[5:].isdigit() and int(name[5:]) not in ids:
+                    ids.add(int(name[5:]))
+                    last_new = time.monotonic()
+        time.sleep(0.1)
+    return sorted(ids)
 
 
 def receiver_counts(w: Watcher, actors: list[int]) -> dict[str, float]:
