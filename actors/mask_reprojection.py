@@ -95,7 +95,7 @@ class MaskReprojection(CarriedMasks):
               pose: np.ndarray | None) -> np.ndarray:
         if pose is None:
             raise ValueError("mask_tracking = 'pose' needs the camera pose of every step (info['camera_pose'])")
-        env.poses.setdefault(step, np.asarray(pose, np.float64))
+        self._remember(env, step, frame, pose)
         if (state.replies, state.mask_step) != env.seen:  # a new detection (or a refusal that emptied it)
             env.seen = (state.replies, state.mask_step)
             env.points, env.anchored_step = None, -1

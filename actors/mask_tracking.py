@@ -228,8 +228,7 @@ class MaskTracking(CarriedMasks):
 
     def _mask(self, env: EnvTracking, state: Any, step: int, frame: np.ndarray,
               pose: np.ndarray | None) -> np.ndarray:
-        if step not in env.frames:
-            env.frames[step] = _gray(frame, self.factor)
+        self._remember(env, step, frame, pose)
         # A new detection (or, with actors.on_mask_error = 'empty', a refusal that emptied the mask):
         # follow it from the frame it was made on.
         if (state.replies, state.mask_step) != env.seen:
