@@ -17,7 +17,10 @@ order (it drops those it had already trained on, by our ``sender_id`` and sequen
 number). Chunks are addressed (``TrajectoryChunk.to_learner``): one sent to the old learner
 after it died is ignored by the new one and comes again with the resend, so each learner
 sees our chunks in sequence order. Chunks sent while the learner was out of reach (a cut
-link) are resent once it is back and serving weights.
+link) are resent once it is back and serving weights. A restart is one resend: the new
+learner's weights resend everything held, and its token's return (which may reach us before
+or after those weights) resends nothing more; only the same learner back after a cut, with
+no new learner taken on since it went, resends what it did not acknowledge.
 
 A published version can miss an actor (dropped under ``learner.weights_congestion =
 "drop"``, or sent while its link was down), so the link also asks the learner for weights
@@ -87,6 +90,8 @@ class LearnerLink:
         self._sent_to_learner = 0  # sends (resends too) to the current learner process
         self._present: bool | None = None
         self._back = False
+        self._absences = 0  # times the learner's token went (Zenoh's thread counts them)
+        self._absences_covered = 0  # of those, the ones before the last new learner's full resend
         self._checked = 0.0
         self.chunk_pub = session.declare_publisher(
             keys.trajectories(run_id, actor_id), congestion_control=zenoh.CongestionControl.BLOCK
@@ -142,6 +147,8 @@ class LearnerLink:
         present = sample.kind == zenoh.SampleKind.PUT
         if present and self._present is False:
             self._back = True
+        elif not present and self._present is not False:
+            self._absences += 1
         self._present = present
 
     # --- on the actor's thread -----------------------------------------------------------
@@ -206,6 +213,10 @@ class LearnerLink:
                 log.warning("%s: learner restarted (%s); taking its weights, version %d",
                             self.name, weights.learner_id, weights.version)
             taken_in_before = self._acked
+            # This resend covers every absence so far: a token that comes back after it is the
+            # new learner's own (it declares it after publishing these weights), not a cut.
+            # Read before the resend: an absence counted meanwhile is resent for (never lost).
+            self._absences_covered = self._absences
             self.learner_id = weights.learner_id
             self._acked = self._sent_to_learner = 0
             self._learner_version, self._behind_since = -1, None
@@ -264,7 +275,9 @@ class LearnerLink:
         return self._sent_to_learner - self._acked
 
     def _resend_lost_chunks(self) -> None:
-        """The same learner back in reach after a cut: resend what it never acknowledged."""
+        """The same learner back in reach after a cut: resend what it never acknowledged.
+        Not after a restart: swap_weights resent everything to the new learner when it took
+        it on, after the old one went, so its token's return is no cut."""
         if not self._back or time.monotonic() - self._checked < 0.5:
             return
         self._checked = time.monotonic()
@@ -275,6 +288,8 @@ class LearnerLink:
         if latest.learner_id != self.learner_id:
             self._pending = latest  # a new learner: swap_weights resends everything held
             return
+        if self._absences_covered >= self._absences:
+            return  # we took this learner on after its predecessor went, and resent to it then
         unacknowledged = [h for h in self._held if h.sent_index >= self._acked]
         if unacknowledged:
             log.warning("%s: the learner is back in reach; resending %d chunks it did not acknowledge",

@@ -1,0 +1,162 @@
+"""actors/learner_link.py against a fake Zenoh session whose deliveries the test orders by hand:
+one learner restart resends the held chunks once, whichever of its weights and its liveliness
+token reaches the actor first, and the same learner back in reach after a cut link still gets
+the chunks it did not acknowledge."""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+import zenoh
+
+from actors.learner_link import LearnerLink
+from protocol import keys
+from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
+from protocol.policy import state_to_bytes
+
+RUN = "linktest"
+
+
+def sample(payload: bytes = b"", kind: zenoh.SampleKind = zenoh.SampleKind.PUT) -> SimpleNamespace:
+    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload), kind=kind)
+
+
+class FakeSession:
+    """Records the link's callbacks and sends; answers the ask for the newest weights from
+    ``self.latest`` (None: no learner answers)."""
+
+    def __init__(self) -> None:
+        self.callbacks: dict[str, object] = {}
+        self.sent: list[TrajectoryChunk] = []
+        self.latest: PolicyWeights | None = None
+        self.latest_asks = 0
+
+    def declare_publisher(self, key: str, **_: object) -> SimpleNamespace:
+        return SimpleNamespace(put=lambda payload: self.sent.append(TrajectoryChunk.decode(payload)))
+
+    def declare_subscriber(self, key: str, callback, **_: object) -> SimpleNamespace:
+        self.callbacks[key] = callback
+        return SimpleNamespace(undeclare=lambda: None)
+
+    def liveliness(self) -> FakeSession:
+        return self
+
+    def get(self, key: str, **_: object) -> list[SimpleNamespace]:
+        assert key == keys.latest_weights(RUN), key  # check_every_s=0: the link asks for nothing else
+        self.latest_asks += 1
+        return [] if self.latest is None else [SimpleNamespace(ok=sample(self.latest.encode()))]
+
+    # what the learners do
+    def weights(self, learner_id: str, version: int = 0) -> PolicyWeights:
+        weights = PolicyWeights(run_id=RUN, version=version, state=state_to_bytes(torch.nn.Linear(1, 1)),
+                                learner_id=learner_id)
+        self.latest = weights
+        return weights
+
+    def publish(self, weights: PolicyWeights) -> None:
+        self.callbacks[keys.weights(RUN)](sample(weights.encode()))
+
+    def token(self, present: bool) -> None:
+        kind = zenoh.SampleKind.PUT if present else zenoh.SampleKind.DELETE
+        self.callbacks[keys.liveliness(RUN, "learner", "*")](sample(kind=kind))
+
+    def ack(self, learner_id: str, received: int) -> None:
+        ack = ChunkAck(actor_id=0, chunks_received=received, policy_version=0, learner_id=learner_id)
+        self.callbacks[keys.chunk_acks(RUN, 0)](sample(ack.encode()))
+
+
+def chunk() -> TrajectoryChunk:
+    one = np.zeros(1, np.float32)
+    return TrajectoryChunk(run_id=RUN, actor_id=0, env_id=0, chunk_index=0, actions=np.zeros((1, 1), np.float32),
+                           log_probs=one, values=one, rewards=one, terminated=np.zeros(1, bool),
+                           truncated=np.zeros(1, bool), policy_versions=np.zeros(1, np.int64),
+                           mask_age=np.zeros(1, np.int32), truncation_values=one)
+
+
+def poll(session: FakeSession, link: LearnerLink) -> None:
+    """The actor's loop (swap_weights every step, must_pause asks unacknowledged) until the link
+    has asked once more for the newest weights: the liveliness path has had its look (it asks at
+    most every 0.5 s, so this waits up to that long; the deadline is generous)."""
+    asks, deadline = session.latest_asks, time.monotonic() + 30.0
+    while session.latest_asks == asks:
+        assert time.monotonic() < deadline, "the link never asked for the learner's weights"
+        link.swap_weights()
+        link.unacknowledged()
+        time.sleep(0.01)
+    link.swap_weights()
+    link.unacknowledged()
+
+
+def started_link() -> tuple[FakeSession, LearnerLink]:
+    """A link acting on learner L1's weights, with two chunks sent and taken in, none trained on."""
+    session = FakeSession()
+    link = LearnerLink(session, RUN, 0, "actor0", torch.nn.Linear(1, 1), lambda what: None, check_every_s=0.0)
+    session.token(True)  # the liveliness subscription's history: L1 is up
+    session.weights("L1")
+    assert link.fetch_initial_weights(threading.Event(), lambda waited_s: None, timeout_s=10)
+    link.send(chunk())
+    link.send(chunk())
+    session.ack("L1", received=2)
+    assert link.unacknowledged() == 0 and len(session.sent) == 2
+    return session, link
+
+
+def to(session: FakeSession, learner_id: str) -> list[int]:
+    return [c.sequence for c in session.sent if c.to_learner == learner_id]
+
+
+def test_a_restarted_learner_whose_weights_come_before_its_token_gets_one_resend():
+    # The learner publishes its first weights, then declares its token: the actor may swap to
+    # the new learner (and resend) before the token's return tells it the learner is back.
+    session, link = started_link()
+    session.token(False)  # L1 is SIGKILLed
+    session.publish(session.weights("L2"))
+    assert link.swap_weights() and link.learner_restarts == 1
+    assert to(session, "L2") == [0, 1]
+    session.token(True)  # L2's token
+    poll(session, link)
+    assert to(session, "L2") == [0, 1], "the token's return resent what the restart had just resent"
+    assert link.chunks_resent == 2
+
+
+def test_a_restarted_learner_whose_token_comes_before_its_weights_gets_one_resend():
+    # The weights' publication missed the actor: the liveliness path finds the new learner by
+    # asking and hands it to swap_weights, which resends.
+    session, link = started_link()
+    session.token(False)
+    session.weights("L2")  # answered when asked, never published to this actor
+    session.token(True)
+    poll(session, link)
+    assert link.learner_id == "L2" and to(session, "L2") == [0, 1]
+    for _ in range(3):  # the actor's loop goes on
+        link.swap_weights()
+        link.unacknowledged()
+    assert to(session, "L2") == [0, 1] and link.chunks_resent == 2
+
+
+def test_the_same_learner_back_after_a_cut_gets_what_it_did_not_acknowledge():
+    session, link = started_link()
+    session.token(False)  # the link is cut: the chunk sent meanwhile goes nowhere
+    link.send(chunk())
+    session.token(True)
+    poll(session, link)
+    assert to(session, "L1") == [0, 1, 2, 2] and link.chunks_resent == 1
+
+
+def test_a_cut_after_a_restart_still_resends_to_the_new_learner():
+    session, link = started_link()
+    session.token(False)
+    session.publish(session.weights("L2"))
+    assert link.swap_weights()
+    session.token(True)
+    poll(session, link)
+    session.ack("L2", received=2)
+    session.token(False)  # now L2's link is cut
+    link.send(chunk())
+    session.token(True)
+    poll(session, link)
+    assert to(session, "L2") == [0, 1, 2, 2] and link.chunks_resent == 3
