@@ -17,13 +17,22 @@ file descriptors of the current process, each one's growth since its own warm-up
 (``--warmup-s`` of its life; a restarted role is a new process, and its restart is not
 growth) and the largest growth of any process of that role; the window's throughput
 (env steps/s from the actors' Stats, samples trained/s and updates/s from the learners');
-chunks accepted vs used and lost; episodes finished vs archived; faults injected and
-survived. Then a summary judges the goals of issue 15, each pass or FAIL (or not judged,
-saying why): RSS growth after warm-up under 50 MB and descriptors flat (at most 10 more)
+what the machine did in the window, to tell a run that slowed itself from a machine other
+jobs loaded: the 1-minute load average at the window's start and end, the CPU seconds the
+run's own processes used (the launcher and its roles: each live one's utime+stime, plus the
+children's times of the ones reaped, so a role killed and restarted within the window
+counts to its last tick), the machine's busy CPU seconds (/proc/stat), the share of those
+that other processes used (busy less the run's and this script's), and env steps per CPU
+second of the run's own processes; chunks accepted vs used and lost; episodes finished vs
+archived; faults injected and survived. Then a summary judges the goals of issue 15, each
+pass or FAIL (or not judged, saying why): RSS growth after warm-up under 50 MB and descriptors flat (at most 10 more)
 per role, every window's env steps/s within 20% of the windows' median (every window at
 least half a report interval long is judged, faults and their recoveries included: every
 window has its share of them, and each window lists its own), every fault survived, no
-accepted chunk lost, no finished episode lost.
+accepted chunk lost, no finished episode lost. Beside the wall-clock steadiness, a line that
+does not count toward the verdict: env steps per own CPU-second within 20% of the windows'
+median; and a note for each window unsteady by either, saying whether other processes used
+more than 25% of the machine's busy CPU in it.
 
     python benchmarks/soak.py --minutes N [--config deploy/configs/local.toml] [--fault-every-s 90]
         [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
@@ -74,7 +83,8 @@ from protocol.metric_names import Learner as L
 RSS_GROWTH_LIMIT_MB = 50.0  # issue 15's goal
 FD_GROWTH_LIMIT = 10  # "flat": a Zenoh link or a log file more is not a leak, one per fault would be
 STEADY_WITHIN = 0.20  # issue 15's goal: each window within 20% of the median
-SAMPLE_EVERY_S = 10.0  # memory and descriptors; fine enough to catch each process soon after warm-up
+OTHERS_LOADED = 0.25  # a window whose other processes used more of the busy CPU than this was loaded by them
+SAMPLE_EVERY_S = 10.0  # memory, descriptors, CPU; fine enough to catch each process soon after warm-up
 LAST_FAULT_BEFORE_END_S = 30.0  # no fault so late that its recovery would be the run's end
 SOAK_SETTINGS = ["actors.restart_limit=999"]  # the default (3) would give up on a role within a cycle
 ROLES = ("launcher", "detector", "learner", "actor0", "actor1")
@@ -91,7 +101,8 @@ CYCLE: list[tuple[str, str, Callable[[Launched, int], dict[str, Any]]]] = [
 
 # --- reading the processes --------------------------------------------------------------------
 def read_proc(pid: int) -> dict[str, float] | None:
-    """RSS (MB), open descriptors and age (s) of a live process; None once it is gone."""
+    """RSS (MB), open descriptors, age (s), CPU seconds used (utime+stime) and those of its
+    children it has reaped (cutime+cstime) of a live process; None once it is gone."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
         fds = len(os.listdir(f"/proc/{pid}/fd"))
@@ -102,10 +113,42 @@ def read_proc(pid: int) -> dict[str, float] | None:
     rss_kb = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")), None)
     if rss_kb is None:
         return None  # a zombie: no memory left to measure
-    # Field 22 of stat, the start time in clock ticks since boot; the name (field 2) may hold spaces.
-    started_ticks = int(stat.rsplit(")", 1)[1].split()[19])
-    age_s = uptime_s - started_ticks / os.sysconf("SC_CLK_TCK")
-    return {"rss_mb": round(rss_kb / 1024, 2), "fds": fds, "age_s": round(age_s, 1)}
+    # Fields 14-17 of stat (utime, stime, cutime, cstime) and 22 (the start time), in clock
+    # ticks; the name (field 2) may hold spaces, so count from its closing parenthesis.
+    fields, tick = stat.rsplit(")", 1)[1].split(), os.sysconf("SC_CLK_TCK")
+    age_s = uptime_s - int(fields[19]) / tick
+    return {"rss_mb": round(rss_kb / 1024, 2), "fds": fds, "age_s": round(age_s, 1),
+            "cpu_s": (int(fields[11]) + int(fields[12])) / tick,
+            "children_cpu_s": (int(fields[13]) + int(fields[14])) / tick}
+
+
+def read_machine() -> dict[str, float]:
+    """The machine's 1-minute load average and CPU seconds so far (/proc/stat), and this
+    script's own (it watches the run and injects the faults: not another job)."""
+    own = os.times()
+    return {"load1": round(os.getloadavg()[0], 2), **cpu_seconds(Path("/proc/stat").read_text()),
+            "harness_cpu_s": round(own.user + own.system + own.children_user + own.children_system, 2)}
+
+
+def cpu_seconds(proc_stat: str) -> dict[str, float]:
+    """/proc/stat's "cpu" line (all CPUs, clock ticks) as seconds: busy (user, nice, system,
+    irq, softirq; guest time is inside user), all (idle and iowait too) and stolen by the host."""
+    ticks = [int(x) for x in next(line for line in proc_stat.splitlines() if line.startswith("cpu ")).split()[1:9]]
+    user, nice, system, idle, iowait, irq, softirq, steal = ticks + [0] * (8 - len(ticks))
+    tick = os.sysconf("SC_CLK_TCK")
+    return {"machine_busy_cpu_s": (user + nice + system + irq + softirq) / tick,
+            "machine_all_cpu_s": sum(ticks) / tick, "machine_steal_cpu_s": steal / tick}
+
+
+def run_cpu_s(rows: list[dict[str, Any]]) -> float | None:
+    """CPU seconds the run's processes have used, from one tick's samples: each live one's own
+    and those of its reaped children (a role killed and restarted is the launcher's reaped
+    child: its time moves from its own row into the launcher's, all of it, its last moments
+    since the previous tick too). None without the launcher's row (a tick that could not read
+    processes.json, or a run whose launcher is gone): the sum would drop."""
+    if not any(r["name"] == "launcher" for r in rows):
+        return None
+    return round(sum(r["cpu_s"] + r["children_cpu_s"] for r in rows), 2)
 
 
 def sample_processes(run: Launched, t_s: float) -> list[dict[str, Any]]:
@@ -216,18 +259,39 @@ def growth_by_role(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, 
     return roles
 
 
+def window_cpu(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """What the machine did between two snapshots: load at each end, CPU seconds of the run's
+    processes, the machine's busy CPU seconds and the share of them other processes used
+    (busy less the run's and this script's), env steps per own CPU-second. None where a
+    snapshot lacks a figure; no own CPU where the run's sum did not grow."""
+    def delta(key: str, digits: int = 1) -> float | None:
+        if before.get(key) is None or after.get(key) is None:
+            return None
+        return round(after[key] - before[key], digits)
+
+    own, busy, harness = delta("run_cpu_s"), delta("machine_busy_cpu_s"), delta("harness_cpu_s")
+    own = own if own is not None and own > 0 else None
+    others = None if own is None or not busy else max(0.0, busy - own - (harness or 0.0)) / busy
+    steps = after["env_steps"] - before["env_steps"]
+    return {"load1_start": before.get("load1"), "load1_end": after.get("load1"), "own_cpu_s": own,
+            "machine_busy_cpu_s": busy, "harness_cpu_s": harness, "machine_steal_cpu_s": delta("machine_steal_cpu_s"),
+            "others_cpu_share": None if others is None else round(others, 3),
+            "env_steps_per_own_cpu_s": None if own is None else round(steps / own, 2)}
+
+
 def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Throughput between consecutive snapshots, with the faults injected in each window."""
+    """Throughput between consecutive snapshots, what the machine did meanwhile, and the
+    faults injected in each window."""
     out = []
     for before, after in zip(snapshots, snapshots[1:]):
         span = after["t_s"] - before["t_s"]
         if span <= 0:
             continue
         rate = {k: (after[k] - before[k]) / span for k in ("env_steps", "samples_trained", "updates")}
-        out.append({"from_s": before["t_s"], "to_s": after["t_s"],
+        out.append({"n": len(out) + 1, "from_s": before["t_s"], "to_s": after["t_s"],
                     "env_steps_per_s": round(rate["env_steps"], 2),
                     "samples_trained_per_s": round(rate["samples_trained"], 2),
-                    "updates_per_s": round(rate["updates"], 3),
+                    "updates_per_s": round(rate["updates"], 3), **window_cpu(before, after),
                     "faults": [f["name"] for f in faults if before["t_s"] <= f["t_s"] < after["t_s"]]})
     return out
 
@@ -248,12 +312,63 @@ def steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
             "unsteady_windows": unsteady}
 
 
-def goal(text: str, measured: str, passed: bool | None, why_not_judged: str = "") -> dict[str, str]:
+def cpu_steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
+    """As steadiness, on env steps per CPU-second of the run's own processes: a run that
+    slowed itself does less per CPU-second; one that other jobs crowded out gets fewer
+    CPU-seconds but does as much with each. Windows without CPU figures are not judged."""
+    judged = [w for w in wins if w["to_s"] - w["from_s"] >= min_span_s and w.get("env_steps_per_own_cpu_s")]
+    median = statistics.median(w["env_steps_per_own_cpu_s"] for w in judged) if judged else 0.0
+    for w in wins:
+        per_cpu = w.get("env_steps_per_own_cpu_s")
+        w["cpu_ratio_to_median"] = round(per_cpu / median, 3) if median > 0 and per_cpu else None
+        w["cpu_judged"] = w in judged
+        w["cpu_steady"] = w["cpu_ratio_to_median"] is not None and abs(w["cpu_ratio_to_median"] - 1) <= STEADY_WITHIN
+    ratios = [w["cpu_ratio_to_median"] for w in judged]
+    return {"windows_judged": len(judged), "median_env_steps_per_own_cpu_s": round(median, 2),
+            "lowest_ratio": min(ratios, default=None), "highest_ratio": max(ratios, default=None),
+            "unsteady_windows": [i for i, w in enumerate(wins) if w["cpu_judged"] and not w["cpu_steady"]]}
+
+
+def unsteady_notes(wins: list[dict[str, Any]]) -> list[str]:
+    """For each judged window unsteady by wall clock or per own CPU-second: slow or fast, and
+    whether other processes used more than OTHERS_LOADED of the machine's busy CPU in it."""
+    notes = []
+    for w in wins:
+        wall_off = w.get("judged") and not w.get("steady")
+        cpu_off = w.get("cpu_judged") and not w.get("cpu_steady")
+        if not (wall_off or cpu_off):
+            continue
+        ratio, cpu_ratio = w.get("ratio_to_median"), w.get("cpu_ratio_to_median")
+        head = f"window {w['n']} ({w['from_s']:.0f}-{w['to_s']:.0f} s)"
+        if wall_off and ratio is not None:
+            head += f" {'slow' if ratio < 1 else 'fast'}: {ratio:.2f} of the median env steps/s"
+        else:
+            head += " steady by wall clock"
+        head += "" if cpu_ratio is None else f", {cpu_ratio:.2f} of the median env steps per own CPU-second"
+        share = w.get("others_cpu_share")
+        if share is None:
+            notes.append(f"{head}; no CPU figures")
+            continue
+        used = (f"other processes used {share:.0%} of the CPU" if share > OTHERS_LOADED else
+                f"other processes used only {share:.0%} of the CPU")
+        load = ("" if w.get("load1_start") is None or w.get("load1_end") is None
+                else f" (load {w['load1_start']:.1f} -> {w['load1_end']:.1f})")
+        notes.append(f"{head}; {used}{load}")
+    return notes
+
+
+def goal(text: str, measured: str, passed: bool | None, why_not_judged: str = "",
+         counts: bool = True) -> dict[str, Any]:
+    """One line of the judgement; ``counts=False``: shown, judged, but not part of the verdict."""
     verdict = "not judged" if passed is None else "pass" if passed else "FAIL"
-    return {"goal": text, "measured": measured if passed is not None else why_not_judged, "verdict": verdict}
+    line: dict[str, Any] = {"goal": text, "measured": measured if passed is not None else why_not_judged,
+                            "verdict": verdict}
+    if not counts:
+        line["counts"] = False
+    return line
 
 
-def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict[str, str]]:
+def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict[str, Any]]:
     """Memory and descriptors per role; a role none of whose processes got past warm-up is not judged."""
     goals = []
     for name, r in roles.items():
@@ -272,8 +387,9 @@ def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict
 
 
 def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict[str, Any],
-          warmup_s: float) -> list[dict[str, str]]:
-    """Every goal of issue 15's soak, pass / FAIL / not judged."""
+          warmup_s: float, cpu_steady: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Every goal of issue 15's soak, pass / FAIL / not judged; with ``cpu_steady``, beside the
+    wall-clock steadiness, the steadiness per own CPU-second (which does not count)."""
     goals = growth_goals(roles, warmup_s)
     if steady["windows_judged"] < 2:
         goals.append(goal("env steps/s within 20% of the median window", "", None, "fewer than 2 full windows"))
@@ -282,6 +398,15 @@ def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict
                           f"{steady['windows_judged']} windows, median {steady['median_env_steps_per_s']:.1f}, "
                           f"ratios {steady['lowest_ratio']:.2f}-{steady['highest_ratio']:.2f}",
                           not steady["unsteady_windows"]))
+    if cpu_steady is not None:
+        text = f"steps per own CPU-second steady within {STEADY_WITHIN:.0%} (not in the verdict)"
+        if cpu_steady["windows_judged"] < 2:
+            goals.append(goal(text, "", None, "fewer than 2 full windows with CPU figures", counts=False))
+        else:
+            goals.append(goal(text, f"{cpu_steady['windows_judged']} windows, median "
+                              f"{cpu_steady['median_env_steps_per_own_cpu_s']:.1f}, ratios "
+                              f"{cpu_steady['lowest_ratio']:.2f}-{cpu_steady['highest_ratio']:.2f}",
+                              not cpu_steady["unsteady_windows"], counts=False))
     injected, survived = totals["faults_injected"], totals["faults_survived"]
     goals.append(goal("every fault survived", f"{survived} of {injected}", injected > 0 and survived == injected))
     goals.append(goal("0 accepted chunks lost", f"{totals['chunks_lost']:.0f} lost of "
@@ -291,8 +416,8 @@ def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict
     return goals
 
 
-def overall(goals: list[dict[str, str]]) -> str:
-    verdicts = {g["verdict"] for g in goals}
+def overall(goals: list[dict[str, Any]]) -> str:
+    verdicts = {g["verdict"] for g in goals if g.get("counts", True)}
     return "FAIL" if "FAIL" in verdicts else "INCOMPLETE" if "not judged" in verdicts else "PASS"
 
 
@@ -318,10 +443,23 @@ def signed(value: float | None, unit: str = "") -> str:
     return "warming" if value is None else f"{value:+.1f}{unit}" if isinstance(value, float) else f"{value:+d}"
 
 
+def shown(value: float | None, form: str = ".1f") -> str:
+    return "-" if value is None else format(value, form)
+
+
+def cpu_line(w: dict[str, Any]) -> str:
+    """A window's load and CPU figures, one line."""
+    return (f"load {shown(w.get('load1_start'), '.2f')} -> {shown(w.get('load1_end'), '.2f')}, "
+            f"own {shown(w.get('own_cpu_s'))} CPU s of {shown(w.get('machine_busy_cpu_s'))} busy "
+            f"(others {shown(w.get('others_cpu_share'), '.0%')}), "
+            f"{shown(w.get('env_steps_per_own_cpu_s'))} env steps per own CPU-s")
+
+
 def block(t_s: float, roles: dict[str, dict[str, Any]], window: dict[str, Any] | None,
           totals: dict[str, float], faults: list[dict[str, Any]]) -> str:
     """What is printed every report interval and at the end."""
-    lines = [f"--- soak at {t_s:.0f} s" + (f" (window {window['from_s']:.0f}-{window['to_s']:.0f} s)" if window else "")]
+    lines = [f"--- soak at {t_s:.0f} s" + (f" (window {window['n']}: {window['from_s']:.0f}-{window['to_s']:.0f} s)"
+                                           if window else "")]
     lines.append(f"  {'role':<9} {'pid':>8} {'RSS MB':>8} {'growth this/max MB':>20} {'FDs':>5} "
                  f"{'growth this/max':>16} {'procs':>5}")
     for name, r in roles.items():
@@ -332,6 +470,7 @@ def block(t_s: float, roles: dict[str, dict[str, Any]], window: dict[str, Any] |
     if window:
         lines.append(f"  throughput  {window['env_steps_per_s']:.1f} env steps/s, {window['samples_trained_per_s']:.1f} "
                      f"samples trained/s, {window['updates_per_s']:.2f} updates/s")
+        lines.append(f"  cpu         {cpu_line(window)}")
     lines.append(f"  chunks      accepted {totals['chunks_accepted']:.0f}, used {totals['chunks_used']:.0f}, "
                  f"lost {totals['chunks_lost']:.0f}")
     lines.append(f"  episodes    finished {totals['episodes_finished']:.0f}, archived {totals['episodes_archived']:.0f}")
@@ -345,17 +484,26 @@ def summary_text(result: dict[str, Any]) -> str:
     s = result["summary"]
     lines = [f"\n=== soak summary: {s['minutes_run']:.1f} min, {s['faults_injected']} faults, "
              f"warm-up {s['warmup_s']:.0f} s of each process's life ==="]
-    lines.append("  throughput windows (env steps/s, ratio to the median; * = not within 20%, "
-                 "(short) = not judged):")
+    lines.append("  throughput windows (#, env steps/s and its ratio to the median, env steps per own "
+                 "CPU-s and its ratio; * = not within 20%, (short) = not judged; load, own and busy CPU s, "
+                 "others' share of the busy CPU; faults):")
     for w in result["windows"]:
         mark = "" if not w["judged"] else "" if w["steady"] else " *"
+        cpu_mark = "" if not w.get("cpu_judged") else "" if w.get("cpu_steady") else " *"
         span = f"{w['from_s']:.0f}-{w['to_s']:.0f} s"
-        lines.append(f"    {span:>13}  {w['env_steps_per_s']:7.1f}  "
-                     f"{w['ratio_to_median'] or 0:5.2f}{mark}{'' if w['judged'] else ' (short)'}  "
-                     f"{', '.join(w['faults']) or '-'}")
+        lines.append(f"    {w.get('n', ''):>2} {span:>13}  {w['env_steps_per_s']:7.1f}  "
+                     f"{w['ratio_to_median'] or 0:5.2f}{mark:2}  {shown(w.get('env_steps_per_own_cpu_s')):>6}  "
+                     f"{w.get('cpu_ratio_to_median') or 0:5.2f}{cpu_mark:2}{'' if w['judged'] else ' (short)'}  "
+                     f"load {shown(w.get('load1_start'), '.1f')}->{shown(w.get('load1_end'), '.1f')}  "
+                     f"cpu {shown(w.get('own_cpu_s'), '.0f')}/{shown(w.get('machine_busy_cpu_s'), '.0f')} s  "
+                     f"others {shown(w.get('others_cpu_share'), '.0%')}  {', '.join(w['faults']) or '-'}")
     width = max(len(g["goal"]) for g in result["goals"])
     lines.append("  goals:")
     lines += [f"    {'[' + g['verdict'] + ']':<12} {g['goal']:<{width}}  {g['measured']}" for g in result["goals"]]
+    notes = result.get("notes", [])
+    if notes:
+        lines.append("  unsteady windows:")
+        lines += [f"    {note}" for note in notes]
     lines.append(f"  verdict: {s['verdict']}")
     return "\n".join(lines)
 
@@ -377,6 +525,9 @@ def markdown(result: dict[str, Any]) -> str:
              f"Verdict: **{s['verdict']}**", "", "## Settings", ""]
     lines += [f"- {k}: `{v}`" for k, v in result["settings"].items()] + ["", "## Goals", ""]
     lines += md_table(["goal", "measured", "verdict"], [[g["goal"], g["measured"], g["verdict"]] for g in result["goals"]])
+    if result.get("notes"):
+        lines += ["Unsteady windows (by wall clock or per own CPU-second; \"the CPU\" is the machine's busy "
+                  "CPU in the window):", ""] + [f"- {note}" for note in result["notes"]] + [""]
     lines += ["## Memory and descriptors per role", "",
               f"Growth is each process's, from its first sample at {s['warmup_s']:.0f} s of its life to its last; "
               "a restarted role is a new process.", ""]
@@ -387,11 +538,21 @@ def markdown(result: dict[str, Any]) -> str:
           signed(r["max_rss_growth_mb"]),
           "-" if r["max_rss_growth_over_s"] is None else f"{r['max_rss_growth_over_s'] / 60:.1f}", r["fds"],
           signed(r["fd_growth"]), signed(r["max_fd_growth"])] for name, r in result["roles"].items()])
+    cpu_median = result.get("cpu_steadiness", {}).get("median_env_steps_per_own_cpu_s")
     lines += ["## Throughput windows", "", f"Median {result['steadiness']['median_env_steps_per_s']} env steps/s "
-              "over the judged windows (at least half a report interval long).", ""]
+              f"and {shown(cpu_median)} env steps per own CPU-second over the judged windows (at least half a "
+              "report interval long). Own CPU s: the launcher's and its roles' (each live process's utime+stime "
+              "plus its reaped children's, so a role restarted in the window counts whole); busy CPU s: the "
+              "machine's (/proc/stat); others: the share of the busy CPU neither the run nor the soak script "
+              "used; load: the 1-minute load average at the window's start and end.", ""]
     lines += md_table(
-        ["from s", "to s", "env steps/s", "ratio", "samples trained/s", "updates/s", "faults injected", "judged"],
-        [[w["from_s"], w["to_s"], w["env_steps_per_s"], w["ratio_to_median"], w["samples_trained_per_s"],
+        ["#", "from s", "to s", "env steps/s", "ratio", "env steps per own CPU-s", "ratio (CPU)", "own CPU s",
+         "busy CPU s", "others", "load start", "load end", "samples trained/s", "updates/s", "faults injected",
+         "judged"],
+        [[w.get("n", ""), w["from_s"], w["to_s"], w["env_steps_per_s"], w["ratio_to_median"],
+          shown(w.get("env_steps_per_own_cpu_s"), ".2f"), shown(w.get("cpu_ratio_to_median"), ".3f"),
+          shown(w.get("own_cpu_s")), shown(w.get("machine_busy_cpu_s")), shown(w.get("others_cpu_share"), ".0%"),
+          shown(w.get("load1_start"), ".2f"), shown(w.get("load1_end"), ".2f"), w["samples_trained_per_s"],
           w["updates_per_s"], ", ".join(w["faults"]) or "-", "yes" if w["judged"] else "no (short)"]
          for w in result["windows"]])
     lines += ["## Faults", ""]
@@ -412,7 +573,8 @@ class SoakState:
         self.cycle = [entry for name in cycle for entry in CYCLE if entry[0] == name]
         self.start = time.monotonic()
         self.lock = threading.Lock()
-        self.samples: list[dict[str, Any]] = []  # memory and descriptors, every SAMPLE_EVERY_S
+        self.samples: list[dict[str, Any]] = []  # memory, descriptors and CPU, every SAMPLE_EVERY_S
+        self.ticks: list[dict[str, Any]] = []  # the machine and the run's CPU sum at each sampling
         self.snapshots: list[dict[str, Any]] = []  # the totals at each report
         self.faults: list[dict[str, Any]] = []
         self.archive = ArchivedEpisodes(run.run_dir)
@@ -421,16 +583,23 @@ class SoakState:
         return time.monotonic() - self.start
 
     def sample(self) -> None:
-        rows = sample_processes(self.run, self.now_s())
+        t_s = self.now_s()
+        rows = sample_processes(self.run, t_s)
+        tick = {"t_s": round(t_s, 1), **read_machine(), "run_cpu_s": run_cpu_s(rows)}
         with self.lock:
             self.samples += rows
+            self.ticks.append(tick)
 
     def report(self) -> None:
-        """Take the totals and print the block of the window since the last report."""
+        """Take the totals and print the block of the window since the last report. A report
+        follows a sampling at once: its machine and CPU figures are the window's end."""
         snap = {"t_s": round(self.now_s(), 1), **counters(self.run, self.archive)}
         with self.lock:
+            snap.update({k: v for k, v in (self.ticks[-1] if self.ticks else {}).items() if k != "t_s"})
             self.snapshots.append(snap)
             latest = windows(self.snapshots[-2:], self.faults)
+            for w in latest:
+                w["n"] = len(self.snapshots) - 1  # the window's number in the summary
             text = block(snap["t_s"], growth_by_role(self.samples, self.warmup_s), latest[-1] if latest else None,
                          snap, self.faults)
         print(text, flush=True)
@@ -484,6 +653,7 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
     bursts = combine_bursts([f["fuzz"] for f in state.faults if "fuzz" in f])
     wins = windows(state.snapshots, state.faults)
     steady = steadiness(wins, settings["report_every_s"] / 2)
+    cpu_steady = cpu_steadiness(wins, settings["report_every_s"] / 2)
     summary: dict[str, Any] = {
         "minutes_planned": settings["minutes"], "minutes_run": round(state.snapshots[-1]["t_s"] / 60, 2),
         "warmup_s": warmup_s, "faults_injected": len(state.faults),
@@ -496,10 +666,11 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
         "launcher_exit_code": run.launcher.returncode,
     }
     roles = growth_by_role(state.samples, warmup_s)
-    goals = judge(roles, steady, summary, warmup_s)
+    goals = judge(roles, steady, summary, warmup_s, cpu_steady)
     summary["verdict"] = overall(goals)
-    return {"settings": settings, "summary": summary, "goals": goals, "roles": roles, "steadiness": steady,
-            "windows": wins, "faults": state.faults, "samples": state.samples}
+    return {"settings": settings, "summary": summary, "goals": goals, "notes": unsteady_notes(wins),
+            "roles": roles, "steadiness": steady, "cpu_steadiness": cpu_steady, "windows": wins,
+            "faults": state.faults, "samples": state.samples, "ticks": state.ticks}
 
 
 def soak(settings: dict[str, Any], workdir: Path) -> dict[str, Any]:

@@ -1,8 +1,10 @@
 """benchmarks/soak.py's judgement on synthetic samples: growth is each process's own after its
-warm-up (a restart is not growth), a throughput dip is flagged, and every goal says pass or FAIL."""
+warm-up (a restart is not growth), a throughput dip is flagged, and every goal says pass or FAIL;
+a dip is told apart as the machine crowded by other jobs or the run slowed by itself."""
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -10,14 +12,18 @@ sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # afte
 from soak import (  # noqa: E402
     block,
     combine_bursts,
+    cpu_seconds,
+    cpu_steadiness,
     episodes_lost,
     growth_by_process,
     growth_by_role,
     judge,
     markdown,
     overall,
+    run_cpu_s,
     steadiness,
     summary_text,
+    unsteady_notes,
     windows,
 )
 
@@ -133,3 +139,109 @@ def test_reports_render():
               "faults": faults, "settings": {"minutes": 10}}
     assert "verdict: PASS" in summary_text(result)
     assert "| launcher |" in markdown(result)
+
+
+def proc(name, pid, cpu_s, children_cpu_s=0.0):
+    return {"t_s": 0.0, "name": name, "pid": pid, "age_s": 0.0, "rss_mb": 1.0, "fds": 1, "cpu_s": cpu_s,
+            "children_cpu_s": children_cpu_s}
+
+
+def test_the_runs_cpu_counts_a_role_killed_and_restarted_between_two_ticks_whole():
+    before = [proc("launcher", 1, 5.0), proc("actor0", 11, 100.0), proc("actor1", 12, 100.0)]
+    # actor0 used 30 s more, was killed and reaped (its 130 s are now the launcher's children's),
+    # and its successor has used 3 s: the sum grows by what everybody used, the dead one's last 30 s too.
+    after = [proc("launcher", 1, 5.5, children_cpu_s=130.0), proc("actor0", 13, 3.0), proc("actor1", 12, 130.0)]
+    assert run_cpu_s(before) == 205.0 and run_cpu_s(after) == 268.5
+    assert run_cpu_s(after[1:]) is None  # no launcher row: the sum would drop by its reaped children
+
+
+def test_proc_stat_busy_and_all_cpu_seconds():
+    text = "cpu  1000 50 300 8000 100 20 30 40 0 0\ncpu0 500 25 150 4000 50 10 15 20 0 0\n"
+    tick = os.sysconf("SC_CLK_TCK")
+    assert cpu_seconds(text) == {"machine_busy_cpu_s": 1400 / tick, "machine_all_cpu_s": 9540 / tick,
+                                 "machine_steal_cpu_s": 40 / tick}
+
+
+def cpu_snapshots(spec, span_s=300.0):
+    """Totals at each report from each window's (env steps/s, own CPU s, machine busy CPU s, load at its end);
+    the soak script itself uses 10 CPU s a window."""
+    snaps = [{"t_s": 0.0, "env_steps": 0.0, "samples_trained": 0.0, "updates": 0.0, "run_cpu_s": 50.0,
+              "machine_busy_cpu_s": 1000.0, "harness_cpu_s": 1.0, "load1": 1.5}]
+    for rate, own, busy, load in spec:
+        last = snaps[-1]
+        snaps.append({"t_s": last["t_s"] + span_s, "env_steps": last["env_steps"] + rate * span_s,
+                      "samples_trained": last["samples_trained"] + rate * span_s, "updates": 0.0,
+                      "run_cpu_s": last["run_cpu_s"] + own, "machine_busy_cpu_s": last["machine_busy_cpu_s"] + busy,
+                      "harness_cpu_s": last["harness_cpu_s"] + 10.0, "load1": load})
+    return snaps
+
+
+NORMAL = (300, 400.0, 450.0, 2.0)  # 225 env steps per own CPU-second; others 40 of 450 busy CPU s
+CROWDED = (200, 267.0, 580.0, 7.5)  # as much per CPU-second, fewer CPU-seconds: others took 303 of 580
+SLOWED = (200, 400.0, 440.0, 2.1)  # as many CPU-seconds, a third less done with each; others 30 of 440
+
+
+def test_a_window_crowded_by_other_jobs_is_told_from_one_the_run_slowed_itself():
+    wins = windows(cpu_snapshots([NORMAL, NORMAL, CROWDED, NORMAL, SLOWED, NORMAL]), [])
+    crowded, slowed = wins[2], wins[4]
+    assert (crowded["own_cpu_s"], crowded["machine_busy_cpu_s"], crowded["others_cpu_share"]) == (267.0, 580.0, 0.522)
+    assert (crowded["load1_start"], crowded["load1_end"]) == (2.0, 7.5)
+    assert wins[0]["env_steps_per_own_cpu_s"] == 225.0 and slowed["env_steps_per_own_cpu_s"] == 150.0
+    assert slowed["others_cpu_share"] == 0.068
+
+    steady = steadiness(wins, min_span_s=150)
+    cpu = cpu_steadiness(wins, min_span_s=150)
+    assert steady["unsteady_windows"] == [2, 4]  # both slow by the wall clock
+    assert cpu["median_env_steps_per_own_cpu_s"] == 225.0
+    assert cpu["unsteady_windows"] == [4]  # only the run that slowed itself does less per CPU-second
+    assert crowded["cpu_steady"] and not slowed["cpu_steady"]
+
+    notes = unsteady_notes(wins)
+    assert len(notes) == 2
+    assert notes[0].startswith("window 3 (600-900 s) slow: 0.67 of the median env steps/s")
+    assert "other processes used 52% of the CPU (load 2.0 -> 7.5)" in notes[0]
+    assert notes[1].startswith("window 5 (1200-1500 s) slow")
+    assert "0.67 of the median env steps per own CPU-second" in notes[1]
+    assert "other processes used only 7% of the CPU" in notes[1]
+
+    goals = {g["goal"]: g for g in judge({}, steady, passing_totals(), WARMUP_S, cpu)}
+    assert goals["env steps/s within 20% of the median window"]["verdict"] == "FAIL"
+    (per_cpu,) = [g for g in goals.values() if g["goal"].startswith("steps per own CPU-second steady")]
+    assert per_cpu["verdict"] == "FAIL" and "ratios 0.67-1.00" in per_cpu["measured"]
+
+
+def test_steps_per_own_cpu_second_is_shown_beside_the_verdict_and_does_not_change_it():
+    flat = growth_by_role(life("launcher", 1, 0, lambda age: 90), WARMUP_S)
+    # Steady by the wall clock, but window 2 spent half again as many CPU-seconds on it.
+    wins = windows(cpu_snapshots([NORMAL, (300, 600.0, 620.0, 2.0), NORMAL]), [])
+    steady, cpu = steadiness(wins, 150), cpu_steadiness(wins, 150)
+    goals = judge(flat, steady, passing_totals(), WARMUP_S, cpu)
+    assert [g["verdict"] for g in goals if g["goal"].startswith("steps per own CPU-second")] == ["FAIL"]
+    assert overall(goals) == "PASS"
+    assert unsteady_notes(wins) == ["window 2 (300-600 s) steady by wall clock, 0.67 of the median env steps per "
+                                    "own CPU-second; other processes used only 2% of the CPU (load 2.0 -> 2.0)"]
+    # Without CPU figures (an older soak's snapshots) the line is not judged, and that is no INCOMPLETE.
+    bare = windows(snapshots([90, 91, 89]), [])
+    assert bare[0]["own_cpu_s"] is None and bare[0]["env_steps_per_own_cpu_s"] is None
+    goals = judge(flat, steadiness(bare, 150), passing_totals(), WARMUP_S, cpu_steadiness(bare, 150))
+    assert [g["verdict"] for g in goals if g["goal"].startswith("steps per own CPU-second")] == ["not judged"]
+    assert overall(goals) == "PASS"
+
+
+def test_cpu_columns_render():
+    roles = growth_by_role(life("launcher", 1, 0, lambda age: 90), WARMUP_S)
+    wins = windows(cpu_snapshots([NORMAL, CROWDED, NORMAL]), [])
+    steady, cpu = steadiness(wins, 150), cpu_steadiness(wins, 150)
+    totals = {**passing_totals(), "chunks_used": 5990.0, "episodes_archived": 8000}
+    text = block(900, roles, wins[1], totals, [])
+    assert "load 2.00 -> 7.50, own 267.0 CPU s of 580.0 busy (others 52%), 224.7 env steps per own CPU-s" in text
+    goals = judge(roles, steady, totals, WARMUP_S, cpu)
+    result = {"summary": {**totals, "minutes_run": 15.0, "warmup_s": WARMUP_S, "verdict": overall(goals)},
+              "goals": goals, "notes": unsteady_notes(wins), "windows": wins, "roles": roles,
+              "steadiness": steady, "cpu_steadiness": cpu, "faults": [], "settings": {"minutes": 15}}
+    summary = summary_text(result)
+    assert "unsteady windows:" in summary and "other processes used 52% of the CPU" in summary
+    md = markdown(result)
+    assert "| # | from s | to s | env steps/s | ratio | env steps per own CPU-s |" in md
+    assert "| 2 | 300.0 | 600.0 | 200.0 | 0.667 | 224.72 | 0.999 | 267.0 | 580.0 | 52% | 2.00 | 7.50 |" in md
+    assert "- window 2 (300-600 s) slow" in md
