@@ -222,7 +222,8 @@ class GcrlTrunk(BaseFeaturesExtractor):
         self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
-        return GoalConditionedPolicy.features(self, observations)  # type: ignore[arg-type]
+        images, vectors = GoalConditionedPolicy.model_inputs(self, observations)  # type: ignore[arg-type]
+        return GoalConditionedPolicy.features_of(self, images, vectors)  # type: ignore[arg-type]
 
 
 @dataclass

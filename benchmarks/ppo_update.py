@@ -4,8 +4,10 @@ Both sides train the paper's network (CNN 32@8x8/4, 64@4x4/2, 64@3x3/1 over RGB 
 mask stacked, a 16-unit layer over proprioception, policy and value heads of two
 ``--hidden`` units) on the same random batch of ``--steps`` samples for ``--epochs``
 epochs of ``--minibatch`` samples. Ours: ``learner.ppo.ppo_update`` on a batch assembled
-from TrajectoryChunks; SB3: ``PPO.train`` on a filled ``DictRolloutBuffer``. The runs
-alternate (ours, SB3, ours, SB3, ...) so load on the machine hits both alike; the table
+from TrajectoryChunks with the learner's optimizer (fused Adam), once in float32 and once
+with ``learner.precision = "bfloat16"``; SB3: ``PPO.train`` on a filled ``DictRolloutBuffer``
+(float32, its own Adam). The runs alternate (ours, ours bf16, SB3, ours, ...) so load on
+the machine hits every side alike; the table
 shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
 shared machine); medians go in the JSON too.
 
@@ -15,6 +17,7 @@ shared machine); medians go in the JSON too.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -24,7 +27,7 @@ import torch
 from record import write_json  # noqa: E402
 from torch import nn
 
-from learner.ppo import assemble_batch, ppo_update
+from learner.ppo import assemble_batch, make_optimizer, ppo_update
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.messages import TrajectoryChunk
 from protocol.policy import IMAGE_KEYS, build_policy
@@ -52,12 +55,13 @@ def fake_chunks(shapes: dict, n_actions: int, steps: int, rng: np.random.Generat
 
 
 def time_ours(shapes, n_actions, chunks, cfg: LearnerConfig, device) -> tuple[float, float]:
-    """-> (seconds for the update alone, seconds for batch assembly incl. GAE)."""
+    """-> (seconds for the update alone, seconds for batch assembly incl. GAE), as the learner runs them."""
     torch.manual_seed(0)
     policy = build_policy(shapes, n_actions, cfg).to(device)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    optimizer = make_optimizer(policy, cfg)
     start = time.perf_counter()
-    batch = assemble_batch(chunks, 0, cfg.max_policy_lag, cfg.gamma, cfg.gae_lambda, device)
+    keep = [np.ones(len(chunk.actions), bool) for chunk in chunks]
+    batch = assemble_batch(chunks, keep, 0, cfg.gamma, cfg.gae_lambda, device)
     assembled = time.perf_counter()
     ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
     if device.type == "cuda":
@@ -176,28 +180,35 @@ def main() -> int:
     ours_params = parameter_count(build_policy(shapes, n_actions, cfg))
     sb3_params = parameter_count(model.policy)
 
-    time_ours(shapes, n_actions, chunks[:1], LearnerConfig(steps_per_update=CHUNK_STEPS, minibatch_size=64,
-                                                           epochs=1, hidden=args.hidden), device)  # warm-up
-    ours, assembly, sb3 = [], [], []
-    for _ in range(args.repeats):
+    low = dataclasses.replace(cfg, precision="bfloat16")
+    for warm_cfg in (cfg, low):  # first calls pay for kernel selection
+        time_ours(shapes, n_actions, chunks[:1], dataclasses.replace(warm_cfg, steps_per_update=CHUNK_STEPS,
+                                                                     epochs=1), device)
+    runs: dict[str, list[float]] = {"ours": [], "ours_bf16": [], "sb3": []}
+    assembly = []
+    for _ in range(args.repeats):  # alternating, so load on the machine hits every side alike
         update_s, assemble_s = time_ours(shapes, n_actions, chunks, cfg, device)
-        ours.append(update_s)
+        runs["ours"].append(update_s)
         assembly.append(assemble_s)
-        sb3.append(time_sb3(model, chunks))
+        runs["ours_bf16"].append(time_ours(shapes, n_actions, chunks, low, device)[0])
+        runs["sb3"].append(time_sb3(model, chunks))
 
     samples = args.steps * args.epochs
-    figures = {
+    figures: dict = {
         "device": str(device), "torch_threads": torch.get_num_threads(),
         "image_size": args.image_size, "steps_per_update": args.steps, "minibatch": args.minibatch,
         "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
         "ours_parameters": ours_params, "sb3_parameters": sb3_params,
-        "ours_update_s": min(ours), "sb3_update_s": min(sb3), "ours_assembly_s": min(assembly),
-        "ours_update_s_median": statistics.median(ours), "sb3_update_s_median": statistics.median(sb3),
-        "ours_samples_per_s": samples / min(ours), "sb3_samples_per_s": samples / min(sb3),
-        "ours_with_assembly_samples_per_s": samples / (min(ours) + min(assembly)),
-        "ratio_ours_over_sb3_median": statistics.median(sb3) / statistics.median(ours),
+        "ours_assembly_s": min(assembly), "runs_s": runs,
     }
-    figures["ratio_ours_over_sb3"] = figures["ours_samples_per_s"] / figures["sb3_samples_per_s"]
+    for side, times in runs.items():
+        figures[f"{side}_update_s"] = min(times)
+        figures[f"{side}_update_s_median"] = statistics.median(times)
+        figures[f"{side}_samples_per_s"] = samples / min(times)
+    for side in ("ours", "ours_bf16"):
+        figures[f"ratio_{side}_over_sb3"] = figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]
+        figures[f"ratio_{side}_over_sb3_median"] = statistics.median(runs["sb3"]) / statistics.median(runs[side])
+    figures["ours_with_assembly_samples_per_s"] = samples / (min(runs["ours"]) + min(assembly))
     figures["ratio_ours_with_assembly_over_sb3"] = (
         figures["ours_with_assembly_samples_per_s"] / figures["sb3_samples_per_s"])
 
@@ -208,17 +219,21 @@ def main() -> int:
                          f"{args.image_size}px, heads 2x{args.hidden}, {device} ({torch.get_num_threads()} threads)"))
     for column in ("", "update s (fastest)", "samples/s", "parameters", "vs SB3"):
         table.add_column(column, justify="right")
-    table.add_row("ours: ppo_update", f"{figures['ours_update_s']:.2f}", f"{figures['ours_samples_per_s']:.0f}",
-                  f"{ours_params:,}", f"{figures['ratio_ours_over_sb3']:.2f}x")
-    table.add_row("ours incl. batch assembly + GAE",
+    rows = [("ours: ppo_update (float32)", "ours", f"{ours_params:,}"),
+            ("ours: ppo_update, learner.precision bfloat16", "ours_bf16", ""),
+            ("stable-baselines3 PPO.train (float32)", "sb3", f"{sb3_params:,}")]
+    for label, side, params in rows:
+        ratio = figures["sb3_samples_per_s"] and figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]
+        table.add_row(label, f"{figures[f'{side}_update_s']:.2f}", f"{figures[f'{side}_samples_per_s']:.0f}",
+                      params, f"{ratio:.2f}x")
+    table.add_row("ours float32 incl. batch assembly + GAE",
                   f"{figures['ours_update_s'] + figures['ours_assembly_s']:.2f}",
                   f"{figures['ours_with_assembly_samples_per_s']:.0f}", "",
                   f"{figures['ratio_ours_with_assembly_over_sb3']:.2f}x")
-    table.add_row("stable-baselines3 PPO.train", f"{figures['sb3_update_s']:.2f}",
-                  f"{figures['sb3_samples_per_s']:.0f}", f"{sb3_params:,}", "1.00x")
     Console().print(table)
-    print("all runs (s): ours", [round(x, 3) for x in ours], "sb3", [round(x, 3) for x in sb3],
-          f"| ratio of medians {figures['ratio_ours_over_sb3_median']:.2f}x")
+    print("all runs (s):", {side: [round(x, 3) for x in times] for side, times in runs.items()},
+          f"| ratios of medians: float32 {figures['ratio_ours_over_sb3_median']:.2f}x, "
+          f"bfloat16 {figures['ratio_ours_bf16_over_sb3_median']:.2f}x")
     if args.json:
         write_json(args.json, "ppo_update", figures)
     return 0

@@ -25,6 +25,7 @@ from torch import nn
 
 from protocol.config import LearnerConfig
 from protocol.metric_names import PPO
+from protocol.policy import GoalConditionedPolicy
 
 
 def chunk_advantages(
@@ -148,8 +149,14 @@ def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
     return float(1.0 - torch.var(target - predicted) / target_var)
 
 
+def make_optimizer(policy: nn.Module, cfg: LearnerConfig) -> torch.optim.Optimizer:
+    """Adam as SB3 configures it (eps 1e-5), with the fused kernel: one pass over all
+    parameters per step instead of a dozen, 10-20% of a CPU update (benchmarks/ppo_update.py)."""
+    return torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+
+
 def ppo_update(
-    policy: nn.Module,
+    policy: GoalConditionedPolicy,
     optimizer: torch.optim.Optimizer,
     batch: Batch,
     cfg: LearnerConfig,
@@ -173,12 +180,17 @@ def ppo_update(
     sums: dict[str, torch.Tensor] = {}
     gradient_steps = 0
     policy.train()
+    images, vectors = policy.model_inputs(batch.obs)  # once per update (see model_inputs)
+    device_type = batch.actions.device.type
+    low_precision = cfg.precision == "bfloat16"
     for _epoch in range(cfg.epochs):
         order = torch.randperm(n_samples, generator=generator).to(batch.actions.device)
         for start in range(0, n_minibatches * minibatch_size, minibatch_size):
             idx = order[start:start + minibatch_size]
-            obs = {key: value[idx] for key, value in batch.obs.items()}
-            new_log_prob, entropy, new_value = policy.evaluate(obs, batch.actions[idx])
+            with torch.autocast(device_type, dtype=torch.bfloat16, enabled=low_precision):
+                new_log_prob, entropy, new_value = policy.evaluate(images[idx], vectors[idx], batch.actions[idx])
+            # The losses in float32 whatever the network ran in: ratios near 1 need its digits.
+            new_log_prob, entropy, new_value = new_log_prob.float(), entropy.float(), new_value.float()
 
             advantages = batch.advantages[idx]
             if cfg.normalize_advantages and len(idx) > 1:

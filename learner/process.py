@@ -100,6 +100,7 @@ class Learner:
     def __init__(self, config: SystemConfig, resume: bool = False, resume_if_present: bool = False) -> None:
         import torch
 
+        from learner.ppo import make_optimizer
         from protocol.policy import build_policy
         from protocol.spaces import action_dim, observation_shapes
 
@@ -111,7 +112,7 @@ class Learner:
         self.device = pick_device(self.cfg.device, "learner.device")
         self.obs_shapes, self.action_dim = observation_shapes(config.env), action_dim(config.env)
         self.policy = build_policy(self.obs_shapes, self.action_dim, self.cfg).to(self.device)
-        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.learning_rate, eps=1e-5)
+        self.optimizer = make_optimizer(self.policy, self.cfg)
         self.generator = torch.Generator().manual_seed(config.run.seed)
         self.progress = Progress()
         chunks_done = self._restore(resume, resume_if_present)

@@ -347,6 +347,12 @@ class LearnerConfig(Section):
         "torch", "Initial weights: 'torch' (PyTorch's defaults, the action output orthogonal with gain 0.01) or "
         "'sb3' (stable-baselines3's ortho_init, what the paper's code trained with)."
     )
+    precision: Literal["float32", "bfloat16"] = setting(
+        "float32", "Arithmetic of the update's forward and backward passes. 'bfloat16' runs them under "
+        "torch.autocast (convolutions and matrix products in bfloat16; weights, optimizer, losses and acting "
+        "stay float32): about 1.4x faster on CPUs with AMX or AVX512-BF16 and on CUDA (benchmarks/ppo_update.py), "
+        "slower on CPUs without them. Not yet shown to learn as well as float32 here."
+    )
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
     checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
     weights_congestion: Literal["block", "drop"] = setting(

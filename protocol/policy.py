@@ -107,28 +107,43 @@ class GoalConditionedPolicy(nn.Module):
         nn.init.orthogonal_(last_layer.weight, gain=0.01)
         nn.init.zeros_(last_layer.bias)
 
-    def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        images = torch.cat([obs[k].float() / 255.0 for k in self.image_keys], dim=1)
+    def model_inputs(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations -> (images, vectors): the image channels stacked as they came (uint8
+        from the env) in the channels-last layout of the CNN's weights, and the vector inputs
+        as float. The learner makes them once per batch and indexes its minibatches out of
+        them (indexing keeps the layout): changing the layout is a transposing copy, 15% of
+        a CPU update when it was made for every minibatch."""
+        images = torch.cat([obs[k] for k in self.image_keys], dim=1).contiguous(memory_format=torch.channels_last)
         vectors = torch.cat([obs[k].float().flatten(1) for k in self.vector_keys], dim=1)
-        return torch.cat([self.image_head(self.cnn(images)), self.vector_head(vectors)], dim=1)
+        return images, vectors
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        feats = self.features(obs)
+    def features_of(self, images: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.image_head(self.cnn(images.float() / 255.0)), self.vector_head(vectors)], dim=1)
+
+    def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.features_of(*self.model_inputs(obs))
+
+    def heads(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Features -> (action mean, action log std, value)."""
         mean = self.policy_head(feats)
         return mean, self.log_std.expand_as(mean), self.value_head(feats).squeeze(-1)
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.heads(self.features(obs))
 
     def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[torch.distributions.Normal, torch.Tensor]:
         mean, log_std, value = self(obs)
         return torch.distributions.Normal(mean, log_std.exp()), value
 
     def evaluate(
-        self, obs: dict[str, torch.Tensor], actions: torch.Tensor
+        self, images: torch.Tensor, vectors: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(log_prob, entropy, value) of given actions, for the PPO loss."""
-        dist, value = self.distribution(obs)
+        """(log_prob, entropy, value) of given actions from :meth:`model_inputs`, for the PPO loss."""
+        mean, log_std, value = self.heads(self.features_of(images, vectors))
+        dist = torch.distributions.Normal(mean, log_std.exp())
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), value
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(
         self, obs: dict[str, np.ndarray], deterministic: bool = False
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -141,7 +156,7 @@ class GoalConditionedPolicy(nn.Module):
         log_prob = dist.log_prob(action).sum(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def value(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         tensors = {k: torch.as_tensor(np.asarray(obs[k])).to(self.log_std.device) for k in self.obs_shapes}
         return self(tensors)[2].cpu().numpy()

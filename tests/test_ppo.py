@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from learner.intake import ChunkIntake, marks_from_checkpoint, marks_to_checkpoint
-from learner.ppo import assemble_batch, chunk_advantages, ppo_update, scheduled
+from learner.ppo import assemble_batch, chunk_advantages, make_optimizer, ppo_update, scheduled
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.messages import TrajectoryChunk
 from protocol.metric_names import PPO
@@ -154,7 +154,7 @@ def test_the_ratio_clamp_cuts_the_gradient_of_samples_far_off_policy():
         chunk = make_chunk(16)
         batch = assemble_batch([chunk], every_sample([chunk]), 0, 0.99, 0.95)
         with torch.no_grad():  # the behaviour policy found these actions e^4 (about 55) times less likely
-            batch.log_probs[:] = policy.evaluate(batch.obs, batch.actions)[0] - 4.0
+            batch.log_probs[:] = policy.evaluate(*policy.model_inputs(batch.obs), batch.actions)[0] - 4.0
         batch.advantages[:] = -1.0
         cfg.ratio_clamp = ratio_clamp
         optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
@@ -175,14 +175,16 @@ def test_linear_schedules_fall_to_zero_over_the_run():
     assert scheduled(0.1, "constant", 900, 1000) == 0.1
 
 
-def test_updates_move_the_mean_action_towards_the_rewarded_one():
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_updates_move_the_mean_action_towards_the_rewarded_one(precision):
     """A contextual bandit from fake one-step chunks: reward is highest at action TARGET."""
     target = np.array([0.6, -0.6, 0.3, -0.3], np.float32)[:ACTION_DIM]
-    cfg = LearnerConfig(hidden=64, steps_per_update=256, minibatch_size=64, epochs=4, learning_rate=3e-3)
+    cfg = LearnerConfig(hidden=64, steps_per_update=256, minibatch_size=64, epochs=4, learning_rate=3e-3,
+                        precision=precision)
     torch.manual_seed(1)
     rng = np.random.default_rng(1)
     policy = build_policy(SHAPES, ACTION_DIM, cfg)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    optimizer = make_optimizer(policy, cfg)
     probe = random_obs(64, np.random.default_rng(99))
 
     def distance_to_target() -> float:
@@ -216,3 +218,21 @@ def test_reward_scale_shrinks_value_targets_in_the_batch():
     values_only = assemble_batch(zero_reward, every_sample(zero_reward), 0, 0.99, 0.95)
     torch.testing.assert_close((plain.returns - values_only.returns) * 0.1,
                                scaled.returns - values_only.returns, rtol=1e-4, atol=1e-5)
+
+
+def test_bfloat16_updates_see_their_own_samples_as_on_policy():
+    """bfloat16 rounding must not look like a policy change: at learning rate 0, samples whose
+    log-probabilities the float32 policy gave (as actors give them) are neither clipped nor
+    clamped, and the weights stay float32."""
+    cfg = LearnerConfig(hidden=64, steps_per_update=128, minibatch_size=64, epochs=2, precision="bfloat16")
+    torch.manual_seed(2)
+    policy = build_policy(SHAPES, ACTION_DIM, cfg)
+    obs = random_obs(128, np.random.default_rng(2))
+    actions, log_probs, values = policy.act(obs)
+    chunk = make_chunk(128, obs=obs, actions=actions.astype(np.float32), log_probs=log_probs.astype(np.float32),
+                       values=values.astype(np.float32))
+    batch = assemble_batch([chunk], every_sample([chunk]), 0, cfg.gamma, cfg.gae_lambda)
+    metrics = ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, 0.0, 0.1)
+    assert metrics[PPO.CLIP_FRACTION] == 0.0 and metrics[PPO.RATIO_CLAMPED_FRACTION] == 0.0
+    assert abs(metrics[PPO.APPROX_KL]) < 1e-3
+    assert all(p.dtype == torch.float32 for p in policy.parameters())
