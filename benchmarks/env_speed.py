@@ -1,10 +1,12 @@
 """Steps per second of one ReachGraspEnv process, each beside the bare MuJoCo cost of the same work.
 
-Four settings: physics only (camera off), the 224 wrist camera, the camera plus the GT
-goal mask, and the camera plus the GT mask plus an 800x800 detector frame every step.
-Beside each: a bare loop of ``mj_step`` (the same substeps) plus one render of the same
+Five settings: physics only (camera off), the 224 wrist camera, the camera plus the GT
+goal mask (end-effector control, and joint-velocity control), and the camera plus the GT
+mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj_step``
+(the same substeps, replaying the env's actuator commands) plus one render of the same
 scene at the same size(s), measured in the same run, rounds interleaved so that other
-load on the machine hits both alike. Target: >= 400 steps/s with the 224 camera and GT mask.
+load on the machine hits both alike. Goals: one env step with the 224 camera and GT mask
+costs at most 1.15x the bare loop's CPU, in both control modes; >= 400 steps/s.
 
     .venv/bin/python benchmarks/env_speed.py [--steps 300] [--rounds 3] [--json out.json]
 """
@@ -28,6 +30,7 @@ SETTINGS = {
     "physics": dict(camera=False, goal_mode="onehot"),
     "camera224": dict(camera=True, goal_mode="onehot"),
     "camera224_gtmask": dict(camera=True, goal_mode="mask", mask_source="gt"),
+    "camera224_gtmask_joint": dict(camera=True, goal_mode="mask", mask_source="gt", control="joint_velocity"),
     "camera224_gtmask_det800": dict(camera=True, goal_mode="mask", mask_source="gt", detector_frame=True),
 }
 
@@ -39,27 +42,34 @@ def timed(loop) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float]:
-    env.reset(seed=int(rng.integers(1 << 30)))
+def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float, int, np.ndarray]:
+    """-> (steps/s, steps per CPU-second, the episode's seed, the actuator commands of every step)."""
+    seed = int(rng.integers(1 << 30))
+    env.reset(seed=seed)
     actions = rng.uniform(-0.3, 0.3, (steps, env.action_space.shape[0]))
+    commands = np.zeros((steps, env.model.nu))
 
     def loop() -> None:
-        for a in actions:
+        for i, a in enumerate(actions):
             _, _, terminated, truncated, _ = env.step(a)
+            commands[i] = env.data.ctrl
             if terminated or truncated:
                 env.reset()
 
     wall, cpu = timed(loop)
-    return steps / wall, steps / cpu
+    return steps / wall, steps / cpu, seed, commands
 
 
-def bare_rate(env: ReachGraspEnv, renderers: list, steps: int) -> tuple[float, float]:
-    """mj_step x substeps + one render per renderer: what the env costs at the very least."""
+def bare_rate(env: ReachGraspEnv, renderers: list, seed: int, commands: np.ndarray) -> tuple[float, float]:
+    """mj_step x substeps + one render per renderer, replaying the env's actuator commands (a
+    moving arm makes more contacts than a resting one): what the env costs at the very least."""
     m, d = env.model, env.data
-    env.reset(seed=0)
+    env.reset(seed=seed)
+    steps = len(commands)
 
     def loop() -> None:
-        for _ in range(steps):
+        for command in commands:
+            d.ctrl[:] = command
             mujoco.mj_step(m, d, nstep=env.cfg.substeps)
             for r in renderers:
                 r.update_scene(d, camera=env.cam)
@@ -83,12 +93,14 @@ def main() -> int:
     any_env = envs["physics"]
     cam = mujoco.Renderer(any_env.model, args.image_size, args.image_size)
     det = mujoco.Renderer(any_env.model, args.detector_size, args.detector_size)
-    bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_det800": [cam, det]}
+    bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_joint": [cam],
+            "camera224_gtmask_det800": [cam, det]}
     rng = np.random.default_rng(0)
     runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
     for _ in range(args.rounds):
         for k, env in envs.items():
-            runs[k].append(env_rate(env, args.steps, rng) + bare_rate(env, bare[k], args.steps))
+            env_steps_s, env_steps_cpu_s, seed, commands = env_rate(env, args.steps, rng)
+            runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], seed, commands))
 
     figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
                                  "image_size": args.image_size, "detector_size": args.detector_size}
@@ -103,6 +115,12 @@ def main() -> int:
                             ("env_over_bare_cpu", e_cpu / b_cpu)):
             figures[f"{k}_{name}"] = round(value, 3 if "over" in name else 1)
         print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}{e_cpu:>17.0f}{b_cpu:>18.0f}{e_cpu / b_cpu:>10.2f}")
+    for k in ("camera224_gtmask", "camera224_gtmask_joint"):
+        cost = figures[f"{k}_bare_steps_per_cpu_s"] / figures[f"{k}_env_steps_per_cpu_s"]
+        figures[f"{k}_env_cost_over_bare_cpu"] = round(cost, 3)
+        figures[f"{k}_goal_1_15_met"] = float(cost <= 1.15)
+        print(f"{k}: one env step costs {cost:.2f}x the bare loop's CPU (goal <= 1.15: "
+              f"{'met' if cost <= 1.15 else 'NOT met'})")
     target = figures["camera224_gtmask_env_steps_per_s"]
     target_cpu = figures["camera224_gtmask_env_steps_per_cpu_s"]
     figures["target_400_met"] = float(target >= 400)

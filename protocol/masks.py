@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -21,13 +23,16 @@ def boxes_to_mask(boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """
     h, w = size
     mask = np.zeros((1, h, w), dtype=np.uint8)
-    for x0, y0, x1, y1 in np.asarray(boxes, dtype=np.float64).reshape(-1, 4):
-        if not np.all(np.isfinite([x0, y0, x1, y1])):
+
+    def first_pixel_at_or_after(edge: float, limit: int) -> int:
+        return min(max(math.ceil(edge - 0.5), 0), limit)
+
+    # Plain floats and math: numpy's per-call cost on scalars was most of an env step's mask.
+    for x0, y0, x1, y1 in np.asarray(boxes, dtype=np.float64).reshape(-1, 4).tolist():
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
             continue
-        c0 = int(np.clip(np.ceil(x0 - 0.5), 0, w))
-        c1 = int(np.clip(np.ceil(x1 - 0.5), 0, w))
-        r0 = int(np.clip(np.ceil(y0 - 0.5), 0, h))
-        r1 = int(np.clip(np.ceil(y1 - 0.5), 0, h))
+        c0, c1 = first_pixel_at_or_after(x0, w), first_pixel_at_or_after(x1, w)
+        r0, r1 = first_pixel_at_or_after(y0, h), first_pixel_at_or_after(y1, h)
         if c1 > c0 and r1 > r0:
             mask[0, r0:r1, c0:c1] = 255
     return mask

@@ -34,9 +34,14 @@ def project_boxes(
     safe = np.where(near, NEAR, depth)
     u = size / 2 + f * p_cam[..., 0] / safe
     v = size / 2 - f * p_cam[..., 1] / safe
-    boxes = np.stack([u.min(1), v.min(1), u.max(1), v.max(1)], axis=1).clip(0.0, float(size))
-    straddles = near.any(1)
-    boxes[straddles] = (0.0, 0.0, size, size)  # reaches behind the camera: it fills the view
+    boxes = np.empty((len(u), 4))
+    u.min(1, out=boxes[:, 0])
+    v.min(1, out=boxes[:, 1])
+    u.max(1, out=boxes[:, 2])
+    v.max(1, out=boxes[:, 3])
+    np.minimum(np.maximum(boxes, 0.0, out=boxes), float(size), out=boxes)  # np.clip's dispatch costs more
+    if near.any():
+        boxes[near.any(1)] = (0.0, 0.0, size, size)  # reaches behind the camera: it fills the view
     empty = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1]) | near.all(1)
     boxes[empty] = np.nan
     return boxes

@@ -28,6 +28,13 @@ from protocol.spaces import action_dim, observation_specs  # noqa: E402
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool frame for ee_delta: fingers close along world x, tool z down
+# eps[i, j, k] * a[j] * b[k] = cross(a, b)[i]: the cross products of rows as one einsum
+# (np.cross costs about 30 us a call on 3x3, a tenth of a physics-only step).
+LEVI_CIVITA = np.zeros((3, 3, 3))
+LEVI_CIVITA[0, 1, 2] = LEVI_CIVITA[1, 2, 0] = LEVI_CIVITA[2, 0, 1] = 1.0
+LEVI_CIVITA[0, 2, 1] = LEVI_CIVITA[2, 1, 0] = LEVI_CIVITA[1, 0, 2] = -1.0
+JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
+DAMPING_6 = 1e-4 * np.eye(6)  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
 
 
@@ -100,6 +107,7 @@ class ReachGraspEnv(gym.Env):
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
+        self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -144,7 +152,8 @@ class ReachGraspEnv(gym.Env):
         return obs, info
 
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        # np.minimum/maximum rather than np.clip: its dispatch costs more than the work here.
+        action = np.minimum(np.maximum(np.asarray(action, dtype=np.float64).reshape(-1), -1.0), 1.0)
         if action.shape != self.action_space.shape:
             raise ValueError(f"action has shape {action.shape}; this env ({self.cfg.control}) takes {self.action_space.shape}")
         m, d, dt = self.model, self.data, self.cfg.control_period_s
@@ -155,10 +164,9 @@ class ReachGraspEnv(gym.Env):
         else:
             velocity = self._ik_velocity(action[:3] * self.cfg.ee_step_m / dt)
             target = q + velocity / self.servo_gain  # servo error that holds this joint speed
-        lim = np.array(robot.JOINT_LIMITS)
-        d.ctrl[:6] = np.clip(target, -lim, lim)
-        self.gripper_cmd = float(np.clip(self.gripper_cmd + action[-1] * robot.GRIPPER_SPEED * dt,
-                                         0.0, robot.GRIPPER_DRIVER_MAX))
+        d.ctrl[:6] = np.minimum(np.maximum(target, -JOINT_LIMITS), JOINT_LIMITS)
+        self.gripper_cmd = min(max(self.gripper_cmd + float(action[-1]) * robot.GRIPPER_SPEED * dt, 0.0),
+                               robot.GRIPPER_DRIVER_MAX)
         d.ctrl[6:8] = self.gripper_cmd / robot.GRIPPER_DRIVER_MAX * robot.FINGER_STROKE
 
         saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
@@ -241,6 +249,11 @@ class ReachGraspEnv(gym.Env):
     def object_centres(self) -> np.ndarray:
         d = self.data
         return np.einsum("kij,kj->ki", d.xmat[self.obj_body].reshape(-1, 3, 3), self.centre_local) + d.xpos[self.obj_body]
+
+    def object_centre(self, k: int) -> np.ndarray:
+        """The centre of object ``k``'s bounding box, in world coordinates."""
+        b = self.obj_body[k]
+        return self.data.xmat[b].reshape(3, 3) @ self.centre_local[k] + self.data.xpos[b]
 
     def grasp_point(self, name: str) -> np.ndarray:
         k = self.names.index(name)
@@ -344,7 +357,7 @@ class ReachGraspEnv(gym.Env):
             "prompt": cfg.prompt_for(self.goal),
             "objects": list(self.on_table),
             "n_objects": len(self.on_table),
-            "distance": float(np.linalg.norm(self.object_centres()[goal_k] - self.pinch_position())),
+            "distance": float(np.linalg.norm(self.object_centre(goal_k) - d.site_xpos[self.pinch])),
             "seed": self.episode_seed,
             "goal_box": goal_box,
             "gt_boxes": boxes[visible].astype(np.float32).reshape(-1, 4),
@@ -365,12 +378,13 @@ class ReachGraspEnv(gym.Env):
         """Joint speeds that move the pinch point at ``pinch_velocity`` and keep the tool pointing down."""
         m, d, dt = self.model, self.data, self.cfg.control_period_s
         p = d.site_xpos[self.pinch]
-        wanted = np.clip(p + pinch_velocity * dt, EE_BOX[0], EE_BOX[1])
+        wanted = np.minimum(np.maximum(p + pinch_velocity * dt, EE_BOX[0]), EE_BOX[1])
         rot = d.site_xmat[self.pinch].reshape(3, 3)
-        rot_err = 0.5 * np.cross(rot.T, DOWN.T).sum(axis=0)
+        # Half the sum of cross(tool axis, wanted axis) over the three axes: the rotation error.
+        rot_err = 0.5 * np.einsum("ijk,nj,nk->i", LEVI_CIVITA, rot.T, DOWN.T)
         err = np.concatenate([(wanted - p) / dt, 2.0 * rot_err / max(dt, 1e-6) * 0.2])
-        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jacp, jacr, self.pinch)
-        jac = np.vstack([jacp, jacr])[:, self.arm_dof]
-        qdot = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+        full = self._jacobian
+        mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
+        jac = full[:, self.arm_dof]
+        qdot = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING_6, err)
         return qdot / max(1.0, float(np.max(np.abs(qdot) / robot.VMAX)))  # within vmax, same direction
