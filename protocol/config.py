@@ -298,6 +298,18 @@ class DetectorConfig(Section):
     confusion_prob_per_distractor: float = setting(
         0.05, "noisy_oracle: chance, per visible distractor, that a distractor's box is returned instead."
     )
+    edge_miss_prob: float = setting(
+        0.0, "noisy_oracle: chance a goal whose box touches the frame's edge (a partial view) is not detected; "
+        "replaces miss_prob where larger. G.DINO finds cut-off objects less often."
+    )
+    similar_confusion_prob: float = setting(
+        0.0, "noisy_oracle: extra confusion chance per visible distractor of a size similar to the goal's "
+        "(box areas within a factor 2), added to confusion_prob_per_distractor's."
+    )
+    finger_box_prob: float = setting(
+        0.0, "noisy_oracle: chance the box lands on the gripper's own fingers (the lower 90% of the frame, "
+        "as in a wrist camera that sees them); max_box_area_frac drops it when below 0.9."
+    )
     jitter_frac: float = setting(0.05, "noisy_oracle: box corner noise, as a fraction of the box size (std).")
     latency_ms: float = setting(0.0, "noisy_oracle: added latency per backend call (ms).")
     latency_per_image_ms: float = setting(0.0, "noisy_oracle: added latency per image in a call (ms).")

@@ -1,0 +1,119 @@
+"""A ground-truth-trained policy evaluated through the noisy oracle, beside the paper's Table 2.
+
+The paper's "train with GT, evaluate with G.DINO" row (0.90 in distribution; 0.82, 0.79,
+0.67 with one, two, three objects out of distribution) is the trend a detector error model
+must give the same kind of policy here. This runs ``gcrl eval`` on one checkpoint, with
+synchronous detector masks (``--mask-sync block``, as the paper's loop), once with ground
+truth and once per error model, in distribution (one training object) and out of
+distribution (banana, alarm clock, cup; one, two and three on the table), and writes every
+evaluation's ``result.json`` and a table beside the paper's figures. Success is the
+paper's criterion (one pad on the goal); both pads is shown too.
+
+An error model is a set of ``detector.*`` settings of the noisy oracle
+(``detector_service/backends/noisy_oracle.py``). The calibrated one is
+``deploy/configs/gdino_errors.toml``'s; it is a model of G.DINO's failures fitted to the
+paper's numbers, not a measurement of G.DINO (which cannot run on this machine).
+
+    python benchmarks/detector_error_model.py RUN_DIR --episodes 60 --out results/detector_error_model
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import tomllib
+from record import write_json
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = {"train-n1": 0.90, "ood-n1": 0.82, "ood-n2": 0.79, "ood-n3": 0.67}
+SETTINGS = [("train", 1), ("ood", 1), ("ood", 2), ("ood", 3)]
+CALIBRATED = ROOT / "deploy/configs/gdino_errors.toml"
+
+
+def detector_sets(toml_path: Path) -> list[str]:
+    """The ``[detector]`` table of a config file as ``--set`` arguments."""
+    table = tomllib.loads(toml_path.read_text()).get("detector", {})
+    return [f"detector.{key}={json.dumps(value)}" for key, value in table.items()]
+
+
+def evaluate(run: Path, objects: str, n: int, source: str, sets: list[str], episodes: int, out: Path) -> dict:
+    command = [sys.executable, "-m", "deploy.cli", "eval", str(run), "--objects", objects, "--n-objects", str(n),
+               "--mask-source", source, "--mask-sync", "block", "--episodes", str(episodes), "--out", str(out)]
+    for item in sets:
+        command += ["--set", item]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"gcrl eval failed ({done.returncode}): {' '.join(command)}\n{done.stderr[-2000:]}")
+    return json.loads((out / "result.json").read_text())
+
+
+def figures_of(result: dict) -> dict[str, Any]:
+    figures = {"success": result["touched"]["rate"], "both_pads": result["success"]["rate"],
+               "episodes": result["success"]["n"]}
+    detector = result.get("detector") or {}
+    for key in ("on_goal", "on_distractor", "missing"):
+        if key in detector:
+            figures[f"boxes_{key}"] = detector[key]
+    return figures
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", help="run directory of a policy trained with ground-truth masks")
+    parser.add_argument("--episodes", type=int, default=60)
+    parser.add_argument("--model", action="append", default=[], metavar="NAME=TOML",
+                        help=f"an error model: a config file's [detector] table (default: calibrated={CALIBRATED})")
+    parser.add_argument("--out", default="results/detector_error_model")
+    parser.add_argument("--skip-ground-truth", action="store_true", help="evaluate the error models only")
+    args = parser.parse_args()
+    models = dict(item.split("=", 1) for item in args.model) or {"calibrated": str(CALIBRATED)}
+    out = Path(args.out)
+    arms: dict[str, tuple[str, list[str]]] = {} if args.skip_ground_truth else {"ground_truth": ("gt", [])}
+    for name, path in models.items():
+        arms[name] = ("detector", detector_sets(Path(path)))
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for arm, (source, sets) in arms.items():
+        for objects, n in SETTINGS:
+            key = f"{objects}-n{n}"
+            result = evaluate(Path(args.run), objects, n, source, sets, args.episodes, out / "evals" / arm / key)
+            table.setdefault(arm, {})[key] = figures_of(result)
+            print(f"{arm:>14} {key}: success {table[arm][key]['success']:.2f} "
+                  f"(both pads {table[arm][key]['both_pads']:.2f})", flush=True)
+    first = json.loads((out / "evals" / next(iter(arms)) / "train-n1" / "result.json").read_text())
+    policy = {key: first.get(key) for key in ("train_run_id", "env_steps_trained", "policy_version",
+                                              "trained_mask_source", "goal_mode")}
+    figures = {"run": str(args.run), "policy": policy, "episodes": args.episodes,
+               "models": {n: arms[n][1] for n in models}, "paper_train_gt_eval_gdino": PAPER, "table": table}
+    write_json(out / "report.json", "detector_error_model", figures)
+    (out / "README.md").write_text(readme(figures, args.run))
+    print((out / "README.md").read_text())
+    return 0
+
+
+def readme(figures: dict[str, Any], run: str) -> str:
+    policy = figures["policy"]
+    lines = ["# A ground-truth-trained policy through the noisy oracle, beside the paper's Table 2", "",
+             f"Made by `python benchmarks/detector_error_model.py RUN --episodes {figures['episodes']}` with RUN "
+             f"= run `{policy['train_run_id']}` ({policy['env_steps_trained']} env steps, policy version "
+             f"{policy['policy_version']}, trained with {policy['trained_mask_source']} masks). Success: one pad "
+             "on the goal (the paper's criterion); both pads in brackets; a detector mask every step (block). "
+             "Every evaluation's `result.json` is under `evals/`.", "",
+             "| masks | in distribution | OOD, 1 object | OOD, 2 objects | OOD, 3 objects |", "|---|---|---|---|---|"]
+    for arm, row in figures["table"].items():
+        cells = [f"{row[k]['success']:.2f} ({row[k]['both_pads']:.2f})" for k in PAPER]
+        lines.append(f"| {arm} | " + " | ".join(cells) + " |")
+    lines.append("| paper: train GT, evaluate G.DINO | " + " | ".join(f"{v:.2f}" for v in PAPER.values()) + " |")
+    for name, sets in figures["models"].items():
+        lines += ["", f"`{name}`: " + ", ".join(f"`{s}`" for s in sets)]
+    return "\n".join(lines) + "\n"
+
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
