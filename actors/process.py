@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from actors.cpu_breakdown import CpuBreakdown
 from actors.learner_link import LearnerLink, held_chunks_bound
 from protocol import keys
 from protocol.config import SystemConfig
@@ -66,6 +67,7 @@ class Actor:
         self.steps = 0
         self.episodes_done = 0
         self.paused_s = 0.0
+        self.cpu = CpuBreakdown()
         self.recent: list[EpisodeSummary] = []
         self.bad_messages = 0
         self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
@@ -195,6 +197,7 @@ class Actor:
             "detectors_alive": float(len(self.detectors_alive)),
             "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
             "steps_per_s": self._rate(),
+            **self.cpu.figures(),
         }
         if self.masks is not None:
             figures.update(self.masks.figures())
@@ -264,15 +267,18 @@ class Actor:
             if cfg.actors.weights_poll:
                 self.learner.swap_weights()
             self._pause_while_needed()
-            if self.timing is not None:
-                self.timing.exchange(self.envs, current, self.episode_index, [t.length for t in self.trackers],
-                                     self.trackers)
-            seen = [self._observe(i, obs, info) for i, (obs, info) in enumerate(current)]
-            batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
-            actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
+            with self.cpu.part("masks"):
+                if self.timing is not None:
+                    self.timing.exchange(self.envs, current, self.episode_index,
+                                         [t.length for t in self.trackers], self.trackers)
+                seen = [self._observe(i, obs, info) for i, (obs, info) in enumerate(current)]
+            with self.cpu.part("policy"):
+                batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
+                actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
             for i in range(self.n_envs):
                 if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
-                    self._send(buffers[i], float(values[i]))
+                    with self.cpu.part("send"):
+                        self._send(buffers[i], float(values[i]))
                 obs_seen, mask_age = seen[i]
                 buffers[i].add(obs_seen, actions[i], float(log_probs[i]), float(values[i]), self.version, mask_age)
                 current[i] = self._step(i, obs_seen, actions[i], buffers[i], mask_age, float(log_probs[i]),
@@ -291,7 +297,8 @@ class Actor:
         from protocol.messages import StepRecord
 
         env, tracker = self.envs[i], self.trackers[i]
-        next_obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+        with self.cpu.part("env"):
+            next_obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
         if tracker.first_version < 0:
             tracker.first_version = self.version
         tracker.episode_return += float(reward)
@@ -312,7 +319,8 @@ class Actor:
                 detection = dict(boxes=state.boxes, box_labels=state.labels, frame_size=state.frame_size,
                                  detector_latency_ms=state.latency_ms if state.replies else None,
                                  refusals=state.take_refusals())
-            self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
+            with self.cpu.part("archive"):
+                self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
         tracker.length += 1
         final_seen = self._observe(i, next_obs, info)[0] if terminated or truncated else None
         truncation_value = 0.0

@@ -6,7 +6,10 @@
    with the learner training (what a run does: on a 2-core machine the learner takes CPU
    from the actors) and collect-only (``learner.epochs=0``: every chunk still crosses
    Zenoh, is decoded and acknowledged, only the gradient steps are skipped), which
-   isolates what the system's plumbing costs the actors.
+   isolates what the system's plumbing costs the actors. For the collect-only runs the
+   actors' CPU per env step is printed split as their stats report it
+   (``actors/cpu_breakdown.py``: env, policy, masks, send, archive, the loop's rest, and
+   the other threads: Zenoh's and the archive writer's).
 2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
    against ``block``, and against stable-baselines3 PPO driving the same env whose every
    step calls the same detector service synchronously.
@@ -44,8 +47,15 @@ BASE = [
 ]
 
 
-def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0) -> float:
-    """Launch the system, wait until every actor collects, then count steps for ``seconds``."""
+CPU_PARTS = ("env", "policy", "masks", "send", "archive", "main_rest", "other_threads")  # actors.cpu_breakdown
+
+
+def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
+                cpu_us_per_step: dict[str, float] | None = None) -> float:
+    """Launch the system, wait until every actor collects, then count steps for ``seconds``.
+
+    ``cpu_us_per_step`` (when given) is filled with the actors' CPU per env step in the
+    window, split as their stats report it (``actors/cpu_breakdown.py``)."""
     from deploy.live_view import RunMonitor
     from protocol.config import ZenohConfig
     from protocol.session import open_session
@@ -69,10 +79,17 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0) ->
         while time.monotonic() < deadline and not all(monitor.figure("actor", n, "steps") > 0 for n in names):
             time.sleep(0.5)
         time.sleep(max(0.0, warmup_s - 20))
-        start_steps = sum(monitor.figure("actor", n, "steps") for n in names)
+        def totals() -> dict[str, float]:
+            keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
+            return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
+
+        before = totals()
         start = time.monotonic()
         time.sleep(seconds)
-        steps = sum(monitor.figure("actor", n, "steps") for n in names) - start_steps
+        after = totals()
+        steps = after["steps"] - before["steps"]
+        if cpu_us_per_step is not None and steps > 0:
+            cpu_us_per_step.update({part: (after[part] - before[part]) / steps * 1e6 for part in CPU_PARTS})
         return steps / (time.monotonic() - start)
     finally:
         monitor.close()
@@ -199,18 +216,26 @@ def main() -> None:
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
     fig: dict[str, float] = {}
+    splits: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")
     print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
         bare = bare_rate(n, args.seconds)
         trained = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'"],
                               args.seconds)
+        split: dict[str, float] = {}
         collect = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
-                               "learner.epochs=0"], args.seconds)
+                               "learner.epochs=0"], args.seconds, cpu_us_per_step=split)
+        splits[n] = split
+        fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
         fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,
                     f"system_over_bare_{n}": trained / bare, f"collect_only_steps_per_s_{n}": collect,
                     f"collect_only_over_bare_{n}": collect / bare})
         print(f"{n:>6} {bare:8.1f} {trained:8.1f} {trained / bare:6.2f} {collect:13.1f} {collect / bare:6.2f}")
+    print("\nactors' CPU per env step, collect-only (us; main thread by part, then Zenoh's and the writer's threads)")
+    print(f"{'actors':>6} " + " ".join(f"{part:>13}" for part in CPU_PARTS))
+    for n, split in splits.items():
+        print(f"{n:>6} " + " ".join(f"{split.get(part, float('nan')):13.0f}" for part in CPU_PARTS))
 
     print("\nwith a 100 ms detector (noisy oracle latency), 2 actors")
     slow = ["actors.count=2", "detector.backend='noisy_oracle'", "detector.latency_ms=100", "learner.epochs=0",

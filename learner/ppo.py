@@ -229,6 +229,9 @@ def ppo_update(
 
     averages = (torch.stack(list(sums.values())) / max(gradient_steps, 1)).tolist() if sums else []
     metrics = dict(zip(sums, averages))
+    for name in (PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.ENTROPY, PPO.APPROX_KL, PPO.CLIP_FRACTION,
+                 PPO.RATIO_CLAMPED_FRACTION, PPO.GRAD_NORM):
+        metrics.setdefault(name, float("nan"))  # no gradient step (epochs = 0: the collect-only benchmarks)
     metrics.update({
         PPO.EXPLAINED_VARIANCE: explained_variance(batch.values, batch.returns),
         PPO.LEARNING_RATE: learning_rate,

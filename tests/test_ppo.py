@@ -236,3 +236,14 @@ def test_bfloat16_updates_see_their_own_samples_as_on_policy():
     assert metrics[PPO.CLIP_FRACTION] == 0.0 and metrics[PPO.RATIO_CLAMPED_FRACTION] == 0.0
     assert abs(metrics[PPO.APPROX_KL]) < 1e-3
     assert all(p.dtype == torch.float32 for p in policy.parameters())
+
+
+def test_an_update_of_zero_epochs_reports_every_loss_as_nan():
+    """Collect-only runs (learner.epochs = 0) log updates with no gradient step; the loss columns stay."""
+    cfg = LearnerConfig(hidden=32, steps_per_update=64, minibatch_size=32, epochs=0)
+    policy = build_policy(SHAPES, ACTION_DIM, cfg)
+    chunk = make_chunk(64)
+    metrics = ppo_update(policy, make_optimizer(policy, cfg), assemble_batch([chunk], every_sample([chunk]), 0, 0.99,
+                                                                            0.95), cfg, 3e-4, 0.2)
+    assert metrics[PPO.GRADIENT_STEPS] == 0.0
+    assert all(np.isnan(metrics[name]) for name in (PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.APPROX_KL))

@@ -1,0 +1,41 @@
+"""Where an actor's CPU goes: its main thread per part of a step, and its other threads.
+
+The main thread's parts are the env's step (physics, render, GT boxes), the policy's
+forward, the masks (exchange with the detector service, tracking), sending chunks
+(encoding and the Zenoh put) and archiving (what the step costs the main thread; the
+writer's own thread counts with the others). The other threads are Zenoh's and the
+archive writer's together. ``benchmarks/system_throughput.py`` prints the split.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+PARTS = ("env", "policy", "masks", "send", "archive")
+
+
+class CpuBreakdown:
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(PARTS, 0.0)
+        self._thread_start = time.thread_time()
+        self._process_start = time.process_time()
+
+    @contextmanager
+    def part(self, name: str) -> Iterator[None]:
+        start = time.thread_time()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.thread_time() - start
+
+    def figures(self) -> dict[str, float]:
+        """``cpu/<part>_s`` for each part, ``cpu/main_rest_s`` (the loop's own bookkeeping) and
+        ``cpu/other_threads_s``: CPU seconds since the actor started."""
+        main = time.thread_time() - self._thread_start
+        process = time.process_time() - self._process_start
+        figures = {f"cpu/{name}_s": seconds for name, seconds in self.seconds.items()}
+        figures["cpu/main_rest_s"] = max(main - sum(self.seconds.values()), 0.0)
+        figures["cpu/other_threads_s"] = max(process - main, 0.0)
+        return figures
