@@ -116,7 +116,7 @@ ROWS = [
      "python benchmarks/archive_overhead.py --json results/benchmarks/archive_overhead.json",
      "results/benchmarks/archive_overhead.json", archive),
     ("PPO update vs stable-baselines3's, same network and batch",
-     "python benchmarks/ppo_update.py --repeats 7 --threads 1 --json results/benchmarks/ppo_update.json",
+     "python benchmarks/ppo_update.py --repeats 7 --json results/benchmarks/ppo_update.json",
      "results/benchmarks/ppo_update.json", ppo),
     ("with a 100 ms detector: `latest` vs `block` vs SB3 PPO calling the same detector synchronously",
      SYSTEM, "results/benchmarks/system_throughput.json", slow_detector),
