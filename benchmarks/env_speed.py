@@ -3,7 +3,7 @@
 Five settings: physics only (camera off), the 224 wrist camera, the camera plus the GT
 goal mask (end-effector control, and joint-velocity control), and the camera plus the GT
 mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj_step``
-(the same substeps, replaying the env's actuator commands) plus one render of the same
+(the same substeps, from the env's own states and actuator commands) plus one render of the same
 scene at the same size(s), measured in the same run, rounds interleaved so that other
 load on the machine hits both alike. Goals: one env step with the 224 camera and GT mask
 costs at most 1.15x the bare loop's CPU, in both control modes; >= 400 steps/s.
@@ -42,34 +42,38 @@ def timed(loop) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float, int, np.ndarray]:
-    """-> (steps/s, steps per CPU-second, the episode's seed, the actuator commands of every step)."""
-    seed = int(rng.integers(1 << 30))
-    env.reset(seed=seed)
+def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float, dict]:
+    """-> (steps/s, steps per CPU-second, the trajectory: the physics state before every step and
+    the actuator commands of it), for the bare loop to replay state for state."""
+    env.reset(seed=int(rng.integers(1 << 30)))
     actions = rng.uniform(-0.3, 0.3, (steps, env.action_space.shape[0]))
-    commands = np.zeros((steps, env.model.nu))
+    d = env.data
+    trajectory = {"qpos": np.zeros((steps, env.model.nq)), "qvel": np.zeros((steps, env.model.nv)),
+                  "act": np.zeros((steps, env.model.na)), "ctrl": np.zeros((steps, env.model.nu))}
 
     def loop() -> None:
         for i, a in enumerate(actions):
+            trajectory["qpos"][i], trajectory["qvel"][i], trajectory["act"][i] = d.qpos, d.qvel, d.act
             _, _, terminated, truncated, _ = env.step(a)
-            commands[i] = env.data.ctrl
+            trajectory["ctrl"][i] = d.ctrl
             if terminated or truncated:
                 env.reset()
 
     wall, cpu = timed(loop)
-    return steps / wall, steps / cpu, seed, commands
+    return steps / wall, steps / cpu, trajectory
 
 
-def bare_rate(env: ReachGraspEnv, renderers: list, seed: int, commands: np.ndarray) -> tuple[float, float]:
-    """mj_step x substeps + one render per renderer, replaying the env's actuator commands (a
-    moving arm makes more contacts than a resting one): what the env costs at the very least."""
+def bare_rate(env: ReachGraspEnv, renderers: list, trajectory: dict) -> tuple[float, float]:
+    """mj_step x substeps + one render per renderer from the env's own states and commands
+    (so the same contacts, the same views, across its resets and its undone steps): what the
+    env costs at the very least."""
     m, d = env.model, env.data
-    env.reset(seed=seed)
-    steps = len(commands)
+    steps = len(trajectory["ctrl"])
 
     def loop() -> None:
-        for command in commands:
-            d.ctrl[:] = command
+        for i in range(steps):
+            d.qpos[:], d.qvel[:], d.act[:] = trajectory["qpos"][i], trajectory["qvel"][i], trajectory["act"][i]
+            d.ctrl[:] = trajectory["ctrl"][i]
             mujoco.mj_step(m, d, nstep=env.cfg.substeps)
             for r in renderers:
                 r.update_scene(d, camera=env.cam)
@@ -99,8 +103,8 @@ def main() -> int:
     runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
     for _ in range(args.rounds):
         for k, env in envs.items():
-            env_steps_s, env_steps_cpu_s, seed, commands = env_rate(env, args.steps, rng)
-            runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], seed, commands))
+            env_steps_s, env_steps_cpu_s, trajectory = env_rate(env, args.steps, rng)
+            runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], trajectory))
 
     figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
                                  "image_size": args.image_size, "detector_size": args.detector_size}

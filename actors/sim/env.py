@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
+import cv2
 import gymnasium as gym
 import numpy as np
 
@@ -327,7 +328,7 @@ class ReachGraspEnv(gym.Env):
         if cfg.camera:
             self._rgb.update_scene(d, camera=self.cam)
             self._rgb.render(out=self._rgb_hwc)
-        obs: dict = {"rgb": np.ascontiguousarray(self._rgb_hwc.transpose(2, 0, 1)) if cfg.camera
+        obs: dict = {"rgb": self._channels_first(self._rgb_hwc) if cfg.camera
                      else np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)}
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
         fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
@@ -372,6 +373,14 @@ class ReachGraspEnv(gym.Env):
         if cfg.detector_frame:
             info["detector_frame"] = self.render_detector_frame()
         return obs, info
+
+    @staticmethod
+    def _channels_first(hwc: np.ndarray) -> np.ndarray:
+        """A new (3, H, W) copy of an (H, W, 3) frame: OpenCV's split into the new array's
+        planes costs a tenth of numpy's strided transpose copy (5 against 44 us at 224)."""
+        chw = np.empty((3, *hwc.shape[:2]), np.uint8)
+        cv2.split(hwc, [chw[0], chw[1], chw[2]])
+        return chw
 
     # --- end-effector control -------------------------------------------------------------------
     def _ik_velocity(self, pinch_velocity: np.ndarray) -> np.ndarray:
