@@ -131,16 +131,21 @@ class GoalConditionedPolicy(nn.Module):
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.heads(self.features(obs))
 
-    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[torch.distributions.Normal, torch.Tensor]:
-        mean, log_std, value = self(obs)
+    def distribution_of(
+        self, images: torch.Tensor, vectors: torch.Tensor
+    ) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        """The action distribution and the value, from :meth:`model_inputs`."""
+        mean, log_std, value = self.heads(self.features_of(images, vectors))
         return torch.distributions.Normal(mean, log_std.exp()), value
+
+    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        return self.distribution_of(*self.model_inputs(obs))
 
     def evaluate(
         self, images: torch.Tensor, vectors: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log_prob, entropy, value) of given actions from :meth:`model_inputs`, for the PPO loss."""
-        mean, log_std, value = self.heads(self.features_of(images, vectors))
-        dist = torch.distributions.Normal(mean, log_std.exp())
+        dist, value = self.distribution_of(images, vectors)
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), value
 
     @torch.inference_mode()
