@@ -140,16 +140,32 @@ def to_hwc(image_chw: np.ndarray) -> np.ndarray:
     return image.transpose(1, 2, 0).copy()  # one channel: already contiguous rows
 
 
+_RAW_DATA_TAG = bytes([RawImage.DESCRIPTOR.fields_by_name["data"].number << 3 | 2])  # length-delimited
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
 def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
     """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
     channels = hwc.shape[2]
     if channels == 1 and encoding == "jpeg":
         encoding = "png"
     if encoding == "raw":
-        msg = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
-                       encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels,
-                       data=hwc.tobytes())
-        return "foxglove.RawImage", msg.SerializeToString()
+        head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
+                        encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels)
+        # The pixels are appended as the encoded `data` field (protobuf parses concatenated
+        # fields as one message): one copy of the frame instead of tobytes, the message's own
+        # and SerializeToString's, a third of the archive's time per step at 224 px.
+        pixels = np.ascontiguousarray(hwc).data
+        return "foxglove.RawImage", b"".join((head.SerializeToString(), _RAW_DATA_TAG,
+                                              _varint(pixels.nbytes), pixels))
     # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
     data = encode_image(swap_rgb_bgr(hwc) if channels == 3 else hwc[..., 0], encoding)
     msg = CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding)
