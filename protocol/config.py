@@ -124,6 +124,11 @@ class EnvConfig(Section):
     control_period_s: float = setting(0.024, "Seconds of simulated time per env step.")
     substeps: int = setting(12, "Physics steps per env step (timestep = control_period_s / substeps).")
     max_steps: int = setting(250, "Steps before an episode is truncated.")
+    touch_reward: float = setting(
+        1.0, "Reward per step while a pad touches the goal (the original code's '+1', read as a touch bonus). "
+        "A grasp ends the episode, so at gamma 0.99 a policy that keeps touching for 1 a step gains more than "
+        "the grasp's 10: lower it (0.1 in cpu_joint.toml) when such hovering replaces grasping."
+    )
     proprio_time: bool = setting(True, "Append the episode time (fraction of max_steps) to proprioception.")
     prompts: dict[str, str] = setting({}, "Prompt per object name, overriding the default (the name, spaces for '_').")
     layout_offset_m: float = setting(0.10, "Half-range of the random common xy offset of the object slots (m).")

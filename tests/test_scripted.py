@@ -98,3 +98,17 @@ def test_gcrl_demo_writes_a_video_and_a_strip(tmp_path, capsys):
     videos = list(tmp_path.glob("wrist_camera.*"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
     assert str(videos[0]) in printed
+
+
+def test_reward_pays_touch_reward_per_touching_step_and_ten_for_the_grasp():
+    env = ReachGraspEnv(control="ee_delta", camera=False, image_size=32, touch_reward=0.25)
+    expert = ScriptedGrasper()
+    env.reset(seed=3)
+    expert.reset(env)
+    touching_steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        _, reward, terminated, truncated, info = env.step(expert.act(env))
+        expected = -info["distance"] + 0.25 * info["touched"] + 10.0 * info["success"]
+        assert reward == pytest.approx(expected)
+        touching_steps += int(info["touched"])
+    assert info["success"] and touching_steps >= 1

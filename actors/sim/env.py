@@ -182,7 +182,7 @@ class ReachGraspEnv(gym.Env):
         if self._mask_age >= 0:
             self._mask_age += 1
         obs, info = self._observe()
-        reward = -info["distance"] + 1.0 * info["touched"] + 10.0 * info["success"]
+        reward = -info["distance"] + self.cfg.touch_reward * info["touched"] + 10.0 * info["success"]
         terminated = bool(info["success"])
         truncated = self.steps >= self.cfg.max_steps and not terminated
         return obs, float(reward), terminated, truncated, info
