@@ -198,7 +198,9 @@ class Learner:
         update_started = time.monotonic()
         lr = scheduled(cfg.learning_rate, cfg.lr_schedule, progress.env_steps, total_steps)
         clip = scheduled(cfg.clip_range, cfg.clip_schedule, progress.env_steps, total_steps)
-        losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator)
+        with self.role.stats_while_busy(lambda: f"updating ({time.monotonic() - update_started:.0f} s)",
+                                        self.stats_figures, cfg.stats_interval_s):
+            losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator)
         update_s = time.monotonic() - update_started
 
         progress.version += 1

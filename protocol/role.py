@@ -195,3 +195,27 @@ class RoleHarness:
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
                       status=status, figures=figures)
         self._stats_pub.put(stats.encode())
+
+    @contextlib.contextmanager
+    def stats_while_busy(self, status: Callable[[], str], figures: Callable[[], dict[str, float]],
+                         interval_s: float) -> Iterator[None]:
+        """Publish stats every ``interval_s`` from a side thread while the caller is inside one
+        long call (a learner's update takes minutes on a CPU at 224 px): the role then reads
+        as busy with what it says, never as silent."""
+        done = threading.Event()
+
+        def beat() -> None:
+            while not done.wait(interval_s):
+                try:
+                    self.publish_stats(status(), figures())
+                except Exception as exc:  # a closing session: the caller's own path reports it
+                    self.log.debug("stats while busy not published: %s", exc)
+                    return
+
+        thread = threading.Thread(target=beat, name=f"{self.role}-stats-while-busy", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            done.set()
+            thread.join()

@@ -113,3 +113,20 @@ def test_supervisors_get_sigterm_as_keyboard_interrupt_and_their_handlers_back()
 def test_bad_messages_are_logged_at_a_bounded_rate():
     logged = [n for n in range(1, 5001) if should_log(n)]
     assert logged == list(range(1, 11)) + [1000, 2000, 3000, 4000, 5000]
+
+
+def test_stats_keep_coming_while_the_role_is_busy_in_one_long_call(loopback_config, peer_session):
+    peer = peer_session(loopback_config)
+    received: list[Stats] = []
+    sub = peer.declare_subscriber(keys.stats(loopback_config.run.id, "learner", "learner"),
+                                  lambda s: received.append(Stats.decode(s.payload.to_bytes())))
+    calls = iter(range(1_000_000))
+    with RoleHarness(loopback_config, "learner", "learner") as role:
+        with role.stats_while_busy(lambda: f"updating ({next(calls)})", lambda: {"version": 3.0}, 0.01):
+            # The "long call": this thread does nothing until several stats have gone out.
+            assert eventually(lambda: len({s.status for s in received}) >= 3)
+        assert not [t for t in threading.enumerate() if t.name == "learner-stats-while-busy"], \
+            "the side thread ends with the block"
+    sub.undeclare()
+    busy = [s for s in received if s.status.startswith("updating")]
+    assert len(busy) >= 3 and all(s.figures == {"version": 3.0} for s in busy)
