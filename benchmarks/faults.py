@@ -33,7 +33,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -236,11 +236,19 @@ def watched_launch(config: str, workdir: Path, run_id: str, minutes: float,
     session = open_session(ZenohConfig(), listen=[], connect=[f"tcp/127.0.0.1:{port}"])
     run = Launched(run_id, run_dir, workdir, launcher, session, Observer(session, run_id))
     try:
-        if not wait_until(lambda: run.obs.figure("learner", "learner", "version") >= 1, 240):
-            raise RuntimeError(f"the run did not start training; see {run_dir}/logs")
+        trained = wait_until(lambda: run.obs.figure("learner", "learner", "version") >= 1
+                             or launcher.poll() is not None, 240)
+        if not trained or launcher.poll() is not None:
+            # A launcher that refused to start (a run already in --dir, a bad setting) says why on its output.
+            launcher_log.flush()
+            said = (workdir / "launcher.out").read_text(errors="replace")[-2000:]
+            state = f"exited with {launcher.returncode}" if launcher.poll() is not None else "not training after 240 s"
+            raise RuntimeError(f"the run did not start training (launcher {state}); its output ends:\n{said}\n"
+                               f"process logs: {run_dir}/logs")
         yield run
     finally:
-        os.killpg(launcher.pid, signal.SIGINT)
+        with suppress(ProcessLookupError):  # a launcher that refused to start is gone already
+            os.killpg(launcher.pid, signal.SIGINT)
         try:
             launcher.wait(120)
         except subprocess.TimeoutExpired:

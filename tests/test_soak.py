@@ -245,3 +245,17 @@ def test_cpu_columns_render():
     assert "| # | from s | to s | env steps/s | ratio | env steps per own CPU-s |" in md
     assert "| 2 | 300.0 | 600.0 | 200.0 | 0.667 | 224.72 | 0.999 | 267.0 | 580.0 | 52% | 2.00 | 7.50 |" in md
     assert "- window 2 (300-600 s) slow" in md
+
+
+def test_a_launch_that_refuses_to_start_says_why_not_just_no_training(tmp_path: Path) -> None:
+    # An earlier soak's run left in --dir: the launcher refuses at once, and the soak must
+    # pass its reason on instead of waiting 240 s and blaming the process logs.
+    import pytest
+    from faults import watched_launch
+
+    (tmp_path / "soak").mkdir()
+    (tmp_path / "soak" / "metrics.csv").write_text("update\n1\n")
+    config = str(Path(__file__).resolve().parents[1] / "deploy/configs/local.toml")
+    with pytest.raises(RuntimeError, match=r"(?s)launcher exited with 78.*already holds a run"):
+        with watched_launch(config, tmp_path, "soak", 1.0):
+            pass
