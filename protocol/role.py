@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
 import logging
 import os
 import signal
@@ -80,6 +81,27 @@ def interrupt_on_signals() -> contextlib.AbstractContextManager[None]:
     return handle_signals(signal.default_int_handler)
 
 
+TRIM_EVERY_S = 30.0
+
+
+def release_freed_memory() -> bool:
+    """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``); False where
+    there is no glibc. A burst of messages (Zenoh's buffers, the payloads decoded from them)
+    lifts a process's heap, and glibc keeps the freed part: in the soak each burst of bad
+    messages left an actor 7-30 MB larger for good, +72 MB in an hour. True when pages went back."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    return bool(_LIBC) and bool(_LIBC.malloc_trim(0))
+
+
+_LIBC: Any = None
+
+
 class RoleHarness:
     """Session, stop event, liveliness, stats and bad-message counting for one role process."""
 
@@ -101,6 +123,7 @@ class RoleHarness:
         self._token: Any = None
         self._declared: list[Any] = []
         self._stats_pub: Any = None
+        self._trimmed_at = time.monotonic()
         self._exits = contextlib.ExitStack()
 
     # --- life cycle -------------------------------------------------------------------
@@ -189,6 +212,10 @@ class RoleHarness:
 
     def publish_stats(self, status: str, figures: dict[str, float]) -> None:
         from protocol.messages import Stats
+
+        if time.monotonic() - self._trimmed_at >= TRIM_EVERY_S:
+            self._trimmed_at = time.monotonic()
+            release_freed_memory()
 
         if self._stats_pub is None:
             self._stats_pub = self.session.declare_publisher(keys.stats(self.run_id, self.role, self.name))

@@ -130,3 +130,21 @@ def test_stats_keep_coming_while_the_role_is_busy_in_one_long_call(loopback_conf
     sub.undeclare()
     busy = [s for s in received if s.status.startswith("updating")]
     assert len(busy) >= 3 and all(s.figures == {"version": 3.0} for s in busy)
+
+
+def test_freed_heap_pages_go_back_to_the_os():
+    # What a burst of messages does to a role: many mid-sized buffers, then freed. Without
+    # malloc_trim glibc keeps most of those pages; the harness releases them on its stats timer.
+    from protocol.role import release_freed_memory
+
+    def rss_mb() -> float:
+        line = next(x for x in open("/proc/self/status") if x.startswith("VmRSS:"))
+        return int(line.split()[1]) / 1024
+
+    keep = [bytes(1000 + i % 7) for i in range(150_000)]  # about 150 MB in malloc'd blocks
+    pins = keep[::5000]  # a few survivors scattered through the heap, as live objects would be
+    del keep
+    before = rss_mb()
+    assert release_freed_memory()
+    assert rss_mb() < before - 50, "malloc_trim gave back less than a third of the freed 150 MB"
+    assert pins
