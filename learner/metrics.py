@@ -9,6 +9,7 @@ overall and by goal object), mask age, and detector latency when chunks carry it
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections import deque
 from collections.abc import Iterable, Sequence
@@ -68,6 +69,9 @@ class MetricsLog:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / CSV_NAME
         self.rows = read_metrics(self.csv_path, keep_superseded=True)  # continue a resumed run
+        self.columns: list[str] = []  # the file's header, in order
+        for row in self.rows:
+            self.columns.extend(k for k in row if k not in self.columns)
         self.recent_episodes: deque[Any] = deque(maxlen=RECENT_EPISODES)
         self.writer = None
         if tensorboard:
@@ -91,19 +95,29 @@ class MetricsLog:
                 if key != "env_steps" and math.isfinite(value):
                     self.writer.add_scalar(key, value, step)
             self.writer.flush()
-        self._write_csv()
+        new_columns = [k for k in row if k not in self.columns]
+        if new_columns or not self.csv_path.is_file():
+            self.columns.extend(new_columns)
+            self._write_csv()
+        else:
+            self._append_csv(row)
 
     def _write_csv(self) -> None:
-        # Columns can appear later (a goal's first episode), so the file is rewritten whole.
-        columns: list[str] = []
-        for row in self.rows:
-            columns.extend(k for k in row if k not in columns)
+        # A column can appear later (a goal's first episode): then, and only then, the file is
+        # rewritten whole. Rewriting it at every update made a long run's learner slower by the
+        # hour: 4x its CPU per env step after 7,000 updates in the soak.
         temporary = self.csv_path.with_suffix(".tmp")
         with temporary.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns, restval="")
+            writer = csv.DictWriter(f, fieldnames=self.columns, restval="")
             writer.writeheader()
             writer.writerows(self.rows)
         temporary.replace(self.csv_path)
+
+    def _append_csv(self, row: dict[str, float]) -> None:
+        line = io.StringIO()
+        csv.DictWriter(line, fieldnames=self.columns, restval="").writerow(row)
+        with self.csv_path.open("a", newline="") as f:
+            f.write(line.getvalue())  # one write: a killed learner leaves whole rows
 
     def close(self) -> Path:
         """Write the learning-curve PNG (empty axes before the first update); close TensorBoard."""
