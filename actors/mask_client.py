@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,7 +62,7 @@ class MaskClient:
         self._inbox: list[tuple[int, MaskReply]] = []  # (env_id as given to request, reply)
         self._in_flight: dict[int, _InFlight] = {}  # by request_id
         self.counts: Counter[str] = Counter()
-        self.latencies_ms: list[float] = []
+        self.latencies_ms: deque[float] = deque(maxlen=10_000)  # the latest replies' latencies
         self._replicas: dict[str, int] = {}  # live replica name -> this client's requests in flight to it
         self._turn = 0  # breaks ties between equally loaded replicas in turn
         self._replica_watch = session.liveliness().declare_subscriber(
@@ -185,7 +185,6 @@ class MaskClient:
             self.counts["ok" if message.ok else message.error_kind] += 1
             if message.ok:
                 self.latencies_ms.append((time.monotonic() - entry.sent_s) * 1000)
-                del self.latencies_ms[:-10_000]
             self._inbox.append((entry.env_id, message))
             if entry.env_id in self._env_cond:
                 self._env_cond[entry.env_id].notify_all()
