@@ -69,9 +69,7 @@ class MetricsLog:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / CSV_NAME
         self.rows = read_metrics(self.csv_path, keep_superseded=True)  # continue a resumed run
-        self.columns: list[str] = []  # the file's header, in order
-        for row in self.rows:
-            self.columns.extend(k for k in row if k not in self.columns)
+        self.columns: list[str] = list(self.rows[0]) if self.rows else []  # the file's header (every row has it)
         self.recent_episodes: deque[Any] = deque(maxlen=RECENT_EPISODES)
         self.writer = None
         if tensorboard:

@@ -82,13 +82,14 @@ def interrupt_on_signals() -> contextlib.AbstractContextManager[None]:
 
 
 TRIM_EVERY_S = 30.0
+_LIBC: Any = None  # glibc, loaded at the first trim; False where there is none
 
 
 def release_freed_memory() -> bool:
-    """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``); False where
-    there is no glibc. A burst of messages (Zenoh's buffers, the payloads decoded from them)
-    lifts a process's heap, and glibc keeps the freed part: in the soak each burst of bad
-    messages left an actor 7-30 MB larger for good, +72 MB in an hour. True when pages went back."""
+    """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``): True when some
+    went back, False when none did or there is no glibc. A burst of messages (Zenoh's
+    buffers, the payloads decoded from them) lifts a process's heap, and glibc keeps the freed
+    part: in the soak each burst of bad messages left an actor 7-30 MB larger for good."""
     global _LIBC
     if _LIBC is None:
         try:
@@ -97,9 +98,6 @@ def release_freed_memory() -> bool:
         except (OSError, AttributeError):
             _LIBC = False
     return bool(_LIBC) and bool(_LIBC.malloc_trim(0))
-
-
-_LIBC: Any = None
 
 
 class RoleHarness:
