@@ -43,6 +43,7 @@ from typing import Any
 from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
+from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.actor")
 ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
@@ -97,8 +98,8 @@ class LearnerLink:
             keys.trajectories(run_id, actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._subs = [
-            session.declare_subscriber(keys.weights(run_id), self._on_weights),
-            session.declare_subscriber(keys.chunk_acks(run_id, actor_id), self._on_ack),
+            subscribe(session, keys.weights(run_id), self._on_weights),
+            subscribe(session, keys.chunk_acks(run_id, actor_id), self._on_ack),
             session.liveliness().declare_subscriber(keys.liveliness(run_id, "learner", "*"),
                                                     self._on_liveliness, history=True),
         ]

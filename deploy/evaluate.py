@@ -195,7 +195,7 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
     from deploy.processes import ManagedProcess
     from protocol import keys
     from protocol.messages import Control
-    from protocol.session import free_port, open_session
+    from protocol.session import free_port, open_session, subscribe
 
     actors, envs = config.actors.count, config.actors.envs_per_actor
     hub = f"tcp/127.0.0.1:{free_port()}"
@@ -205,7 +205,7 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
     ids = [s.run.id for s in shards]
     session = open_session(config.zenoh, listen=[hub], connect=[])
     inbox: queue.Queue[bytes] = queue.Queue()
-    subs = [session.declare_subscriber(keys.episodes(i), lambda s: inbox.put(s.payload.to_bytes())) for i in ids]
+    subs = [subscribe(session, keys.episodes(i), lambda s: inbox.put(s.payload.to_bytes())) for i in ids]
     collection = _Collection(episodes, actors, envs, [session.declare_publisher(keys.control(i)) for i in ids])
     weights = _serve_weights(session, ids, state, version, architecture)
     detectors = [ManagedProcess("detector", f"detector{k}", {"name": f"detector{k}"}, str(logs / f"detector{k}.log"))

@@ -11,6 +11,7 @@ from protocol.messages import Stats
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Detector as D
 from protocol.metric_names import Learner as L
+from protocol.session import subscribe
 
 
 class RunMonitor:
@@ -24,7 +25,7 @@ class RunMonitor:
         self.alive_changed: dict[tuple[str, str], float] = {}
         self.bad_messages = 0
         self._subs = [
-            session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
+            subscribe(session, keys.stats(run_id, "*", "*"), self._on_stats),
             session.liveliness().declare_subscriber(keys.liveliness(run_id, "*", "*"), self._on_alive, history=True),
         ]
 

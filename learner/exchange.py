@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from protocol import keys
+from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.learner")
 POLL_S = 0.05
@@ -51,9 +52,7 @@ class ChunkInbox:
         self.last_arrival = time.monotonic()
         self.version = 0  # the learner's, sent back with each ack
         self.closing = threading.Event()
-        self.subscriber = session.declare_subscriber(
-            keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes())
-        )
+        self.subscriber = subscribe(session, keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes()))
         self.thread = threading.Thread(target=self._loop, name="chunk-inbox", daemon=True)
         self.thread.start()
 

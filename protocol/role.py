@@ -127,7 +127,7 @@ class RoleHarness:
     # --- life cycle -------------------------------------------------------------------
     def open(self) -> RoleHarness:
         """Open the session (RuntimeError when Zenoh cannot), take over the signals, hear control."""
-        from protocol.session import open_session
+        from protocol.session import open_session, subscribe
 
         if self._opened:
             return self
@@ -137,7 +137,7 @@ class RoleHarness:
         try:
             self._exits.enter_context(handle_signals(self._on_signal))
             if self._control:
-                self._declared.append(self.session.declare_subscriber(keys.control(self.run_id), self._on_control))
+                self._declared.append(subscribe(self.session, keys.control(self.run_id), self._on_control))
         except BaseException:
             self.__exit__(None, None, None)
             raise

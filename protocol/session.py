@@ -95,3 +95,19 @@ def open_session(cfg: ZenohConfig, **kwargs: Any) -> Any:
             f"could not open a Zenoh session (mode={cfg.mode}, connect={cfg.connect}, "
             f"listen={cfg.listen}): {exc}. Check that the endpoints are free / reachable."
         ) from exc
+
+
+def subscribe(session: Any, key_expr: str, on_sample: Any) -> Any:
+    """A subscriber whose ``on_sample`` runs on Zenoh's receive thread, not on a queue.
+
+    zenoh-python runs a plain callback on a thread of its own fed by an unbounded queue.
+    In a process whose main thread keeps the GIL busy (an actor stepping its envs), that
+    thread falls behind a flood: a 10 s burst of bad messages queued all ~30k of them and
+    left the actor 40-50 MB larger for good (freed, but fragmented across malloc arenas).
+    Run in place, the callback holds back the link instead, so a fast sender waits
+    (its congestion control) and this process's memory stays bounded. ``on_sample`` must
+    only record (no blocking Zenoh calls): all callbacks of the roles do.
+    """
+    import zenoh
+
+    return session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
