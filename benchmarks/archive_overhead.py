@@ -7,6 +7,12 @@ actions, a cheaper step and so a harsher ratio), in short alternating rounds of 
 the machine's load hits every mode alike. Then, per image encoding (png, jpeg, raw), the synchronous writing time per
 step and the bytes per step on disk.
 
+Last, the share of a whole actor's step: the launched system (detector service, learner
+acknowledging without training, one actor archiving every step of every episode at
+``--image-size``), the actor's CPU per env step split as its stats report it
+(``actors/cpu_breakdown.py``): the archive's part against the whole step (env, policy,
+masks, sending, Zenoh's threads). ``--system-seconds 0`` skips it.
+
     .venv/bin/python benchmarks/archive_overhead.py [--steps 300] [--rounds 3] [--json out.json]
 """
 
@@ -97,6 +103,24 @@ def bytes_on_disk(directory: Path) -> int:
     return sum(p.stat().st_size for p in directory.glob("*.mcap"))
 
 
+def share_of_actor_step(image_size: int, encoding: str, seconds: float) -> dict[str, float]:
+    """One launched actor archiving every step: its CPU per step by part, and the archive's share."""
+    from system_throughput import CPU_PARTS, system_rate
+
+    parts: dict[str, float] = {}
+    system_rate([f"env.image_size={image_size}", "actors.count=1", "learner.epochs=0", "archive.enabled=true",
+                 "archive.every_k_episodes=1", f"archive.image_encoding='{encoding}'"], seconds,
+                cpu_us_per_step=parts)
+    if not parts:
+        raise SystemExit("the launched actor collected no steps in the window: see a launch of the same "
+                         "overrides with `gcrl launch` for why")
+    total = sum(parts[p] for p in CPU_PARTS)
+    figures = {f"actor_cpu_us_per_step_{p}": parts[p] for p in CPU_PARTS}
+    figures["actor_cpu_us_per_step_total"] = total
+    figures["archive_share_of_actor_step"] = parts["archive"] / total
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=50, help="env steps per mode per round (short blocks, many"
@@ -106,6 +130,8 @@ def main() -> None:
     parser.add_argument("--encoding", default=ArchiveConfig().image_encoding, choices=["raw", "png", "jpeg"],
                         help="image encoding of the on/off comparison (default: the config default)")
     parser.add_argument("--no-policy", action="store_true", help="random actions instead of the policy network")
+    parser.add_argument("--system-seconds", type=float, default=40.0,
+                        help="measurement window of the launched system (0: skip that part)")
     parser.add_argument("--json", default=None, help="write the figures as one flat JSON object here")
     args = parser.parse_args()
 
@@ -185,6 +211,8 @@ def main() -> None:
             results[f"bytes_per_step_{encoding}"] = bytes_on_disk(out) / len(frames)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if args.system_seconds > 0:
+        results.update(share_of_actor_step(args.image_size, args.encoding, args.system_seconds))
 
     width = max(len(k) for k in results)
     for key, value in results.items():
@@ -192,6 +220,10 @@ def main() -> None:
     print(f"steps/s archive on / off: thread {results['throughput_ratio_thread']:.3f}, "
           f"sync {results['throughput_ratio_sync']:.3f}; CPU per step on / off: thread "
           f"{1 + results['cpu_overhead_fraction_thread']:.3f}, sync {1 + results['cpu_overhead_fraction_sync']:.3f}")
+    if "archive_share_of_actor_step" in results:
+        print(f"in a launched actor archiving every step: {results['actor_cpu_us_per_step_archive']:.0f} of "
+              f"{results['actor_cpu_us_per_step_total']:.0f} us of CPU per step, "
+              f"{100 * results['archive_share_of_actor_step']:.1f}%")
     if args.json:
         write_json(args.json, "archive_overhead", results)
 
