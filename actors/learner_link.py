@@ -43,6 +43,7 @@ from typing import Any
 from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
+from protocol.role import should_log
 from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.actor")
@@ -81,6 +82,7 @@ class LearnerLink:
         self.learner_restarts = 0
         self.chunks_written_off = 0
         self.weights_caught_up = 0
+        self.weights_taken = 0  # policy versions swapped in
         self.check_every_s = check_every_s
         self._last_check = time.monotonic()
         self._learner_version = -1  # the newest version the learner's acks mention
@@ -225,7 +227,10 @@ class LearnerLink:
         if caught_up and not new_learner:
             self.weights_caught_up += 1
             log.info("%s caught up on weights version %d, which its subscription missed", self.name, weights.version)
-        log.info("%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
+        self.weights_taken += 1
+        # Every update brings one (2-3 a second in a small run): the first ten, then 1 in 1000.
+        log.log(logging.INFO if should_log(self.weights_taken) else logging.DEBUG,
+                "%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
         self.version = weights.version
         return True
 

@@ -27,6 +27,10 @@ from protocol.config import LearnerConfig
 from protocol.metric_names import PPO
 from protocol.policy import GoalConditionedPolicy
 
+# Measured at every gradient step and averaged over the update.
+STEP_METRICS = (PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.ENTROPY, PPO.APPROX_KL, PPO.CLIP_FRACTION,
+                PPO.RATIO_CLAMPED_FRACTION, PPO.GRAD_NORM)
+
 
 def chunk_advantages(
     rewards: np.ndarray,
@@ -177,7 +181,7 @@ def ppo_update(
     # a fresh permutation each epoch still visits every sample.
     n_minibatches = n_samples // minibatch_size
     # Summed on the device (no sync per minibatch), averaged and read once at the end.
-    sums: dict[str, torch.Tensor] = {}
+    sums = {name: torch.zeros((), device=batch.actions.device) for name in STEP_METRICS}
     gradient_steps = 0
     policy.train()
     images, vectors = policy.model_inputs(batch.obs)  # once per update (see model_inputs)
@@ -224,14 +228,14 @@ def ppo_update(
                     PPO.GRAD_NORM: grad_norm.to(policy_loss.device),
                 }
                 for name, value in step_metrics.items():
-                    sums[name] = sums[name] + value.detach() if name in sums else value.detach()
+                    sums[name] += value
             gradient_steps += 1
 
-    averages = (torch.stack(list(sums.values())) / max(gradient_steps, 1)).tolist() if sums else []
-    metrics = dict(zip(sums, averages))
-    for name in (PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.ENTROPY, PPO.APPROX_KL, PPO.CLIP_FRACTION,
-                 PPO.RATIO_CLAMPED_FRACTION, PPO.GRAD_NORM):
-        metrics.setdefault(name, float("nan"))  # no gradient step (epochs = 0: the collect-only benchmarks)
+    # One transfer from the device for all of them; nan without a gradient step (epochs = 0:
+    # the collect-only benchmarks).
+    averages = ((torch.stack([sums[name] for name in STEP_METRICS]) / gradient_steps).tolist() if gradient_steps
+                else [float("nan")] * len(STEP_METRICS))
+    metrics = dict(zip(STEP_METRICS, averages))
     metrics.update({
         PPO.EXPLAINED_VARIANCE: explained_variance(batch.values, batch.returns),
         PPO.LEARNING_RATE: learning_rate,
