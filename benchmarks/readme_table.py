@@ -68,10 +68,15 @@ def wire(f: dict) -> str:
 
 
 def archive(f: dict) -> str:
-    return (f"{f['ms_per_step_in_actor_thread']:.2f} ms in the actor's thread with the background writer"
-            f" (the default; CPU per step {100 * f['cpu_overhead_fraction_thread']:+.1f}%),"
-            f" {f['ms_per_step_sync_write']:.2f} ms written synchronously"
-            f" ({100 * f['cpu_overhead_fraction_sync']:+.1f}%); {f['comparison_encoding']} images")
+    text = (f"{f['ms_per_step_sync_write']:.2f} ms a step written in the actor's loop (the default; CPU per"
+            f" env + policy step {100 * f['cpu_overhead_fraction_sync']:+.1f}%),"
+            f" {f['ms_per_step_in_actor_thread']:.2f} ms with the background writer thread"
+            f" ({100 * f['cpu_overhead_fraction_thread']:+.1f}%); {f['comparison_encoding']} {f['image_size']} px"
+            " images, every step archived")
+    if "archive_share_of_actor_step" in f:
+        text += (f"; in a launched actor {100 * f['archive_share_of_actor_step']:.1f}% of its CPU per step"
+                 f" ({f['actor_cpu_us_per_step_archive'] / 1e3:.2f} of {f['actor_cpu_us_per_step_total'] / 1e3:.1f} ms)")
+    return text
 
 
 def ppo(f: dict) -> str:
@@ -100,7 +105,10 @@ def soak(f: dict) -> str:
     return (f"{s['faults_survived']} of {s['faults_injected']} faults survived in {s['minutes_run']:.0f} minutes;"
             f" {s['chunks_lost']:.0f} chunks lost of {s['chunks_accepted']:.0f} accepted;"
             f" {s['episodes_lost']} episodes lost of {s['episodes_finished']} finished;"
-            f" {s['bad_receptions_counted']} of {s['bad_receptions_to_count']} bad messages counted")
+            f" {s['bad_receptions_counted']} of {s['bad_receptions_to_count']} bad messages counted;"
+            f" largest memory growth of a role {max(r['max_rss_growth_mb'] for r in f['roles'].values() if r['max_rss_growth_mb'] is not None):+.1f} MB;"
+            f" throughput {f['steadiness']['lowest_ratio']:.2f}-{f['steadiness']['highest_ratio']:.2f} of the median"
+            f" window; verdict {s['verdict']}")
 
 
 ENV = "python benchmarks/env_speed.py --json results/benchmarks/env_speed.json"

@@ -20,10 +20,16 @@ FILES = sorted({path for _, _, path, _ in ROWS})
 
 
 class Keys(dict):
-    """Figures that hold whatever key a row asks for: a distinct number each ("summary": more Keys)."""
+    """Figures that hold whatever key a row asks for: a distinct number each (the soak's
+    "summary" and "steadiness": more Keys; its "roles": one role's Keys)."""
 
     def __missing__(self, key):
-        self[key] = Keys() if key == "summary" else float(len(self) + 2)
+        if key in ("summary", "steadiness"):
+            self[key] = Keys()
+        elif key == "roles":
+            self[key] = {"actor0": Keys()}
+        else:
+            self[key] = float(len(self) + 2)
         return self[key]
 
 
