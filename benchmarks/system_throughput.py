@@ -16,6 +16,7 @@
 3. The learner's PPO update against SB3's (``benchmarks/ppo_update.py``).
 
 Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
+       [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
 """
 
 from __future__ import annotations
@@ -207,25 +208,43 @@ def sb3_synchronous_detector_rate(latency_ms: float, steps: int) -> float:
         detector.join(10)
 
 
+def slow_detector_comparison(seconds: float, fig: dict[str, float]) -> None:
+    print("\nwith a 100 ms detector (noisy oracle latency), 2 actors")
+    slow = ["actors.count=2", "detector.backend='noisy_oracle'", "detector.latency_ms=100", "learner.epochs=0",
+            "actors.mask_timeout_s=5.0"]
+    latest = system_rate(slow + ["actors.mask_sync='latest'"], seconds)
+    block = system_rate(slow + ["actors.mask_sync='block'"], seconds)
+    sb3 = sb3_synchronous_detector_rate(100.0, steps=256)
+    fig.update({"slow_detector_latest_steps_per_s": latest, "slow_detector_block_steps_per_s": block,
+                "slow_detector_sb3_sync_steps_per_s": sb3, "latest_over_block": latest / block,
+                "latest_over_sb3_sync": latest / sb3})
+    print(f"latest {latest:.1f} steps/s   block {block:.1f}   SB3 + synchronous detector (1 env) {sb3:.1f}")
+    print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=25.0, help="measurement window per system run")
     parser.add_argument("--counts", default="1,2,4")
     parser.add_argument("--json", dest="json_path")
     parser.add_argument("--skip-ppo", action="store_true", help="skip the PPO-update comparison")
+    parser.add_argument("--skip-slow-detector", action="store_true", help="skip the 100 ms detector comparison")
+    parser.add_argument("--envs-per-actor", type=int, default=1,
+                        help="envs each actor steps behind one batched policy forward (the bare loops keep one)")
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
-    fig: dict[str, float] = {}
+    fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor}
+    per_actor = [f"actors.envs_per_actor={args.envs_per_actor}"]
     splits: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")
     print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
         bare = bare_rate(n, args.seconds)
-        trained = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'"],
-                              args.seconds)
+        trained = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
+                               *per_actor], args.seconds)
         split: dict[str, float] = {}
         collect = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
-                               "learner.epochs=0"], args.seconds, cpu_us_per_step=split)
+                               "learner.epochs=0", *per_actor], args.seconds, cpu_us_per_step=split)
         splits[n] = split
         fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
         fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,
@@ -237,18 +256,10 @@ def main() -> None:
     for n, split in splits.items():
         print(f"{n:>6} " + " ".join(f"{split.get(part, float('nan')):13.0f}" for part in CPU_PARTS))
 
-    print("\nwith a 100 ms detector (noisy oracle latency), 2 actors")
-    slow = ["actors.count=2", "detector.backend='noisy_oracle'", "detector.latency_ms=100", "learner.epochs=0",
-            "actors.mask_timeout_s=5.0"]
-    latest = system_rate(slow + ["actors.mask_sync='latest'"], args.seconds)
-    block = system_rate(slow + ["actors.mask_sync='block'"], args.seconds)
-    sb3 = sb3_synchronous_detector_rate(100.0, steps=256)
-    fig.update({"slow_detector_latest_steps_per_s": latest, "slow_detector_block_steps_per_s": block,
-                "slow_detector_sb3_sync_steps_per_s": sb3, "latest_over_block": latest / block,
-                "latest_over_sb3_sync": latest / sb3})
-    print(f"latest {latest:.1f} steps/s   block {block:.1f}   SB3 + synchronous detector (1 env) {sb3:.1f}")
-    print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
-
+    if args.skip_slow_detector:
+        print("\n(the 100 ms detector comparison skipped)")
+    else:
+        slow_detector_comparison(args.seconds, fig)
     if not args.skip_ppo:
         with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
             subprocess.run([sys.executable, str(ROOT / "benchmarks/ppo_update.py"), "--json", tmp.name],
