@@ -130,6 +130,10 @@ ROWS = [
      SYSTEM, "results/benchmarks/system_throughput.json", slow_detector),
     ("whole system vs the same number of bare env loops (1, 2, 4 actors)", SYSTEM,
      "results/benchmarks/system_throughput.json", system_vs_bare),
+    ("the same with 4 envs per actor (one batched forward; the bare loops keep 1 env)",
+     "python benchmarks/system_throughput.py --envs-per-actor 4 --skip-slow-detector --skip-ppo"
+     " --json results/benchmarks/system_throughput_4envs.json",
+     "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
     ("faults in the soak: kills, SIGSTOP and bursts of bad messages",
      "python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md",
      "results/soak/soak.json", soak),
