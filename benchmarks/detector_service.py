@@ -64,7 +64,7 @@ from protocol.messages import MaskReply, MaskRequest  # noqa: E402
 from protocol.session import open_session  # noqa: E402
 
 CALL_MS, IMAGE_MS = 20.0, 2.0
-CLIENTS = (1, 4, 16, 32)
+CLIENTS = (1, 4, 16, 32, 64)
 
 
 def free_endpoint() -> str:
