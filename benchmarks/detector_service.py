@@ -4,7 +4,7 @@
 
 1. Throughput. The service runs in its own (spawned) process with a backend whose cost
    is fixed - 20 ms a call plus 2 ms an image (``noisy_oracle`` with every error off) -
-   and 1, 4, 16, 32 closed-loop clients (each sends its next request when the last is
+   and 1, 4, 16, 32, 64 closed-loop clients (each sends its next request when the last is
    answered; 224x224 raw frames, as the oracles get) load it for ``--seconds``. The
    clients are threads spread over up to 4 processes, as envs over actor processes.
    Three services run side by side, each loaded in turn at every client count:
