@@ -234,17 +234,16 @@ def main() -> None:
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
     fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor}
-    per_actor = [f"actors.envs_per_actor={args.envs_per_actor}"]
     splits: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")
     print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
         bare = bare_rate(n, args.seconds)
-        trained = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
-                               *per_actor], args.seconds)
+        system = [f"actors.count={n}", f"actors.envs_per_actor={args.envs_per_actor}", "actors.mask_sync='latest'",
+                  "detector.backend='oracle'"]
+        trained = system_rate(system, args.seconds)
         split: dict[str, float] = {}
-        collect = system_rate([f"actors.count={n}", "actors.mask_sync='latest'", "detector.backend='oracle'",
-                               "learner.epochs=0", *per_actor], args.seconds, cpu_us_per_step=split)
+        collect = system_rate(system + ["learner.epochs=0"], args.seconds, cpu_us_per_step=split)
         splits[n] = split
         fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
         fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,

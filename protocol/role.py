@@ -89,7 +89,9 @@ def release_freed_memory() -> bool:
     """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``): True when some
     went back, False when none did or there is no glibc. A burst of messages (Zenoh's
     buffers, the payloads decoded from them) lifts a process's heap, and glibc keeps the freed
-    part: in the soak each burst of bad messages left an actor 7-30 MB larger for good."""
+    part: one 10 s burst of bad messages left the learner 29 MB and the detector 8 MB larger
+    until trimmed. (The actors' larger growth was zenoh-python's callback queue, which no trim
+    returns: ``protocol.session.subscribe``.)"""
     global _LIBC
     if _LIBC is None:
         try:
