@@ -5,8 +5,11 @@ goal mask (end-effector control, and joint-velocity control), and the camera plu
 mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj_step``
 (the same substeps, from the env's own states and actuator commands) plus one render of the same
 scene at the same size(s), measured in the same run, rounds interleaved so that other
-load on the machine hits both alike. Goals: one env step with the 224 camera and GT mask
-costs at most 1.15x the bare loop's CPU, in both control modes; >= 400 steps/s.
+load on the machine hits both alike. The bare render is MuJoCo's own work only (update the
+scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the row flip
+an upright image needs; beside it, what ``mujoco.Renderer.render`` costs for the same frame.
+Goals: one env step with the 224 camera and GT mask costs at most 1.15x the bare loop's
+CPU, in both control modes; >= 400 steps/s.
 
     .venv/bin/python benchmarks/env_speed.py [--steps 300] [--rounds 3] [--json out.json]
 """
@@ -25,13 +28,17 @@ import numpy as np  # noqa: E402
 from record import write_json  # noqa: E402
 
 from actors.sim import ReachGraspEnv  # noqa: E402
+from actors.sim.frames import OffscreenCamera  # noqa: E402
 
+# Every setting names its control mode: the env's default is joint_velocity, and until
+# 2026-12-16 the unnamed ones measured it under the ee_delta label.
 SETTINGS = {
-    "physics": dict(camera=False, goal_mode="onehot"),
-    "camera224": dict(camera=True, goal_mode="onehot"),
-    "camera224_gtmask": dict(camera=True, goal_mode="mask", mask_source="gt"),
+    "physics": dict(camera=False, goal_mode="onehot", control="ee_delta"),
+    "camera224": dict(camera=True, goal_mode="onehot", control="ee_delta"),
+    "camera224_gtmask": dict(camera=True, goal_mode="mask", mask_source="gt", control="ee_delta"),
     "camera224_gtmask_joint": dict(camera=True, goal_mode="mask", mask_source="gt", control="joint_velocity"),
-    "camera224_gtmask_det800": dict(camera=True, goal_mode="mask", mask_source="gt", detector_frame=True),
+    "camera224_gtmask_det800": dict(camera=True, goal_mode="mask", mask_source="gt", detector_frame=True,
+                                    control="ee_delta"),
 }
 
 
@@ -76,11 +83,25 @@ def bare_rate(env: ReachGraspEnv, renderers: list, trajectory: dict) -> tuple[fl
             d.ctrl[:] = trajectory["ctrl"][i]
             mujoco.mj_step(m, d, nstep=env.cfg.substeps)
             for r in renderers:
-                r.update_scene(d, camera=env.cam)
-                r.render()
+                r.render_raw(d, env.cam)
 
     wall, cpu = timed(loop)
     return steps / wall, steps / cpu
+
+
+def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, wrapper: mujoco.Renderer, frames: int) -> dict:
+    """CPU ms of one frame of the env's current state: MuJoCo's own work, and through mujoco.Renderer."""
+
+    def raw_loop() -> None:
+        for _ in range(frames):
+            raw.render_raw(env.data, env.cam)
+
+    def wrapper_loop() -> None:
+        for _ in range(frames):
+            wrapper.update_scene(env.data, camera=env.cam)
+            wrapper.render()
+
+    return {"render_raw": timed(raw_loop)[1] / frames * 1e3, "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
 
 
 def main() -> int:
@@ -95,16 +116,20 @@ def main() -> int:
     envs = {k: ReachGraspEnv(image_size=args.image_size, detector_size=args.detector_size, **v)
             for k, v in SETTINGS.items()}
     any_env = envs["physics"]
-    cam = mujoco.Renderer(any_env.model, args.image_size, args.image_size)
-    det = mujoco.Renderer(any_env.model, args.detector_size, args.detector_size)
+    cam = OffscreenCamera(any_env.model, args.image_size, args.image_size)
+    det = OffscreenCamera(any_env.model, args.detector_size, args.detector_size)
+    wrapper = mujoco.Renderer(any_env.model, args.image_size, args.image_size)
     bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_joint": [cam],
             "camera224_gtmask_det800": [cam, det]}
     rng = np.random.default_rng(0)
     runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
+    frame_cpu_ms: dict[str, list[float]] = {"render_raw": [], "mujoco_renderer": []}
     for _ in range(args.rounds):
         for k, env in envs.items():
             env_steps_s, env_steps_cpu_s, trajectory = env_rate(env, args.steps, rng)
             runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], trajectory))
+        for name, ms in frame_costs(envs["camera224"], cam, wrapper, args.steps).items():
+            frame_cpu_ms[name].append(ms)
 
     figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
                                  "image_size": args.image_size, "detector_size": args.detector_size}
@@ -119,6 +144,11 @@ def main() -> int:
                             ("env_over_bare_cpu", e_cpu / b_cpu)):
             figures[f"{k}_{name}"] = round(value, 3 if "over" in name else 1)
         print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}{e_cpu:>17.0f}{b_cpu:>18.0f}{e_cpu / b_cpu:>10.2f}")
+    raw_ms, wrapped_ms = (statistics.median(frame_cpu_ms[k]) for k in ("render_raw", "mujoco_renderer"))
+    figures["frame_cpu_ms_render_raw"] = round(raw_ms, 3)
+    figures["frame_cpu_ms_mujoco_renderer"] = round(wrapped_ms, 3)
+    print(f"one {args.image_size} frame: {raw_ms:.3f} ms of CPU for MuJoCo's own work (the bare loops' render), "
+          f"{wrapped_ms:.3f} ms through mujoco.Renderer.render")
     for k in ("camera224_gtmask", "camera224_gtmask_joint"):
         cost = figures[f"{k}_bare_steps_per_cpu_s"] / figures[f"{k}_env_steps_per_cpu_s"]
         figures[f"{k}_env_cost_over_bare_cpu"] = round(cost, 3)
@@ -136,8 +166,8 @@ def main() -> int:
         write_json(args.json, "env_speed", figures)
     for env in envs.values():
         env.close()
-    cam.close()
-    det.close()
+    for r in (cam, det, wrapper):
+        r.close()
     return 0
 
 

@@ -31,19 +31,15 @@ def project_boxes(
     p_cam = (corners_world - cam_pos) @ cam_mat  # R^T (p - c) for every corner
     depth = -p_cam[..., 2]
     near = depth < NEAR
-    safe = np.where(near, NEAR, depth)
-    u = size / 2 + f * p_cam[..., 0] / safe
-    v = size / 2 - f * p_cam[..., 1] / safe
-    boxes = np.empty((len(u), 4))
-    u.min(1, out=boxes[:, 0])
-    v.min(1, out=boxes[:, 1])
-    u.max(1, out=boxes[:, 2])
-    v.max(1, out=boxes[:, 3])
+    # (K, 8, 2) pixel coordinates u, v in one expression: numpy's per-call cost is most of this
+    # function's, so it makes as few calls as it can.
+    uv = p_cam[..., :2] / np.maximum(depth, NEAR)[..., None] * np.array((f, -f)) + size / 2
+    boxes = np.concatenate((uv.min(1), uv.max(1)), axis=1)  # x0, y0, x1, y1
     np.minimum(np.maximum(boxes, 0.0, out=boxes), float(size), out=boxes)  # np.clip's dispatch costs more
     if near.any():
         boxes[near.any(1)] = (0.0, 0.0, size, size)  # reaches behind the camera: it fills the view
-    empty = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1]) | near.all(1)
-    boxes[empty] = np.nan
+        boxes[near.all(1)] = np.nan
+    boxes[(boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1])] = np.nan  # no area left
     return boxes
 
 

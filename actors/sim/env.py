@@ -8,9 +8,9 @@ described in docs/simulation.md.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
-import cv2
 import gymnasium as gym
 import numpy as np
 
@@ -20,6 +20,7 @@ import mujoco  # noqa: E402
 from actors.sim import objects as objs  # noqa: E402
 from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_boxes, project_points  # noqa: E402
+from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
@@ -29,12 +30,8 @@ from protocol.spaces import action_dim, observation_specs  # noqa: E402
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool frame for ee_delta: fingers close along world x, tool z down
-# eps[i, j, k] * a[j] * b[k] = cross(a, b)[i]: the cross products of rows as one einsum
-# (np.cross costs about 30 us a call on 3x3, a tenth of a physics-only step).
-LEVI_CIVITA = np.zeros((3, 3, 3))
-LEVI_CIVITA[0, 1, 2] = LEVI_CIVITA[1, 2, 0] = LEVI_CIVITA[2, 0, 1] = 1.0
-LEVI_CIVITA[0, 2, 1] = LEVI_CIVITA[2, 1, 0] = LEVI_CIVITA[1, 0, 2] = -1.0
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
+INVERSE_VMAX = 1.0 / np.array(robot.VMAX)
 DAMPING_6 = 1e-4 * np.eye(6)  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
 
@@ -59,6 +56,7 @@ class ReachGraspEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=1.0 / cfg.control_period_s)
         self.names = resolve_objects(cfg.objects)
+        self.prompts = [cfg.prompt_for(name) for name in self.names]
         self.model = build_model(self.names, cfg)
         self.data = mujoco.MjData(self.model)
         self._index_model()
@@ -70,10 +68,9 @@ class ReachGraspEnv(gym.Env):
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim(cfg),), np.float32)
 
-        self._rgb = mujoco.Renderer(self.model, size, size)
-        self._rgb_hwc = np.zeros((size, size, 3), np.uint8)
-        self._detector: mujoco.Renderer | None = None
-        self._scene: mujoco.Renderer | None = None
+        self._rgb = OffscreenCamera(self.model, size, size)
+        self._detector: OffscreenCamera | None = None
+        self._scene: OffscreenCamera | None = None
         self._goal_images: dict[str, np.ndarray] = {}
         self._external_mask: np.ndarray | None = None
         self._mask_age = -1
@@ -101,14 +98,13 @@ class ReachGraspEnv(gym.Env):
         self.cam = m.camera("wrist").id
         self.box_bodies = np.array([m.body(n).id for n in ("link4", "link5", "link6", "gripper")])
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
-        ray_points = [m.geom_pos[m.geom_bodyid == b] for b in self.obj_body]
-        self.ray_local = np.concatenate(ray_points)
-        self.ray_owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(ray_points)])
-        self._ray_geom, self._ray_dist = np.zeros(len(self.ray_owner), np.int32), np.zeros(len(self.ray_owner))
+        self.ray_points = [m.geom_pos[m.geom_bodyid == b] for b in self.obj_body]  # local, per object
+        self._ray_geom = np.zeros(1, np.int32)
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
+        self._ik_solution = np.zeros(6)
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -173,7 +169,7 @@ class ReachGraspEnv(gym.Env):
         saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
         mujoco.mj_step(m, d, nstep=self.cfg.substeps)
         xpos = d.xpos[self.box_bodies]
-        if np.any(xpos < WORK_BOX[0]) or np.any(xpos > WORK_BOX[1]):
+        if (xpos < WORK_BOX[0]).any() or (xpos > WORK_BOX[1]).any():
             # The original code undoes a step that takes the arm out of its work box.
             d.qpos[:], d.qvel[:], d.act[:] = saved[0], saved[1], saved[2]
             d.time = saved[3]
@@ -224,18 +220,16 @@ class ReachGraspEnv(gym.Env):
     def render_detector_frame(self) -> np.ndarray:
         """The wrist camera at ``detector_size`` (D, D, 3) RGB uint8, for a detector."""
         if self._detector is None:
-            self._detector = mujoco.Renderer(self.model, self.cfg.detector_size, self.cfg.detector_size)
-        self._detector.update_scene(self.data, camera=self.cam)
-        return self._detector.render()
+            self._detector = OffscreenCamera(self.model, self.cfg.detector_size, self.cfg.detector_size)
+        return self._detector.render(self.data, self.cam)
 
     def render_scene(self, width: int = 640, height: int = 480) -> np.ndarray:
         """An overview of the table from the fixed scene camera (for humans)."""
         if self._scene is None or (self._scene.width, self._scene.height) != (width, height):
             if self._scene is not None:
                 self._scene.close()
-            self._scene = mujoco.Renderer(self.model, height, width)
-        self._scene.update_scene(self.data, camera="scene")
-        return self._scene.render()
+            self._scene = OffscreenCamera(self.model, height, width)
+        return self._scene.render(self.data, self.model.camera("scene").id)
 
     def goal_image(self, name: str) -> np.ndarray:
         """The canonical (3, H, W) picture of object ``name``, rendered once."""
@@ -277,35 +271,32 @@ class ReachGraspEnv(gym.Env):
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
         d = self.data
-        ks = self.on_table_idx
-        rot = d.xmat[self.obj_body[ks]].reshape(-1, 3, 3)
-        corners = np.einsum("kij,kcj->kci", rot, self.local_corners[ks]) + d.xpos[self.obj_body[ks]][:, None, :]
+        ks, bodies = self.on_table_idx, self.obj_body[self.on_table_idx]
+        rot_t = d.xmat[bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
+        corners = self.local_corners[ks] @ rot_t + d.xpos[bodies][:, None, :]
         cam_pos, cam_mat = d.cam_xpos[self.cam], d.cam_xmat[self.cam].reshape(3, 3)
         boxes = np.full((len(self.names), 4), np.nan)
         boxes[ks] = project_boxes(corners, cam_pos, cam_mat, robot.CAMERA_FOVY, size)
-        in_view = ks[np.isfinite(boxes[ks, 0])]
-        if len(in_view):
-            boxes[in_view[~self._unoccluded(in_view, cam_pos)]] = np.nan
+        for k in ks[np.isfinite(boxes[ks, 0])].tolist():
+            if not self._in_sight(k, cam_pos):
+                boxes[k] = np.nan
         return boxes
 
-    def _unoccluded(self, ks: np.ndarray, cam_pos: np.ndarray) -> np.ndarray:
-        """For each object in ``ks``: does a ray from the camera to a point inside it meet it first?
+    def _in_sight(self, k: int, cam_pos: np.ndarray) -> bool:
+        """Does a ray from the camera to one of object ``k``'s geom centres meet ``k`` first?
 
-        Much cheaper than a segmentation render; the points are its geoms' centres.
+        Much cheaper than a segmentation render. One ray at a time, stopping at the first that
+        sees the object: a visible object usually costs one ray (1 us), where mj_multiRay's
+        set-up alone costs 15 us on this model.
         """
-        d = self.data
-        wanted = np.zeros(len(self.names), bool)
-        wanted[ks] = True
-        pick = wanted[self.ray_owner]
-        owner, local = self.ray_owner[pick], self.ray_local[pick]
-        bodies = self.obj_body[owner]
-        points = np.einsum("pij,pj->pi", d.xmat[bodies].reshape(-1, 3, 3), local) + d.xpos[bodies]
-        n = len(owner)
-        hit, dist = self._ray_geom[:n], self._ray_dist[:n]
-        mujoco.mj_multiRay(self.model, d, cam_pos, (points - cam_pos).ravel(), None, True, -1,
-                           hit, dist, None, n, 10.0)
-        own = (hit >= 0) & (self.obj_of_geom[np.maximum(hit, 0)] == owner)
-        return np.bincount(owner[own], minlength=len(self.names))[ks] > 0
+        d, b = self.data, self.obj_body[k]
+        points = self.ray_points[k] @ d.xmat[b].reshape(3, 3).T + d.xpos[b]
+        hit = self._ray_geom
+        for point in points - cam_pos:
+            mujoco.mj_ray(self.model, d, cam_pos, point, None, True, -1, hit)
+            if hit[0] >= 0 and self.obj_of_geom[hit[0]] == k:
+                return True
+        return False
 
     def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
         size = self.cfg.image_size
@@ -325,11 +316,7 @@ class ReachGraspEnv(gym.Env):
 
     def _observe(self) -> tuple[dict, dict]:
         cfg, d = self.cfg, self.data
-        if cfg.camera:
-            self._rgb.update_scene(d, camera=self.cam)
-            self._rgb.render(out=self._rgb_hwc)
-        obs: dict = {"rgb": self._channels_first(self._rgb_hwc) if cfg.camera
-                     else np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)}
+        obs: dict = {"rgb": None}
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
         fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
         finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
@@ -350,37 +337,36 @@ class ReachGraspEnv(gym.Env):
             obs["goal_mask"] = self._goal_mask(goal_box)
 
         contacts = self.pad_contacts()
-        visible = [k for k in range(len(self.names)) if np.isfinite(boxes[k, 0])]
+        visible = np.flatnonzero(np.isfinite(boxes[:, 0]))
+        goal_centre = self.object_centre(goal_k)
         info = {
             "success": bool(contacts.all()),
             "touched": bool(contacts.any()),
             "goal": self.goal,
-            "prompt": cfg.prompt_for(self.goal),
+            "prompt": self.prompts[goal_k],
             "objects": list(self.on_table),
             "n_objects": len(self.on_table),
-            "distance": float(np.linalg.norm(self.object_centre(goal_k) - d.site_xpos[self.pinch])),
+            "distance": math.dist(goal_centre.tolist(), d.site_xpos[self.pinch].tolist()),
             "seed": self.episode_seed,
             "goal_box": goal_box,
             "gt_boxes": boxes[visible].astype(np.float32).reshape(-1, 4),
-            "gt_labels": [cfg.prompt_for(self.names[k]) for k in visible],
-            "gt_names": [self.names[k] for k in visible],
+            "gt_labels": [self.prompts[k] for k in visible.tolist()],
+            "gt_names": [self.names[k] for k in visible.tolist()],
             "mask_age": self._mask_age if cfg.mask_source == "external" else 0,
             "step": self.steps,
             # What the arm's forward kinematics gives a real robot: the wrist camera's position and
             # rotation (row-major, camera axes as columns; it looks down its -z), for mask_tracking='pose'.
             "camera_pose": np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]]),
         }
+        # The render comes last: it evicts the caches, and everything above reads what mj_step
+        # just wrote (about 0.1 ms a step less than rendering first, at 224 on this machine).
+        if cfg.camera:
+            obs["rgb"] = self._rgb.render_planes(d, self.cam)
+        else:
+            obs["rgb"] = np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)
         if cfg.detector_frame:
             info["detector_frame"] = self.render_detector_frame()
         return obs, info
-
-    @staticmethod
-    def _channels_first(hwc: np.ndarray) -> np.ndarray:
-        """A new (3, H, W) copy of an (H, W, 3) frame: OpenCV's split into the new array's
-        planes costs a tenth of numpy's strided transpose copy (5 against 44 us at 224)."""
-        chw = np.empty((3, *hwc.shape[:2]), np.uint8)
-        cv2.split(hwc, [chw[0], chw[1], chw[2]])
-        return chw
 
     # --- end-effector control -------------------------------------------------------------------
     def _ik_velocity(self, pinch_velocity: np.ndarray) -> np.ndarray:
@@ -388,12 +374,19 @@ class ReachGraspEnv(gym.Env):
         m, d, dt = self.model, self.data, self.cfg.control_period_s
         p = d.site_xpos[self.pinch]
         wanted = np.minimum(np.maximum(p + pinch_velocity * dt, EE_BOX[0]), EE_BOX[1])
-        rot = d.site_xmat[self.pinch].reshape(3, 3)
-        # Half the sum of cross(tool axis, wanted axis) over the three axes: the rotation error.
-        rot_err = 0.5 * np.einsum("ijk,nj,nk->i", LEVI_CIVITA, rot.T, DOWN.T)
-        err = np.concatenate([(wanted - p) / dt, 2.0 * rot_err / max(dt, 1e-6) * 0.2])
+        # The rotation error, half the sum over the axes n of cross(tool axis n, wanted axis n),
+        # is half the skew part of rot @ DOWN.T: (M[1,2] - M[2,1], M[2,0] - M[0,2], M[0,1] - M[1,0]).
+        skew = d.site_xmat[self.pinch].reshape(3, 3) @ DOWN.T
+        skew = skew - skew.T
+        err = np.empty(6)
+        err[:3] = (wanted - p) / dt
+        err[3:] = skew[(1, 2, 0), (2, 0, 1)] * (0.2 / max(dt, 1e-6))
         full = self._jacobian
         mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
         jac = full[:, self.arm_dof]
-        qdot = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING_6, err)
-        return qdot / max(1.0, float(np.max(np.abs(qdot) / robot.VMAX)))  # within vmax, same direction
+        # Damped least squares through MuJoCo's Cholesky: a fifth of np.linalg.solve's cost at 6x6.
+        normal = jac @ jac.T + DAMPING_6
+        mujoco.mju_cholFactor(normal, 0.0)
+        mujoco.mju_cholSolve(self._ik_solution, normal, err)
+        qdot = jac.T @ self._ik_solution
+        return qdot / max(1.0, float((np.abs(qdot) * INVERSE_VMAX).max()))  # within vmax, same direction

@@ -93,8 +93,7 @@ def render_goal_image(env, name: str) -> np.ndarray:
     cam.lookat[:] = centre
     extent = float(np.ptp(env.local_corners[k], axis=0).max())
     cam.distance, cam.azimuth, cam.elevation = 0.1 + 1.8 * extent, -120.0, -35.0  # object fills the view
-    env._rgb.update_scene(d, camera=cam)
-    image = env._rgb.render().transpose(2, 0, 1).copy()
+    image = env._rgb.render_planes(d, cam)
     d.qpos[:], d.qvel[:] = saved
     mujoco.mj_forward(env.model, d)
     return image

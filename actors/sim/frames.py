@@ -1,0 +1,87 @@
+"""Offscreen frames of the scene, straight into the numpy layout the caller wants.
+
+``mujoco.Renderer`` costs about 0.1 ms a frame at 224 px beyond MuJoCo's own render and
+read-back on this machine: it copies the render flags, switches the GL context, builds a
+camera, and flips the rows with an overlapping numpy assignment (a temporary copy and a
+copy back). An env renders every step, so ``OffscreenCamera`` does only MuJoCo's work
+and one OpenCV flip into the layout asked for: (H, W, 3) for a detector or a human,
+(3, H, W) planes for the policy. The pixels are the same as ``mujoco.Renderer``'s.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # noqa: E402
+
+from protocol.config_loading import ConfigError  # noqa: E402
+
+
+class OffscreenCamera:
+    """Renders ``model`` at ``height`` x ``width`` from a model camera (by id) or a free ``MjvCamera``."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000):
+        offscreen = model.vis.global_
+        if width > offscreen.offwidth or height > offscreen.offheight:
+            raise ConfigError(
+                f"a {width}x{height} frame is larger than the model's offscreen buffer "
+                f"({offscreen.offwidth}x{offscreen.offheight}); raise <visual><global offwidth=... "
+                "offheight=.../></visual> in the scene, or ask for a smaller frame")
+        if mujoco.GLContext is None:
+            raise ConfigError(f"MUJOCO_GL = {os.environ.get('MUJOCO_GL')!r} gives MuJoCo no OpenGL context; "
+                              "use MUJOCO_GL=egl (headless) or glfw (with a display)")
+        self.height, self.width = height, width
+        self._model = model
+        self._gl = mujoco.GLContext(width, height)
+        self._gl.make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._fixed: dict[int, mujoco.MjvCamera] = {}
+        self._bottom_up = np.empty((height, width, 3), np.uint8)  # OpenGL's rows run bottom to top
+        self._upright = np.empty((height, width, 3), np.uint8)
+
+    def render(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
+        """A new (H, W, 3) RGB uint8 frame."""
+        return cv2.flip(self.render_raw(data, camera), 0)
+
+    def render_planes(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
+        """A new (3, H, W) uint8 frame, one plane per colour (what the policy's encoder takes)."""
+        cv2.flip(self.render_raw(data, camera), 0, self._upright)
+        planes = np.empty((3, self.height, self.width), np.uint8)
+        cv2.split(self._upright, [planes[0], planes[1], planes[2]])
+        return planes
+
+    def close(self) -> None:
+        if self._gl is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._gl.free()
+            self._gl = None
+
+    def render_raw(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
+        """MuJoCo's work and nothing else: the frame as OpenGL reads it, bottom row first, in a
+        buffer that the next call overwrites (what a benchmark's floor is measured with)."""
+        if self._gl is None:
+            raise RuntimeError("this OffscreenCamera is closed")
+        if not isinstance(camera, mujoco.MjvCamera):
+            camera = self._fixed.get(camera) or self._fixed.setdefault(camera, fixed_camera(camera))
+        mujoco.mjv_updateScene(self._model, data, self._option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
+                               self._scene)
+        self._gl.make_current()  # 4 us; another renderer in this process may have switched it
+        mujoco.mjr_render(self._rect, self._scene, self._context)
+        mujoco.mjr_readPixels(self._bottom_up, None, self._rect, self._context)
+        return self._bottom_up
+
+
+def fixed_camera(camera_id: int) -> mujoco.MjvCamera:
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+    camera.fixedcamid = camera_id
+    return camera

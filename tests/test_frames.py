@@ -1,0 +1,60 @@
+"""OffscreenCamera: the env's renders, pixel for pixel what mujoco.Renderer gives, in either layout."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from actors.sim import ReachGraspEnv  # noqa: E402
+from actors.sim.frames import OffscreenCamera  # noqa: E402
+from protocol.config_loading import ConfigError  # noqa: E402
+
+
+def test_frames_match_mujoco_renderer_in_both_layouts():
+    env = ReachGraspEnv(image_size=48, detector_size=96, n_objects=3)
+    env.reset(seed=7)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    reference = mujoco.Renderer(env.model, 40, 64)
+    camera = OffscreenCamera(env.model, 40, 64)  # not square: rows and columns must not swap
+    reference.update_scene(env.data, camera=env.cam)
+    expected = reference.render()
+    assert expected.std() > 0, "the frame shows something"
+    np.testing.assert_array_equal(camera.render(env.data, env.cam), expected)
+    np.testing.assert_array_equal(camera.render_planes(env.data, env.cam), expected.transpose(2, 0, 1))
+    np.testing.assert_array_equal(camera.render_raw(env.data, env.cam), expected[::-1])
+
+    free = mujoco.MjvCamera()
+    mujoco.mjv_defaultFreeCamera(env.model, free)
+    reference.update_scene(env.data, camera=free)
+    np.testing.assert_array_equal(camera.render(env.data, free), reference.render())
+    reference.close()
+    camera.close()
+    env.close()
+
+
+def test_each_frame_is_a_new_array():
+    env = ReachGraspEnv(image_size=32, detector_size=64)
+    obs, _ = env.reset(seed=0)
+    first = obs["rgb"].copy()
+    for _ in range(3):
+        env.step(np.ones(env.action_space.shape))
+    np.testing.assert_array_equal(obs["rgb"], first)  # later renders did not write into it
+    env.close()
+
+
+def test_too_large_a_frame_and_a_closed_camera_say_what_to_do():
+    env = ReachGraspEnv(image_size=32, detector_size=64, camera=False)
+    width = env.model.vis.global_.offwidth
+    with pytest.raises(ConfigError, match="offscreen buffer.*offwidth"):
+        OffscreenCamera(env.model, 32, width + 1)
+    camera = OffscreenCamera(env.model, 32, 32)
+    camera.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        camera.render(env.data, env.cam)
+    env.close()
