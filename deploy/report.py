@@ -17,6 +17,10 @@ by hand, by goal conditioning read from their config; seeds are the runs of a gr
   out of distribution with 1, 2, 3 objects), ours as mean +- standard error over seeds of
   each seed's evaluation success rate, with the paper's numbers beside them; and the
   detector's box outcomes for the detector-mask evaluations. ``report.json`` has it all.
+- ``--with-raw``: each run's small raw files (config, ``metrics.csv``, the runner's marks,
+  every evaluation's ``result.json`` and settings) go to ``OUT/runs/<run>/``, so a report
+  that is committed carries what it was made from, and ``gcrl report OUT/runs`` makes it
+  again. Checkpoints, logs and MCAP archives stay behind.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +44,11 @@ ROW_NAMES = {"onehot": "one-hot vector", "image": "goal image", "gt_mask": "GT m
 CURVES = [("return", "episode return", ["recent_episode_return", "episode_return"]),
           ("length", "episode length (steps)", ["recent_episode_length", "episode_length"]),
           ("success", "success rate, single pad (both pads dashed)", ["recent_touched_rate", "touched_rate"])]
+
+
+# What a run directory holds that the report is made from (small text files).
+RAW_FILES = ("config.toml", "metrics.csv", "experiment_run.json", "harness_run.json")
+RAW_EVAL_FILES = ("result.json", "eval_config.json")
 
 
 # --- reading runs -----------------------------------------------------------------------
@@ -348,10 +358,35 @@ def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str,
 
 
 # --- the report ---------------------------------------------------------------------------
-def make_report(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
+def copy_raw_files(run_dirs: list[Path], out: Path) -> list[Path]:
+    """Copy each run's RAW_FILES and evaluations' RAW_EVAL_FILES to ``out/<run name>/``."""
+    names = [p.name for p in run_dirs]
+    clashes = sorted({n for n in names if names.count(n) > 1})
+    if clashes:
+        raise ValueError(f"runs named {clashes} come from more than one directory; --with-raw keeps runs by "
+                         "name, so report those directories separately")
+    copied = []
+    for run_dir in run_dirs:
+        if (out / run_dir.name).resolve() == run_dir.resolve():
+            continue  # reporting from the raw copy itself
+        sources = [run_dir / name for name in RAW_FILES]
+        sources += [e / name for e in sorted(run_dir.glob("eval/*")) for name in RAW_EVAL_FILES]
+        for source in sources:
+            if source.is_file():
+                target = out / run_dir.name / source.relative_to(run_dir)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                copied.append(target)
+    return copied
+
+
+def make_report(paths: list[str | Path], out: str | Path, with_raw: bool = False) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [load_run(p) for p in find_runs(paths)]
+    run_dirs = find_runs(paths)
+    if with_raw:
+        copy_raw_files(run_dirs, out / "runs")
+    runs = [load_run(p) for p in run_dirs]
     groups = groups_of(runs)
     curves = plot_curves(groups, out)
     t1, rows1 = table1(groups)
@@ -427,9 +462,11 @@ def _plain(x: Any) -> Any:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", help="run directories, or directories holding them")
     parser.add_argument("--out", default="report", help="output directory (default ./report)")
+    parser.add_argument("--with-raw", action="store_true",
+                        help="also copy each run's config, metrics.csv and evaluation results to OUT/runs/<run>/")
 
 
 def run(args: argparse.Namespace) -> int:
-    make_report(args.runs, args.out)
+    make_report(args.runs, args.out, with_raw=args.with_raw)
     print(f"report: {Path(args.out) / 'README.md'} (plots curves.png, return.png, length.png, success.png)")
     return 0

@@ -169,6 +169,28 @@ def test_report_tables_and_curves_from_synthetic_runs(tmp_path):
         assert (tmp_path / "out" / png).stat().st_size > 10_000
 
 
+def test_report_with_raw_files_can_be_made_again_from_them(tmp_path):
+    t1 = [{"objects": "train", "n": 3, "mask": "gt", "touched": 0.5, "success": 0.25},
+          {"objects": "ood", "n": 3, "mask": "gt", "touched": 0.4, "success": 0.2}]
+    for seed in (0, 1):
+        write_run(tmp_path / "runs", f"gt-s{seed}", "mask", seed, [2048, 4096], [1.0 + seed, 2.0], t1)
+        (tmp_path / "runs" / f"gt-s{seed}" / "checkpoint.pt").write_bytes(b"large")
+    first = make_report([tmp_path / "runs"], tmp_path / "out", with_raw=True)
+    raw = tmp_path / "out" / "runs"
+    assert sorted(p.name for p in raw.iterdir()) == ["gt-s0", "gt-s1"]
+    assert (raw / "gt-s0" / "metrics.csv").read_text() == (tmp_path / "runs" / "gt-s0" / "metrics.csv").read_text()
+    assert len(list(raw.glob("*/eval/*/result.json"))) == 4
+    assert not list(raw.glob("*/checkpoint.pt")), "only the small raw files travel"
+    again = make_report([raw], tmp_path / "again")
+    assert again["table1"] == first["table1"] and again["curves"] == first["curves"]
+    make_report([raw], tmp_path / "out", with_raw=True)  # from the copy into itself: nothing to copy
+
+    (tmp_path / "other" / "gt-s0").mkdir(parents=True)
+    (tmp_path / "other" / "gt-s0" / "config.toml").write_text("")
+    with pytest.raises(ValueError, match="more than one directory"):
+        make_report([tmp_path / "runs", tmp_path / "other"], tmp_path / "clash", with_raw=True)
+
+
 # --- the real thing: a tiny grid, resumed, and evaluations of its checkpoints -----------
 TINY = """
 [run]
