@@ -3,8 +3,9 @@
 The main thread's parts are the env's step (physics, render, GT boxes), the policy's
 forward, the masks (exchange with the detector service, tracking), sending chunks
 (encoding and the Zenoh put) and archiving (what the step costs the main thread; the
-writer's own thread counts with the others). The other threads are Zenoh's and the
-archive writer's together. ``benchmarks/system_throughput.py`` prints the split.
+writer's own thread counts with the others). The other threads are Zenoh's, the archive
+writer's and the software renderer's (llvmpipe rasterises on worker threads: about 0.1 ms
+a step at 64 px) together. ``benchmarks/system_throughput.py`` prints the split.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@
    isolates what the system's plumbing costs the actors. For the collect-only runs the
    actors' CPU per env step is printed split as their stats report it
    (``actors/cpu_breakdown.py``: env, policy, masks, send, archive, the loop's rest, and
-   the other threads: Zenoh's and the archive writer's).
+   the other threads: Zenoh's, the archive writer's and the renderer's); and every process's CPU
+   per env step (/proc), beside a bare loop's: where the cores go.
 2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
    against ``block``, and against stable-baselines3 PPO driving the same env whose every
    step calls the same detector service synchronously.
@@ -51,12 +52,30 @@ BASE = [
 CPU_PARTS = ("env", "policy", "masks", "send", "archive", "main_rest", "other_threads")  # actors.cpu_breakdown
 
 
+def role_cpu_seconds(run_dir: str) -> dict[str, float]:
+    """CPU seconds so far (all threads) of each process the launcher runs, by role name, and its own."""
+    import json
+
+    from soak import read_proc
+
+    try:
+        table = json.loads((Path(run_dir) / "processes.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
+    measured = {name: read_proc(pid) for name, pid in pids.items() if pid}
+    return {name: m["cpu_s"] for name, m in measured.items() if m is not None}
+
+
 def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
-                cpu_us_per_step: dict[str, float] | None = None) -> float:
+                cpu_us_per_step: dict[str, float] | None = None,
+                role_cpu_us_per_step: dict[str, float] | None = None) -> float:
     """Launch the system, wait until every actor collects, then count steps for ``seconds``.
 
     ``cpu_us_per_step`` (when given) is filled with the actors' CPU per env step in the
-    window, split as their stats report it (``actors/cpu_breakdown.py``)."""
+    window, split as their stats report it (``actors/cpu_breakdown.py``);
+    ``role_cpu_us_per_step`` with every process's CPU per env step (actors summed), read
+    from /proc: where the machine's cores went."""
     from deploy.live_view import RunMonitor
     from protocol.config import ZenohConfig
     from protocol.session import open_session
@@ -84,13 +103,19 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
             keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
             return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
 
-        before = totals()
+        before, roles_before = totals(), role_cpu_seconds(run_dir)
         start = time.monotonic()
         time.sleep(seconds)
-        after = totals()
+        after, roles_after = totals(), role_cpu_seconds(run_dir)
         steps = after["steps"] - before["steps"]
         if cpu_us_per_step is not None and steps > 0:
             cpu_us_per_step.update({part: (after[part] - before[part]) / steps * 1e6 for part in CPU_PARTS})
+        if role_cpu_us_per_step is not None and steps > 0:
+            used: dict[str, float] = {}
+            for name in roles_before.keys() & roles_after.keys():  # a process restarted in the window is left out
+                role = "actors" if name.startswith("actor") else name.rstrip("0123456789") or name
+                used[role] = used.get(role, 0.0) + roles_after[name] - roles_before[name]
+            role_cpu_us_per_step.update({role: cpu / steps * 1e6 for role, cpu in used.items()})
         return steps / (time.monotonic() - start)
     finally:
         monitor.close()
@@ -116,26 +141,27 @@ def _bare_loop(seconds: float, seed: int, queue: mp.Queue) -> None:
     env = ReachGraspEnv(cfg.env)
     policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), LearnerConfig(hidden=256))
     obs, _ = env.reset(seed=seed)
-    steps, start = 0, time.monotonic()
+    steps, start, cpu = 0, time.monotonic(), time.process_time()
     while time.monotonic() - start < seconds:
         action, _, _ = policy.act({k: v[None] for k, v in obs.items()})
         obs, _, terminated, truncated, _ = env.step(np.clip(action[0], -1, 1))
         steps += 1
         if terminated or truncated:
             obs, _ = env.reset()
-    queue.put(steps / (time.monotonic() - start))
+    queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / max(steps, 1)))
 
 
-def bare_rate(n: int, seconds: float) -> float:
+def bare_rate(n: int, seconds: float) -> tuple[float, float]:
+    """(steps/s of ``n`` bare loops together, their mean CPU us per step: all threads, the renderer's too)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
     procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue)) for i in range(n)]
     for p in procs:
         p.start()
-    rates = [queue.get(timeout=seconds + 120) for _ in procs]
+    results = [queue.get(timeout=seconds + 120) for _ in procs]
     for p in procs:
         p.join()
-    return float(sum(rates))
+    return float(sum(r[0] for r in results)), float(np.mean([r[1] for r in results])) * 1e6
 
 
 def _detector_process(config_data: dict) -> None:
@@ -235,17 +261,22 @@ def main() -> None:
     counts = [int(c) for c in args.counts.split(",")]
     fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor}
     splits: dict[int, dict[str, float]] = {}
+    role_splits: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")
     print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
-        bare = bare_rate(n, args.seconds)
+        bare, bare_cpu_us = bare_rate(n, args.seconds)
         system = [f"actors.count={n}", f"actors.envs_per_actor={args.envs_per_actor}", "actors.mask_sync='latest'",
                   "detector.backend='oracle'"]
         trained = system_rate(system, args.seconds)
         split: dict[str, float] = {}
-        collect = system_rate(system + ["learner.epochs=0"], args.seconds, cpu_us_per_step=split)
-        splits[n] = split
+        roles: dict[str, float] = {}
+        collect = system_rate(system + ["learner.epochs=0"], args.seconds, cpu_us_per_step=split,
+                              role_cpu_us_per_step=roles)
+        splits[n], role_splits[n] = split, {"bare loop": bare_cpu_us, **roles}
         fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
+        fig.update({f"collect_only_role_cpu_us_per_step_{role}_{n}": us for role, us in roles.items()})
+        fig[f"bare_cpu_us_per_step_{n}"] = bare_cpu_us
         fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,
                     f"system_over_bare_{n}": trained / bare, f"collect_only_steps_per_s_{n}": collect,
                     f"collect_only_over_bare_{n}": collect / bare})
@@ -254,6 +285,12 @@ def main() -> None:
     print(f"{'actors':>6} " + " ".join(f"{part:>13}" for part in CPU_PARTS))
     for n, split in splits.items():
         print(f"{n:>6} " + " ".join(f"{split.get(part, float('nan')):13.0f}" for part in CPU_PARTS))
+    print("\nCPU per env step by process, collect-only (us, all threads; a bare loop's beside them)")
+    role_names = ["bare loop", "actors", "detector", "learner", "launcher"]
+    print(f"{'actors':>6} " + " ".join(f"{role:>10}" for role in role_names) + f" {'system':>10}")
+    for n, roles in role_splits.items():
+        total = sum(us for role, us in roles.items() if role != "bare loop")
+        print(f"{n:>6} " + " ".join(f"{roles.get(role, float('nan')):10.0f}" for role in role_names) + f" {total:10.0f}")
 
     if args.skip_slow_detector:
         print("\n(the 100 ms detector comparison skipped)")
