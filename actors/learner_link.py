@@ -44,6 +44,7 @@ from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
 from protocol.role import should_log
+from protocol.session import get as session_get
 from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.actor")
@@ -189,8 +190,8 @@ class LearnerLink:
         if not (since_last >= self.check_every_s or (overdue and since_last >= ACK_GRACE_S)):
             return
         self._last_check = now
-        self.session.get(keys.newer_weights(self.run_id, self.learner_id, self.version),
-                         handler=self._on_newer, timeout=max(1.0, self.check_every_s))
+        session_get(self.session, keys.newer_weights(self.run_id, self.learner_id, self.version), self._on_newer,
+                    timeout=max(1.0, self.check_every_s))
 
     def swap_weights(self) -> bool:
         """Load the newest published weights into the policy, if any; True when it changed."""

@@ -33,6 +33,7 @@ from protocol import keys
 from protocol.codec import ProtocolError
 from protocol.masks import boxes_to_mask, scale_boxes
 from protocol.messages import MaskReply, MaskRequest
+from protocol.session import get as session_get
 
 # A request with no answer this long after its timeout is expired here, in case Zenoh
 # never calls back (it always should: a silent queryable gives a timeout error reply).
@@ -71,7 +72,6 @@ class MaskClient:
 
     def request(self, env_id: int, request: MaskRequest) -> None:
         """Send ``request`` for ``env_id`` and return at once (its reply comes via poll/wait)."""
-        import zenoh
 
         payload = request.encode(self.frame_encoding)
         entry = _InFlight(env_id, request.request_id, request.actor_id, time.monotonic())
@@ -81,11 +81,9 @@ class MaskClient:
             entry.replica = self._pick_replica()
             self._in_flight[request.request_id] = entry
             self.counts["sent"] += 1
-        handler = zenoh.handlers.Callback(
-            lambda reply: self._on_reply(entry, reply), lambda: self._on_done(entry)
-        )
         key = keys.mask_requests(self.run_id, entry.replica) if entry.replica else self.key
-        self.session.get(key, handler, payload=payload, timeout=self.timeout_s)
+        session_get(self.session, key, lambda reply: self._on_reply(entry, reply), lambda: self._on_done(entry),
+                    payload=payload, timeout=self.timeout_s)
 
     def _pick_replica(self) -> str:
         """With the lock held: the live replica with the fewest of our requests in flight ('' when none is known)."""

@@ -35,6 +35,7 @@ from protocol.exit_status import EXIT_CONFIG
 from protocol.messages import MaskReply, MaskRequest
 from protocol.metric_names import Detector as D
 from protocol.role import RoleHarness, setup_logging
+from protocol.session import declare_queryable
 
 log = logging.getLogger("gcrl.detector")
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)  # histogram bucket b holds sizes in [b, next b)
@@ -177,9 +178,7 @@ class DetectorService:
         for thread in self.threads:
             thread.start()
         # The callback must not call Zenoh: it only hands the query to the intake thread.
-        self.queryable = self.session.declare_queryable(
-            self.key, lambda query: self.inbox.put((query, time.monotonic()))
-        )
+        self.queryable = declare_queryable(self.session, self.key, lambda query: self.inbox.put((query, time.monotonic())))
 
     def stop(self, timeout_s: float = 5.0) -> None:
         if self.queryable is not None:

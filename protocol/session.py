@@ -111,3 +111,26 @@ def subscribe(session: Any, key_expr: str, on_sample: Any) -> Any:
     import zenoh
 
     return session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
+
+
+def get(session: Any, key_expr: str, on_reply: Any, on_done: Any = None, **options: Any) -> None:
+    """``session.get`` whose ``on_reply`` (each reply) and ``on_done`` (once, at the end) run on
+    Zenoh's own threads.
+
+    zenoh-python gives a plain callback handler a new Python thread of its own, and a ``get``
+    makes a new handler each time: a thread started and ended per query. For an actor asking
+    a mask every step that was 0.4 ms of CPU a query (0.6 against 0.2 ms for both ends on
+    loopback) and a millisecond of latency. The callbacks must only record, as
+    :func:`subscribe`'s. ``options`` go to ``session.get`` (payload, timeout, ...).
+    """
+    import zenoh
+
+    session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done, indirect=False), **options)
+
+
+def declare_queryable(session: Any, key_expr: str, on_query: Any, **options: Any) -> Any:
+    """A queryable whose ``on_query`` runs on Zenoh's receive thread (record-only, as above),
+    not on a Python thread behind an unbounded queue."""
+    import zenoh
+
+    return session.declare_queryable(key_expr, zenoh.handlers.Callback(on_query, indirect=False), **options)
