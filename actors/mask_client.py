@@ -1,7 +1,8 @@
 """The actors' side of the detector service: ask for masks without ever blocking.
 
 ``request`` encodes the frame and starts a Zenoh ``get`` whose callbacks drop the reply
-into a thread-safe inbox; ``poll`` collects whatever has finished, as
+into a thread-safe inbox (``request_many``: several envs' requests in one ``get``, each
+still answered on its own); ``poll`` collects whatever has finished, as
 ``(env_id, reply)`` pairs; ``wait`` is for the
 'block' mask mode and always returns by its timeout. Every request ends in exactly one
 :class:`MaskReply`: the service's answer, or one made here when none came
@@ -24,13 +25,13 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from protocol import keys
-from protocol.codec import ProtocolError
+from protocol.codec import ProtocolError, frame_batch, is_batch, split_batch
 from protocol.masks import boxes_to_mask, scale_boxes
 from protocol.messages import MaskReply, MaskRequest
 from protocol.session import get as session_get
@@ -72,27 +73,42 @@ class MaskClient:
 
     def request(self, env_id: int, request: MaskRequest) -> None:
         """Send ``request`` for ``env_id`` and return at once (its reply comes via poll/wait)."""
+        self.request_many([(env_id, request)])
 
-        payload = request.encode(self.frame_encoding)
-        entry = _InFlight(env_id, request.request_id, request.actor_id, time.monotonic())
+    def request_many(self, requests: list[tuple[int, MaskRequest]]) -> None:
+        """Send several envs' ``(env_id, request)`` in one query and return at once.
+
+        One Zenoh round trip instead of one per env (``protocol.codec.frame_batch``); every
+        request still ends in exactly one reply of its own, via poll/wait.
+        """
+        if not requests:
+            return
+        payloads = [request.encode(self.frame_encoding) for _, request in requests]
+        now = time.monotonic()
+        entries = [_InFlight(env_id, request.request_id, request.actor_id, now) for env_id, request in requests]
         with self._lock:
-            if request.request_id in self._in_flight:
-                raise ValueError(f"request_id {request.request_id} is already in flight; use a new id per request")
-            entry.replica = self._pick_replica()
-            self._in_flight[request.request_id] = entry
-            self.counts["sent"] += 1
-        key = keys.mask_requests(self.run_id, entry.replica) if entry.replica else self.key
-        session_get(self.session, key, lambda reply: self._on_reply(entry, reply), lambda: self._on_done(entry),
+            ids = [e.request_id for e in entries]
+            taken = sorted({i for i in ids if i in self._in_flight or ids.count(i) > 1})
+            if taken:
+                raise ValueError(f"request_id {taken} is already in flight; use a new id per request")
+            replica = self._pick_replica(len(entries))
+            for entry in entries:
+                entry.replica = replica
+                self._in_flight[entry.request_id] = entry
+            self.counts["sent"] += len(entries)
+        key = keys.mask_requests(self.run_id, replica) if replica else self.key
+        payload = payloads[0] if len(payloads) == 1 else frame_batch(payloads)
+        session_get(self.session, key, lambda reply: self._on_reply(entries, reply), lambda: self._on_done(entries),
                     payload=payload, timeout=self.timeout_s)
 
-    def _pick_replica(self) -> str:
+    def _pick_replica(self, requests: int) -> str:
         """With the lock held: the live replica with the fewest of our requests in flight ('' when none is known)."""
         if not self._replicas:
             return ""
         names = sorted(self._replicas)
         self._turn += 1
         name = min(names, key=lambda n: (self._replicas[n], (names.index(n) - self._turn) % len(names)))
-        self._replicas[name] += 1
+        self._replicas[name] += requests
         return name
 
     @property
@@ -154,20 +170,23 @@ class MaskClient:
             else:
                 self._replicas.pop(name, None)
 
-    def _on_reply(self, entry: _InFlight, reply: Any) -> None:
+    def _on_reply(self, entries: list[_InFlight], reply: Any) -> None:
         if reply.ok is not None:
             try:
-                message = _answer_to(entry, MaskReply.decode(reply.ok.payload.to_bytes()))
+                messages = _answers_to(entries, reply.ok.payload.to_bytes())
             except ProtocolError as exc:
-                message = self._made_up(entry, "bad_reply", f"the detector's reply does not decode: {exc}")
+                messages = [self._made_up(e, "bad_reply", f"the detector's reply does not decode: {exc}")
+                            for e in entries]
         else:
             text = _err_text(reply.err)
             kind = "timeout" if "timeout" in text.lower() else "zenoh"
-            message = self._made_up(entry, kind, f"no answer in {self.timeout_s:.2f} s ({text})")
-        self._deliver(entry, message)
+            messages = [self._made_up(e, kind, f"no answer in {self.timeout_s:.2f} s ({text})") for e in entries]
+        for entry, message in zip(entries, messages):
+            self._deliver(entry, message)
 
-    def _on_done(self, entry: _InFlight) -> None:
-        self._deliver(entry, self._made_up(entry, "no_service", f"no detector answers on {self.key}"))
+    def _on_done(self, entries: list[_InFlight]) -> None:
+        for entry in entries:  # those answered already are passed over
+            self._deliver(entry, self._made_up(entry, "no_service", f"no detector answers on {self.key}"))
 
     def _made_up(self, entry: _InFlight, kind: str, text: str) -> MaskReply:
         return MaskReply(request_id=entry.request_id, ok=False, env_id=entry.env_id,
@@ -202,6 +221,23 @@ class MaskClient:
         # Called with the lock held: one request fewer in flight to its replica (if it is still live).
         if entry.replica in self._replicas:
             self._replicas[entry.replica] = max(0, self._replicas[entry.replica] - 1)
+
+
+def _answers_to(entries: list[_InFlight], payload: bytes) -> list[MaskReply]:
+    """The service's reply to a query of ``entries``: a batch of one answer each, in order, or
+    one reply (the answer to a lone request, or a refusal of the whole query). ProtocolError
+    when it is neither."""
+    if is_batch(payload):
+        replies = [MaskReply.decode(part) for part in split_batch(payload)]
+        if len(replies) != len(entries):
+            raise ProtocolError(f"{len(replies)} answers to a query of {len(entries)} requests")
+        return [_answer_to(e, r) for e, r in zip(entries, replies)]
+    reply = MaskReply.decode(payload)
+    if len(entries) == 1:
+        return [_answer_to(entries[0], reply)]
+    if reply.ok:
+        raise ProtocolError(f"one mask for a query of {len(entries)} requests")
+    return [_answer_to(e, replace(reply)) for e in entries]  # one refusal for them all
 
 
 def _answer_to(entry: _InFlight, message: MaskReply) -> MaskReply:

@@ -1,8 +1,8 @@
 """When an actor's envs ask the detector for masks, and when they wait (``actors.mask_sync``).
 
-Every step, first each env with nothing in flight sends its newest frame, all of them
-before anyone waits, so the requests of one actor's envs reach the service together and
-share a batch. Then:
+Every step, first each env with nothing in flight sends its newest frame, all of them in
+one query before anyone waits, so the requests of one actor's envs reach the service
+together and share a batch (and one Zenoh round trip). Then:
 
 * ``latest`` never waits: the policy acts on the newest mask that has arrived;
 * ``block`` waits for every env's mask of this very frame (the paper's synchronous
@@ -41,12 +41,18 @@ class MaskTiming:
 
     def ask(self, env_id: int, env: Any, obs: dict, info: dict, episode: int, step: int) -> None:
         """Send this env's frame of ``step``, unless a request is in flight or this frame went already."""
-        if self.masks.envs[env_id].pending is not None or self.sent_step[env_id] == step:
+        self.ask_many([(env_id, env, obs, info, episode, step)])
+
+    def ask_many(self, asks: list[tuple[int, Any, dict, dict, int, int]]) -> None:
+        """``ask`` for each ``(env_id, env, obs, info, episode, step)``, the frames that go in one query."""
+        due = [a for a in asks if self.masks.envs[a[0]].pending is None and self.sent_step[a[0]] != a[5]]
+        if not due:
             return
-        self.masks.send(env_id, env, obs, info, episode, step)
-        self.sent_step[env_id] = step
-        if self.tracking is not None:
-            self.tracking.sent(env_id, step, obs["rgb"], info.get("camera_pose"))
+        self.masks.send_many(due)
+        for env_id, _, obs, info, _, step in due:
+            self.sent_step[env_id] = step
+            if self.tracking is not None:
+                self.tracking.sent(env_id, step, obs["rgb"], info.get("camera_pose"))
 
     def wait(self, env_id: int, tracker: Any) -> bool:
         """Wait for this env's request in flight. -> True when a new mask came (False: refused or timed out)."""
@@ -67,8 +73,7 @@ class MaskTiming:
         self.masks.poll(trackers)
 
         def ask_all(ids: list[int]) -> None:
-            for i in ids:
-                self.ask(i, envs[i], current[i][0], current[i][1], episodes[i], steps[i])
+            self.ask_many([(i, envs[i], current[i][0], current[i][1], episodes[i], steps[i]) for i in ids])
 
         everyone = list(range(len(envs)))
         ask_all(everyone)  # all requests out before anyone waits: they share a batch

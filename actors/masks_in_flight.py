@@ -89,6 +89,15 @@ class MaskExchange:
         return env.render_detector_frame()
 
     def send(self, env_id: int, env: Any, obs: dict[str, np.ndarray], info: dict, episode: int, step: int) -> None:
+        self.send_many([(env_id, env, obs, info, episode, step)])
+
+    def send_many(self, asks: list[tuple[int, Any, dict[str, np.ndarray], dict, int, int]]) -> None:
+        """Send each ``(env_id, env, obs, info, episode, step)``'s frame, all in one query."""
+        self.client.request_many([(ask[0], self._request(*ask)) for ask in asks])
+
+    def _request(self, env_id: int, env: Any, obs: dict[str, np.ndarray], info: dict, episode: int,
+                 step: int) -> MaskRequest:
+        """The request for this env's frame, remembered as its pending one."""
         scale = (self.config.env.detector_size, self.config.env.detector_size)
         target = (self.frame_size, self.frame_size)
         gt_boxes = scale_boxes(np.asarray(info["gt_boxes"], np.float32).reshape(-1, 4), scale, target)
@@ -101,15 +110,14 @@ class MaskExchange:
             else:
                 others.append(box)
         self.next_request_id += 1
-        request = MaskRequest(
+        self.envs[env_id].pending = PendingRequest(
+            self.next_request_id, episode, step, time.monotonic(), goal_box, others
+        )
+        return MaskRequest(
             run_id=self.config.run.id, actor_id=self.actor_id, env_id=env_id,
             request_id=self.next_request_id, prompt=info["prompt"], frame=self._frame(env, obs),
             policy_size=self.config.env.image_size, sent_unix_s=time.time(), step=step,
             n_objects=int(info["n_objects"]), gt_boxes=gt_boxes, gt_labels=labels,
-        )
-        self.client.request(env_id, request)
-        self.envs[env_id].pending = PendingRequest(
-            self.next_request_id, episode, step, time.monotonic(), goal_box, others
         )
 
     def _accept(self, env_id: int, reply: MaskReply, tracker: Any) -> None:

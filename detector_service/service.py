@@ -10,6 +10,11 @@ Three threads, none of which answers inside a Zenoh callback:
   ``batcher.py``), refuses requests older than ``deadline_ms`` ('deadline'), runs one
   backend call and answers every query with a :class:`MaskReply`.
 
+A query carries one encoded :class:`MaskRequest`, or several (``protocol.codec.frame_batch``:
+an actor's requests for all its envs in one query). A batch gets one reply, a batch of the
+:class:`MaskReply` of each of its requests in order, once every one of them is answered or
+refused (:class:`QueryAnswer`); a batch that does not decode gets a single refusal.
+
 The main thread publishes :class:`Stats` every ``stats_interval_s`` (and logs them) until
 SIGINT / SIGTERM or a ``Control(command="stop")`` on the run's control key.
 """
@@ -21,6 +26,7 @@ import os
 import queue
 import threading
 import time
+import typing
 from collections import Counter
 from typing import Any
 
@@ -28,7 +34,7 @@ import numpy as np
 
 from detector_service.backends import Refusal
 from protocol import keys
-from protocol.codec import ProtocolError
+from protocol.codec import ProtocolError, frame_batch, is_batch, split_batch
 from protocol.config import SystemConfig
 from protocol.config_loading import ConfigError, add_config_arguments, config_from_args
 from protocol.exit_status import EXIT_CONFIG
@@ -151,6 +157,29 @@ def describe(figures: dict[str, float]) -> str:
     )
 
 
+class QueryAnswer:
+    """The one reply a query gets: the answers to its requests (one, or a batch), sent when the
+    last of them is in. Requests of one query may be answered by different threads (a refusal
+    at intake, a batch, the shutdown), hence the lock."""
+
+    def __init__(self, query: Any, size: int, batched: bool) -> None:
+        self.query, self.batched = query, batched
+        self.replies: list[bytes | None] = [None] * size
+        self.missing = size
+        self._lock = threading.Lock()
+
+    def fill(self, index: int, reply: bytes) -> bytes | None:
+        """Record request ``index``'s encoded reply. -> the query's payload once it is complete."""
+        with self._lock:
+            if self.replies[index] is None:
+                self.replies[index] = reply
+                self.missing -= 1
+            if self.missing:
+                return None
+        replies = typing.cast(list[bytes], self.replies)
+        return frame_batch(replies) if self.batched else replies[0]
+
+
 class DetectorService:
     """The queryable, the intake thread and the batch worker; ``stop()`` ends all three."""
 
@@ -195,7 +224,7 @@ class DetectorService:
             except queue.Empty:
                 break
             if entry is not None:
-                self._refuse(entry[0], None, "shutdown", "the detector service is stopping")
+                self._refuse_query(entry[0], "shutdown", "the detector service is stopping")
 
     def _intake_loop(self) -> None:
         while True:
@@ -207,25 +236,31 @@ class DetectorService:
                 payload = query.payload
                 if payload is None:
                     raise ProtocolError("the query carries no payload; send an encoded MaskRequest")
-                request = MaskRequest.decode(payload.to_bytes())
+                data = payload.to_bytes()
+                batched = is_batch(data)
+                requests = [MaskRequest.decode(part) for part in split_batch(data)] if batched else \
+                    [MaskRequest.decode(data)]
             except ProtocolError as exc:
-                self._refuse(query, None, "bad_request", f"malformed MaskRequest: {exc}")
+                self._refuse_query(query, "bad_request", f"malformed MaskRequest: {exc}")
                 continue
-            if not self.batcher.put((query, request), arrived, source=(request.actor_id, request.env_id)):
-                self._refuse(
-                    query, request, "overloaded",
-                    f"the detector queue is full ({self.batcher.capacity} requests); retry later",
-                )
+            answer = QueryAnswer(query, len(requests), batched)
+            for index, request in enumerate(requests):
+                slot = (answer, index)
+                if not self.batcher.put((slot, request), arrived, source=(request.actor_id, request.env_id)):
+                    self._refuse(
+                        slot, request, "overloaded",
+                        f"the detector queue is full ({self.batcher.capacity} requests); retry later",
+                    )
 
     def _batch_loop(self) -> None:
         while not self.batcher.closed:
             batch = self.batcher.take(timeout_s=0.25)
             now = time.monotonic()
             for pending in batch.expired:
-                query, request = pending.item
+                slot, request = pending.item
                 waited = (now - pending.arrived_s) * 1000
                 self._refuse(
-                    query, request, "deadline",
+                    slot, request, "deadline",
                     f"request waited {waited:.0f} ms in the queue, past detector.deadline_ms",
                 )
             if batch.ready:
@@ -268,16 +303,28 @@ class DetectorService:
             latencies.append((time.monotonic() - pending.arrived_s) * 1000)
         self.stats.batch(len(requests), latencies)
 
-    def _refuse(self, query: Any, request: MaskRequest | None, kind: str, text: str) -> None:
+    def _refuse(self, slot: tuple[QueryAnswer, int], request: MaskRequest, kind: str, text: str) -> None:
         self.stats.error(kind)
         reply = MaskReply(
-            request_id=request.request_id if request else -1, ok=False,
-            env_id=request.env_id if request else -1, actor_id=request.actor_id if request else -1,
+            request_id=request.request_id, ok=False, env_id=request.env_id, actor_id=request.actor_id,
             error_kind=kind, error=text, backend=self.backend.name,
         )
-        self._answer(query, reply.encode())
+        self._answer(slot, reply.encode())
 
-    def _answer(self, query: Any, payload: bytes) -> None:
+    def _refuse_query(self, query: Any, kind: str, text: str) -> None:
+        """One refusal for a whole query whose requests could not be read (-1 ids: the client knows its own)."""
+        self.stats.error(kind)
+        reply = MaskReply(request_id=-1, ok=False, env_id=-1, actor_id=-1, error_kind=kind, error=text,
+                          backend=self.backend.name)
+        self._send(query, reply.encode())
+
+    def _answer(self, slot: tuple[QueryAnswer, int], reply: bytes) -> None:
+        answer, index = slot
+        payload = answer.fill(index, reply)
+        if payload is not None:
+            self._send(answer.query, payload)
+
+    def _send(self, query: Any, payload: bytes) -> None:
         try:
             query.reply(query.key_expr, payload)
         except Exception as exc:  # the querier may have timed out and gone away

@@ -143,6 +143,51 @@ def _to_json(value: Any) -> Any:
     return value
 
 
+# Several encoded messages of one kind in one payload (an actor's mask requests for all its
+# envs, and the service's answers to them): one Zenoh query instead of one per env.
+#   b"GCRB" | u8 wire version | u32 count | u32 length x count | the encoded messages
+BATCH_MAGIC = b"GCRB"
+MAX_BATCH = 4096
+_BATCH_PREFIX = struct.Struct("<4sBI")
+
+
+def frame_batch(encoded: list[bytes]) -> bytes:
+    """One payload holding already encoded messages, in order (see ``split_batch``)."""
+    if not 0 < len(encoded) <= MAX_BATCH:
+        raise ValueError(f"a batch holds 1 to {MAX_BATCH} messages, not {len(encoded)}")
+    lengths = struct.pack(f"<{len(encoded)}I", *(len(e) for e in encoded))
+    return b"".join([_BATCH_PREFIX.pack(BATCH_MAGIC, WIRE_VERSION, len(encoded)), lengths, *encoded])
+
+
+def is_batch(payload: bytes | bytearray | memoryview) -> bool:
+    return bytes(payload[:4]) == BATCH_MAGIC
+
+
+def split_batch(payload: bytes | bytearray | memoryview) -> list[memoryview]:
+    """The encoded messages of a ``frame_batch`` payload (decode each); ProtocolError if malformed."""
+    view = memoryview(payload)
+    if len(view) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"batch of {len(view)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
+    if len(view) < _BATCH_PREFIX.size:
+        raise ProtocolError(f"batch of {len(view)} bytes is shorter than its {_BATCH_PREFIX.size}-byte prefix")
+    magic, wire, count = _BATCH_PREFIX.unpack_from(view, 0)
+    if magic != BATCH_MAGIC:
+        raise ProtocolError(f"not a gcrl batch (magic {bytes(magic)!r}, expected {BATCH_MAGIC!r})")
+    if wire != WIRE_VERSION:
+        raise ProtocolError(f"batch wire version {wire} is not supported (this build speaks {WIRE_VERSION})")
+    if not 0 < count <= MAX_BATCH or _BATCH_PREFIX.size + 4 * count > len(view):
+        raise ProtocolError(f"batch claims {count} messages; a batch holds 1 to {MAX_BATCH} and its lengths")
+    lengths = struct.unpack_from(f"<{count}I", view, _BATCH_PREFIX.size)
+    start = _BATCH_PREFIX.size + 4 * count
+    if start + sum(lengths) != len(view):
+        raise ProtocolError(f"batch lengths add up to {sum(lengths)} bytes, the payload has {len(view) - start}")
+    parts = []
+    for length in lengths:
+        parts.append(view[start:start + length])
+        start += length
+    return parts
+
+
 def decode(payload: bytes | bytearray | memoryview) -> Message:
     """Decode any registered message; raise ProtocolError on anything malformed."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):

@@ -17,6 +17,7 @@ from actors.mask_client import MaskClient, reply_to_mask, wait_for_service
 from detector_service import service
 from detector_service.backends.noisy_oracle import NoisyOracleBackend
 from protocol import keys
+from protocol.codec import frame_batch, split_batch
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig
 from protocol.masks import boxes_to_mask
 from protocol.messages import Control, MaskReply, MaskRequest, Stats
@@ -91,6 +92,46 @@ def test_oracle_round_trip_gives_the_goal_box_and_its_mask():
         client.request(3, unseen)
         reply = client.wait(3, 5.0)
         assert reply.ok and reply.chosen == [] and reply_to_mask(reply, 100).sum() == 0
+
+
+def test_an_actors_requests_for_all_its_envs_go_in_one_query_and_each_gets_its_answer():
+    config = make_config(backend="oracle")
+    with serving(config) as session:
+        # the wire: one query, one reply holding every request's answer in order
+        batch = [request(config, 20 + env, env_id=env, prompt=prompt) for env, prompt in enumerate(["apple", "cup", "donut"])]
+        replies = [r for r in session.get(keys.mask_requests(config.run.id), timeout=5.0,
+                                          payload=frame_batch([r.encode() for r in batch]))]
+        assert len(replies) == 1 and replies[0].ok is not None
+        answers = [MaskReply.decode(p) for p in split_batch(replies[0].ok.payload.to_bytes())]
+        assert [(a.request_id, a.env_id) for a in answers] == [(20, 0), (21, 1), (22, 2)]
+        np.testing.assert_array_equal(answers[0].chosen_boxes(), GOAL[None])
+        np.testing.assert_array_equal(answers[1].chosen_boxes(), OTHERS[:1])
+        assert answers[2].ok and answers[2].chosen == []  # the donut is not in view
+        # a batch that does not decode: one refusal, which the client gives every request
+        broken = ask(session, config, frame_batch([batch[0].encode(), b"GCRL-not-a-message"]))
+        assert not broken.ok and broken.error_kind == "bad_request"
+
+        client = MaskClient(session, config.run.id, timeout_s=5.0)
+        client.request_many([(env, request(config, 30 + env, env_id=env)) for env in range(4)])
+        for env in range(4):
+            reply = client.wait(env, 5.0)
+            assert reply is not None and reply.ok and (reply.request_id, reply.env_id) == (30 + env, env)
+        assert client.stats()["mask_sent"] == client.stats()["mask_ok"] == 4
+        with pytest.raises(ValueError, match="already in flight"):
+            client.request_many([(0, request(config, 40)), (1, request(config, 40, env_id=1))])
+
+
+def test_a_refused_batch_refuses_each_of_its_requests_once():
+    config = make_config(backend="oracle")
+    with serving(config) as session:
+        client = MaskClient(session, config.run.id, timeout_s=5.0)
+        batch = [request(config, 50 + env, env_id=env) for env in range(3)]
+        batch[1].prompt = " "  # fails MaskRequest.validate: the whole query does not decode
+        client.request_many([(env, r) for env, r in enumerate(batch)])
+        replies = [client.wait(env, 5.0) for env in range(3)]
+        assert all(r is not None and not r.ok and r.error_kind == "bad_request" for r in replies)
+        assert [(r.request_id, r.env_id) for r in replies] == [(50, 0), (51, 1), (52, 2)]
+        assert client.stats()["mask_bad_request"] == 3 and client.poll() == []
 
 
 def test_noisy_oracle_jitters_confuses_and_costs_time():

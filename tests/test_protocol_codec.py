@@ -337,3 +337,30 @@ def test_keys_start_with_the_run_id():
     for bad in ("", "a/b", "a*", "x y", "$r"):
         with pytest.raises(ConfigError):
             keys.mask_requests(bad)
+
+
+# --- batches: several messages in one payload (an actor's mask requests for all its envs) ---
+def test_a_batch_keeps_its_messages_in_order():
+    requests = [MaskRequest(run_id="r", actor_id=1, env_id=i, request_id=10 + i, prompt="apple",
+                            frame=np.full((4, 5, 3), i, np.uint8)) for i in range(3)]
+    payload = codec.frame_batch([r.encode() for r in requests])
+    assert codec.is_batch(payload) and not codec.is_batch(requests[0].encode())
+    decoded = [MaskRequest.decode(part) for part in codec.split_batch(payload)]
+    assert [(r.env_id, r.request_id, int(r.frame[0, 0, 0])) for r in decoded] == [(0, 10, 0), (1, 11, 1), (2, 12, 2)]
+    with pytest.raises(ValueError, match="1 to"):
+        codec.frame_batch([])
+
+
+@fuzz
+@given(st.binary(max_size=512), st.data())
+def test_a_malformed_batch_is_a_protocol_error(data, draw):
+    payload = bytearray(codec.frame_batch([ENCODED[0][2], ENCODED[1][2]]))
+    for _ in range(draw.draw(st.integers(1, 6))):
+        bit = draw.draw(st.integers(0, len(payload) * 8 - 1))
+        payload[bit // 8] ^= 1 << (bit % 8)
+    for candidate in (bytes(payload), b"GCRB" + data, bytes(payload[:draw.draw(st.integers(0, len(payload) - 1))])):
+        try:
+            for part in codec.split_batch(candidate):
+                decode(part)
+        except ProtocolError:
+            pass
