@@ -561,6 +561,12 @@ def markdown(result: dict[str, Any]) -> str:
                         f["survived"]] for f in result["faults"]])
     lines += ["## Counts", ""]
     lines += md_table(["count", "value"], [[k, v] for k, v in s.items()])
+    if s.get("chunks_waiting_at_stop", 0) < 0:
+        lines += ["", "`chunks_waiting_at_stop` is accepted minus used and dropped, with `chunks_accepted` from each "
+                  "learner's last Stats (every second): a SIGKILLed learner's last second is missing from it, while "
+                  "the chunks it took in then are resent to its successor and counted as used there. So the count "
+                  "goes below zero by about a second of chunks per learner kill; `chunks_lost` (the actors' side) "
+                  "is exact (docs/faults.md)."]
     return "\n".join(lines)
 
 
