@@ -96,8 +96,14 @@ def system_vs_bare(f: dict) -> str:
     counts = (1, 2, 4)
     collect = ", ".join(f"{f[f'collect_only_over_bare_{n}']:.2f}" for n in counts)
     trained = ", ".join(f"{f[f'system_over_bare_{n}']:.2f}" for n in counts)
-    return (f"collect-only (learner decodes, acks, no gradient steps): {collect} of bare;"
+    text = (f"collect-only (learner decodes, acks, no gradient steps): {collect} of bare;"
             f" training: {trained}")
+    if "collect_only_role_cpu_us_per_step_actors_4" in f:  # where the cores went, at 4 actors
+        roles = ", ".join(f"{role} {f[f'collect_only_role_cpu_us_per_step_{role}_4'] / 1e3:.2f}"
+                          for role in ("actors", "detector", "learner", "launcher")
+                          if f"collect_only_role_cpu_us_per_step_{role}_4" in f)
+        text += f"; CPU ms per env step at 4 actors: {roles}, a bare loop {f['bare_cpu_us_per_step_4'] / 1e3:.2f}"
+    return text
 
 
 def soak(f: dict) -> str:
