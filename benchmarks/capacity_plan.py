@@ -3,7 +3,8 @@
 Reads, from ``results/benchmarks/``:
 
 - ``learner_intake_48.json`` (``benchmarks/learner_intake.py``): the env steps/s one learner
-  takes in and trains on, 48 px, as offered load grows;
+  takes in and trains on, 48 px, as offered load grows (and ``learner_intake_224.json``,
+  224 px, where it has been measured);
 - ``detector_service.json`` (``benchmarks/detector_service.py``): one detector service's
   requests/s as clients grow, for its cost model (a fixed cost per call plus a cost per image);
 - ``router_throughput.json`` (``benchmarks/router_throughput.py``): one Zenoh router's
@@ -79,7 +80,13 @@ def plan(results: Path) -> dict[str, Any]:
                  "detectors_224": math.ceil(n / per["actors_per_detector_one_mask_a_step_224"]),
                  "routers_224": math.ceil(n / per["actors_per_router_224"]),
                  "network_mb_per_s_224": n * actor_mb_224} for n in ACTOR_COUNTS}
-    return {"measured": {"actor_steps_per_s_48": actor_48, "actor_steps_per_s_224": actor_224,
+    measured_224: dict[str, float] = {}
+    if (results / "learner_intake_224.json").exists():
+        intake_224 = load(results, "learner_intake_224")["figures"]
+        measured_224 = {"learner_intake_steps_per_s_224": intake_224["intake_limit_steps_per_s"],
+                        "learner_trained_steps_per_s_224": max(r["trained_steps_per_s"] for r in intake_224["rates"])}
+        per["actors_per_learner_224"] = measured_224["learner_trained_steps_per_s_224"] / actor_224
+    return {"measured": {**measured_224, "actor_steps_per_s_48": actor_48, "actor_steps_per_s_224": actor_224,
                          "learner_intake_steps_per_s_48": learner_48, "learner_trained_steps_per_s_48": trained_48,
                          "detector_requests_per_s": detector_rps, "detector_full_batch_cost_ms":
                          detector["full_batch_cost_ms"], "detector_max_batch": detector["max_batch"],
@@ -94,6 +101,10 @@ def markdown(p: dict[str, Any]) -> str:
              f"| learner, 48 px: env steps/s taken in (trained) | {m['learner_intake_steps_per_s_48']:.0f} "
              f"({m['learner_trained_steps_per_s_48']:.0f}) | {per['actors_per_learner_48']:.1f} actors of "
              f"{m['actor_steps_per_s_48']:.0f} steps/s (one actor, one env, 64 px, collect-only) |",
+             *([f"| learner, 224 px: env steps/s taken in (trained) | {m['learner_intake_steps_per_s_224']:.0f} "
+                f"({m['learner_trained_steps_per_s_224']:.0f}) | {per['actors_per_learner_224']:.2f} actors of "
+                f"{m['actor_steps_per_s_224']:.0f} steps/s (the 224 px env alone; what it trains on sets the pace) |"]
+               if "learner_intake_steps_per_s_224" in m else []),
              f"| detector, {m['detector_full_batch_cost_ms']:.0f} ms a batch of {m['detector_max_batch']:.0f}: "
              f"requests/s | {m['detector_requests_per_s']:.0f} | {per['actors_per_detector_one_mask_a_step_48']:.1f} "
              f"actors at 48 px, {per['actors_per_detector_one_mask_a_step_224']:.1f} at 224 px (one mask a step; "
@@ -131,9 +142,15 @@ def draw(results: Path, out: Path) -> None:
     offered = [r["offered_steps_per_s"] for r in intake]
     axes[0].plot(offered, [r["accepted_steps_per_s"] for r in intake], "o-", label="taken in")
     axes[0].plot(offered, [r["trained_steps_per_s"] for r in intake], "s-", label="trained on")
+    if (results / "learner_intake_224.json").exists():
+        intake_224 = load(results, "learner_intake_224")["figures"]["rates"]
+        offered_224 = [r["offered_steps_per_s"] for r in intake_224]
+        axes[0].plot(offered_224, [r["accepted_steps_per_s"] for r in intake_224], "o--", label="taken in, 224 px")
+        axes[0].plot(offered_224, [r["trained_steps_per_s"] for r in intake_224], "s--", label="trained on, 224 px")
+        offered = sorted(set(offered) | set(offered_224))
     axes[0].plot(offered, offered, ":", color="grey", label="offered")
     axes[0].set(xscale="log", yscale="log", xlabel="offered env steps/s", ylabel="env steps/s",
-                title="one learner, 48 px")
+                title="one learner (48 px; dashed 224 px)")
     clients = sorted(int(k.split("_")[1]) for k in detector if k.startswith("gathered_") and k.endswith("_clients_rps"))
     for mode in ("unbatched", "batched", "gathered"):
         axes[1].plot(clients, [detector[f"{mode}_{n}_clients_rps"] for n in clients], "o-", label=mode)
