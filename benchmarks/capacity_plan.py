@@ -83,8 +83,13 @@ def plan(results: Path) -> dict[str, Any]:
     measured_224: dict[str, float] = {}
     if (results / "learner_intake_224.json").exists():
         intake_224 = load(results, "learner_intake_224")["figures"]
+        # One update at 224 px on a CPU outlasts a window: what it trains is the learner's own
+        # account of its updates (their median env steps/s), where the run logged any.
+        updates = [u["learn_steps_per_s"] for u in intake_224.get("learner_updates", []) if "learn_steps_per_s" in u]
+        trained_224 = sorted(updates)[len(updates) // 2] if updates else \
+            max(r["trained_steps_per_s"] for r in intake_224["rates"])
         measured_224 = {"learner_intake_steps_per_s_224": intake_224["intake_limit_steps_per_s"],
-                        "learner_trained_steps_per_s_224": max(r["trained_steps_per_s"] for r in intake_224["rates"])}
+                        "learner_trained_steps_per_s_224": trained_224}
         per["actors_per_learner_224"] = measured_224["learner_trained_steps_per_s_224"] / actor_224
     return {"measured": {**measured_224, "actor_steps_per_s_48": actor_48, "actor_steps_per_s_224": actor_224,
                          "learner_intake_steps_per_s_48": learner_48, "learner_trained_steps_per_s_48": trained_48,

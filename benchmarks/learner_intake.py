@@ -623,6 +623,9 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         rows.append(row)
     acked_total = sum(len(e["acks"]) for e in events.values())
     return {
+        # The learner's own account of each update (its metrics.csv): at 224 px on a CPU one
+        # update takes longer than a window, so the windows alone would show no training.
+        "learner_updates": learner_updates(Path(run_dir) / "metrics.csv"),
         "settings": settings, "rates": rows, **knee(rows, tolerance),
         "total_chunks_sent": float(sent_chunks), "total_steps_sent": float(sent_steps),
         "total_chunks_accepted": float(final.get(M.CHUNKS_RECEIVED, 0.0)),
@@ -634,6 +637,16 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         "drained": drained, "lost_chunks": float(max(0.0, sent_chunks - final.get(M.CHUNKS_RECEIVED, 0.0))),
         "updates": float(final.get(M.UPDATE, 0.0)),
     }
+
+
+def learner_updates(metrics_csv: Path) -> list[dict[str, float]]:
+    """Each update the learner logged: its env steps, seconds, and env steps/s trained."""
+    from protocol.metrics_csv import read_metrics
+
+    if not metrics_csv.is_file():
+        return []
+    keys = ("update", "env_steps", "update_s", "learn_steps_per_s")
+    return [{k: float(row[k]) for k in keys if k in row} for row in read_metrics(metrics_csv)]
 
 
 def _resolved_device(name: str) -> str:
@@ -697,6 +710,12 @@ def table(figures: dict[str, Any]) -> str:
     limit = figures["intake_limit_steps_per_s"]
     lines.append(f"knee: {'none up to the highest rate' if knee_at is None else f'{knee_at:.0f} steps/s offered'}"
                  f" ({figures['knee_reason']}); intake limit (most accepted): {num(limit, '.0f')} steps/s")
+    updates = figures.get("learner_updates", [])
+    if updates:
+        lines.append(f"the learner's updates: {len(updates)}, "
+                     + ", ".join(f"{u.get('update_s', float('nan')):.1f} s" for u in updates[:8])
+                     + f"; {np.median([u.get('learn_steps_per_s', float('nan')) for u in updates]):.0f} env steps/s"
+                     " trained in each (median)")
     lines.append(f"drain: {figures['total_chunks_sent']:.0f} chunks sent, {figures['total_chunks_accepted']:.0f} "
                  f"taken in, {figures['total_chunks_acked']:.0f} acknowledged"
                  f"{'' if figures['drained'] else ' (NOT drained)'}; load average {os.getloadavg()[0]:.1f}")
