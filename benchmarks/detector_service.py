@@ -27,11 +27,11 @@
 ``speedup_16_clients`` (batched) and ``gathered_speedup_16_clients``.
 
 Notes.
-* Measured here (2 CPU cores, load average 1.2; ``results/benchmarks/detector_service.json``),
-  16 clients: batched 4.71x, gathered 5.17x the unbatched throughput, p99 90 and 82 ms
-  against the 109 ms target; a lone client 26 ms p50 gathered (it is the only client
-  expected, so nothing waits) against 30 ms batched. Two replicas, 32 clients: 1.44x one
-  (415 vs 288 req/s, p99 92 vs 124 ms); the clients' own CPU is what limits it here. Without gathering, closed-loop
+* Measured here (2 CPU cores; ``results/benchmarks/detector_service.json``, 2026-12-16 22:32),
+  16 clients: batched 4.80x, gathered 5.42x the unbatched throughput, p99 82 and 74 ms
+  against the 109 ms target; the service saturates at about 285 req/s (its 52 ms batch of
+  16) from 32 clients on. Two replicas, 32 clients: 1.47x one (415 vs 283 req/s, p99 86 vs
+  131 ms); the clients' own CPU is what limits it here. Without gathering, closed-loop
   clients split into two groups that alternate for good (a batch of about 13 and one of
   3, each paying the 20 ms call): their requests come back spread over more than 5 ms.
   Gathering keeps full batches of 16 (fewer backend calls, which matters on a GPU).

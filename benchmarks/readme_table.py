@@ -81,8 +81,10 @@ def archive(f: dict) -> str:
 
 def ppo(f: dict) -> str:
     threads = f"{f['torch_threads']} torch thread" + ("s" if f["torch_threads"] != 1 else "")
+    medians = (f"; of the medians {f['ratio_ours_over_sb3_median']:.2f}x and {f['ratio_ours_bf16_over_sb3_median']:.2f}x"
+               if "ratio_ours_over_sb3_median" in f else "")
     return (f"{f['ratio_ours_over_sb3']:.2f}x SB3's samples/s in float32, {f['ratio_ours_bf16_over_sb3']:.2f}x"
-            f" in bfloat16 (fastest of {f['repeats']} alternating runs; {f['device']}, {threads})")
+            f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}; {f['device']}, {threads})")
 
 
 def slow_detector(f: dict) -> str:
