@@ -171,9 +171,10 @@ class QueryAnswer:
     def fill(self, index: int, reply: bytes) -> bytes | None:
         """Record request ``index``'s encoded reply. -> the query's payload once it is complete."""
         with self._lock:
-            if self.replies[index] is None:
-                self.replies[index] = reply
-                self.missing -= 1
+            if self.replies[index] is not None:
+                return None  # answered already: the query's one reply is sent once
+            self.replies[index] = reply
+            self.missing -= 1
             if self.missing:
                 return None
         replies = typing.cast(list[bytes], self.replies)
