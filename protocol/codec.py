@@ -33,6 +33,13 @@ MAX_HEADER_BYTES = 4 * 1024 * 1024
 MAX_ARRAY_DIMS = 6
 ALLOWED_DTYPES = ("uint8", "int8", "int16", "int32", "int64", "float16", "float32", "float64", "bool")
 ImageEncoding = Literal["raw", "png", "jpeg"]
+# numpy works dtype.name out in Python (1.8 us a call, three times a message each way).
+_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+_DTYPE_NAMES = {dtype: name for name, dtype in _DTYPES.items()}
+
+
+def _dtype_name(dtype: np.dtype) -> str:
+    return _DTYPE_NAMES.get(dtype) or dtype.name
 
 
 class ProtocolError(ValueError):
@@ -110,11 +117,11 @@ def encode(message: Message, image_encoding: str = "raw") -> bytes:
             data = value.tobytes()
         else:  # arrays are RGB, cv2 writes BGR: flip so the PNG / JPEG itself is true RGB
             data = encode_image(swap_rgb_bgr(value), enc)
-        arrays[name] = [value.dtype.name, list(value.shape), enc, offset, len(data)]
+        arrays[name] = [_dtype_name(value.dtype), list(value.shape), enc, offset, len(data)]
         blobs.append(data)
         offset += len(data)
 
-    for f in dataclasses.fields(message):  # type: ignore[arg-type]
+    for f in _layout(type(message)).fields:  # type: ignore[arg-type]
         value = getattr(message, f.name)
         if "array" in f.metadata:
             # The field's dtype, so a float64 box list from numpy still decodes.
@@ -132,6 +139,8 @@ def encode(message: Message, image_encoding: str = "raw") -> bytes:
 
 
 def _to_json(value: Any) -> Any:
+    if value is None or isinstance(value, (str, int, float)):  # most values: nothing to convert
+        return value.item() if isinstance(value, np.generic) else value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _to_json(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, (list, tuple)):
@@ -256,10 +265,10 @@ def _decode_array(cls: type, name: Any, desc: Any, body: memoryview) -> np.ndarr
     for s in shape:
         count *= s
     if enc == "raw":
-        expected = count * np.dtype(dtype).itemsize
+        expected = count * _DTYPES[dtype].itemsize
         if expected != nbytes:
             raise ProtocolError(f"{where}: shape {shape} of {dtype} needs {expected} bytes, payload has {nbytes}")
-        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+        return np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape).copy()
     if enc in ("png", "jpeg"):
         if dtype != "uint8" or len(shape) not in (2, 3) or count > 64 * 1024 * 1024:
             raise ProtocolError(f"{where}: {enc} is only for uint8 images, not {dtype} {shape}")
@@ -281,7 +290,6 @@ _SCALARS: dict[Any, tuple[type, ...]] = {int: (int,), float: (int, float), str: 
 
 
 def _check(value: Any, tp: Any, where: str) -> Any:
-    origin = get_origin(tp)
     if tp is Any:
         return value
     if tp in _SCALARS:
@@ -300,6 +308,7 @@ def _check(value: Any, tp: Any, where: str) -> Any:
             except OverflowError:
                 raise ProtocolError(f"{where} = {value} is too large for a float") from None
         return value
+    origin = get_origin(tp)
     if origin is Literal:
         if value not in get_args(tp):
             raise ProtocolError(f"{where} = {value!r} is not one of {get_args(tp)}")
@@ -341,14 +350,33 @@ def _check(value: Any, tp: Any, where: str) -> Any:
     raise ProtocolError(f"{where}: unsupported field type {tp!r}")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """What decoding needs to know of a message class, worked out once: ``dataclasses.fields``
+    costs about 5 us a call, and decoding asked for it five times a message."""
+
+    fields: tuple[dataclasses.Field, ...]
+    names: frozenset[str]
+    hints: dict[str, Any]
+    dict_fields: dict[str, dataclasses.Field]
+    binary_fields: frozenset[str]
+
+
+@functools.cache
+def _layout(cls: type) -> _Layout:
+    fields = dataclasses.fields(cls)
+    hints = _hints(cls)
+    return _Layout(
+        fields=fields, names=frozenset(f.name for f in fields), hints=hints,
+        dict_fields={f.name: f for f in fields if "arrays" in f.metadata},
+        binary_fields=frozenset(f.name for f in fields if "array" in f.metadata or hints[f.name] is bytes),
+    )
+
+
 def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> M:
-    hints = _hints(cls)  # type: ignore[arg-type]
+    layout = _layout(cls)  # type: ignore[arg-type]
+    hints, dict_fields, binary_fields = layout.hints, layout.dict_fields, layout.binary_fields
     kwargs: dict[str, Any] = {}
-    dict_fields = {f.name: f for f in dataclasses.fields(cls) if "arrays" in f.metadata}  # type: ignore[arg-type]
-    binary_fields = {
-        f.name for f in dataclasses.fields(cls)  # type: ignore[arg-type]
-        if "array" in f.metadata or hints[f.name] is bytes
-    }
     misplaced = set(scalars) & (binary_fields | set(dict_fields))
     if misplaced:
         raise ProtocolError(f"{cls.__name__}: {sorted(misplaced)} must travel as arrays, not header values")
@@ -356,21 +384,21 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
         base, _, key = str(name).partition("/")
         if base in dict_fields and key:
             dtype = dict_fields[base].metadata["arrays"]
-            if dtype is not None and arr.dtype.name != dtype:
+            if dtype is not None and _dtype_name(arr.dtype) != dtype:
                 raise ProtocolError(f"{cls.__name__}.{name}: dtype {arr.dtype.name} must be {dtype}")
             kwargs.setdefault(base, {})[key] = arr
         elif name in binary_fields and name not in scalars:
             kwargs[name] = arr
         else:
             raise ProtocolError(f"{cls.__name__}: {name!r} travels as an array but is not an array field")
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+    for f in layout.fields:
         where = f"{cls.__name__}.{f.name}"
         if "array" in f.metadata:
             spec: ArraySpec = f.metadata["array"]
             if f.name not in kwargs:
                 raise ProtocolError(f"{where} is missing")
             arr = kwargs[f.name]
-            if arr.dtype.name != spec.dtype:
+            if _dtype_name(arr.dtype) != spec.dtype:
                 raise ProtocolError(f"{where}: dtype {arr.dtype.name} must be {spec.dtype}")
             if arr.ndim != len(spec.shape) or any(s != -1 and s != a for s, a in zip(spec.shape, arr.shape)):
                 raise ProtocolError(f"{where}: shape {arr.shape} does not match {spec.shape}")
@@ -386,8 +414,7 @@ def _build_message(cls: type[M], scalars: dict[str, Any], arrays: dict[str, np.n
             kwargs[f.name] = _check(scalars[f.name], hints[f.name], where)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ProtocolError(f"{where} is missing")
-    unknown = set(kwargs) - {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown |= set(scalars) - {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = (set(kwargs) | set(scalars)) - layout.names
     if unknown:
         raise ProtocolError(f"{cls.__name__} has unknown fields {sorted(unknown)}")
     try:
