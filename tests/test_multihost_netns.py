@@ -189,7 +189,12 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
             wait_for(lambda: received(1) >= restored_from + 3, 40, "actor1's chunks to flow again after restore")
         except AssertionError:
             pytest.fail(f"actor1 did not come back (received {received(1)}, was {restored_from}):\n{dump()}")
-        assert received(0) > during[0]
+        # actor0 goes on too; on a loaded machine it may be paused at its in-flight bound while the
+        # learner trains on actor1's resent chunks, so wait for it rather than look once.
+        try:
+            wait_for(lambda: received(0) > during[0], 40, "actor0's chunks to go on after the restore")
+        except AssertionError:
+            pytest.fail(f"actor0 stopped after the restore (received {received(0)}, was {during[0]}):\n{dump()}")
         # What actor1 sent into the cut link is held until the learner has trained on it and
         # resent after the restore: none is given up (the one way a chunk could be lost).
         assert "chunks_held" in probe.latest["actor1"]["figures"], "actor1 publishes no chunk-holding figures"
