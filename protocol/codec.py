@@ -142,7 +142,7 @@ def _to_json(value: Any) -> Any:
     if value is None or isinstance(value, (str, int, float)):  # most values: nothing to convert
         return value.item() if isinstance(value, np.generic) else value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _to_json(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {f.name: _to_json(getattr(value, f.name)) for f in _layout(type(value)).fields}
     if isinstance(value, (list, tuple)):
         return [_to_json(v) for v in value]
     if isinstance(value, dict):
@@ -337,12 +337,12 @@ def _check(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ProtocolError(f"{where} must be an object, got {type(value).__name__}")
-        hints = _hints(tp)  # type: ignore[arg-type]
-        names = {f.name for f in dataclasses.fields(tp)}
-        extra = set(value) - names
+        layout = _layout(tp)  # type: ignore[arg-type]
+        hints = layout.hints
+        extra = set(value) - layout.names
         if extra:
             raise ProtocolError(f"{where} has unknown fields {sorted(extra)}")
-        missing = [f.name for f in dataclasses.fields(tp) if f.name not in value
+        missing = [f.name for f in layout.fields if f.name not in value
                    and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
         if missing:
             raise ProtocolError(f"{where} is missing fields {missing}")
@@ -352,8 +352,9 @@ def _check(value: Any, tp: Any, where: str) -> Any:
 
 @dataclasses.dataclass(frozen=True)
 class _Layout:
-    """What decoding needs to know of a message class, worked out once: ``dataclasses.fields``
-    costs about 5 us a call, and decoding asked for it five times a message."""
+    """What encoding and decoding need to know of a message class (or a dataclass nested in
+    one), worked out once: ``dataclasses.fields`` costs about 5 us a call, and decoding asked
+    for it five times a message."""
 
     fields: tuple[dataclasses.Field, ...]
     names: frozenset[str]

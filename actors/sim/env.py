@@ -359,7 +359,7 @@ class ReachGraspEnv(gym.Env):
             "camera_pose": np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]]),
         }
         # The render comes last: it evicts the caches, and everything above reads what mj_step
-        # just wrote (about 0.1 ms a step less than rendering first, at 224 on this machine).
+        # just wrote (not measured on its own: within the noise of the whole step's change).
         if cfg.camera:
             obs["rgb"] = self._rgb.render_planes(d, self.cam)
         else:

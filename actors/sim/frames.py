@@ -71,7 +71,9 @@ class OffscreenCamera:
         if self._gl is None:
             raise RuntimeError("this OffscreenCamera is closed")
         if not isinstance(camera, mujoco.MjvCamera):
-            camera = self._fixed.get(camera) or self._fixed.setdefault(camera, fixed_camera(camera))
+            if camera not in self._fixed:
+                self._fixed[camera] = fixed_camera(camera)
+            camera = self._fixed[camera]
         mujoco.mjv_updateScene(self._model, data, self._option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
                                self._scene)
         self._gl.make_current()  # 4 us; another renderer in this process may have switched it
