@@ -20,6 +20,7 @@ original never splits a grid into two experiments (delete the copy to pick up ch
 
     [modes.gt_mask]                        # one table per goal mode, its own overrides
     set = ["env.goal_mode='mask'", "actors.mask_sync='gt_local'"]
+    seeds = [0]                            # optional: fewer seeds than the grid's (a variant shown once)
 
     [axes]                                 # optional: more settings crossed with the grid
     "learner.learning_rate" = [3e-4, 1e-4]
@@ -125,6 +126,13 @@ def load_spec(path: str | Path) -> Spec:
     modes = data.get("modes")
     if not isinstance(modes, dict) or not modes:
         raise ConfigError(f"{path}: needs at least one [modes.<name>] table with its overrides in set = [...]")
+    for mode, mode_data in modes.items():
+        if not isinstance(mode_data, dict) or set(mode_data) - {"set", "seeds"}:
+            raise ConfigError(f"{path}: [modes.{mode}] may hold only set = [...] and seeds = [...]")
+        mode_seeds = mode_data.get("seeds", seeds)
+        if not isinstance(mode_seeds, list) or not set(mode_seeds) <= set(seeds):
+            raise ConfigError(f"{path}: modes.{mode}.seeds must be a list drawn from experiment.seeds {seeds}, "
+                              f"got {mode_seeds!r}")
     axes = data.get("axes", {})
     evals = [_eval_spec(path, i, e) for i, e in enumerate(data.get("eval", []))]
     for e in evals:
@@ -140,6 +148,8 @@ def load_spec(path: str | Path) -> Spec:
     # Seeds outermost: a grid cut short still has every mode, with fewer seeds.
     for seed in seeds:
         for mode, mode_data in modes.items():
+            if seed not in mode_data.get("seeds", seeds):
+                continue
             for values in itertools.product(*[axes[k] for k in axis_keys]):
                 axis_sets = [f"{k}={json.dumps(v)}" for k, v in zip(axis_keys, values)]
                 suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in zip(axis_keys, values))

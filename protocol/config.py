@@ -21,6 +21,7 @@ DEFAULT_PROMPTS = {name: name.replace("_", " ") for name in ALL_OBJECTS}
 GoalMode = Literal["onehot", "image", "mask"]
 MaskSource = Literal["gt", "external"]
 MaskStyle = Literal["bbox", "paper_code"]
+GoalImageFraming = Literal["table", "object"]
 Control = Literal["joint_velocity", "ee_delta"]
 
 
@@ -101,6 +102,10 @@ class EnvConfig(Section):
     )
     n_objects: int = setting(5, "Objects on the table each episode (1 to 5); the goal is always one of them.")
     goal_mode: GoalMode = setting("mask", "How the goal is given to the policy: 'onehot', 'image' or 'mask'.")
+    goal_image_framing: GoalImageFraming = setting(
+        "table", "goal_mode 'image': 'table' (the object alone on the table, about half the picture) or 'object' "
+        "(the same picture cropped to the object, so its colours fill every pixel the camera image is stacked with)."
+    )
     mask_source: MaskSource = setting(
         "gt", "Where goal masks come from: 'gt' (simulator boxes) or 'external' (set_goal_mask, e.g. the detector). "
         "In a run's config (goal_mode 'mask') it is derived from actors.mask_sync: 'gt' for 'gt_local', else "

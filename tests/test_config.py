@@ -96,6 +96,20 @@ def test_an_unknown_key_or_value_in_an_eval_table_names_it(tmp_path) -> None:
             load_spec(tmp_path / "spec.toml")
 
 
+def test_a_mode_may_run_fewer_seeds_than_the_grid(tmp_path) -> None:
+    from deploy.experiment import load_spec
+
+    (tmp_path / "base.toml").write_text("")
+    head = '[experiment]\nname = "x"\nbase_config = "base.toml"\nseeds = [0, 1]\n[modes.a]\nset = []\n'
+    (tmp_path / "spec.toml").write_text(head + "[modes.b]\nset = []\nseeds = [1]\n")
+    assert [run.name for run in load_spec(tmp_path / "spec.toml").runs] == ["a-s0", "a-s1", "b-s1"]
+    for body, message in (("seeds = [2]\n", "modes.b.seeds must be a list drawn from experiment.seeds"),
+                          ("sed = [1]\n", r"\[modes.b\] may hold only")):
+        (tmp_path / "spec.toml").write_text(head + "[modes.b]\nset = []\n" + body)
+        with pytest.raises(ConfigError, match=message):
+            load_spec(tmp_path / "spec.toml")
+
+
 def test_the_goal_condition_and_the_frame_a_backend_needs_come_from_the_backend_table() -> None:
     def config(*sets: str) -> SystemConfig:
         return load_config(SystemConfig, None, list(sets))

@@ -149,6 +149,17 @@ def test_paper_code_mask_style_is_a_square_on_the_goal():
     assert box[0] - 1 <= cols.mean() <= box[2] + 1 and box[1] - 1 <= rows.mean() <= box[3] + 1
 
 
+@pytest.mark.parametrize("framing, red_share", [("table", (0.0, 0.3)), ("object", (0.6, 1.0))])
+def test_goal_image_framing_object_fills_the_picture_with_the_object(framing, red_share):
+    env = ReachGraspEnv(goal_mode="image", goal_image_framing=framing, **SMALL)
+    env.reset(seed=0)
+    picture = env.goal_image("apple").astype(int)
+    assert picture.shape == (3, 48, 48)
+    red = (picture[0] > picture[1] + picture[2]).mean()  # the apple is red; table and wall are not
+    assert red_share[0] <= red <= red_share[1], (framing, red)
+    env.close()
+
+
 def test_forward_kinematics_match_ur10e_dh_parameters():
     env = ReachGraspEnv(camera=False, **SMALL)
     m, d = env.model, env.data

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -94,6 +95,21 @@ def render_goal_image(env, name: str) -> np.ndarray:
     extent = float(np.ptp(env.local_corners[k], axis=0).max())
     cam.distance, cam.azimuth, cam.elevation = 0.1 + 1.8 * extent, -120.0, -35.0  # object fills the view
     image = env._rgb.render_planes(d, cam)
+    if env.cfg.goal_image_framing == "object":
+        d.qpos[adr:adr + 7] = (*objs.parked_position(k), 1, 0, 0, 0)
+        mujoco.mj_forward(env.model, d)
+        image = _crop_to_difference(image, env._rgb.render_planes(d, cam))
     d.qpos[:], d.qvel[:] = saved
     mujoco.mj_forward(env.model, d)
     return image
+
+
+def _crop_to_difference(image: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """``image`` (3, H, W) cropped to the pixels where it differs from ``background`` and resized
+    back to (3, H, W): the object's own box, found without a segmentation pass."""
+    rows, cols = np.nonzero((image != background).any(axis=0))
+    if rows.size == 0:
+        return image
+    box = image[:, rows.min():rows.max() + 1, cols.min():cols.max() + 1].transpose(1, 2, 0)
+    size = (image.shape[2], image.shape[1])
+    return np.ascontiguousarray(cv2.resize(box, size, interpolation=cv2.INTER_LINEAR).transpose(2, 0, 1))
