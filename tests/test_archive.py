@@ -124,6 +124,31 @@ def test_stock_reader_reads_every_step_and_schemas_are_foxglove(tmp_path, encodi
     assert "T+1 observations" in meta["step_alignment"]
 
 
+def test_each_step_keeps_its_own_boxes_and_labels_scaled_to_the_camera(tmp_path):
+    rng = np.random.default_rng(3)
+    boxes_per_step = [rng.uniform(0, 800, (n, 4)).astype(np.float32) for n in (1, 2, 0, 1, 2, 1)]
+    labels_per_step = [["apple"], ["apple", "cup"], [], ["red cup"], ["apple"], ["apple"]]
+    with RolloutWriter(tmp_path, "test-run", 0, {}, ArchiveConfig()) as writer:
+        for step, (boxes, labels) in enumerate(zip(boxes_per_step, labels_per_step)):
+            record = StepRecord(actor_id=0, env_id=0, episode=0, step=step, action=[0.0] * 7, reward=0.0,
+                                terminated=False, truncated=False, proprio=[0.0] * 15, policy_version=0,
+                                log_prob=0.0, value=0.0, mask_age=0, success=False, touched=False, distance=1.0)
+            writer.write_step(0, 0, step, synthetic_obs(rng), record, boxes=boxes, box_labels=labels,
+                              frame_size=(800, 800))
+    (path,) = tmp_path.glob("*.mcap")
+    scale = SIZE / 800
+    with open(path, "rb") as f:
+        messages = make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/actor0/env0/detections"])
+        decoded = {message.sequence: annotations for _schema, _channel, message, annotations in messages}
+    assert sorted(decoded) == list(range(len(boxes_per_step)))
+    for step, (boxes, labels) in enumerate(zip(boxes_per_step, labels_per_step)):
+        got = decoded[step]
+        assert len(got.points) == len(boxes) and [t.text for t in got.texts] == labels[:len(boxes)]
+        for outline, (x0, y0, x1, y1) in zip(got.points, boxes.astype(np.float64) * scale):
+            corners = [(p.x, p.y) for p in outline.points]
+            np.testing.assert_allclose(corners, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)], rtol=1e-6)
+
+
 def test_messages_of_one_step_share_a_log_time_and_events_decode(tmp_path):
     write_archive(tmp_path, ArchiveConfig(), episodes=1, envs=1)
     (path,) = tmp_path.glob("*.mcap")
@@ -252,11 +277,14 @@ def test_sigkilled_writer_keeps_completed_chunks_and_recover_makes_the_file_whol
     assert report["episodes"] == 3 and report["episodes_cut_off"] == 1 and report["files_cut_off"] == 0
 
 
+KILL_CHUNK_KIB = 1024  # larger than all the episodes together: only the episode ends finish chunks
+
+
 def _end_episodes_then_hang(directory: str, ready: str, episodes: int, next_steps: int) -> None:
-    """Child process: ``episodes`` whole episodes in the default (1 MiB) chunks, a few steps of
-    the next, then wait to be killed, as an actor killed right after an episode ended."""
+    """Child process: ``episodes`` whole episodes in 1 MiB chunks, a few steps of the next,
+    then wait to be killed, as an actor killed right after an episode ended."""
     rng = np.random.default_rng(2)
-    writer = RolloutWriter(directory, "kill-run", 0, {}, ArchiveConfig())
+    writer = RolloutWriter(directory, "kill-run", 0, {}, ArchiveConfig(chunk_kib=KILL_CHUNK_KIB))
     for episode in range(episodes):
         play_episode(writer, rng, 0, episode, 10, True)
     obs = synthetic_obs(rng)
@@ -279,7 +307,7 @@ def test_a_sigkilled_actor_loses_no_episode_that_ended(tmp_path, next_steps):
     proc = mp.get_context("spawn").Process(target=_end_episodes_then_hang,
                                            args=(str(tmp_path / "r"), str(ready), 2, next_steps))
     path = _sigkill_when_ready(proc, ready, tmp_path / "r")
-    assert path.stat().st_size < ArchiveConfig().chunk_kib * 1024  # no chunk filled up on its own
+    assert path.stat().st_size < KILL_CHUNK_KIB * 1024  # no chunk filled up on its own
     infos = read_infos(path, include_incomplete=True)
     assert [(i.episode, i.steps, i.complete) for i in infos[:2]] == [(0, 10, True), (1, 10, True)]
     assert len(infos) == 2  # the steps of the episode being played were in the unfinished chunk
@@ -316,6 +344,26 @@ def _assert_clear_error(capsys, argv: list[str], words: str) -> None:
     assert gcrl(argv) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err, err
+
+
+def test_chunks_written_without_crcs_read_back_the_same(tmp_path):
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    crcs, episodes = {}, {}
+    for name, cfg in (("with", ArchiveConfig()), ("without", ArchiveConfig(chunk_crc=False))):
+        write_archive(tmp_path / name, cfg, episodes=2, envs=1)
+        (path,) = (tmp_path / name).glob("*.mcap")
+        with open(path, "rb") as f:
+            crcs[name] = {r.uncompressed_crc for r in StreamReader(f, emit_chunks=True).records
+                          if isinstance(r, Chunk)}
+        episodes[name] = list(iter_episodes(tmp_path / name))
+    assert 0 not in crcs["with"] and crcs["without"] == {0}
+    assert len(episodes["with"]) == len(episodes["without"]) == 2
+    for kept, plain in zip(episodes["with"], episodes["without"]):
+        np.testing.assert_array_equal(kept.actions, plain.actions)
+        for key in ("rgb", "goal_mask", "proprio"):
+            np.testing.assert_array_equal(kept.observations[key], plain.observations[key])
 
 
 def test_foreign_corrupt_and_missing_files_give_clear_errors(tmp_path, capsys):

@@ -152,24 +152,37 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
-    """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
+def raw_image_message(image_chw: np.ndarray, ns: int, frame_id: str) -> bytearray:
+    """A (C,H,W) uint8 image (C = 3 or 1) -> a foxglove.RawImage message, rgb8 or mono8.
+
+    The pixels are interleaved straight into the message's buffer, after its header and the
+    encoded ``data`` field's tag and length (protobuf parses concatenated fields as one
+    message): the frame is copied once, where tobytes, the message's own copy and
+    SerializeToString would make three. The buffer is new, so a background writer owns it."""
+    image = np.asarray(image_chw, dtype=np.uint8)
+    channels, height, width = image.shape
+    head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=width, height=height,
+                    encoding="rgb8" if channels == 3 else "mono8", step=width * channels).SerializeToString()
+    head = b"".join((head, _RAW_DATA_TAG, _varint(image.size)))
+    message = bytearray(len(head) + image.size)
+    message[:len(head)] = head
+    pixels = np.frombuffer(message, np.uint8, offset=len(head)).reshape(height, width, channels)
+    if channels == 3:
+        cv2.merge([image[0], image[1], image[2]], pixels)
+    else:
+        pixels[..., 0] = image[0]
+    return message
+
+
+def compressed_image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> bytes:
+    """An (H,W,C) uint8 image -> foxglove.CompressedImage bytes, png or jpeg. Masks are never
+    stored lossy: a one-channel image asked for as jpeg is png."""
     channels = hwc.shape[2]
     if channels == 1 and encoding == "jpeg":
         encoding = "png"
-    if encoding == "raw":
-        head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
-                        encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels)
-        # The pixels are appended as the encoded `data` field (protobuf parses concatenated
-        # fields as one message): one copy of the frame instead of tobytes, the message's own
-        # and SerializeToString's, a third of the archive's time per step at 224 px.
-        pixels = np.ascontiguousarray(hwc).data
-        return "foxglove.RawImage", b"".join((head.SerializeToString(), _RAW_DATA_TAG,
-                                              _varint(pixels.nbytes), pixels))
     # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
     data = encode_image(swap_rgb_bgr(hwc) if channels == 3 else hwc[..., 0], encoding)
-    msg = CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding)
-    return "foxglove.CompressedImage", msg.SerializeToString()
+    return CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding).SerializeToString()
 
 
 def refusal_message(kind: str, error: str, step: int, ns: int) -> bytes:
@@ -195,17 +208,39 @@ def box_scale(camera_hw: tuple[int, int] | None, frame_hw: tuple[int, int] | Non
     return camera[1] / frame[1], camera[0] / frame[0]
 
 
-def annotations_message(boxes: np.ndarray, labels: list[str], scale: tuple[float, float], ns: int) -> bytes:
-    when = stamp(ns)
-    points, texts = [], []
-    for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 4)):
+class BoxAnnotations:
+    """A step's boxes as foxglove.ImageAnnotations bytes: a red outline per box, its label above.
+
+    One message per box count and labels is kept and only its coordinates and times are set
+    again: building the protobuf objects anew cost three times the serialising, every
+    archived step. Not shared between threads (each writer has its own)."""
+
+    def __init__(self) -> None:
+        self._messages: dict[tuple[int, tuple[str, ...]], ImageAnnotations] = {}
+
+    def message(self, boxes: np.ndarray, labels: list[str], scale: tuple[float, float], ns: int) -> bytes:
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        key = (len(boxes), tuple(labels[:len(boxes)]))
+        if key not in self._messages:
+            self._messages[key] = _annotations_like(*key)
+        message = self._messages[key]
+        seconds, nanos = divmod(ns, 1_000_000_000)
         sx, sy = scale
-        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
-        points.append(PointsAnnotation(timestamp=when, type=PointsAnnotation.LINE_LOOP, thickness=2.0,
-                                       outline_color=_BOX_COLOR,
-                                       points=[Point2(x=x * sx, y=y * sy) for x, y in corners]))
-        if i < len(labels):
-            texts.append(TextAnnotation(timestamp=when, position=Point2(x=x0 * sx, y=max(y0 * sy - 2, 0)),
-                                        text=labels[i], font_size=12.0, text_color=_BOX_COLOR,
-                                        background_color=Color(r=0, g=0, b=0, a=0.6)))
-    return ImageAnnotations(points=points, texts=texts).SerializeToString()
+        for i, (x0, y0, x1, y1) in enumerate((boxes * (sx, sy, sx, sy)).tolist()):
+            outline = message.points[i]
+            outline.timestamp.seconds, outline.timestamp.nanos = seconds, nanos
+            for point, (x, y) in zip(outline.points, ((x0, y0), (x1, y0), (x1, y1), (x0, y1))):
+                point.x, point.y = x, y
+            if i < len(message.texts):
+                text = message.texts[i]
+                text.timestamp.seconds, text.timestamp.nanos = seconds, nanos
+                text.position.x, text.position.y = x0, max(y0 - 2, 0)
+        return message.SerializeToString()
+
+
+def _annotations_like(n_boxes: int, labels: tuple[str, ...]) -> ImageAnnotations:
+    points = [PointsAnnotation(type=PointsAnnotation.LINE_LOOP, thickness=2.0, outline_color=_BOX_COLOR,
+                               points=[Point2() for _ in range(4)]) for _ in range(n_boxes)]
+    texts = [TextAnnotation(text=label, font_size=12.0, text_color=_BOX_COLOR,
+                            background_color=Color(r=0, g=0, b=0, a=0.6)) for label in labels]
+    return ImageAnnotations(points=points, texts=texts)

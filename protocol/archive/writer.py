@@ -147,6 +147,7 @@ class RolloutWriter:
         self._open: list[_File] = []
         self._envs: dict[int, _EnvState] = {}
         self._last_ns: dict[int, int] = {}
+        self._annotations = fmt.BoxAnnotations()
         self._file_index = 0
         self._closed = False
         self._error: BaseException | None = None
@@ -173,10 +174,11 @@ class RolloutWriter:
             return
         self._check_usable()
         ns = self._next_ns(env_id)
-        images = {k: fmt.to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+        images = self._images(env_id, obs, ns)
         boxes = None if boxes is None else np.array(boxes, dtype=np.float32).reshape(-1, 4)
+        scale = fmt.box_scale(obs["rgb"].shape[-2:] if "rgb" in obs else None, frame_size)
         self._submit(self._write_step, env_id, episode, step, ns, images, record, boxes, list(box_labels),
-                     frame_size, detector_latency_ms, [(str(k), str(t)) for k, t in refusals])
+                     scale, detector_latency_ms, [(str(k), str(t)) for k, t in refusals])
 
     def end_episode(self, summary: EpisodeSummary, final_obs: dict[str, np.ndarray] | None = None) -> None:
         if not self.keeps(summary.episode):
@@ -184,7 +186,7 @@ class RolloutWriter:
         self._check_usable()
         final_obs = final_obs or {}
         ns = self._next_ns(summary.env_id)
-        images = {k: fmt.to_hwc(v) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
+        images = self._images(summary.env_id, final_obs, ns)
         proprio = np.asarray(final_obs.get("proprio", []), dtype=np.float32).ravel().tolist()
         self._submit(self._end_episode, summary, ns, images, proprio)
 
@@ -224,6 +226,14 @@ class RolloutWriter:
             error, self._error = self._error, None
             raise RuntimeError(f"the archive writer thread failed: {error}") from error
 
+    def _images(self, env_id: int, obs: dict[str, np.ndarray], ns: int) -> dict[str, bytearray | np.ndarray]:
+        """The observation's images, copied out of the caller's arrays: raw frames as finished
+        messages (building one is the copy), others as (H,W,C) frames the writer encodes later."""
+        if self.cfg.image_encoding == "raw":
+            frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
+            return {k: fmt.raw_image_message(v, ns, frame_id) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+        return {k: fmt.to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
+
     def _next_ns(self, env_id: int) -> int:
         # One log time per step, strictly increasing per env even if the clock stalls.
         ns = max(time.time_ns(), self._last_ns.get(env_id, 0) + 1)
@@ -262,7 +272,7 @@ class RolloutWriter:
             except FileExistsError:
                 continue
         writer = Writer(stream, chunk_size=self.cfg.chunk_kib * 1024,
-                        compression=_COMPRESSION[self.cfg.compression])
+                        compression=_COMPRESSION[self.cfg.compression], enable_crcs=self.cfg.chunk_crc)
         writer.start(profile="", library=f"gcrl {self._version}")
         writer.add_metadata(fmt.METADATA_NAME, {
             "format_version": fmt.FORMAT_VERSION, "run_id": self.run_id, "actor_id": str(self.actor_id),
@@ -327,16 +337,21 @@ class RolloutWriter:
         if f is not self._current and not f.in_flight and f in self._open:
             self._finish(f)
 
-    def _write_images(self, f: _File, env_id: int, images: dict[str, np.ndarray], ns: int, seq: int) -> None:
+    def _write_images(self, f: _File, env_id: int, images: dict[str, bytearray | np.ndarray], ns: int,
+                      seq: int) -> None:
         frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
         for key, image in images.items():
-            schema, data = fmt.image_message(image, self.cfg.image_encoding, ns, frame_id)
+            if isinstance(image, np.ndarray):
+                schema, data = "foxglove.CompressedImage", fmt.compressed_image_message(
+                    image, self.cfg.image_encoding, ns, frame_id)
+            else:
+                schema, data = "foxglove.RawImage", image
             f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
                                data=data, publish_time=ns, sequence=seq)
 
-    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, np.ndarray],
+    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, bytearray | np.ndarray],
                     record: StepRecord, boxes: np.ndarray | None, labels: list[str],
-                    frame_size: tuple[int, int] | None, latency_ms: float | None,
+                    scale: tuple[float, float], latency_ms: float | None,
                     refusals: list[tuple[str, str]]) -> None:
         state = self._file_for(env_id, episode, ns)
         f = state.file
@@ -354,14 +369,12 @@ class RolloutWriter:
             f.mcap.add_message(self._channel(f, env_id, fmt.REFUSAL_TOPIC, "foxglove.Event"), log_time=ns,
                                data=fmt.refusal_message(kind, text, step, ns), publish_time=ns, sequence=step)
         if boxes is not None:
-            cam = images.get("rgb")
-            scale = fmt.box_scale(cam.shape[:2] if cam is not None else None, frame_size)
             f.mcap.add_message(self._channel(f, env_id, "detections", "foxglove.ImageAnnotations"), log_time=ns,
-                               data=fmt.annotations_message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
+                               data=self._annotations.message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
         f.stream.flush()  # completed chunks reach the OS now: a SIGKILL cannot take them
         self.steps_written += 1
 
-    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, np.ndarray],
+    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, bytearray | np.ndarray],
                      final_proprio: list[float]) -> None:
         state = self._envs.get(summary.env_id)
         if state is None or state.episode != summary.episode:
