@@ -5,13 +5,15 @@ Steps the real MuJoCo env (``actors.sim``) with actions from the real policy net
 actions, a cheaper step and so a harsher ratio), in short alternating rounds of archive off
 / archive on (background writer thread, the default) / archive on written synchronously, so
 the machine's load hits every mode alike. Then, per image encoding (png, jpeg, raw), the synchronous writing time per
-step and the bytes per step on disk.
+step and the bytes per step on disk; per chunk setting (1024, 256, 64 KiB; 256 without chunk
+CRCs), the CPU of writing the same frames, in alternating rounds.
 
 Last, the share of a whole actor's step: the launched system (detector service, learner
 acknowledging without training, one actor archiving every step of every episode at
 ``--image-size``), the actor's CPU per env step split as its stats report it
 (``actors/cpu_breakdown.py``): the archive's part against the whole step (env, policy,
-masks, sending, Zenoh's threads). ``--system-seconds 0`` skips it.
+masks, sending, Zenoh's threads), with the default settings and with ``archive.chunk_crc=false``.
+``--system-seconds 0`` skips it.
 
     .venv/bin/python benchmarks/archive_overhead.py [--steps 300] [--rounds 3] [--json out.json]
 """
@@ -103,13 +105,14 @@ def bytes_on_disk(directory: Path) -> int:
     return sum(p.stat().st_size for p in directory.glob("*.mcap"))
 
 
-def share_of_actor_step(image_size: int, encoding: str, seconds: float) -> dict[str, float]:
+def share_of_actor_step(image_size: int, encoding: str, seconds: float,
+                        extra: tuple[str, ...] = ()) -> dict[str, float]:
     """One launched actor archiving every step: its CPU per step by part, and the archive's share."""
     from system_throughput import CPU_PARTS, system_rate
 
     parts: dict[str, float] = {}
     system_rate([f"env.image_size={image_size}", "actors.count=1", "learner.epochs=0", "archive.enabled=true",
-                 "archive.every_k_episodes=1", f"archive.image_encoding='{encoding}'"], seconds,
+                 "archive.every_k_episodes=1", f"archive.image_encoding='{encoding}'", *extra], seconds,
                 cpu_us_per_step=parts)
     if not parts:
         raise SystemExit("the launched actor collected no steps in the window: see a launch of the same "
@@ -209,10 +212,36 @@ def main() -> None:
             results[f"ms_per_step_write_{encoding}"] = 1e3 * (time.perf_counter() - t0) / len(frames)
             w.close()
             results[f"bytes_per_step_{encoding}"] = bytes_on_disk(out) / len(frames)
+
+        # Per chunk setting: CPU per step of synchronous writing, alternating rounds on the
+        # same frames. mcap's chunk buffer grows by copying, so large chunks of large frames
+        # pay for their size several times over.
+        settings = {"1024kib": ArchiveConfig(chunk_kib=1024), "256kib": ArchiveConfig(chunk_kib=256),
+                    "64kib": ArchiveConfig(chunk_kib=64), "256kib_no_crc": ArchiveConfig(chunk_kib=256, chunk_crc=False)}
+        writers = {name: RolloutWriter(tmp / f"chunk-{name}", "bench", 0, {}, cfg) for name, cfg in settings.items()}
+        chunk_cpu = dict.fromkeys(settings, 0.0)
+        for episode in range(args.rounds):
+            for name, w in writers.items():
+                t0 = time.process_time()
+                for step, (obs, _info) in enumerate(frames):
+                    record = StepRecord(actor_id=0, env_id=0, episode=episode, step=step, action=[0.0] * 7,
+                                        reward=0.0, terminated=False, truncated=False,
+                                        proprio=obs["proprio"].tolist(), policy_version=0, log_prob=0.0,
+                                        value=0.0, mask_age=0)
+                    w.write_step(0, episode, step, obs, record)
+                chunk_cpu[name] += time.process_time() - t0
+        for name, w in writers.items():
+            w.close()
+            results[f"cpu_us_per_step_write_chunk_{name}"] = 1e6 * chunk_cpu[name] / (args.rounds * len(frames))
+        for name in settings:
+            results[f"write_cpu_ratio_chunk_{name}_to_default"] = chunk_cpu[name] / chunk_cpu["256kib"]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if args.system_seconds > 0:
         results.update(share_of_actor_step(args.image_size, args.encoding, args.system_seconds))
+        no_crc = share_of_actor_step(args.image_size, args.encoding, args.system_seconds,
+                                     ("archive.chunk_crc=false",))
+        results.update({f"{k}_no_crc": v for k, v in no_crc.items()})
 
     width = max(len(k) for k in results)
     for key, value in results.items():
@@ -223,7 +252,8 @@ def main() -> None:
     if "archive_share_of_actor_step" in results:
         print(f"in a launched actor archiving every step: {results['actor_cpu_us_per_step_archive']:.0f} of "
               f"{results['actor_cpu_us_per_step_total']:.0f} us of CPU per step, "
-              f"{100 * results['archive_share_of_actor_step']:.1f}%")
+              f"{100 * results['archive_share_of_actor_step']:.1f}% (chunk CRCs off: "
+              f"{100 * results['archive_share_of_actor_step_no_crc']:.1f}%)")
     if args.json:
         write_json(args.json, "archive_overhead", results)
 
