@@ -76,6 +76,8 @@ def archive(f: dict) -> str:
     if "archive_share_of_actor_step" in f:
         text += (f"; in a launched actor {100 * f['archive_share_of_actor_step']:.1f}% of its CPU per step"
                  f" ({f['actor_cpu_us_per_step_archive'] / 1e3:.2f} of {f['actor_cpu_us_per_step_total'] / 1e3:.1f} ms)")
+    if "archive_share_of_actor_step_no_crc" in f:
+        text += f", {100 * f['archive_share_of_actor_step_no_crc']:.1f}% with `archive.chunk_crc=false`"
     return text
 
 

@@ -406,12 +406,12 @@ class ArchiveConfig(Section):
     rotate_mib: float = setting(256.0, "Start a new file (at the next episode boundary) past this size.")
     compression: Literal["zstd", "lz4", "none"] = setting("lz4", "MCAP chunk compression.")
     chunk_kib: int = setting(
-        256, "MCAP chunk size; a crash loses at most the unfinished chunk. mcap's chunk buffer grows by "
-        "copying: at 224 px, 1024 costs 45% more CPU a step than 256 (docs/archive.md)."
+        256, "MCAP chunk size; a crash loses at most the unfinished chunk (at 224 px, 1024 costs the same "
+        "CPU a step: docs/archive.md)."
     )
     chunk_crc: bool = setting(
         True, "Write each chunk's CRC-32, which readers and `gcrl recover` check to tell damage from data. "
-        "False saves about 12% of the archive's CPU at 224 px; a SIGKILL's cut is found without it."
+        "False saves a quarter of the writing CPU at 224 px; a SIGKILL's cut is found without it."
     )
 
 
