@@ -341,9 +341,10 @@ class RolloutWriter:
                       seq: int) -> None:
         frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
         for key, image in images.items():
+            data: bytes | bytearray
             if isinstance(image, np.ndarray):
-                schema, data = "foxglove.CompressedImage", fmt.compressed_image_message(
-                    image, self.cfg.image_encoding, ns, frame_id)
+                schema = "foxglove.CompressedImage"
+                data = fmt.compressed_image_message(image, self.cfg.image_encoding, ns, frame_id)
             else:
                 schema, data = "foxglove.RawImage", image
             f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
