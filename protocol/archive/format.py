@@ -152,26 +152,17 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-def raw_image_message(image_chw: np.ndarray, ns: int, frame_id: str) -> bytearray:
-    """A (C,H,W) uint8 image (C = 3 or 1) -> a foxglove.RawImage message, rgb8 or mono8.
+def raw_image_message(image_chw: np.ndarray, ns: int, frame_id: str) -> bytes:
+    """A (C,H,W) uint8 image (C = 3 or 1) -> foxglove.RawImage bytes, rgb8 or mono8.
 
-    The pixels are interleaved straight into the message's buffer, after its header and the
-    encoded ``data`` field's tag and length (protobuf parses concatenated fields as one
-    message): the frame is copied once, where tobytes, the message's own copy and
-    SerializeToString would make three. The buffer is new, so a background writer owns it."""
-    image = np.asarray(image_chw, dtype=np.uint8)
-    channels, height, width = image.shape
+    The interleaved pixels are appended as the encoded ``data`` field (protobuf parses
+    concatenated fields as one message): one copy of the frame instead of tobytes, the
+    message's own and SerializeToString's."""
+    hwc = to_hwc(image_chw)
+    height, width, channels = hwc.shape
     head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=width, height=height,
-                    encoding="rgb8" if channels == 3 else "mono8", step=width * channels).SerializeToString()
-    head = b"".join((head, _RAW_DATA_TAG, _varint(image.size)))
-    message = bytearray(len(head) + image.size)
-    message[:len(head)] = head
-    pixels = np.frombuffer(message, np.uint8, offset=len(head)).reshape(height, width, channels)
-    if channels == 3:
-        cv2.merge([image[0], image[1], image[2]], pixels)
-    else:
-        pixels[..., 0] = image[0]
-    return message
+                    encoding="rgb8" if channels == 3 else "mono8", step=width * channels)
+    return b"".join((head.SerializeToString(), _RAW_DATA_TAG, _varint(hwc.size), hwc.data))
 
 
 def compressed_image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> bytes:

@@ -226,7 +226,7 @@ class RolloutWriter:
             error, self._error = self._error, None
             raise RuntimeError(f"the archive writer thread failed: {error}") from error
 
-    def _images(self, env_id: int, obs: dict[str, np.ndarray], ns: int) -> dict[str, bytearray | np.ndarray]:
+    def _images(self, env_id: int, obs: dict[str, np.ndarray], ns: int) -> dict[str, bytes | np.ndarray]:
         """The observation's images, copied out of the caller's arrays: raw frames as finished
         messages (building one is the copy), others as (H,W,C) frames the writer encodes later."""
         if self.cfg.image_encoding == "raw":
@@ -337,11 +337,10 @@ class RolloutWriter:
         if f is not self._current and not f.in_flight and f in self._open:
             self._finish(f)
 
-    def _write_images(self, f: _File, env_id: int, images: dict[str, bytearray | np.ndarray], ns: int,
+    def _write_images(self, f: _File, env_id: int, images: dict[str, bytes | np.ndarray], ns: int,
                       seq: int) -> None:
         frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
         for key, image in images.items():
-            data: bytes | bytearray
             if isinstance(image, np.ndarray):
                 schema = "foxglove.CompressedImage"
                 data = fmt.compressed_image_message(image, self.cfg.image_encoding, ns, frame_id)
@@ -350,7 +349,7 @@ class RolloutWriter:
             f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
                                data=data, publish_time=ns, sequence=seq)
 
-    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, bytearray | np.ndarray],
+    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, bytes | np.ndarray],
                     record: StepRecord, boxes: np.ndarray | None, labels: list[str],
                     scale: tuple[float, float], latency_ms: float | None,
                     refusals: list[tuple[str, str]]) -> None:
@@ -375,7 +374,7 @@ class RolloutWriter:
         f.stream.flush()  # completed chunks reach the OS now: a SIGKILL cannot take them
         self.steps_written += 1
 
-    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, bytearray | np.ndarray],
+    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, bytes | np.ndarray],
                      final_proprio: list[float]) -> None:
         state = self._envs.get(summary.env_id)
         if state is None or state.episode != summary.episode:
