@@ -291,7 +291,9 @@ def test_a_launch_whose_detector_only_refuses_runs_to_its_budget(tmp_path: Path,
 def _by_hand(tmp_path: Path, run_id: str, endpoint: str) -> list[str]:
     args = ["--set", f"run.id='{run_id}'", "--set", f"run.dir='{tmp_path / run_id}'",
             "--set", f"zenoh.connect=['{endpoint}']"]
-    for item in TINY + RUN:
+    # Both kinds are answered at once (no route; a reply that does not decode): the run's short
+    # mask timeout would only fire when a loaded machine delays this process's queryable.
+    for item in TINY + RUN + ["actors.mask_timeout_s=30"]:
         args += ["--set", item]
     return args
 
