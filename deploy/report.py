@@ -392,6 +392,11 @@ def make_report(paths: list[str | Path], out: str | Path, with_raw: bool = False
     t1, rows1 = table1(groups)
     t2, rows2 = table2(groups)
     backends, stand_in = detector_text(runs)
+    # A grid with no detector-mask evaluation (a Table 1 study) leaves Table 2 out, not empty.
+    detector_sections = [
+        "## Table 2: evaluated with detector masks", "", stand_in, "", t2, "",
+        "## Detector box outcomes in the Table 2 evaluations (IoU 0.5 against ground truth)", "",
+        detector_table(rows2), ""] if any(c["seeds"] for row in rows2 for c in row["cells"]) else []
     text = "\n".join([
         "# Report", "",
         f"{len(runs)} runs in {len(groups)} groups. Success rates: mean ± standard error over seeds of each "
@@ -402,9 +407,7 @@ def make_report(paths: list[str | Path], out: str | Path, with_raw: bool = False
         "## Table 1: goal conditioning, in and out of distribution", "",
         "Evaluated with the masks the policy trained with; in distribution on the training objects, out of "
         "distribution on banana, alarm clock and cup, with the most objects evaluated on the table.", "", t1, "",
-        "## Table 2: evaluated with detector masks", "", stand_in, "", t2, "",
-        "## Detector box outcomes in the Table 2 evaluations (IoU 0.5 against ground truth)", "",
-        detector_table(rows2), "", "## Runs", "", *run_listing(runs), ""])
+        *detector_sections, "## Runs", "", *run_listing(runs), ""])
     (out / "README.md").write_text(text)
     summary = {"runs": [str(r["path"]) for r in runs], "table1": _plain(rows1), "table2": _plain(rows2),
                "curves": curves, "detector_backends": backends}

@@ -169,6 +169,18 @@ def test_report_tables_and_curves_from_synthetic_runs(tmp_path):
         assert (tmp_path / "out" / png).stat().st_size > 10_000
 
 
+def test_a_grid_without_detector_evaluations_has_no_table_2(tmp_path):
+    steps = [2048, 4096]
+    for name, goal_mode in (("onehot-s0", "onehot"), ("gt-s0", "mask")):
+        mask = "gt" if goal_mode == "mask" else "none"
+        write_run(tmp_path / "runs", name, goal_mode, 0, steps, [1.0, 2.0],
+                  [{"objects": "train", "n": 3, "mask": mask, "touched": 0.5, "success": 0.25}])
+    make_report([tmp_path / "runs"], tmp_path / "out")
+    readme = (tmp_path / "out" / "README.md").read_text()
+    assert "## Table 1" in readme and "| GT mask | 0.50 (best 0.50, 1 seed) |" in readme
+    assert "Table 2" not in readme and "Detector box outcomes" not in readme
+
+
 def test_report_with_raw_files_can_be_made_again_from_them(tmp_path):
     t1 = [{"objects": "train", "n": 3, "mask": "gt", "touched": 0.5, "success": 0.25},
           {"objects": "ood", "n": 3, "mask": "gt", "touched": 0.4, "success": 0.2}]
