@@ -411,7 +411,7 @@ class ArchiveConfig(Section):
     )
     chunk_crc: bool = setting(
         True, "Write each chunk's CRC-32, which readers and `gcrl recover` check to tell damage from data. "
-        "False saves a quarter of the writing CPU at 224 px; a SIGKILL's cut is found without it."
+        "False saves a fifth to a quarter of the writing CPU at 224 px; a SIGKILL's cut is found without it."
     )
 
 

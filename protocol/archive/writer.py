@@ -32,7 +32,7 @@ Usage, in the actor's loop (one writer per actor process, for all its envs)::
 - Files go to ``directory/actor{a}-{train|eval}-{n:04d}.mcap``. A file holds whole episodes:
   once it has ``rotate_episodes`` finished episodes or ``rotate_mib`` MiB, new episodes go
   to the next file and the old one is finished when its last episode ends.
-- Writing happens in the caller by default: about 0.5 ms of CPU a step at 224 px, 5.3% of a
+- Writing happens in the caller by default: about 0.5 ms of CPU a step at 224 px, 5.2% of a
   launched actor's step, 4.8% without chunk CRCs (docs/archive.md). ``background=True`` moves the
   encoding to a thread (the call copies the frames and queues them, 64 steps at most: a
   slow disk slows the actor, never drops steps; errors of the thread are raised by the
