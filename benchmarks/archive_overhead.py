@@ -214,8 +214,8 @@ def main() -> None:
             results[f"bytes_per_step_{encoding}"] = bytes_on_disk(out) / len(frames)
 
         # Per chunk setting: CPU per step of synchronous writing, alternating rounds on the
-        # same frames. mcap's chunk buffer grows by copying, so large chunks of large frames
-        # pay for their size several times over.
+        # same frames. mcap's chunk buffer grows by reallocation: whether a large chunk of large
+        # frames pays for copies depends on the allocator, so the size is measured, not assumed.
         settings = {"1024kib": ArchiveConfig(chunk_kib=1024), "256kib": ArchiveConfig(chunk_kib=256),
                     "64kib": ArchiveConfig(chunk_kib=64), "256kib_no_crc": ArchiveConfig(chunk_kib=256, chunk_crc=False)}
         writers = {name: RolloutWriter(tmp / f"chunk-{name}", "bench", 0, {}, cfg) for name, cfg in settings.items()}

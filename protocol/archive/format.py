@@ -152,28 +152,24 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-def raw_image_message(image_chw: np.ndarray, ns: int, frame_id: str) -> bytes:
-    """A (C,H,W) uint8 image (C = 3 or 1) -> foxglove.RawImage bytes, rgb8 or mono8.
-
-    The interleaved pixels are appended as the encoded ``data`` field (protobuf parses
-    concatenated fields as one message): one copy of the frame instead of tobytes, the
-    message's own and SerializeToString's."""
-    hwc = to_hwc(image_chw)
-    height, width, channels = hwc.shape
-    head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=width, height=height,
-                    encoding="rgb8" if channels == 3 else "mono8", step=width * channels)
-    return b"".join((head.SerializeToString(), _RAW_DATA_TAG, _varint(hwc.size), hwc.data))
-
-
-def compressed_image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> bytes:
-    """An (H,W,C) uint8 image -> foxglove.CompressedImage bytes, png or jpeg. Masks are never
-    stored lossy: a one-channel image asked for as jpeg is png."""
+def image_message(hwc: np.ndarray, encoding: str, ns: int, frame_id: str) -> tuple[str, bytes]:
+    """An (H,W,C) uint8 image -> (schema name, protobuf bytes). Masks are never stored lossy."""
     channels = hwc.shape[2]
     if channels == 1 and encoding == "jpeg":
         encoding = "png"
+    if encoding == "raw":
+        head = RawImage(timestamp=stamp(ns), frame_id=frame_id, width=hwc.shape[1], height=hwc.shape[0],
+                        encoding="rgb8" if channels == 3 else "mono8", step=hwc.shape[1] * channels)
+        # The pixels are appended as the encoded `data` field (protobuf parses concatenated
+        # fields as one message): one copy of the frame instead of tobytes, the message's own
+        # and SerializeToString's, a third of the archive's time per step at 224 px.
+        pixels = np.ascontiguousarray(hwc).data
+        return "foxglove.RawImage", b"".join((head.SerializeToString(), _RAW_DATA_TAG,
+                                              _varint(pixels.nbytes), pixels))
     # cv2 writes BGR: flip so that the file holds true RGB for Foxglove.
     data = encode_image(swap_rgb_bgr(hwc) if channels == 3 else hwc[..., 0], encoding)
-    return CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding).SerializeToString()
+    msg = CompressedImage(timestamp=stamp(ns), frame_id=frame_id, data=data, format=encoding)
+    return "foxglove.CompressedImage", msg.SerializeToString()
 
 
 def refusal_message(kind: str, error: str, step: int, ns: int) -> bytes:

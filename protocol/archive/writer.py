@@ -174,11 +174,10 @@ class RolloutWriter:
             return
         self._check_usable()
         ns = self._next_ns(env_id)
-        images = self._images(env_id, obs, ns)
+        images = {k: fmt.to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
         boxes = None if boxes is None else np.array(boxes, dtype=np.float32).reshape(-1, 4)
-        scale = fmt.box_scale(obs["rgb"].shape[-2:] if "rgb" in obs else None, frame_size)
         self._submit(self._write_step, env_id, episode, step, ns, images, record, boxes, list(box_labels),
-                     scale, detector_latency_ms, [(str(k), str(t)) for k, t in refusals])
+                     frame_size, detector_latency_ms, [(str(k), str(t)) for k, t in refusals])
 
     def end_episode(self, summary: EpisodeSummary, final_obs: dict[str, np.ndarray] | None = None) -> None:
         if not self.keeps(summary.episode):
@@ -186,7 +185,7 @@ class RolloutWriter:
         self._check_usable()
         final_obs = final_obs or {}
         ns = self._next_ns(summary.env_id)
-        images = self._images(summary.env_id, final_obs, ns)
+        images = {k: fmt.to_hwc(v) for k, v in final_obs.items() if k in fmt.IMAGE_TOPICS}
         proprio = np.asarray(final_obs.get("proprio", []), dtype=np.float32).ravel().tolist()
         self._submit(self._end_episode, summary, ns, images, proprio)
 
@@ -225,14 +224,6 @@ class RolloutWriter:
         if self._error is not None:
             error, self._error = self._error, None
             raise RuntimeError(f"the archive writer thread failed: {error}") from error
-
-    def _images(self, env_id: int, obs: dict[str, np.ndarray], ns: int) -> dict[str, bytes | np.ndarray]:
-        """The observation's images, copied out of the caller's arrays: raw frames as finished
-        messages (building one is the copy), others as (H,W,C) frames the writer encodes later."""
-        if self.cfg.image_encoding == "raw":
-            frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
-            return {k: fmt.raw_image_message(v, ns, frame_id) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
-        return {k: fmt.to_hwc(v) for k, v in obs.items() if k in fmt.IMAGE_TOPICS}
 
     def _next_ns(self, env_id: int) -> int:
         # One log time per step, strictly increasing per env even if the clock stalls.
@@ -337,21 +328,16 @@ class RolloutWriter:
         if f is not self._current and not f.in_flight and f in self._open:
             self._finish(f)
 
-    def _write_images(self, f: _File, env_id: int, images: dict[str, bytes | np.ndarray], ns: int,
-                      seq: int) -> None:
+    def _write_images(self, f: _File, env_id: int, images: dict[str, np.ndarray], ns: int, seq: int) -> None:
         frame_id = fmt.topic(self.actor_id, env_id, "camera")[1:]
         for key, image in images.items():
-            if isinstance(image, np.ndarray):
-                schema = "foxglove.CompressedImage"
-                data = fmt.compressed_image_message(image, self.cfg.image_encoding, ns, frame_id)
-            else:
-                schema, data = "foxglove.RawImage", image
+            schema, data = fmt.image_message(image, self.cfg.image_encoding, ns, frame_id)
             f.mcap.add_message(self._channel(f, env_id, fmt.IMAGE_TOPICS[key], schema), log_time=ns,
                                data=data, publish_time=ns, sequence=seq)
 
-    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, bytes | np.ndarray],
+    def _write_step(self, env_id: int, episode: int, step: int, ns: int, images: dict[str, np.ndarray],
                     record: StepRecord, boxes: np.ndarray | None, labels: list[str],
-                    scale: tuple[float, float], latency_ms: float | None,
+                    frame_size: tuple[int, int] | None, latency_ms: float | None,
                     refusals: list[tuple[str, str]]) -> None:
         state = self._file_for(env_id, episode, ns)
         f = state.file
@@ -369,12 +355,14 @@ class RolloutWriter:
             f.mcap.add_message(self._channel(f, env_id, fmt.REFUSAL_TOPIC, "foxglove.Event"), log_time=ns,
                                data=fmt.refusal_message(kind, text, step, ns), publish_time=ns, sequence=step)
         if boxes is not None:
+            cam = images.get("rgb")
+            scale = fmt.box_scale(cam.shape[:2] if cam is not None else None, frame_size)
             f.mcap.add_message(self._channel(f, env_id, "detections", "foxglove.ImageAnnotations"), log_time=ns,
                                data=self._annotations.message(boxes, labels, scale, ns), publish_time=ns, sequence=step)
         f.stream.flush()  # completed chunks reach the OS now: a SIGKILL cannot take them
         self.steps_written += 1
 
-    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, bytes | np.ndarray],
+    def _end_episode(self, summary: EpisodeSummary, ns: int, images: dict[str, np.ndarray],
                      final_proprio: list[float]) -> None:
         state = self._envs.get(summary.env_id)
         if state is None or state.episode != summary.episode:
