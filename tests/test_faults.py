@@ -7,6 +7,7 @@ import signal
 import time
 from pathlib import Path
 
+from actors.learner_link import held_chunks_bound
 from launching import Run, wait_for
 
 FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
@@ -54,15 +55,20 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
             with run.monitor.lock:
                 return run.monitor.stats.get(("actor", "actor0"))
 
-        # Stats come every 2 s; judge by what the actor reports while it says it is paused.
+        # Stats come every 2 s. The first paused report may predate the kill, and acks the old
+        # learner sent just before it died may still free room. So judge what a user relies on,
+        # bounded memory: until the new learner's weights are taken, no report shows more chunks
+        # unacknowledged than flow control allows, or more held than the actor's bound.
         wait_for(lambda: actor0_stats().status == "paused: learner behind", 60, "actor0 to pause (bounded buffer)")
-        sent = actor0_stats().figures["chunks_sent"]
-        time.sleep(2.5)
-        later = actor0_stats()
-        if later.status == "paused: learner behind":
-            assert later.figures["chunks_sent"] == sent, "a paused actor kept sending"
-        else:  # it went on only because the restarted learner's weights came
-            assert later.figures["learner_restarts"] == 1, later
+        max_held = held_chunks_bound(2, steps_per_update=128, chunk_steps=32, actors=2)  # launching.TINY's
+        for _ in range(3):
+            time.sleep(2.5)
+            later = actor0_stats()
+            if later.figures["learner_restarts"] == 1:
+                break  # it went on because the restarted learner's weights came
+            assert later.figures["chunks_unacknowledged"] <= 2 + 1, later
+            assert later.figures["chunks_held"] <= max_held, later
+        assert later.figures["chunks_written_off"] == 0, later
         wait_for(lambda: run.restarts("learner") == 1, 30, "the learner restart")
         wait_for(lambda: "resumed from" in run.log("learner"), 90, "the learner to resume from its checkpoint")
         for actor in ("actor0", "actor1"):
