@@ -11,6 +11,12 @@ an upright image needs; beside it, what ``mujoco.Renderer.render`` costs for the
 Goals: one env step with the 224 camera and GT mask costs at most 1.15x the bare loop's
 CPU, in both control modes; >= 400 steps/s.
 
+"Render threads": Mesa's software renderer picks its thread count once per process, so
+the same env step (GT mask, 64 px, 224 px, and 224 px plus an 800 px detector frame) is
+timed in child processes with ``LP_NUM_THREADS`` = the core count (Mesa's default) and 0
+(on the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved. Everything
+above runs under the setting this process has (printed).
+
     .venv/bin/python benchmarks/env_speed.py [--steps 300] [--rounds 3] [--json out.json]
 """
 
@@ -19,7 +25,10 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -104,6 +113,59 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, wrapper: mujoco.Render
     return {"render_raw": timed(raw_loop)[1] / frames * 1e3, "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
 
 
+RENDER_THREADS_CHILD = """
+import sys, time
+import numpy as np
+from actors.sim import ReachGraspEnv
+size, detector_frame, steps = int(sys.argv[1]), sys.argv[2] == "1", int(sys.argv[3])
+env = ReachGraspEnv(image_size=size, goal_mode="mask", mask_source="gt", control="ee_delta",
+                    detector_frame=detector_frame)
+actions = np.random.default_rng(0).uniform(-0.3, 0.3, (steps + 20, 4))
+env.reset(seed=0)
+for i, a in enumerate(actions):
+    if i == 20:
+        wall, cpu = time.perf_counter(), time.process_time()
+    if any(env.step(a)[2:4]):
+        env.reset()
+print((time.perf_counter() - wall) / steps * 1e3, (time.process_time() - cpu) / steps * 1e3)
+"""
+RENDER_THREAD_SETTINGS = {"64": (64, False), "224": (224, False), "224_det800": (224, True)}
+
+
+def render_thread_costs(steps: int, rounds: int) -> dict[str, float]:
+    """ms of wall and CPU per env step, each setting with Mesa's threads and on the calling thread."""
+    root = Path(__file__).resolve().parent.parent
+    threads = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
+    samples: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for _ in range(rounds):
+        for name, (size, detector_frame) in RENDER_THREAD_SETTINGS.items():
+            for mode, value in threads.items():
+                env = dict(os.environ, LP_NUM_THREADS=value, MUJOCO_GL="egl", PYTHONPATH=str(root))
+                out = subprocess.run([sys.executable, "-c", RENDER_THREADS_CHILD, str(size),
+                                      str(int(detector_frame)), str(steps // (4 if detector_frame else 1))],
+                                     cwd=root, env=env, capture_output=True, text=True, check=True).stdout
+                wall_ms, cpu_ms = map(float, out.split())
+                samples.setdefault((name, mode), []).append((wall_ms, cpu_ms))
+    figures: dict[str, float] = {}
+    print(f"\nrender threads (LP_NUM_THREADS {threads['threads']} = Mesa's default, against 0), "
+          f"GT mask, ee_delta, ms per env step:")
+    print(f"{'setting':<14}{'wall threads':>14}{'wall in-thread':>16}{'CPU threads':>13}{'CPU in-thread':>15}"
+          f"{'CPU ratio':>11}")
+    for name in RENDER_THREAD_SETTINGS:
+        row = {}
+        for mode in threads:
+            for i, kind in enumerate(("wall", "cpu")):
+                row[f"{kind}_{mode}"] = statistics.median(s[i] for s in samples[(name, mode)])
+                figures[f"render_threads_{name}_{kind}_ms_{mode}"] = round(row[f"{kind}_{mode}"], 3)
+        ratio = row["cpu_in_thread"] / row["cpu_threads"]
+        figures[f"render_threads_{name}_cpu_in_thread_over_threads"] = round(ratio, 3)
+        figures[f"render_threads_{name}_wall_in_thread_over_threads"] = round(
+            row["wall_in_thread"] / row["wall_threads"], 3)
+        print(f"{name:<14}{row['wall_threads']:>14.3f}{row['wall_in_thread']:>16.3f}{row['cpu_threads']:>13.3f}"
+              f"{row['cpu_in_thread']:>15.3f}{ratio:>11.2f}")
+    return figures
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=300, help="env steps per measurement")
@@ -111,7 +173,9 @@ def main() -> int:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--detector-size", type=int, default=800)
     parser.add_argument("--json", metavar="PATH", help="write the figures as one flat JSON object")
+    parser.add_argument("--skip-render-threads", action="store_true", help="leave out the render-threads section")
     args = parser.parse_args()
+    print(f"this process renders with LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')!r}")
 
     envs = {k: ReachGraspEnv(image_size=args.image_size, detector_size=args.detector_size, **v)
             for k, v in SETTINGS.items()}
@@ -158,6 +222,9 @@ def main() -> int:
     target = figures["camera224_gtmask_env_steps_per_s"]
     target_cpu = figures["camera224_gtmask_env_steps_per_cpu_s"]
     figures["target_400_met"] = float(target >= 400)
+    figures["lp_num_threads"] = float(os.environ.get("LP_NUM_THREADS", "-1"))
+    if not args.skip_render_threads:
+        figures.update(render_thread_costs(args.steps, args.rounds))
     figures["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(f"target >= 400 steps/s with the {args.image_size} camera and GT mask: "
           f"{'met' if target >= 400 else 'NOT met'} ({target:.0f} wall, {target_cpu:.0f} per CPU-second); "

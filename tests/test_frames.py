@@ -58,3 +58,30 @@ def test_too_large_a_frame_and_a_closed_camera_say_what_to_do():
     with pytest.raises(RuntimeError, match="closed"):
         camera.render(env.data, env.cam)
     env.close()
+
+
+RENDER_ONE_FRAME = """
+import hashlib, os
+from actors.sim import ReachGraspEnv
+env = ReachGraspEnv(image_size=48, n_objects=3)
+obs, _ = env.reset(seed=3)
+print(os.environ.get("LP_NUM_THREADS"), hashlib.sha1(obs["rgb"].tobytes()).hexdigest())
+"""
+
+
+def test_software_rendering_runs_on_the_calling_thread_unless_the_user_says_otherwise():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+
+    def render(**extra: str) -> list[str]:
+        env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"} | {"MUJOCO_GL": "egl", **extra}
+        return subprocess.run([sys.executable, "-c", RENDER_ONE_FRAME], cwd=root, env=env, capture_output=True,
+                              text=True, check=True).stdout.split()
+
+    default, chosen = render(), render(LP_NUM_THREADS="2")
+    assert default[0] == "0", "frames.py's default: a third less CPU a step at the policy's sizes"
+    assert chosen[0] == "2", "a user's own LP_NUM_THREADS is kept"
+    assert default[1] == chosen[1], "the thread count changes the cost, never the pixels"

@@ -16,6 +16,13 @@ import cv2
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software renderer (llvmpipe) rasterises on one worker thread per core unless told
+# otherwise. At the policy's frame sizes the hand-offs cost more than the threads give: on
+# the calling thread a 64 or 224 px env step takes a third less CPU, and less wall time too
+# (benchmarks/env_speed.py, "render threads"). An 800 px frame renders sooner on threads when
+# cores are idle; whoever wants that sets LP_NUM_THREADS before start. Mesa reads it when
+# the process makes its first GL context; other OpenGL drivers ignore it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402
 
 from protocol.config_loading import ConfigError  # noqa: E402
