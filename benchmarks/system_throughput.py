@@ -16,8 +16,14 @@
    step calls the same detector service synchronously.
 3. The learner's PPO update against SB3's (``benchmarks/ppo_update.py``).
 
+4. ``--render-threads-rounds N`` (alone): the software renderer's thread count, which each
+   process takes from ``LP_NUM_THREADS`` when it makes its first GL context. The collect-only
+   system at 2 actors, and 2 bare loops, with Mesa's default (one thread per core) against 0
+   (the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved.
+
 Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
+       [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
 """
 
 from __future__ import annotations
@@ -248,6 +254,40 @@ def slow_detector_comparison(seconds: float, fig: dict[str, float]) -> None:
     print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
 
 
+def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, fig: dict[str, float]) -> None:
+    """Collect-only at 2 actors and 2 bare loops, LP_NUM_THREADS = the core count against 0."""
+    settings = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
+    system = ["actors.count=2", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
+              "detector.backend='oracle'", "learner.epochs=0"]
+    runs: dict[str, list[tuple[float, float, float]]] = {mode: [] for mode in settings}
+    before = os.environ.get("LP_NUM_THREADS")
+    print(f"render threads: LP_NUM_THREADS {settings['threads']} (Mesa's default) against 0, 2 actors collect-only")
+    print(f"{'round':>5} {'setting':>10} {'bare':>8} {'system':>8} {'actors CPU us/step':>19}")
+    try:
+        for r in range(rounds):
+            for mode, value in settings.items():
+                os.environ["LP_NUM_THREADS"] = value  # the launcher and the bare loops inherit it
+                bare, _ = bare_rate(2, seconds)
+                roles: dict[str, float] = {}
+                collect = system_rate(system, seconds, role_cpu_us_per_step=roles)
+                runs[mode].append((bare, collect, roles.get("actors", float("nan"))))
+                print(f"{r:>5} {mode:>10} {bare:8.1f} {collect:8.1f} {roles.get('actors', float('nan')):19.0f}")
+    finally:
+        if before is None:
+            os.environ.pop("LP_NUM_THREADS", None)
+        else:
+            os.environ["LP_NUM_THREADS"] = before
+    for mode in settings:
+        for i, name in enumerate(("bare_steps_per_s", "collect_only_steps_per_s", "actors_cpu_us_per_step")):
+            fig[f"render_threads_{mode}_{name}"] = float(np.median([run[i] for run in runs[mode]]))
+            fig.update({f"render_threads_{mode}_{name}_round{r}": run[i] for r, run in enumerate(runs[mode])})
+    fig["render_threads_rounds"] = rounds
+    for name in ("bare_steps_per_s", "collect_only_steps_per_s", "actors_cpu_us_per_step"):
+        ratio = fig[f"render_threads_in_thread_{name}"] / fig[f"render_threads_threads_{name}"]
+        fig[f"render_threads_in_thread_over_threads_{name}"] = ratio
+        print(f"{name}: in-thread / threads = {ratio:.3f} (medians of {rounds} rounds)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=25.0, help="measurement window per system run")
@@ -255,11 +295,18 @@ def main() -> None:
     parser.add_argument("--json", dest="json_path")
     parser.add_argument("--skip-ppo", action="store_true", help="skip the PPO-update comparison")
     parser.add_argument("--skip-slow-detector", action="store_true", help="skip the 100 ms detector comparison")
+    parser.add_argument("--render-threads-rounds", type=int, default=0,
+                        help="only compare the renderer's thread settings, in this many rounds")
     parser.add_argument("--envs-per-actor", type=int, default=1,
                         help="envs each actor steps behind one batched policy forward (the bare loops keep one)")
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
     fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor}
+    if args.render_threads_rounds:
+        render_threads_comparison(args.render_threads_rounds, args.seconds, args.envs_per_actor, fig)
+        if args.json_path:
+            write_json(args.json_path, "system_throughput", fig)
+        return
     splits: dict[int, dict[str, float]] = {}
     role_splits: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")

@@ -7,8 +7,9 @@ import signal
 import time
 from pathlib import Path
 
-from actors.learner_link import held_chunks_bound
 from launching import Run, wait_for
+
+from actors.learner_link import held_chunks_bound
 
 FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
                "learner.checkpoint_interval_s=2", "actors.mask_timeout_s=0.5"]

@@ -82,6 +82,6 @@ def test_software_rendering_runs_on_the_calling_thread_unless_the_user_says_othe
                               text=True, check=True).stdout.split()
 
     default, chosen = render(), render(LP_NUM_THREADS="2")
-    assert default[0] == "0", "frames.py's default: a third less CPU a step at the policy's sizes"
+    assert default[0] == "0", "frames.py's default: less CPU a step at the policy's sizes"
     assert chosen[0] == "2", "a user's own LP_NUM_THREADS is kept"
     assert default[1] == chosen[1], "the thread count changes the cost, never the pixels"

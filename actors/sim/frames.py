@@ -17,12 +17,12 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's software renderer (llvmpipe) rasterises on one worker thread per core unless told
-# otherwise. At the policy's frame sizes the hand-offs cost more than the threads give: on
-# the calling thread a lone 64 or 224 px env takes a fifth to a third less CPU a step, and
-# less wall time (benchmarks/env_speed.py, "render threads"); a launched system with every
-# core busy collects about 5% more steps/s. An 800 px frame renders sooner on threads when
-# cores are idle; whoever wants that sets LP_NUM_THREADS before start. Mesa reads it when
-# the process makes its first GL context; other OpenGL drivers ignore it.
+# otherwise; the hand-offs cost more than the threads give at the policy's frame sizes. On
+# the calling thread an env step takes a sixth less CPU at 64 px and about the same at 224 px
+# (medians of interleaved rounds, benchmarks/env_speed.py "render threads"), and a launched
+# system with every core busy collects about 5% more steps/s (docs/simulation.md). An 800 px
+# frame renders sooner on threads when cores are idle: whoever wants that sets LP_NUM_THREADS
+# before start. Mesa reads it when a process makes its first GL context; other drivers ignore it.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402
 
