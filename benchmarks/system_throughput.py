@@ -73,15 +73,23 @@ def role_cpu_seconds(run_dir: str) -> dict[str, float]:
     return {name: m["cpu_s"] for name, m in measured.items() if m is not None}
 
 
+def machine_ticks() -> dict[str, int]:
+    """The machine's CPU time so far (/proc/stat, clock ticks): all of it, idle (iowait too), stolen."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return {"total": sum(fields[:8]), "idle": fields[3] + fields[4], "steal": fields[7]}
+
+
 def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
                 cpu_us_per_step: dict[str, float] | None = None,
-                role_cpu_us_per_step: dict[str, float] | None = None) -> float:
+                role_cpu_us_per_step: dict[str, float] | None = None,
+                machine: dict[str, float] | None = None) -> float:
     """Launch the system, wait until every actor collects, then count steps for ``seconds``.
 
     ``cpu_us_per_step`` (when given) is filled with the actors' CPU per env step in the
     window, split as their stats report it (``actors/cpu_breakdown.py``);
     ``role_cpu_us_per_step`` with every process's CPU per env step (actors summed), read
-    from /proc: where the machine's cores went."""
+    from /proc: where the machine's cores went; ``machine`` with the fractions of the cores'
+    time that were idle and stolen by the hypervisor in the window."""
     from deploy.live_view import RunMonitor
     from protocol.config import ZenohConfig
     from protocol.session import open_session
@@ -109,10 +117,14 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
             keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
             return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
 
-        before, roles_before = totals(), role_cpu_seconds(run_dir)
+        before, roles_before, ticks_before = totals(), role_cpu_seconds(run_dir), machine_ticks()
         start = time.monotonic()
         time.sleep(seconds)
-        after, roles_after = totals(), role_cpu_seconds(run_dir)
+        after, roles_after, ticks_after = totals(), role_cpu_seconds(run_dir), machine_ticks()
+        if machine is not None:
+            elapsed = max(ticks_after["total"] - ticks_before["total"], 1)
+            machine.update({f"{kind}_fraction": (ticks_after[kind] - ticks_before[kind]) / elapsed
+                            for kind in ("idle", "steal")})
         steps = after["steps"] - before["steps"]
         if cpu_us_per_step is not None and steps > 0:
             cpu_us_per_step.update({part: (after[part] - before[part]) / steps * 1e6 for part in CPU_PARTS})
@@ -309,6 +321,7 @@ def main() -> None:
         return
     splits: dict[int, dict[str, float]] = {}
     role_splits: dict[int, dict[str, float]] = {}
+    machines: dict[int, dict[str, float]] = {}
     print("collection steps/s (oracle masks through the detector service)")
     print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
@@ -318,8 +331,11 @@ def main() -> None:
         trained = system_rate(system, args.seconds)
         split: dict[str, float] = {}
         roles: dict[str, float] = {}
+        machine: dict[str, float] = {}
         collect = system_rate(system + ["learner.epochs=0"], args.seconds, cpu_us_per_step=split,
-                              role_cpu_us_per_step=roles)
+                              role_cpu_us_per_step=roles, machine=machine)
+        fig.update({f"collect_only_machine_{kind}_{n}": value for kind, value in machine.items()})
+        machines[n] = machine
         splits[n], role_splits[n] = split, {"bare loop": bare_cpu_us, **roles}
         fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
         fig.update({f"collect_only_role_cpu_us_per_step_{role}_{n}": us for role, us in roles.items()})
@@ -334,10 +350,12 @@ def main() -> None:
         print(f"{n:>6} " + " ".join(f"{split.get(part, float('nan')):13.0f}" for part in CPU_PARTS))
     print("\nCPU per env step by process, collect-only (us, all threads; a bare loop's beside them)")
     role_names = ["bare loop", "actors", "detector", "learner", "launcher"]
-    print(f"{'actors':>6} " + " ".join(f"{role:>10}" for role in role_names) + f" {'system':>10}")
+    print(f"{'actors':>6} " + " ".join(f"{role:>10}" for role in role_names) + f" {'system':>10}"
+          f" {'cores idle':>11} {'stolen':>7}")
     for n, roles in role_splits.items():
         total = sum(us for role, us in roles.items() if role != "bare loop")
-        print(f"{n:>6} " + " ".join(f"{roles.get(role, float('nan')):10.0f}" for role in role_names) + f" {total:10.0f}")
+        print(f"{n:>6} " + " ".join(f"{roles.get(role, float('nan')):10.0f}" for role in role_names) + f" {total:10.0f}"
+              f" {machines[n].get('idle_fraction', float('nan')):11.1%} {machines[n].get('steal_fraction', float('nan')):7.1%}")
 
     if args.skip_slow_detector:
         print("\n(the 100 ms detector comparison skipped)")

@@ -20,7 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # otherwise; the hand-offs cost more than the threads give at the policy's frame sizes. On
 # the calling thread an env step takes a sixth less CPU at 64 px and about the same at 224 px
 # (medians of interleaved rounds, benchmarks/env_speed.py "render threads"), and a launched
-# system with every core busy collects about 5% more steps/s (docs/simulation.md). An 800 px
+# system with every core busy collects 5-9% more steps/s (docs/simulation.md). An 800 px
 # frame renders sooner on threads when cores are idle: whoever wants that sets LP_NUM_THREADS
 # before start. Mesa reads it when a process makes its first GL context; other drivers ignore it.
 os.environ.setdefault("LP_NUM_THREADS", "0")
