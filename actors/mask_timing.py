@@ -14,8 +14,14 @@ together and share a batch (and one Zenoh round trip). Then:
   step is ever taken on a mask older than the bound (unless the detector fails to answer:
   then it goes on with the mask it has, as every mode does, and the timeout is counted).
 
-A frame is never sent twice (at an episode's first step its frame may already have been
-sent and waited for). Frames sent are handed to the tracker when there is one: a reply's
+With ``actors.first_frame = "wait"`` (and any mode but ``block``, which waits anyway) an
+episode's first frame is sent when it starts, and the env sits out (``acting``) until that
+mask is in: the actor's other envs go on, and the actor waits only when none of its envs
+can act. So an episode's first action never sees an empty mask, and the cores do not idle
+while a reset waits for the detector (8% of the machine's time, at 2 actors of 4 envs, when
+the whole actor waited: benchmarks/system_throughput.py reports the cores' idle time).
+
+A frame is never sent twice (at an episode's first step its frame was already sent). Frames sent are handed to the tracker when there is one: a reply's
 box belongs to the frame it was sent with.
 """
 
@@ -25,19 +31,45 @@ from typing import Any
 
 
 class MaskTiming:
-    def __init__(self, masks: Any, sync: str, max_age: int, tracking: Any = None) -> None:
+    def __init__(self, masks: Any, sync: str, max_age: int, tracking: Any = None,
+                 first_frame_wait: bool = False) -> None:
         self.masks = masks
         self.sync = sync
         self.max_age = max_age
         self.tracking = tracking
+        self.first_frame_wait = first_frame_wait and sync != "block"
         self.sent_step = [-1] * len(masks.envs)  # the step whose frame each env sent last, this episode
+        self.awaiting_first: list[int] = []  # envs whose episode's first mask is in flight, oldest first
         self.waits = 0
 
     def new_episode(self, env_id: int) -> None:
         self.masks.envs[env_id].new_episode()
         self.sent_step[env_id] = -1
+        if env_id in self.awaiting_first:
+            self.awaiting_first.remove(env_id)
         if self.tracking is not None:
             self.tracking.new_episode(env_id)
+
+    def start_episode(self, env_id: int, env: Any, obs: dict, info: dict, episode: int) -> None:
+        """A new episode: with ``first_frame_wait``, its first frame goes out now and the env
+        sits out of ``acting`` until that frame's mask (or a refusal) is in."""
+        self.new_episode(env_id)
+        if self.first_frame_wait:
+            self.ask(env_id, env, obs, info, episode, 0)
+            if self.masks.envs[env_id].pending is not None:
+                self.awaiting_first.append(env_id)
+
+    def acting(self, trackers: list[Any]) -> list[int]:
+        """The envs that may act this step (after ``exchange`` took in the replies): all but
+        those whose episode's first mask is still in flight. When that is every env, wait for
+        the oldest request (answered or refused by its timeout), so at least one acts."""
+        pending = [i for i in self.awaiting_first if self.masks.envs[i].pending is not None]
+        if pending and len(pending) == len(self.masks.envs):
+            self.wait(pending[0], trackers[pending[0]])
+            self.masks.poll(trackers)  # the others' replies that came meanwhile
+            pending = [i for i in pending if self.masks.envs[i].pending is not None]
+        self.awaiting_first = pending
+        return [i for i in range(len(self.masks.envs)) if i not in pending]
 
     def ask(self, env_id: int, env: Any, obs: dict, info: dict, episode: int, step: int) -> None:
         """Send this env's frame of ``step``, unless a request is in flight or this frame went already."""

@@ -136,7 +136,8 @@ class Actor:
 
             tracking = MaskReprojection(self.config.env.image_size, self.n_envs)
         cfg = self.config.actors
-        return tracking, MaskTiming(self.masks, cfg.mask_sync, cfg.max_mask_age, tracking)
+        return tracking, MaskTiming(self.masks, cfg.mask_sync, cfg.max_mask_age, tracking,
+                                    first_frame_wait=cfg.first_frame == "wait")
 
     def _archive_writer(self) -> Any:
         cfg = self.config.archive
@@ -232,11 +233,7 @@ class Actor:
         self.trackers[i] = EpisodeTracker(seed=seed % 2**31, goal=info["goal"], prompt=info["prompt"],
                                           objects=list(info["objects"]))
         if self.timing is not None:
-            self.timing.new_episode(i)
-            # 'block' waits for every frame's mask anyway, in the step's batch with the other envs'.
-            if self.config.actors.first_frame == "wait" and self.config.actors.mask_sync != "block":
-                self.timing.ask(i, self.envs[i], obs, info, self.episode_index[i], 0)
-                self.timing.wait(i, self.trackers[i])
+            self.timing.start_episode(i, self.envs[i], obs, info, self.episode_index[i])
         return obs, info
 
     def _observe(self, i: int, obs: dict, info: dict) -> tuple[dict, int]:
@@ -259,6 +256,7 @@ class Actor:
         self.trackers: list[Any] = [None] * self.n_envs
         buffers = [ChunkBuffer(cfg.run.id, self.actor_id, i) for i in range(self.n_envs)]
         current = [self._reset(i) for i in range(self.n_envs)]
+        all_envs = list(range(self.n_envs))
         last_stats = time.monotonic()
         while not self.stop_event.is_set():
             if max_episodes and self.episodes_done >= max_episodes:
@@ -268,25 +266,27 @@ class Actor:
                 self.learner.swap_weights()
             self._pause_while_needed()
             with self.cpu.part("masks"):
+                acting = all_envs
                 if self.timing is not None:
                     self.timing.exchange(self.envs, current, self.episode_index,
                                          [t.length for t in self.trackers], self.trackers)
-                seen = [self._observe(i, obs, info) for i, (obs, info) in enumerate(current)]
+                    acting = self.timing.acting(self.trackers)  # not those awaiting a first mask
+                seen = [self._observe(i, *current[i]) for i in acting]
             with self.cpu.part("policy"):
                 batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
                 actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
-            for i in range(self.n_envs):
+            for j, i in enumerate(acting):
                 if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
                     with self.cpu.part("send"):
-                        self._send(buffers[i], float(values[i]))
-                obs_seen, mask_age = seen[i]
-                buffers[i].add(obs_seen, actions[i], float(log_probs[i]), float(values[i]), self.version, mask_age)
-                current[i] = self._step(i, obs_seen, actions[i], buffers[i], mask_age, float(log_probs[i]),
-                                        float(values[i]))
-            self.steps += self.n_envs
+                        self._send(buffers[i], float(values[j]))
+                obs_seen, mask_age = seen[j]
+                buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.version, mask_age)
+                current[i] = self._step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
+                                        float(values[j]))
+            self.steps += len(acting)
             spent = time.monotonic() - loop_start
-            for buffer in buffers:
-                buffer.collect_s += spent / self.n_envs
+            for i in acting:
+                buffers[i].collect_s += spent / len(acting)
             if time.monotonic() - last_stats > 2.0:
                 self.publish_stats("collecting")
                 last_stats = time.monotonic()

@@ -239,7 +239,8 @@ class ActorsConfig(Section):
         "it. A lost track gives an empty mask (counted: mask_track_lost). mask_age stays the detector's age.",
     )
     first_frame: Literal["wait", "empty"] = setting(
-        "wait", "At an episode's first step wait for its mask, or act on an empty one."
+        "wait", "At an episode's first step wait for its mask, or act on an empty one. While an env "
+        "waits, the actor's other envs go on acting; the actor itself waits only when all of them do."
     )
     mask_timeout_s: float = setting(2.0, "Seconds to wait for a detector reply before going on with the last mask.")
     max_chunks_in_flight: int = setting(

@@ -165,3 +165,94 @@ def test_max_mask_age_and_tracking_settings_are_checked():
     config = load_config(SystemConfig, None, ["actors.mask_sync='bounded'", "actors.max_mask_age=3",
                                               "actors.mask_tracking='lk'"])
     assert (config.actors.mask_sync, config.actors.max_mask_age, config.actors.mask_tracking) == ("bounded", 3, "lk")
+
+
+class GatedOracle:
+    """The oracle, answering only while the test's gate is open (a detector that is slow for as
+    long as the test wants, whatever the machine's speed)."""
+
+    name = "gated_oracle"
+    gate = threading.Event()
+
+    def detect(self, batch):
+        from detector_service.backends.oracle import oracle_detection
+
+        if not self.gate.wait(60.0):
+            raise RuntimeError("the test never opened the gate")
+        return [oracle_detection(request) for request in batch]
+
+    def close(self) -> None:
+        self.gate.set()
+
+
+def _register_gated_oracle() -> None:
+    from detector_service.backends import register_backend
+    from protocol.config import DETECTOR_BACKENDS, BackendSpec, declare_backend
+
+    if "gated_oracle" not in DETECTOR_BACKENDS:
+        declare_backend(BackendSpec("gated_oracle", __name__, needs_ground_truth=True, needs_frame=False))
+        register_backend("gated_oracle")(lambda config: GatedOracle())
+
+
+def test_an_env_awaiting_its_first_mask_sits_out_while_the_others_act():
+    _register_gated_oracle()
+    GatedOracle.gate.set()
+    config = make_config("latest", backend="gated_oracle")
+    with actor_side(config) as (envs, client, masks, _):
+        timing = MaskTiming(masks, "latest", 4, first_frame_wait=True)
+        rng = np.random.default_rng(0)
+        current: list = [None] * N_ENVS
+        trackers: list = [None] * N_ENVS
+        first_replies = [0] * N_ENVS
+
+        def start(i: int) -> None:
+            seed = int(rng.integers(1 << 30))
+            obs, info = envs[i].reset(seed=seed)
+            trackers[i] = EpisodeTracker(seed=seed, goal=info["goal"], prompt=info["prompt"], objects=info["objects"])
+            current[i] = (obs, info)
+            first_replies[i] = masks.envs[i].replies + sum(masks.errors.values())
+            timing.start_episode(i, envs[i], obs, info, 0)
+
+        def step() -> list[int]:
+            timing.exchange(envs, current, [0] * N_ENVS, [t.length for t in trackers], trackers)
+            waits, awaiting = timing.waits, list(timing.awaiting_first)
+            acting = timing.acting(trackers)
+            assert acting, "some env acts every step"
+            if timing.waits > waits:
+                assert sorted(awaiting) == list(range(N_ENVS)), "the actor waited while an env could act"
+            for i in acting:
+                if trackers[i].length == 0:
+                    answered = masks.envs[i].replies + sum(masks.errors.values())
+                    assert answered > first_replies[i], f"env {i} took its first step before its first mask"
+                obs, _, _, _, info = envs[i].step(rng.uniform(-1, 1, envs[i].action_space.shape).astype(np.float32))
+                trackers[i].length += 1
+                current[i] = (obs, info)
+            return acting
+
+        for i in range(N_ENVS):
+            start(i)
+        for _ in range(200):  # the gate is open: the first masks come (the actor waits if none is in yet)
+            if all(t.length > 0 for t in trackers):
+                break
+            step()
+        assert all(t.length > 0 for t in trackers), "every env got its first mask and acted"
+
+        GatedOracle.gate.clear()  # from here the detector holds every request
+        start(0)
+        for _ in range(10):
+            assert step() == [1, 2, 3], "env 0 sits out until its mask comes; the others act on"
+        GatedOracle.gate.set()
+        for _ in range(1000):
+            if 0 in step():
+                break
+        assert trackers[0].length == 1, "env 0 acts once its mask is in"
+
+        GatedOracle.gate.clear()
+        for i in range(N_ENVS):
+            start(i)
+        waits = timing.waits
+        opener = threading.Timer(0.2, GatedOracle.gate.set)  # any delay: the actor must wait, then go on
+        opener.start()
+        acting = step()
+        opener.join()
+        assert acting and timing.waits == waits + 1, "with every env awaiting its first mask the actor waited"
