@@ -272,6 +272,10 @@ class Actor:
                                          [t.length for t in self.trackers], self.trackers)
                     acting = self.timing.acting(self.trackers)  # not those awaiting a first mask
                 seen = [self._observe(i, *current[i]) for i in acting]
+            if self.stop_event.is_set():
+                # The stop may have come while we waited for a mask; what ended the wait (the
+                # detector's own 'shutdown', say) belongs to no step.
+                break
             with self.cpu.part("policy"):
                 batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
                 actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)

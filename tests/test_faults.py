@@ -50,7 +50,9 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
     run = Run(tmp_path, "learnerdeath", FAST_FAULTS + ["actors.count=2", "actors.max_chunks_in_flight=2"])
     try:
         wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= 3, 150, "a few updates")
-        wait_for(lambda: any((run.run_dir / "checkpoints").glob("*")), 30, "a checkpoint")
+        # latest.pt appears by rename once whole; "*" would also match the .tmp being written,
+        # and a kill then leaves no checkpoint to resume from.
+        wait_for(lambda: (run.run_dir / "checkpoints" / "latest.pt").is_file(), 30, "a finished checkpoint")
         os.kill(run.pid("learner"), signal.SIGKILL)
         def actor0_stats():
             with run.monitor.lock:
