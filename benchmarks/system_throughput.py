@@ -23,6 +23,7 @@
 
 Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
+       [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
 """
 
@@ -300,10 +301,32 @@ def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, 
         print(f"{name}: in-thread / threads = {ratio:.3f} (medians of {rounds} rounds)")
 
 
+def measure_count(n: int, envs_per_actor: int, seconds: float) -> dict[str, float]:
+    """One round at ``n`` actors: n bare loops, the system training, the system collect-only."""
+    bare, bare_cpu_us = bare_rate(n, seconds)
+    system = [f"actors.count={n}", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
+              "detector.backend='oracle'"]
+    trained = system_rate(system, seconds)
+    split: dict[str, float] = {}
+    roles: dict[str, float] = {}
+    machine: dict[str, float] = {}
+    collect = system_rate(system + ["learner.epochs=0"], seconds, cpu_us_per_step=split,
+                          role_cpu_us_per_step=roles, machine=machine)
+    return {
+        "bare_steps_per_s": bare, "bare_cpu_us_per_step": bare_cpu_us, "system_steps_per_s": trained,
+        "system_over_bare": trained / bare, "collect_only_steps_per_s": collect,
+        "collect_only_over_bare": collect / bare,
+        **{f"collect_only_cpu_us_per_step_{part}": us for part, us in split.items()},
+        **{f"collect_only_role_cpu_us_per_step_{role}": us for role, us in roles.items()},
+        **{f"collect_only_machine_{kind}": value for kind, value in machine.items()},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=25.0, help="measurement window per system run")
     parser.add_argument("--counts", default="1,2,4")
+    parser.add_argument("--rounds", type=int, default=1, help="rounds over the counts; figures are their medians")
     parser.add_argument("--json", dest="json_path")
     parser.add_argument("--skip-ppo", action="store_true", help="skip the PPO-update comparison")
     parser.add_argument("--skip-slow-detector", action="store_true", help="skip the 100 ms detector comparison")
@@ -319,31 +342,42 @@ def main() -> None:
         if args.json_path:
             write_json(args.json_path, "system_throughput", fig)
         return
+    print("collection steps/s (oracle masks through the detector service)")
+    print(f"{'round':>5} {'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
+    # Rounds run every count in turn, so a slow spell of the machine hits all of them; each
+    # figure is the median over the rounds (one round: the figure itself).
+    rounds: dict[int, list[dict[str, float]]] = {n: [] for n in counts}
+    for r in range(args.rounds):
+        for n in counts:
+            got = measure_count(n, args.envs_per_actor, args.seconds)
+            rounds[n].append(got)
+            print(f"{r:>5} {n:>6} {got['bare_steps_per_s']:8.1f} {got['system_steps_per_s']:8.1f} "
+                  f"{got['system_over_bare']:6.2f} {got['collect_only_steps_per_s']:13.1f} "
+                  f"{got['collect_only_over_bare']:6.2f}")
+    fig["rounds"] = args.rounds
     splits: dict[int, dict[str, float]] = {}
     role_splits: dict[int, dict[str, float]] = {}
     machines: dict[int, dict[str, float]] = {}
-    print("collection steps/s (oracle masks through the detector service)")
-    print(f"{'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
     for n in counts:
-        bare, bare_cpu_us = bare_rate(n, args.seconds)
-        system = [f"actors.count={n}", f"actors.envs_per_actor={args.envs_per_actor}", "actors.mask_sync='latest'",
-                  "detector.backend='oracle'"]
-        trained = system_rate(system, args.seconds)
-        split: dict[str, float] = {}
-        roles: dict[str, float] = {}
-        machine: dict[str, float] = {}
-        collect = system_rate(system + ["learner.epochs=0"], args.seconds, cpu_us_per_step=split,
-                              role_cpu_us_per_step=roles, machine=machine)
-        fig.update({f"collect_only_machine_{kind}_{n}": value for kind, value in machine.items()})
-        machines[n] = machine
-        splits[n], role_splits[n] = split, {"bare loop": bare_cpu_us, **roles}
-        fig.update({f"collect_only_cpu_us_per_step_{part}_{n}": us for part, us in split.items()})
-        fig.update({f"collect_only_role_cpu_us_per_step_{role}_{n}": us for role, us in roles.items()})
-        fig[f"bare_cpu_us_per_step_{n}"] = bare_cpu_us
-        fig.update({f"bare_steps_per_s_{n}": bare, f"system_steps_per_s_{n}": trained,
-                    f"system_over_bare_{n}": trained / bare, f"collect_only_steps_per_s_{n}": collect,
-                    f"collect_only_over_bare_{n}": collect / bare})
-        print(f"{n:>6} {bare:8.1f} {trained:8.1f} {trained / bare:6.2f} {collect:13.1f} {collect / bare:6.2f}")
+        median = {key: float(np.median([got[key] for got in rounds[n] if key in got]))
+                  for key in rounds[n][0]}
+        fig.update({f"{key}_{n}": value for key, value in median.items()})
+        if args.rounds > 1:
+            for key in ("collect_only_over_bare", "system_over_bare"):
+                fig.update({f"{key}_{n}_round{r}": got[key] for r, got in enumerate(rounds[n])})
+        prefix = "collect_only_cpu_us_per_step_"
+        splits[n] = {k[len(prefix):]: v for k, v in median.items() if k.startswith(prefix)}
+        prefix = "collect_only_role_cpu_us_per_step_"
+        role_splits[n] = {"bare loop": median["bare_cpu_us_per_step"],
+                          **{k[len(prefix):]: v for k, v in median.items() if k.startswith(prefix)}}
+        machines[n] = {k[len("collect_only_machine_"):]: v for k, v in median.items()
+                       if k.startswith("collect_only_machine_")}
+    if args.rounds > 1:
+        print(f"medians of {args.rounds} rounds:")
+        for n in counts:
+            print(f"{'':>5} {n:>6} {fig[f'bare_steps_per_s_{n}']:8.1f} {fig[f'system_steps_per_s_{n}']:8.1f} "
+                  f"{fig[f'system_over_bare_{n}']:6.2f} {fig[f'collect_only_steps_per_s_{n}']:13.1f} "
+                  f"{fig[f'collect_only_over_bare_{n}']:6.2f}")
     print("\nactors' CPU per env step, collect-only (us; main thread by part, then Zenoh's and the writer's threads)")
     print(f"{'actors':>6} " + " ".join(f"{part:>13}" for part in CPU_PARTS))
     for n, split in splits.items():
