@@ -102,6 +102,8 @@ def system_vs_bare(f: dict) -> str:
     trained = ", ".join(f"{f[f'system_over_bare_{n}']:.2f}" for n in counts)
     text = (f"collect-only (learner decodes, acks, no gradient steps): {collect} of bare;"
             f" training: {trained}")
+    if f.get("rounds", 1) > 1:
+        text += f" (medians of {f['rounds']:.0f} rounds)"
     if "collect_only_role_cpu_us_per_step_actors_4" in f:  # where the cores went, at 4 actors
         roles = ", ".join(f"{role} {f[f'collect_only_role_cpu_us_per_step_{role}_4'] / 1e3:.2f}"
                           for role in ("actors", "detector", "learner", "launcher")
@@ -142,7 +144,7 @@ ROWS = [
      "results/benchmarks/system_throughput.json", system_vs_bare),
     ("the same with 4 envs per actor (one batched forward; the bare loops keep 1 env)",
      "python benchmarks/system_throughput.py --envs-per-actor 4 --skip-slow-detector --skip-ppo"
-     " --json results/benchmarks/system_throughput_4envs.json",
+     " --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_4envs.json",
      "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
     ("faults in the soak: kills, SIGSTOP and bursts of bad messages",
      "python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md",
