@@ -21,8 +21,9 @@ can act. So an episode's first action never sees an empty mask, and the cores do
 while a reset waits for the detector (8% of the machine's time, at 2 actors of 4 envs, when
 the whole actor waited: benchmarks/system_throughput.py reports the cores' idle time).
 
-A frame is never sent twice (at an episode's first step its frame was already sent). Frames sent are handed to the tracker when there is one: a reply's
-box belongs to the frame it was sent with.
+A frame is never sent twice (at an episode's first step its frame was already sent).
+Frames sent are handed to the tracker when there is one: a reply's box belongs to the
+frame it was sent with.
 """
 
 from __future__ import annotations
@@ -39,14 +40,11 @@ class MaskTiming:
         self.tracking = tracking
         self.first_frame_wait = first_frame_wait and sync != "block"
         self.sent_step = [-1] * len(masks.envs)  # the step whose frame each env sent last, this episode
-        self.awaiting_first: list[int] = []  # envs whose episode's first mask is in flight, oldest first
         self.waits = 0
 
     def new_episode(self, env_id: int) -> None:
         self.masks.envs[env_id].new_episode()
         self.sent_step[env_id] = -1
-        if env_id in self.awaiting_first:
-            self.awaiting_first.remove(env_id)
         if self.tracking is not None:
             self.tracking.new_episode(env_id)
 
@@ -56,19 +54,23 @@ class MaskTiming:
         self.new_episode(env_id)
         if self.first_frame_wait:
             self.ask(env_id, env, obs, info, episode, 0)
-            if self.masks.envs[env_id].pending is not None:
-                self.awaiting_first.append(env_id)
+
+    def awaiting_first(self, trackers: list[Any]) -> list[int]:
+        """The envs whose episode's first mask is still in flight (at step 0 the only request
+        an env can have in flight is its first frame's: ``exchange`` never sends a frame twice)."""
+        if not self.first_frame_wait:
+            return []
+        return [i for i, state in enumerate(self.masks.envs) if trackers[i].length == 0 and state.pending is not None]
 
     def acting(self, trackers: list[Any]) -> list[int]:
         """The envs that may act this step (after ``exchange`` took in the replies): all but
-        those whose episode's first mask is still in flight. When that is every env, wait for
-        the oldest request (answered or refused by its timeout), so at least one acts."""
-        pending = [i for i in self.awaiting_first if self.masks.envs[i].pending is not None]
+        those awaiting their episode's first mask. When that is every env, wait for one
+        (answered or refused by its timeout), so at least one acts."""
+        pending = self.awaiting_first(trackers)
         if pending and len(pending) == len(self.masks.envs):
             self.wait(pending[0], trackers[pending[0]])
             self.masks.poll(trackers)  # the others' replies that came meanwhile
-            pending = [i for i in pending if self.masks.envs[i].pending is not None]
-        self.awaiting_first = pending
+            pending = self.awaiting_first(trackers)
         return [i for i in range(len(self.masks.envs)) if i not in pending]
 
     def ask(self, env_id: int, env: Any, obs: dict, info: dict, episode: int, step: int) -> None:

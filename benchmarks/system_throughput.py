@@ -267,11 +267,16 @@ def slow_detector_comparison(seconds: float, fig: dict[str, float]) -> None:
     print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
 
 
+def system_overrides(n: int, envs_per_actor: int) -> list[str]:
+    """The launched system of item 1: ``n`` actors with oracle masks through the detector service."""
+    return [f"actors.count={n}", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
+            "detector.backend='oracle'"]
+
+
 def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, fig: dict[str, float]) -> None:
     """Collect-only at 2 actors and 2 bare loops, LP_NUM_THREADS = the core count against 0."""
     settings = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
-    system = ["actors.count=2", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
-              "detector.backend='oracle'", "learner.epochs=0"]
+    system = system_overrides(2, envs_per_actor) + ["learner.epochs=0"]
     runs: dict[str, list[tuple[float, float, float]]] = {mode: [] for mode in settings}
     before = os.environ.get("LP_NUM_THREADS")
     print(f"render threads: LP_NUM_THREADS {settings['threads']} (Mesa's default) against 0, 2 actors collect-only")
@@ -304,8 +309,7 @@ def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, 
 def measure_count(n: int, envs_per_actor: int, seconds: float) -> dict[str, float]:
     """One round at ``n`` actors: n bare loops, the system training, the system collect-only."""
     bare, bare_cpu_us = bare_rate(n, seconds)
-    system = [f"actors.count={n}", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
-              "detector.backend='oracle'"]
+    system = system_overrides(n, envs_per_actor)
     trained = system_rate(system, seconds)
     split: dict[str, float] = {}
     roles: dict[str, float] = {}
@@ -320,6 +324,11 @@ def measure_count(n: int, envs_per_actor: int, seconds: float) -> dict[str, floa
         **{f"collect_only_role_cpu_us_per_step_{role}": us for role, us in roles.items()},
         **{f"collect_only_machine_{kind}": value for kind, value in machine.items()},
     }
+
+
+def rate_row(got: dict[str, float]) -> str:
+    return (f"{got['bare_steps_per_s']:8.1f} {got['system_steps_per_s']:8.1f} {got['system_over_bare']:6.2f} "
+            f"{got['collect_only_steps_per_s']:13.1f} {got['collect_only_over_bare']:6.2f}")
 
 
 def main() -> None:
@@ -351,9 +360,7 @@ def main() -> None:
         for n in counts:
             got = measure_count(n, args.envs_per_actor, args.seconds)
             rounds[n].append(got)
-            print(f"{r:>5} {n:>6} {got['bare_steps_per_s']:8.1f} {got['system_steps_per_s']:8.1f} "
-                  f"{got['system_over_bare']:6.2f} {got['collect_only_steps_per_s']:13.1f} "
-                  f"{got['collect_only_over_bare']:6.2f}")
+            print(f"{r:>5} {n:>6} {rate_row(got)}")
     fig["rounds"] = args.rounds
     splits: dict[int, dict[str, float]] = {}
     role_splits: dict[int, dict[str, float]] = {}
@@ -375,9 +382,7 @@ def main() -> None:
     if args.rounds > 1:
         print(f"medians of {args.rounds} rounds:")
         for n in counts:
-            print(f"{'':>5} {n:>6} {fig[f'bare_steps_per_s_{n}']:8.1f} {fig[f'system_steps_per_s_{n}']:8.1f} "
-                  f"{fig[f'system_over_bare_{n}']:6.2f} {fig[f'collect_only_steps_per_s_{n}']:13.1f} "
-                  f"{fig[f'collect_only_over_bare_{n}']:6.2f}")
+            print(f"{'':>5} {n:>6} {rate_row({key: fig[f'{key}_{n}'] for key in rounds[n][0]})}")
     print("\nactors' CPU per env step, collect-only (us; main thread by part, then Zenoh's and the writer's threads)")
     print(f"{'actors':>6} " + " ".join(f"{part:>13}" for part in CPU_PARTS))
     for n, split in splits.items():

@@ -215,7 +215,7 @@ def test_an_env_awaiting_its_first_mask_sits_out_while_the_others_act():
 
         def step() -> list[int]:
             timing.exchange(envs, current, [0] * N_ENVS, [t.length for t in trackers], trackers)
-            waits, awaiting = timing.waits, list(timing.awaiting_first)
+            waits, awaiting = timing.waits, timing.awaiting_first(trackers)
             acting = timing.acting(trackers)
             assert acting, "some env acts every step"
             if timing.waits > waits:
