@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -85,3 +86,18 @@ def test_software_rendering_runs_on_the_calling_thread_unless_the_user_says_othe
     assert default[0] == "0", "frames.py's default: less CPU a step at the policy's sizes"
     assert chosen[0] == "2", "a user's own LP_NUM_THREADS is kept"
     assert default[1] == chosen[1], "the thread count changes the cost, never the pixels"
+
+
+def test_an_env_dropped_without_close_leaves_the_others_frames_intact():
+    # Each GL context numbers its textures and buffers alike; a camera freed by the garbage
+    # collector must free its own, not those of the camera that happens to be current.
+    first = ReachGraspEnv(image_size=32, n_objects=3)
+    expected = first.reset(seed=1)[0]["rgb"]
+    dropped = ReachGraspEnv(image_size=32, n_objects=3)
+    kept = ReachGraspEnv(image_size=32, n_objects=3)  # the current context from here on
+    del dropped
+    gc.collect()
+    np.testing.assert_array_equal(kept.reset(seed=1)[0]["rgb"], expected)
+    np.testing.assert_array_equal(first.reset(seed=1)[0]["rgb"], expected)
+    first.close()
+    kept.close()

@@ -11,6 +11,7 @@ and one OpenCV flip into the layout asked for: (H, W, 3) for a detector or a hum
 from __future__ import annotations
 
 import os
+import sys
 
 import cv2
 import numpy as np
@@ -72,6 +73,14 @@ class OffscreenCamera:
             self._context.free()
             self._gl.free()
             self._gl = None
+
+    def __del__(self) -> None:
+        # Left to the garbage collector, the MjrContext would free its textures and buffers in
+        # whatever GL context is current, by ids that every context numbers alike: another
+        # camera's. That camera then renders garbage. close() frees them in this one (not at
+        # interpreter exit, when the EGL bindings are already torn down and nothing renders).
+        if getattr(self, "_gl", None) is not None and not sys.is_finalizing():
+            self.close()
 
     def render_raw(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
         """MuJoCo's work and nothing else: the frame as OpenGL reads it, bottom row first, in a
