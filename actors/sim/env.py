@@ -25,7 +25,7 @@ from actors.sim.scene import build_model, object_local_box, render_goal_image  #
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
-from protocol.spaces import action_dim, observation_specs  # noqa: E402
+from protocol.spaces import PROPRIO_WITHOUT_TIME, action_dim, observation_specs  # noqa: E402
 
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
@@ -80,6 +80,7 @@ class ReachGraspEnv(gym.Env):
         self.episode_seed = 0
         self.steps = 0
         self.gripper_cmd = 0.0
+        self._episode_lookups()
 
     # --- model bookkeeping ------------------------------------------------------------------
     def _index_model(self) -> None:
@@ -97,14 +98,27 @@ class ReachGraspEnv(gym.Env):
         self.pinch = m.site("pinch").id
         self.cam = m.camera("wrist").id
         self.box_bodies = np.array([m.body(n).id for n in ("link4", "link5", "link6", "gripper")])
+        # Views where the ids run consecutively (they do in this model): indexing with an array
+        # copies, and an env step reads these a dozen times.
+        self._arm_q, self._arm_v, self._box_rows = (contiguous(ids) for ids in (self.arm_qpos, self.arm_dof,
+                                                                                 self.box_bodies))
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
-        self.ray_points = [m.geom_pos[m.geom_bodyid == b] for b in self.obj_body]  # local, per object
+        self.obj_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.obj_body]  # the rays' targets
         self._ray_geom = np.zeros(1, np.int32)
+        self._no_boxes = np.full((len(self.names), 4), np.nan)
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
         self._ik_solution = np.zeros(6)
+        self._ik_error = np.zeros(6)
+
+    def _episode_lookups(self) -> None:
+        """What every step of an episode reads about its objects and goal, worked out once."""
+        self._goal_k = self.names.index(self.goal)
+        self._table_bodies = self.obj_body[self.on_table_idx]
+        self._table_corners = self.local_corners[self.on_table_idx]
+        self._goal_geoms = frozenset(self.obj_geoms[self._goal_k].tolist())
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -124,6 +138,7 @@ class ReachGraspEnv(gym.Env):
                 self.on_table = (wanted,) + self.on_table[1:]
             self.goal = wanted
         self.on_table_idx = np.array([self.names.index(o) for o in self.on_table])
+        self._episode_lookups()
         slots = objs.slot_positions()[rng.permutation(objs.N_SLOTS)[:n]]
         offset = rng.uniform(-self.cfg.layout_offset_m, self.cfg.layout_offset_m, size=2)
 
@@ -154,7 +169,7 @@ class ReachGraspEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action has shape {action.shape}; this env ({self.cfg.control}) takes {self.action_space.shape}")
         m, d, dt = self.model, self.data, self.cfg.control_period_s
-        q = d.qpos[self.arm_qpos]
+        q = d.qpos[self._arm_q]
         if self.cfg.control == "joint_velocity":
             # The original code: position target = q + v dt with v = a * vmax.
             target = q + action[:6] * robot.VMAX * dt
@@ -168,7 +183,7 @@ class ReachGraspEnv(gym.Env):
 
         saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
         mujoco.mj_step(m, d, nstep=self.cfg.substeps)
-        xpos = d.xpos[self.box_bodies]
+        xpos = d.xpos[self._box_rows]
         if (xpos < WORK_BOX[0]).any() or (xpos > WORK_BOX[1]).any():
             # The original code undoes a step that takes the arm out of its work box.
             d.qpos[:], d.qvel[:], d.act[:] = saved[0], saved[1], saved[2]
@@ -258,28 +273,31 @@ class ReachGraspEnv(gym.Env):
     def pad_contacts(self) -> np.ndarray:
         """(2,) bool: left / right pad touching the goal object."""
         d = self.data
-        g = d.contact.geom[: d.ncon]
-        if len(g) == 0:
-            return np.zeros(2, bool)
-        goal = self.names.index(self.goal)
-        on_goal = self.obj_of_geom[g] == goal
-        pads = self.pads[:, None]
-        # (2 pads, n contacts): the pad is one side of the contact and the goal the other.
-        touching = ((g[:, 0] == pads) & on_goal[:, 1]) | ((g[:, 1] == pads) & on_goal[:, 0])
-        return touching.any(axis=1)
+        touching = [False, False]
+        if d.ncon == 0:
+            return np.array(touching)
+        goal, left, right = self._goal_geoms, int(self.pads[0]), int(self.pads[1])
+        # A plain loop: a step has a dozen contacts or so, fewer than the numpy calls it replaces.
+        for a, b in d.contact.geom[: d.ncon].tolist():
+            other = b if a in goal else a if b in goal else -1  # the geom the goal touches
+            if other == left:
+                touching[0] = True
+            elif other == right:
+                touching[1] = True
+        return np.array(touching)
 
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
         d = self.data
-        ks, bodies = self.on_table_idx, self.obj_body[self.on_table_idx]
-        rot_t = d.xmat[bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
-        corners = self.local_corners[ks] @ rot_t + d.xpos[bodies][:, None, :]
-        cam_pos, cam_mat = d.cam_xpos[self.cam], d.cam_xmat[self.cam].reshape(3, 3)
-        boxes = np.full((len(self.names), 4), np.nan)
-        boxes[ks] = project_boxes(corners, cam_pos, cam_mat, robot.CAMERA_FOVY, size)
-        for k in ks[np.isfinite(boxes[ks, 0])].tolist():
-            if not self._in_sight(k, cam_pos):
-                boxes[k] = np.nan
+        ks, bodies = self.on_table_idx, self._table_bodies
+        corners = self._table_corners @ d.xmat[bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
+        corners += d.xpos[bodies][:, None, :]
+        cam_pos = d.cam_xpos[self.cam]
+        projected = project_boxes(corners, cam_pos, d.cam_xmat[self.cam].reshape(3, 3), robot.CAMERA_FOVY, size)
+        boxes = self._no_boxes.copy()
+        for row, k in enumerate(ks.tolist()):
+            if projected[row, 0] == projected[row, 0] and self._in_sight(k, cam_pos):  # not NaN: in view
+                boxes[k] = projected[row]
         return boxes
 
     def _in_sight(self, k: int, cam_pos: np.ndarray) -> bool:
@@ -289,10 +307,8 @@ class ReachGraspEnv(gym.Env):
         sees the object: a visible object usually costs one ray (1 us), where mj_multiRay's
         set-up alone costs 15 us on this model.
         """
-        d, b = self.data, self.obj_body[k]
-        points = self.ray_points[k] @ d.xmat[b].reshape(3, 3).T + d.xpos[b]
-        hit = self._ray_geom
-        for point in points - cam_pos:
+        d, hit = self.data, self._ray_geom
+        for point in d.geom_xpos[self.obj_geoms[k]] - cam_pos:
             mujoco.mj_ray(self.model, d, cam_pos, point, None, True, -1, hit)
             if hit[0] >= 0 and self.obj_of_geom[hit[0]] == k:
                 return True
@@ -320,14 +336,16 @@ class ReachGraspEnv(gym.Env):
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
         fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
         finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
-        parts = [d.qpos[self.arm_qpos], [fingers], d.qvel[self.arm_dof], [finger_v]]
+        proprio = np.empty(PROPRIO_WITHOUT_TIME + cfg.proprio_time, np.float32)  # [time,] q, fingers, qdot, fingers
         if cfg.proprio_time:
-            parts.insert(0, [self.steps / cfg.max_steps])
-        obs["proprio"] = np.concatenate(parts).astype(np.float32)
+            proprio[0] = self.steps / cfg.max_steps
+        proprio[-14:-8], proprio[-8], proprio[-7:-1], proprio[-1] = (d.qpos[self._arm_q], fingers,
+                                                                      d.qvel[self._arm_v], finger_v)
+        obs["proprio"] = proprio
 
         boxes = self.visible_boxes(cfg.detector_size)
-        goal_k = self.names.index(self.goal)
-        goal_box = boxes[goal_k].astype(np.float32) if np.isfinite(boxes[goal_k, 0]) else None
+        goal_k = self._goal_k
+        goal_box = boxes[goal_k].astype(np.float32) if math.isfinite(boxes[goal_k, 0]) else None
         if cfg.goal_mode == "onehot":
             obs["goal_onehot"] = np.zeros(len(ALL_OBJECTS), np.float32)
             obs["goal_onehot"][ALL_OBJECTS.index(self.goal)] = 1.0
@@ -375,18 +393,25 @@ class ReachGraspEnv(gym.Env):
         p = d.site_xpos[self.pinch]
         wanted = np.minimum(np.maximum(p + pinch_velocity * dt, EE_BOX[0]), EE_BOX[1])
         # The rotation error, half the sum over the axes n of cross(tool axis n, wanted axis n),
-        # is half the skew part of rot @ DOWN.T: (M[1,2] - M[2,1], M[2,0] - M[0,2], M[0,1] - M[1,0]).
-        skew = d.site_xmat[self.pinch].reshape(3, 3) @ DOWN.T
-        skew = skew - skew.T
-        err = np.empty(6)
+        # is half the skew part of M = rot @ DOWN.T: (M[1,2] - M[2,1], M[2,0] - M[0,2], M[0,1] - M[1,0]).
+        # DOWN only flips the signs of rot's last two columns, so M's entries are rot's, in plain floats.
+        r = d.site_xmat[self.pinch].tolist()  # row-major 3x3
+        gain = 0.2 / max(dt, 1e-6)
+        err = self._ik_error
         err[:3] = (wanted - p) / dt
-        err[3:] = skew[(1, 2, 0), (2, 0, 1)] * (0.2 / max(dt, 1e-6))
+        err[3:] = ((r[7] - r[5]) * gain, (r[6] + r[2]) * gain, (-r[1] - r[3]) * gain)
         full = self._jacobian
         mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
-        jac = full[:, self.arm_dof]
+        jac = full[:, self.arm_dof]  # a contiguous copy: BLAS then sums as it always did
         # Damped least squares through MuJoCo's Cholesky: a fifth of np.linalg.solve's cost at 6x6.
         normal = jac @ jac.T + DAMPING_6
         mujoco.mju_cholFactor(normal, 0.0)
         mujoco.mju_cholSolve(self._ik_solution, normal, err)
         qdot = jac.T @ self._ik_solution
         return qdot / max(1.0, float((np.abs(qdot) * INVERSE_VMAX).max()))  # within vmax, same direction
+
+
+def contiguous(ids: np.ndarray) -> slice | np.ndarray:
+    """``ids`` as a slice when they run consecutively (a view, no copy), else unchanged."""
+    first = int(ids[0])
+    return slice(first, first + len(ids)) if np.array_equal(ids, np.arange(first, first + len(ids))) else ids
