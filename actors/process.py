@@ -279,14 +279,23 @@ class Actor:
             with self.cpu.part("policy"):
                 batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
                 actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
+            stepped = []
             for j, i in enumerate(acting):
                 if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
                     with self.cpu.part("send"):
                         self._send(buffers[i], float(values[j]))
                 obs_seen, mask_age = seen[j]
                 buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.version, mask_age)
-                current[i] = self._step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
-                                        float(values[j]))
+                with self.cpu.part("env"):
+                    stepped.append(self.envs[i].step_deferring_frames(np.clip(actions[j], -1.0, 1.0)))
+            # Every env's physics first, then every env's frames: each run keeps its code warm.
+            with self.cpu.part("env"):
+                for i, (next_obs, _, _, _, info) in zip(acting, stepped):
+                    self.envs[i].render_frames(next_obs, info)
+            for j, i in enumerate(acting):
+                obs_seen, mask_age = seen[j]
+                current[i] = self._after_step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
+                                              float(values[j]), stepped[j])
             self.steps += len(acting)
             spent = time.monotonic() - loop_start
             for i in acting:
@@ -296,13 +305,13 @@ class Actor:
                 last_stats = time.monotonic()
         self.publish_stats("stopped")
 
-    def _step(self, i: int, obs_seen: dict, action: np.ndarray, buffer: Any, mask_age: int,
-              log_prob: float, value: float) -> tuple[dict, dict]:
+    def _after_step(self, i: int, obs_seen: dict, action: np.ndarray, buffer: Any, mask_age: int,
+                    log_prob: float, value: float, stepped: tuple) -> tuple[dict, dict]:
+        """Book env ``i``'s step (its outcome, the archive, an episode's end); -> what it sees next."""
         from protocol.messages import StepRecord
 
-        env, tracker = self.envs[i], self.trackers[i]
-        with self.cpu.part("env"):
-            next_obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+        tracker = self.trackers[i]
+        next_obs, reward, terminated, truncated, info = stepped
         if tracker.first_version < 0:
             tracker.first_version = self.version
         tracker.episode_return += float(reward)

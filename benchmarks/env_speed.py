@@ -11,6 +11,17 @@ an upright image needs; beside it, what ``mujoco.Renderer.render`` costs for the
 Goals: one env step with the 224 camera and GT mask costs at most 1.15x the bare loop's
 CPU, in both control modes; >= 400 steps/s.
 
+"Envs per actor": an actor with several envs steps them all and then renders them all
+(``step_deferring_frames``, then ``render_frames``), so the physics and the step's Python
+run back to back, and so do the renders. Four envs (224 camera + GT mask, both control
+modes) stepped that way and stepped one after the other (``step``), beside the bare loop in
+both orders (each env's ``mj_step`` then its render; all the ``mj_step`` then all the
+renders); the floor is the cheaper of the two.
+
+"Draw order": the wrist frame's render cost (MuJoCo's own work) with the scene as built,
+the floor last, against the same scene with the floor first, as it was before 2026-12-17;
+and whether their pixels differ.
+
 "Render threads": Mesa's software renderer picks its thread count once per process, so
 the same env step (GT mask, 64 px, 224 px, and 224 px plus an 800 px detector frame) is
 timed in child processes with ``LP_NUM_THREADS`` = the core count (Mesa's default) and 0
@@ -23,6 +34,7 @@ above runs under the setting this process has (printed).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import subprocess
@@ -113,6 +125,129 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, wrapper: mujoco.Render
     return {"render_raw": timed(raw_loop)[1] / frames * 1e3, "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
 
 
+def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) -> dict[str, float]:
+    """CPU ms per env step of ``n_envs`` envs stepped one by one and in two runs, beside the bare floors."""
+    figures: dict[str, float] = {}
+    print(f"\nenvs per actor ({n_envs} envs, {image_size} camera + GT mask), CPU ms per env step:")
+    print(f"{'control':<16}{'one by one':>12}{'two runs':>10}{'bare by env':>13}{'bare in runs':>14}"
+          f"{'two runs/one by one':>21}{'two runs/bare':>15}")
+    for control in ("ee_delta", "joint_velocity"):
+        envs = [ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control=control)
+                for _ in range(n_envs)]
+        rng = np.random.default_rng(0)
+        samples: dict[str, list[float]] = {"one_by_one": [], "two_runs": [], "bare_by_env": [], "bare_in_runs": []}
+        for _ in range(rounds):
+            for mode in ("one_by_one", "two_runs"):
+                seeds = rng.integers(1 << 30, size=n_envs)
+                for env, seed in zip(envs, seeds):
+                    env.reset(seed=int(seed))
+                actions = rng.uniform(-0.3, 0.3, (steps, n_envs, envs[0].action_space.shape[0]))
+                states: list[list[tuple]] = [[] for _ in envs]
+                loop = functools.partial(multi_env_loop, envs, actions, states, mode == "two_runs")
+                samples[mode].append(timed(loop)[1] / (steps * n_envs) * 1e3)
+            for mode in ("bare_by_env", "bare_in_runs"):
+                bare = functools.partial(multi_bare_loop, envs, states, mode == "bare_in_runs")
+                samples[mode].append(timed(bare)[1] / (steps * n_envs) * 1e3)
+        row = {k: statistics.median(v) for k, v in samples.items()}
+        floor = min(row["bare_by_env"], row["bare_in_runs"])
+        for k, v in row.items():
+            figures[f"envs{n_envs}_{control}_cpu_ms_{k}"] = round(v, 3)
+        figures[f"envs{n_envs}_{control}_two_runs_over_one_by_one"] = round(row["two_runs"] / row["one_by_one"], 3)
+        figures[f"envs{n_envs}_{control}_env_cost_over_bare_cpu"] = round(row["two_runs"] / floor, 3)
+        figures[f"envs{n_envs}_{control}_goal_1_15_met"] = float(row["two_runs"] / floor <= 1.15)
+        print(f"{control:<16}{row['one_by_one']:>12.3f}{row['two_runs']:>10.3f}{row['bare_by_env']:>13.3f}"
+              f"{row['bare_in_runs']:>14.3f}{row['two_runs'] / row['one_by_one']:>21.2f}{row['two_runs'] / floor:>15.2f}")
+        for env in envs:
+            env.close()
+    return figures
+
+
+def multi_env_loop(envs: list, actions: np.ndarray, states: list, two_runs: bool) -> None:
+    """Step every env per action row, as an actor does: one by one, or all then all their frames.
+    Keeps each env's state before every step and its commands (``states``) for the bare loop."""
+    for row in actions:
+        stepped = []
+        for env, a, kept in zip(envs, row, states):
+            d = env.data
+            kept.append((d.qpos.copy(), d.qvel.copy(), d.act.copy()))
+            stepped.append(env.step_deferring_frames(a) if two_runs else env.step(a))
+            kept[-1] += (d.ctrl.copy(),)
+        if two_runs:
+            for env, (obs, *_, info) in zip(envs, stepped):
+                env.render_frames(obs, info)
+        for env, (_, _, terminated, truncated, _) in zip(envs, stepped):
+            if terminated or truncated:
+                env.reset()
+
+
+def multi_bare_loop(envs: list, states: list, in_runs: bool) -> None:
+    """mj_step + one render per env and step, from the envs' own states: by env, or in two runs."""
+    for step in range(len(states[0])):
+        for env, kept in zip(envs, states):
+            d = env.data
+            d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = kept[step]
+            mujoco.mj_step(env.model, d, nstep=env.cfg.substeps)
+            if not in_runs:
+                env._rgb.render_raw(d, env.cam)
+        if in_runs:
+            for env in envs:
+                env._rgb.render_raw(env.data, env.cam)
+
+
+def floor_first_xml(xml: str) -> str:
+    """The scene as it was built before 2026-12-17: the floor the first geom of the world body."""
+    start, end = xml.index('<body name="ground">'), xml.index("</body>", xml.index('<body name="ground">'))
+    floor = xml[xml.index("<geom", start):end].strip()
+    xml = xml[:start] + xml[end + len("</body>"):]
+    return xml.replace("<worldbody>", f"<worldbody>{floor}", 1)
+
+
+def render_states(env: ReachGraspEnv, states: list) -> None:
+    for qpos in states:
+        env.data.qpos[:] = qpos
+        mujoco.mj_kinematics(env.model, env.data)
+        mujoco.mj_camlight(env.model, env.data)
+        env._rgb.render_raw(env.data, env.cam)
+
+
+def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, float]:
+    """CPU ms of one wrist frame (MuJoCo's work) with the floor last (as built) and first, on the
+    states of an episode, and the pixels that differ."""
+    from actors.sim import robot
+
+    env = ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control="ee_delta")
+    built = robot.scene_xml
+    robot.scene_xml = lambda *a: floor_first_xml(built(*a))
+    try:
+        old = ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control="ee_delta")
+    finally:
+        robot.scene_xml = built
+    assert old.model.geom("floor").id == 0 and env.model.geom("floor").id == env.model.ngeom - 1
+    rng, differing, samples = np.random.default_rng(0), 0, {"floor_last": [], "floor_first": []}
+    for _ in range(rounds):
+        states = []
+        env.reset(seed=int(rng.integers(1 << 30)))
+        for a in rng.uniform(-0.5, 0.5, (steps, 4)):
+            if any(env.step(a)[2:4]):
+                env.reset()
+            states.append(env.data.qpos.copy())
+        for name, e in (("floor_last", env), ("floor_first", old)):
+            samples[name].append(timed(functools.partial(render_states, e, states))[1] / steps * 1e3)
+        for qpos in states[:: max(1, steps // 20)]:
+            for e in (env, old):
+                e.data.qpos[:] = qpos
+                mujoco.mj_kinematics(e.model, e.data)
+                mujoco.mj_camlight(e.model, e.data)
+            differing += int((env._rgb.render_raw(env.data, env.cam) != old._rgb.render_raw(old.data, old.cam)).sum())
+    last, first = (statistics.median(samples[k]) for k in ("floor_last", "floor_first"))
+    print(f"\ndraw order, one {image_size} wrist frame: floor last {last:.3f} ms of CPU, floor first {first:.3f} "
+          f"({last / first:.2f}x); differing pixel values over the sampled states: {differing}")
+    env.close()
+    old.close()
+    return {"draw_order_cpu_ms_floor_last": round(last, 3), "draw_order_cpu_ms_floor_first": round(first, 3),
+            "draw_order_last_over_first": round(last / first, 3), "draw_order_differing_values": float(differing)}
+
+
 RENDER_THREADS_CHILD = """
 import sys, time
 import numpy as np
@@ -174,6 +309,7 @@ def main() -> int:
     parser.add_argument("--detector-size", type=int, default=800)
     parser.add_argument("--json", metavar="PATH", help="write the figures as one flat JSON object")
     parser.add_argument("--skip-render-threads", action="store_true", help="leave out the render-threads section")
+    parser.add_argument("--envs-per-actor", type=int, default=4, help="envs of the 'envs per actor' section")
     args = parser.parse_args()
     print(f"this process renders with LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')!r}")
 
@@ -223,6 +359,9 @@ def main() -> int:
     target_cpu = figures["camera224_gtmask_env_steps_per_cpu_s"]
     figures["target_400_met"] = float(target >= 400)
     figures["lp_num_threads"] = float(os.environ.get("LP_NUM_THREADS", "-1"))
+    figures.update(envs_per_actor_costs(args.envs_per_actor, args.steps // args.envs_per_actor, args.rounds,
+                                        args.image_size))
+    figures.update(draw_order_costs(args.steps, args.rounds, args.image_size))
     if not args.skip_render_threads:
         figures.update(render_thread_costs(args.steps, args.rounds))
     figures["load_average_1min"] = round(os.getloadavg()[0], 2)

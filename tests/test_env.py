@@ -204,6 +204,39 @@ def test_info_contract_and_detector_frame():
     assert reward == pytest.approx(-info["distance"]) and not terminated and not truncated
 
 
+def test_envs_stepped_first_and_rendered_after_see_what_step_gives():
+    # What an actor with several envs does: step them all, then render them all.
+    settings = dict(detector_frame=True, n_objects=3, **SMALL)
+    envs, references = ([ReachGraspEnv(**settings) for _ in range(2)] for _ in range(2))
+    for k in range(2):
+        envs[k].reset(seed=k)
+        references[k].reset(seed=k)
+    for step_actions in np.random.default_rng(0).uniform(-1, 1, (4, 2, 7)):
+        stepped = [env.step_deferring_frames(a) for env, a in zip(envs, step_actions)]
+        assert all(obs["rgb"] is None and info["detector_frame"] is None for obs, *_, info in stepped)
+        for env, (obs, *_, info) in zip(envs, stepped):
+            env.render_frames(obs, info)
+        for (obs, *outcome, info), reference, a in zip(stepped, references, step_actions):
+            expected_obs, *expected_outcome, expected_info = reference.step(a)
+            for key in expected_obs:
+                np.testing.assert_array_equal(obs[key], expected_obs[key])
+            np.testing.assert_array_equal(info["detector_frame"], expected_info["detector_frame"])
+            assert outcome == expected_outcome
+
+
+def test_a_step_whose_frames_were_not_rendered_stops_the_next_one():
+    env = ReachGraspEnv(**SMALL)
+    env.reset(seed=0)
+    obs, _, _, _, info = env.step_deferring_frames(np.zeros(7))
+    for call in (lambda: env.step(np.zeros(7)), lambda: env.reset(seed=1), env.observation):
+        with pytest.raises(RuntimeError, match="render_frames"):
+            call()
+    env.render_frames(obs, info)
+    with pytest.raises(RuntimeError, match="no step is waiting"):
+        env.render_frames(obs, info)
+    env.step(np.zeros(7))
+
+
 def test_truncates_at_max_steps():
     env = ReachGraspEnv(max_steps=5, camera=False, **SMALL)
     env.reset(seed=0)

@@ -80,6 +80,7 @@ class ReachGraspEnv(gym.Env):
         self.episode_seed = 0
         self.steps = 0
         self.gripper_cmd = 0.0
+        self._frames_pending = False
         self._episode_lookups()
 
     # --- model bookkeeping ------------------------------------------------------------------
@@ -122,6 +123,7 @@ class ReachGraspEnv(gym.Env):
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._check_no_frames_pending()
         super().reset(seed=seed)
         self.episode_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         rng = np.random.default_rng(self.episode_seed)
@@ -164,6 +166,19 @@ class ReachGraspEnv(gym.Env):
         return obs, info
 
     def step(self, action):
+        result = self.step_deferring_frames(action)
+        self.render_frames(result[0], result[4])
+        return result
+
+    def step_deferring_frames(self, action):
+        """``step`` without rendering: ``obs["rgb"]`` (and ``info["detector_frame"]``) stay None
+        until ``render_frames(obs, info)``, which must come before this env steps or resets again.
+
+        An actor with several envs steps them all and then renders them all. The renderer's
+        code and buffers push the physics' and the step's Python out of the caches; done in two
+        runs, each run finds its own code warm (docs/simulation.md, "Measured here").
+        """
+        self._check_no_frames_pending()
         # np.minimum/maximum rather than np.clip: its dispatch costs more than the work here.
         action = np.minimum(np.maximum(np.asarray(action, dtype=np.float64).reshape(-1), -1.0), 1.0)
         if action.shape != self.action_space.shape:
@@ -192,7 +207,8 @@ class ReachGraspEnv(gym.Env):
         self.steps += 1
         if self._mask_age >= 0:
             self._mask_age += 1
-        obs, info = self._observe()
+        obs, info = self._observe_state()
+        self._frames_pending = True
         reward = -info["distance"] + self.cfg.touch_reward * info["touched"] + 10.0 * info["success"]
         terminated = bool(info["success"])
         truncated = self.steps >= self.cfg.max_steps and not terminated
@@ -330,7 +346,8 @@ class ReachGraspEnv(gym.Env):
         u, v = uv[0]
         return boxes_to_mask(np.array([u - half, v - half, u + half, v + half]), (size, size))
 
-    def _observe(self) -> tuple[dict, dict]:
+    def _observe_state(self) -> tuple[dict, dict]:
+        """Everything of an observation but its frames."""
         cfg, d = self.cfg, self.data
         obs: dict = {"rgb": None}
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
@@ -376,15 +393,35 @@ class ReachGraspEnv(gym.Env):
             # rotation (row-major, camera axes as columns; it looks down its -z), for mask_tracking='pose'.
             "camera_pose": np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]]),
         }
-        # The render comes last: it evicts the caches, and everything above reads what mj_step
-        # just wrote (not measured on its own: within the noise of the whole step's change).
+        if cfg.detector_frame:
+            info["detector_frame"] = None
+        return obs, info
+
+    def _observe(self) -> tuple[dict, dict]:
+        self._check_no_frames_pending()
+        obs, info = self._observe_state()
+        self._frames_pending = True
+        self.render_frames(obs, info)
+        return obs, info
+
+    def render_frames(self, obs: dict, info: dict) -> None:
+        """Fill in the frames of the observation ``step_deferring_frames`` just returned."""
+        if not self._frames_pending:
+            raise RuntimeError("render_frames: no step is waiting for its frames (each step's frames "
+                               "are rendered once, right after step_deferring_frames)")
+        cfg = self.cfg
         if cfg.camera:
-            obs["rgb"] = self._rgb.render_planes(d, self.cam)
+            obs["rgb"] = self._rgb.render_planes(self.data, self.cam)
         else:
             obs["rgb"] = np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)
         if cfg.detector_frame:
             info["detector_frame"] = self.render_detector_frame()
-        return obs, info
+        self._frames_pending = False
+
+    def _check_no_frames_pending(self) -> None:
+        if self._frames_pending:
+            raise RuntimeError("the last step_deferring_frames is still waiting for render_frames(obs, info); "
+                               "render its frames before the env steps again, or they would show the wrong state")
 
     # --- end-effector control -------------------------------------------------------------------
     def _ik_velocity(self, pinch_velocity: np.ndarray) -> np.ndarray:
