@@ -212,7 +212,8 @@ def render_states(env: ReachGraspEnv, states: list) -> None:
 
 def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, float]:
     """CPU ms of one wrist frame (MuJoCo's work) with the floor last (as built) and first, on the
-    states of an episode, and the pixels that differ."""
+    states of an episode; the pixels that differ, and the steps whose physics differ (both
+    models stepped with the same actions)."""
     from actors.sim import robot
 
     env = ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control="ee_delta")
@@ -224,12 +225,19 @@ def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, floa
         robot.scene_xml = built
     assert old.model.geom("floor").id == 0 and env.model.geom("floor").id == env.model.ngeom - 1
     rng, differing, samples = np.random.default_rng(0), 0, {"floor_last": [], "floor_first": []}
+    physics_differs = 0
     for _ in range(rounds):
         states = []
-        env.reset(seed=int(rng.integers(1 << 30)))
+        seed = int(rng.integers(1 << 30))
+        env.reset(seed=seed)
+        old.reset(seed=seed)
         for a in rng.uniform(-0.5, 0.5, (steps, 4)):
-            if any(env.step(a)[2:4]):
+            done = any(env.step(a)[2:4])
+            old.step(a)
+            physics_differs += not np.array_equal(env.data.qpos, old.data.qpos)
+            if done:
                 env.reset()
+                old.reset()
             states.append(env.data.qpos.copy())
         for name, e in (("floor_last", env), ("floor_first", old)):
             samples[name].append(timed(functools.partial(render_states, e, states))[1] / steps * 1e3)
@@ -241,11 +249,13 @@ def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, floa
             differing += int((env._rgb.render_raw(env.data, env.cam) != old._rgb.render_raw(old.data, old.cam)).sum())
     last, first = (statistics.median(samples[k]) for k in ("floor_last", "floor_first"))
     print(f"\ndraw order, one {image_size} wrist frame: floor last {last:.3f} ms of CPU, floor first {first:.3f} "
-          f"({last / first:.2f}x); differing pixel values over the sampled states: {differing}")
+          f"({last / first:.2f}x); differing pixel values over the sampled states: {differing}; steps whose "
+          f"physics differ: {physics_differs} of {steps * rounds}")
     env.close()
     old.close()
     return {"draw_order_cpu_ms_floor_last": round(last, 3), "draw_order_cpu_ms_floor_first": round(first, 3),
-            "draw_order_last_over_first": round(last / first, 3), "draw_order_differing_values": float(differing)}
+            "draw_order_last_over_first": round(last / first, 3), "draw_order_differing_values": float(differing),
+            "draw_order_steps_whose_physics_differ": float(physics_differs), "draw_order_steps": float(steps * rounds)}
 
 
 RENDER_THREADS_CHILD = """

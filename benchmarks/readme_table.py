@@ -40,6 +40,9 @@ def env_speed(f: dict) -> str:
             f" (goal <= 1.15 {met(f['camera224_gtmask_goal_1_15_met'])}),"
             f" {f['camera224_gtmask_joint_env_cost_over_bare_cpu']:.2f}x with `joint_velocity`"
             f" ({met(f['camera224_gtmask_joint_goal_1_15_met'])});"
+            f" 4 envs stepped, then rendered, as an actor does: {f['envs4_ee_delta_env_cost_over_bare_cpu']:.2f}x"
+            f" and {f['envs4_joint_velocity_env_cost_over_bare_cpu']:.2f}x"
+            f" ({met(f['envs4_ee_delta_goal_1_15_met'])}, {met(f['envs4_joint_velocity_goal_1_15_met'])});"
             f" {num(f['camera224_gtmask_env_steps_per_cpu_s'])} steps per CPU-second,"
             f" {num(f['camera224_gtmask_env_steps_per_s'])} wall")
 
