@@ -58,7 +58,7 @@ def identical(a, b) -> bool:
 
 def first_difference(old_class: type, settings: dict, steps: int) -> str:
     """'' when both versions agree on every reset and step of three episodes, else where they part."""
-    settings = dict(image_size=64, goal_mode="mask", mask_source="gt", **settings)
+    settings = {"image_size": 64, "goal_mode": "mask", "mask_source": "gt", **settings}
     old, new = old_class(**settings), ReachGraspEnv(**settings)
     rng = np.random.default_rng(1)
     try:
