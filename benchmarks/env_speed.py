@@ -6,8 +6,10 @@ mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj
 (the same substeps, from the env's own states and actuator commands) plus one render of the same
 scene at the same size(s), measured in the same run, rounds interleaved so that other
 load on the machine hits both alike. The bare render is MuJoCo's own work only (update the
-scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the row flip
-an upright image needs; beside it, what ``mujoco.Renderer.render`` costs for the same frame.
+scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the split into
+the policy's planes; beside it, the policy's planes as the env makes them (read upright where
+the driver inverts the read) and flipped by OpenCV instead, and what ``mujoco.Renderer.render``
+costs for the same frame.
 Goals: one env step with the 224 camera and GT mask costs at most 1.15x the bare loop's
 CPU, in both control modes; >= 400 steps/s.
 
@@ -110,8 +112,11 @@ def bare_rate(env: ReachGraspEnv, renderers: list, trajectory: dict) -> tuple[fl
     return steps / wall, steps / cpu
 
 
-def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, wrapper: mujoco.Renderer, frames: int) -> dict:
-    """CPU ms of one frame of the env's current state: MuJoCo's own work, and through mujoco.Renderer."""
+def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCamera, wrapper: mujoco.Renderer,
+                frames: int) -> dict:
+    """CPU ms of one frame of the env's current state: MuJoCo's own work; the policy's planes read
+    upright (the env's way, where the driver inverts the read) and flipped by OpenCV; through
+    mujoco.Renderer."""
 
     def raw_loop() -> None:
         for _ in range(frames):
@@ -122,7 +127,14 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, wrapper: mujoco.Render
             wrapper.update_scene(env.data, camera=env.cam)
             wrapper.render()
 
-    return {"render_raw": timed(raw_loop)[1] / frames * 1e3, "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
+    def planes_loop(camera: OffscreenCamera) -> None:
+        for _ in range(frames):
+            camera.render_planes(env.data, env.cam)
+
+    return {"render_raw": timed(raw_loop)[1] / frames * 1e3,
+            "planes_upright_read": timed(functools.partial(planes_loop, raw))[1] / frames * 1e3,
+            "planes_flipped": timed(functools.partial(planes_loop, flipping))[1] / frames * 1e3,
+            "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
 
 
 def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) -> dict[str, float]:
@@ -328,17 +340,19 @@ def main() -> int:
     any_env = envs["physics"]
     cam = OffscreenCamera(any_env.model, args.image_size, args.image_size)
     det = OffscreenCamera(any_env.model, args.detector_size, args.detector_size)
+    flipping = OffscreenCamera(any_env.model, args.image_size, args.image_size, upright_reads=False)
     wrapper = mujoco.Renderer(any_env.model, args.image_size, args.image_size)
     bare = {"physics": [], "camera224": [cam], "camera224_gtmask": [cam], "camera224_gtmask_joint": [cam],
             "camera224_gtmask_det800": [cam, det]}
     rng = np.random.default_rng(0)
     runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
-    frame_cpu_ms: dict[str, list[float]] = {"render_raw": [], "mujoco_renderer": []}
+    frame_cpu_ms: dict[str, list[float]] = {"render_raw": [], "planes_upright_read": [], "planes_flipped": [],
+                                            "mujoco_renderer": []}
     for _ in range(args.rounds):
         for k, env in envs.items():
             env_steps_s, env_steps_cpu_s, trajectory = env_rate(env, args.steps, rng)
             runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], trajectory))
-        for name, ms in frame_costs(envs["camera224"], cam, wrapper, args.steps).items():
+        for name, ms in frame_costs(envs["camera224"], cam, flipping, wrapper, args.steps).items():
             frame_cpu_ms[name].append(ms)
 
     figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
@@ -354,11 +368,16 @@ def main() -> int:
                             ("env_over_bare_cpu", e_cpu / b_cpu)):
             figures[f"{k}_{name}"] = round(value, 3 if "over" in name else 1)
         print(f"{k:<26}{e:>12.0f}{b:>14.0f}{e / b:>10.2f}{e_cpu:>17.0f}{b_cpu:>18.0f}{e_cpu / b_cpu:>10.2f}")
-    raw_ms, wrapped_ms = (statistics.median(frame_cpu_ms[k]) for k in ("render_raw", "mujoco_renderer"))
-    figures["frame_cpu_ms_render_raw"] = round(raw_ms, 3)
-    figures["frame_cpu_ms_mujoco_renderer"] = round(wrapped_ms, 3)
-    print(f"one {args.image_size} frame: {raw_ms:.3f} ms of CPU for MuJoCo's own work (the bare loops' render), "
-          f"{wrapped_ms:.3f} ms through mujoco.Renderer.render")
+    frame_ms = {k: statistics.median(v) for k, v in frame_cpu_ms.items()}
+    for k, v in frame_ms.items():
+        figures[f"frame_cpu_ms_{k}"] = round(v, 3)
+    figures["frame_planes_upright_over_flipped"] = round(frame_ms["planes_upright_read"] / frame_ms["planes_flipped"], 3)
+    figures["frame_reads_upright"] = float(cam.reads_upright)
+    print(f"one {args.image_size} frame: {frame_ms['render_raw']:.3f} ms of CPU for MuJoCo's own work (the bare "
+          f"loops' render); the policy's planes {frame_ms['planes_upright_read']:.3f} read upright "
+          f"({'the driver inverts the read' if cam.reads_upright else 'NOT inverted here'}), "
+          f"{frame_ms['planes_flipped']:.3f} flipped by OpenCV; {frame_ms['mujoco_renderer']:.3f} through "
+          "mujoco.Renderer.render")
     for k in ("camera224_gtmask", "camera224_gtmask_joint"):
         cost = figures[f"{k}_bare_steps_per_cpu_s"] / figures[f"{k}_env_steps_per_cpu_s"]
         figures[f"{k}_env_cost_over_bare_cpu"] = round(cost, 3)
@@ -382,7 +401,7 @@ def main() -> int:
         write_json(args.json, "env_speed", figures)
     for env in envs.values():
         env.close()
-    for r in (cam, det, wrapper):
+    for r in (cam, det, flipping, wrapper):
         r.close()
     return 0
 

@@ -16,25 +16,38 @@ from actors.sim.frames import OffscreenCamera  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 
 
-def test_frames_match_mujoco_renderer_in_both_layouts():
+@pytest.mark.parametrize("upright_reads", [True, False], ids=["reads-inverted-by-the-driver", "flipped-by-opencv"])
+def test_frames_match_mujoco_renderer_in_both_layouts(upright_reads):
     env = ReachGraspEnv(image_size=48, detector_size=96, n_objects=3)
     env.reset(seed=7)
     for _ in range(5):
         env.step(env.action_space.sample())
     reference = mujoco.Renderer(env.model, 40, 64)
-    camera = OffscreenCamera(env.model, 40, 64)  # not square: rows and columns must not swap
+    camera = OffscreenCamera(env.model, 40, 64, upright_reads=upright_reads)  # not square: rows must not swap
+    if not upright_reads:
+        assert not camera.reads_upright
     reference.update_scene(env.data, camera=env.cam)
     expected = reference.render()
     assert expected.std() > 0, "the frame shows something"
     np.testing.assert_array_equal(camera.render(env.data, env.cam), expected)
     np.testing.assert_array_equal(camera.render_planes(env.data, env.cam), expected.transpose(2, 0, 1))
-    np.testing.assert_array_equal(camera.render_raw(env.data, env.cam), expected[::-1])
+    raw_rows = expected if camera.reads_upright else expected[::-1]
+    np.testing.assert_array_equal(camera.render_raw(env.data, env.cam), raw_rows)
 
     free = mujoco.MjvCamera()
     mujoco.mjv_defaultFreeCamera(env.model, free)
     reference.update_scene(env.data, camera=free)
     np.testing.assert_array_equal(camera.render(env.data, free), reference.render())
     reference.close()
+    camera.close()
+    env.close()
+
+
+def test_the_headless_renderer_reads_frames_upright():
+    # Mesa (all a headless machine has) inverts the read, which spares every frame a flip.
+    env = ReachGraspEnv(image_size=32, camera=False)
+    camera = OffscreenCamera(env.model, 32, 32)
+    assert camera.reads_upright, "GL_MESA_pack_invert missing: frames fall back to an OpenCV flip"
     camera.close()
     env.close()
 

@@ -4,8 +4,10 @@
 read-back on this machine: it copies the render flags, switches the GL context, builds a
 camera, and flips the rows with an overlapping numpy assignment (a temporary copy and a
 copy back). An env renders every step, so ``OffscreenCamera`` does only MuJoCo's work
-and one OpenCV flip into the layout asked for: (H, W, 3) for a detector or a human,
-(3, H, W) planes for the policy. The pixels are the same as ``mujoco.Renderer``'s.
+and puts the frame into the layout asked for: (H, W, 3) for a detector or a human, (3, H, W)
+planes for the policy. Where the driver has ``GL_MESA_pack_invert`` (Mesa, the software
+renderer of a headless machine included) OpenGL reads the rows top first, and no frame needs
+flipping; elsewhere one OpenCV flip does it. The pixels are the same as ``mujoco.Renderer``'s.
 """
 
 from __future__ import annotations
@@ -29,11 +31,14 @@ import mujoco  # noqa: E402
 
 from protocol.config_loading import ConfigError  # noqa: E402
 
+GL_PACK_INVERT_MESA = 0x8758  # GL_MESA_pack_invert's pixel-store flag: glReadPixels gives the top row first
+
 
 class OffscreenCamera:
     """Renders ``model`` at ``height`` x ``width`` from a model camera (by id) or a free ``MjvCamera``."""
 
-    def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000):
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000,
+                 upright_reads: bool = True):
         offscreen = model.vis.global_
         if width > offscreen.offwidth or height > offscreen.offheight:
             raise ConfigError(
@@ -53,18 +58,23 @@ class OffscreenCamera:
         self._option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._fixed: dict[int, mujoco.MjvCamera] = {}
-        self._bottom_up = np.empty((height, width, 3), np.uint8)  # OpenGL's rows run bottom to top
+        # The read-back buffer. OpenGL's rows run bottom to top unless the driver inverts the read.
+        self._read = np.empty((height, width, 3), np.uint8)
         self._upright = np.empty((height, width, 3), np.uint8)
+        self.reads_upright = upright_reads and invert_reads()  # this context only; others keep theirs
 
     def render(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
         """A new (H, W, 3) RGB uint8 frame."""
-        return cv2.flip(self.render_raw(data, camera), 0)
+        raw = self.render_raw(data, camera)
+        return raw.copy() if self.reads_upright else cv2.flip(raw, 0)
 
     def render_planes(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
         """A new (3, H, W) uint8 frame, one plane per colour (what the policy's encoder takes)."""
-        cv2.flip(self.render_raw(data, camera), 0, self._upright)
+        upright = self.render_raw(data, camera)
+        if not self.reads_upright:
+            upright = cv2.flip(upright, 0, self._upright)
         planes = np.empty((3, self.height, self.width), np.uint8)
-        cv2.split(self._upright, [planes[0], planes[1], planes[2]])
+        cv2.split(upright, [planes[0], planes[1], planes[2]])
         return planes
 
     def close(self) -> None:
@@ -83,8 +93,9 @@ class OffscreenCamera:
             self.close()
 
     def render_raw(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
-        """MuJoCo's work and nothing else: the frame as OpenGL reads it, bottom row first, in a
-        buffer that the next call overwrites (what a benchmark's floor is measured with)."""
+        """MuJoCo's work and nothing else: the frame as OpenGL reads it (the top row first where
+        ``reads_upright``, else the bottom row first), in a buffer that the next call overwrites
+        (what a benchmark's floor is measured with)."""
         if self._gl is None:
             raise RuntimeError("this OffscreenCamera is closed")
         if not isinstance(camera, mujoco.MjvCamera):
@@ -95,8 +106,21 @@ class OffscreenCamera:
                                self._scene)
         self._gl.make_current()  # 4 us; another renderer in this process may have switched it
         mujoco.mjr_render(self._rect, self._scene, self._context)
-        mujoco.mjr_readPixels(self._bottom_up, None, self._rect, self._context)
-        return self._bottom_up
+        mujoco.mjr_readPixels(self._read, None, self._rect, self._context)
+        return self._read
+
+
+def invert_reads() -> bool:
+    """Ask the current GL context to read rows top first (``GL_MESA_pack_invert``). -> whether it will."""
+    try:
+        from OpenGL import GL
+
+        if b"GL_MESA_pack_invert" not in (GL.glGetString(GL.GL_EXTENSIONS) or b"").split():
+            return False
+        GL.glPixelStorei(GL_PACK_INVERT_MESA, 1)
+        return True
+    except Exception:  # noqa: BLE001 - any GL binding that cannot do it leaves the frames to the flip
+        return False
 
 
 def fixed_camera(camera_id: int) -> mujoco.MjvCamera:
