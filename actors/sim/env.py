@@ -353,11 +353,14 @@ class ReachGraspEnv(gym.Env):
         to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
         fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
         finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
-        proprio = np.empty(PROPRIO_WITHOUT_TIME + cfg.proprio_time, np.float32)  # [time,] q, fingers, qdot, fingers
+        # [time,] joint positions, fingers, joint speeds, fingers' speed: written in place.
+        proprio = np.empty(PROPRIO_WITHOUT_TIME + cfg.proprio_time, np.float32)
         if cfg.proprio_time:
             proprio[0] = self.steps / cfg.max_steps
-        proprio[-14:-8], proprio[-8], proprio[-7:-1], proprio[-1] = (d.qpos[self._arm_q], fingers,
-                                                                      d.qvel[self._arm_v], finger_v)
+        joints = len(self.arm_qpos)
+        rows = proprio[cfg.proprio_time:].reshape(2, joints + 1)  # a view: the positions row, the speeds row
+        rows[0, :joints], rows[0, joints], rows[1, :joints], rows[1, joints] = (d.qpos[self._arm_q], fingers,
+                                                                               d.qvel[self._arm_v], finger_v)
         obs["proprio"] = proprio
 
         boxes = self.visible_boxes(cfg.detector_size)
