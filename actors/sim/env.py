@@ -288,10 +288,13 @@ class ReachGraspEnv(gym.Env):
 
     def pad_contacts(self) -> np.ndarray:
         """(2,) bool: left / right pad touching the goal object."""
+        return np.array(self._pads_touching())
+
+    def _pads_touching(self) -> list[bool]:
         d = self.data
         touching = [False, False]
         if d.ncon == 0:
-            return np.array(touching)
+            return touching
         goal, left, right = self._goal_geoms, int(self.pads[0]), int(self.pads[1])
         # A plain loop: a step has a dozen contacts or so, fewer than the numpy calls it replaces.
         for a, b in d.contact.geom[: d.ncon].tolist():
@@ -300,21 +303,26 @@ class ReachGraspEnv(gym.Env):
                 touching[0] = True
             elif other == right:
                 touching[1] = True
-        return np.array(touching)
+        return touching
 
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
+        return self._gt_boxes(size)[0]
+
+    def _gt_boxes(self, size: int) -> tuple[np.ndarray, list[int]]:
+        """``visible_boxes`` and the indices of the objects it sees, in name order."""
         d = self.data
         ks, bodies = self.on_table_idx, self._table_bodies
         corners = self._table_corners @ d.xmat[bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
         corners += d.xpos[bodies][:, None, :]
         cam_pos = d.cam_xpos[self.cam]
         projected = project_boxes(corners, cam_pos, d.cam_xmat[self.cam].reshape(3, 3), robot.CAMERA_FOVY, size)
-        boxes = self._no_boxes.copy()
+        boxes, seen = self._no_boxes.copy(), []
         for row, k in enumerate(ks.tolist()):
             if projected[row, 0] == projected[row, 0] and self._in_sight(k, cam_pos):  # not NaN: in view
                 boxes[k] = projected[row]
-        return boxes
+                seen.append(k)
+        return boxes, sorted(seen)
 
     def _in_sight(self, k: int, cam_pos: np.ndarray) -> bool:
         """Does a ray from the camera to one of object ``k``'s geom centres meet ``k`` first?
@@ -363,7 +371,7 @@ class ReachGraspEnv(gym.Env):
                                                                                d.qvel[self._arm_v], finger_v)
         obs["proprio"] = proprio
 
-        boxes = self.visible_boxes(cfg.detector_size)
+        boxes, visible = self._gt_boxes(cfg.detector_size)
         goal_k = self._goal_k
         goal_box = boxes[goal_k].astype(np.float32) if math.isfinite(boxes[goal_k, 0]) else None
         if cfg.goal_mode == "onehot":
@@ -374,12 +382,11 @@ class ReachGraspEnv(gym.Env):
         else:
             obs["goal_mask"] = self._goal_mask(goal_box)
 
-        contacts = self.pad_contacts()
-        visible = np.flatnonzero(np.isfinite(boxes[:, 0]))
+        left, right = self._pads_touching()
         goal_centre = self.object_centre(goal_k)
         info = {
-            "success": bool(contacts.all()),
-            "touched": bool(contacts.any()),
+            "success": left and right,
+            "touched": left or right,
             "goal": self.goal,
             "prompt": self.prompts[goal_k],
             "objects": list(self.on_table),
@@ -388,8 +395,8 @@ class ReachGraspEnv(gym.Env):
             "seed": self.episode_seed,
             "goal_box": goal_box,
             "gt_boxes": boxes[visible].astype(np.float32).reshape(-1, 4),
-            "gt_labels": [self.prompts[k] for k in visible.tolist()],
-            "gt_names": [self.names[k] for k in visible.tolist()],
+            "gt_labels": [self.prompts[k] for k in visible],
+            "gt_names": [self.names[k] for k in visible],
             "mask_age": self._mask_age if cfg.mask_source == "external" else 0,
             "step": self.steps,
             # What the arm's forward kinematics gives a real robot: the wrist camera's position and
