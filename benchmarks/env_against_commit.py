@@ -4,7 +4,9 @@ For changes to the env's own step: both versions run in this process on the same
 ``env.py`` is taken from the commit; the robot, scene and renderer are this checkout's), on the
 same seeds and actions, rounds interleaved. It first checks that both give bit-identical
 observations, rewards, flags and infos over a few episodes in several settings (so a speed-up
-changed nothing a user sees), then times the 224 camera + GT mask step in both control modes.
+changed nothing a user sees), then times the 224 camera + GT mask step in both control modes,
+and the same step without the camera, where the step's own Python is most of the cost and a
+change to it shows above the renderer's noise.
 
     .venv/bin/python benchmarks/env_against_commit.py --commit fba6de6 [--rounds 7] [--json out.json]
 """
@@ -106,22 +108,24 @@ def main() -> int:
           + ("bit-identical" if not differences else "DIFFERENT at " + "; ".join(differences)))
     figures: dict[str, float] = {"identical_settings": float(len(CHECKED) - len(differences)),
                                  "checked_settings": float(len(CHECKED)), "rounds": args.rounds}
-    print(f"{'control':<16}{'at commit ms':>14}{'here ms':>10}{'here/commit':>13}   (CPU per step, medians)")
-    for control in ("ee_delta", "joint_velocity"):
-        settings = dict(image_size=224, goal_mode="mask", mask_source="gt", control=control)
+    print(f"{'setting':<20}{'at commit ms':>14}{'here ms':>10}{'here/commit':>13}   (CPU per step, medians)")
+    timed_settings = {"ee_delta": dict(control="ee_delta"), "joint_velocity": dict(control="joint_velocity"),
+                      "no_camera_ee_delta": dict(control="ee_delta", camera=False)}
+    for name, chosen in timed_settings.items():
+        settings = dict(image_size=224, goal_mode="mask", mask_source="gt", **chosen)
         envs = {"commit": old_class(**settings), "here": ReachGraspEnv(**settings)}
         samples: dict[str, list[float]] = {"commit": [], "here": []}
         rng = np.random.default_rng(0)
         for round_index in range(args.rounds):
             actions = rng.uniform(-0.3, 0.3, (args.steps, envs["here"].action_space.shape[0]))
             order = list(envs) if round_index % 2 == 0 else list(envs)[::-1]
-            for name in order:
-                samples[name].append(cpu_ms_per_step(envs[name], actions, seed=round_index))
+            for version in order:
+                samples[version].append(cpu_ms_per_step(envs[version], actions, seed=round_index))
         ratio = statistics.median(h / c for h, c in zip(samples["here"], samples["commit"]))
         commit_ms, here_ms = (statistics.median(samples[k]) for k in ("commit", "here"))
-        figures.update({f"{control}_cpu_ms_at_commit": round(commit_ms, 3), f"{control}_cpu_ms_here": round(here_ms, 3),
-                        f"{control}_here_over_commit": round(ratio, 3)})
-        print(f"{control:<16}{commit_ms:>14.3f}{here_ms:>10.3f}{ratio:>13.3f}")
+        figures.update({f"{name}_cpu_ms_at_commit": round(commit_ms, 3), f"{name}_cpu_ms_here": round(here_ms, 3),
+                        f"{name}_here_over_commit": round(ratio, 3)})
+        print(f"{name:<20}{commit_ms:>14.3f}{here_ms:>10.3f}{ratio:>13.3f}")
         for env in envs.values():
             env.close()
     if args.json:

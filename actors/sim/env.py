@@ -106,6 +106,7 @@ class ReachGraspEnv(gym.Env):
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
         self.obj_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.obj_body]  # the rays' targets
         self._ray_geom = np.zeros(1, np.int32)
+        self._object_of_geom = self.obj_of_geom.tolist() + [-1]  # [-1]: mj_ray's "no geom hit"
         self._no_boxes = np.full((len(self.names), 4), np.nan)
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
@@ -120,6 +121,7 @@ class ReachGraspEnv(gym.Env):
         self._table_bodies = self.obj_body[self.on_table_idx]
         self._table_corners = self.local_corners[self.on_table_idx]
         self._goal_geoms = frozenset(self.obj_geoms[self._goal_k].tolist())
+        self._table_first_geoms = np.array([self.obj_geoms[k][0] for k in self.on_table_idx.tolist()], np.int64)
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -317,26 +319,28 @@ class ReachGraspEnv(gym.Env):
         corners += d.xpos[bodies][:, None, :]
         cam_pos = d.cam_xpos[self.cam]
         projected = project_boxes(corners, cam_pos, d.cam_xmat[self.cam].reshape(3, 3), robot.CAMERA_FOVY, size)
-        boxes, seen = self._no_boxes.copy(), []
-        for row, k in enumerate(ks.tolist()):
-            if projected[row, 0] == projected[row, 0] and self._in_sight(k, cam_pos):  # not NaN: in view
-                boxes[k] = projected[row]
-                seen.append(k)
-        return boxes, sorted(seen)
+        in_view = (projected[:, 0] == projected[:, 0]).tolist()  # NaN rows are out of view
+        first_rays = d.geom_xpos[self._table_first_geoms] - cam_pos  # every object's first ray at once
+        seen = [row for row, k in enumerate(ks.tolist()) if in_view[row] and self._in_sight(k, cam_pos, first_rays[row])]
+        boxes = self._no_boxes.copy()
+        boxes[ks[seen]] = projected[seen]
+        return boxes, sorted(ks[seen].tolist())
 
-    def _in_sight(self, k: int, cam_pos: np.ndarray) -> bool:
+    def _in_sight(self, k: int, cam_pos: np.ndarray, first_ray: np.ndarray) -> bool:
         """Does a ray from the camera to one of object ``k``'s geom centres meet ``k`` first?
 
         Much cheaper than a segmentation render. One ray at a time, stopping at the first that
         sees the object: a visible object usually costs one ray (1 us), where mj_multiRay's
-        set-up alone costs 15 us on this model.
+        set-up alone costs 15 us on this model. ``first_ray`` aims at its first geom.
         """
-        d, hit = self.data, self._ray_geom
-        for point in d.geom_xpos[self.obj_geoms[k]] - cam_pos:
-            mujoco.mj_ray(self.model, d, cam_pos, point, None, True, -1, hit)
-            if hit[0] >= 0 and self.obj_of_geom[hit[0]] == k:
-                return True
-        return False
+        if self._ray_meets(k, cam_pos, first_ray):
+            return True
+        return any(self._ray_meets(k, cam_pos, ray) for ray in self.data.geom_xpos[self.obj_geoms[k][1:]] - cam_pos)
+
+    def _ray_meets(self, k: int, cam_pos: np.ndarray, ray: np.ndarray) -> bool:
+        hit = self._ray_geom
+        mujoco.mj_ray(self.model, self.data, cam_pos, ray, None, True, -1, hit)
+        return self._object_of_geom[hit[0]] == k  # -1 (nothing hit) is no object's
 
     def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
         size = self.cfg.image_size
