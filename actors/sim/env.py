@@ -19,8 +19,9 @@ import mujoco  # noqa: E402
 
 from actors.sim import objects as objs  # noqa: E402
 from actors.sim import robot  # noqa: E402
-from actors.sim.camera import project_boxes, project_points  # noqa: E402
+from actors.sim.camera import project_points  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
+from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
@@ -92,9 +93,6 @@ class ReachGraspEnv(gym.Env):
         self.finger_dof = np.array([m.jnt_dofadr[m.joint(f"{s}_finger").id] for s in ("left", "right")])
         self.obj_body = np.array([m.body(n).id for n in self.names])
         self.obj_qpos = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.names])
-        self.obj_of_geom = np.full(m.ngeom, -1, np.int64)
-        for k, b in enumerate(self.obj_body):
-            self.obj_of_geom[m.geom_bodyid == b] = k
         self.pads = np.array([m.geom("left_pad").id, m.geom("right_pad").id])
         self.pinch = m.site("pinch").id
         self.cam = m.camera("wrist").id
@@ -104,10 +102,7 @@ class ReachGraspEnv(gym.Env):
         self._arm_q, self._arm_v, self._box_rows = (contiguous(ids) for ids in (self.arm_qpos, self.arm_dof,
                                                                                  self.box_bodies))
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
-        self.obj_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.obj_body]  # the rays' targets
-        self._ray_geom = np.zeros(1, np.int32)
-        self._object_of_geom = self.obj_of_geom.tolist() + [-1]  # [-1]: mj_ray's "no geom hit"
-        self._no_boxes = np.full((len(self.names), 4), np.nan)
+        self.gt = VisibleBoxes(m, self.obj_body, self.local_corners, self.cam)
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
@@ -118,10 +113,8 @@ class ReachGraspEnv(gym.Env):
     def _episode_lookups(self) -> None:
         """What every step of an episode reads about its objects and goal, worked out once."""
         self._goal_k = self.names.index(self.goal)
-        self._table_bodies = self.obj_body[self.on_table_idx]
-        self._table_corners = self.local_corners[self.on_table_idx]
-        self._goal_geoms = frozenset(self.obj_geoms[self._goal_k].tolist())
-        self._table_first_geoms = np.array([self.obj_geoms[k][0] for k in self.on_table_idx.tolist()], np.int64)
+        self._goal_geoms = frozenset(self.gt.object_geoms[self._goal_k].tolist())
+        self.gt.start_episode(self.on_table_idx)
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -309,38 +302,7 @@ class ReachGraspEnv(gym.Env):
 
     def visible_boxes(self, size: int) -> np.ndarray:
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
-        return self._gt_boxes(size)[0]
-
-    def _gt_boxes(self, size: int) -> tuple[np.ndarray, list[int]]:
-        """``visible_boxes`` and the indices of the objects it sees, in name order."""
-        d = self.data
-        ks, bodies = self.on_table_idx, self._table_bodies
-        corners = self._table_corners @ d.xmat[bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
-        corners += d.xpos[bodies][:, None, :]
-        cam_pos = d.cam_xpos[self.cam]
-        projected = project_boxes(corners, cam_pos, d.cam_xmat[self.cam].reshape(3, 3), robot.CAMERA_FOVY, size)
-        in_view = (projected[:, 0] == projected[:, 0]).tolist()  # NaN rows are out of view
-        first_rays = d.geom_xpos[self._table_first_geoms] - cam_pos  # every object's first ray at once
-        seen = [row for row, k in enumerate(ks.tolist()) if in_view[row] and self._in_sight(k, cam_pos, first_rays[row])]
-        boxes = self._no_boxes.copy()
-        boxes[ks[seen]] = projected[seen]
-        return boxes, sorted(ks[seen].tolist())
-
-    def _in_sight(self, k: int, cam_pos: np.ndarray, first_ray: np.ndarray) -> bool:
-        """Does a ray from the camera to one of object ``k``'s geom centres meet ``k`` first?
-
-        Much cheaper than a segmentation render. One ray at a time, stopping at the first that
-        sees the object: a visible object usually costs one ray (1 us), where mj_multiRay's
-        set-up alone costs 15 us on this model. ``first_ray`` aims at its first geom.
-        """
-        if self._ray_meets(k, cam_pos, first_ray):
-            return True
-        return any(self._ray_meets(k, cam_pos, ray) for ray in self.data.geom_xpos[self.obj_geoms[k][1:]] - cam_pos)
-
-    def _ray_meets(self, k: int, cam_pos: np.ndarray, ray: np.ndarray) -> bool:
-        hit = self._ray_geom
-        mujoco.mj_ray(self.model, self.data, cam_pos, ray, None, True, -1, hit)
-        return self._object_of_geom[hit[0]] == k  # -1 (nothing hit) is no object's
+        return self.gt.boxes(self.data, size)[0]
 
     def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
         size = self.cfg.image_size
@@ -375,7 +337,7 @@ class ReachGraspEnv(gym.Env):
                                                                                d.qvel[self._arm_v], finger_v)
         obs["proprio"] = proprio
 
-        boxes, visible = self._gt_boxes(cfg.detector_size)
+        boxes, visible = self.gt.boxes(d, cfg.detector_size)
         goal_k = self._goal_k
         goal_box = boxes[goal_k].astype(np.float32) if math.isfinite(boxes[goal_k, 0]) else None
         if cfg.goal_mode == "onehot":
