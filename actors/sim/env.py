@@ -288,8 +288,6 @@ class ReachGraspEnv(gym.Env):
     def _pads_touching(self) -> list[bool]:
         d = self.data
         touching = [False, False]
-        if d.ncon == 0:
-            return touching
         goal, left, right = self._goal_geoms, int(self.pads[0]), int(self.pads[1])
         # A plain loop: a step has a dozen contacts or so, fewer than the numpy calls it replaces.
         for a, b in d.contact.geom[: d.ncon].tolist():
@@ -376,8 +374,7 @@ class ReachGraspEnv(gym.Env):
     def _observe(self) -> tuple[dict, dict]:
         self._check_no_frames_pending()
         obs, info = self._observe_state()
-        self._frames_pending = True
-        self.render_frames(obs, info)
+        self._fill_frames(obs, info)
         return obs, info
 
     def render_frames(self, obs: dict, info: dict) -> None:
@@ -385,6 +382,10 @@ class ReachGraspEnv(gym.Env):
         if not self._frames_pending:
             raise RuntimeError("render_frames: no step is waiting for its frames (each step's frames "
                                "are rendered once, right after step_deferring_frames)")
+        self._fill_frames(obs, info)
+        self._frames_pending = False
+
+    def _fill_frames(self, obs: dict, info: dict) -> None:
         cfg = self.cfg
         if cfg.camera:
             obs["rgb"] = self._rgb.render_planes(self.data, self.cam)
@@ -392,7 +393,6 @@ class ReachGraspEnv(gym.Env):
             obs["rgb"] = np.zeros((3, cfg.image_size, cfg.image_size), np.uint8)
         if cfg.detector_frame:
             info["detector_frame"] = self.render_detector_frame()
-        self._frames_pending = False
 
     def _check_no_frames_pending(self) -> None:
         if self._frames_pending:
