@@ -24,6 +24,10 @@ renders); the floor is the cheaper of the two.
 the floor last, against the same scene with the floor first, as it was before 2026-12-17;
 and whether their pixels differ.
 
+"Buffer size": one env step (224 camera + GT mask) with the camera's offscreen buffer the
+frame's size (as built) against the model's (800 px, the detector's; MuJoCo's default), as
+every camera had before 2026-12-17; and whether their pixels differ.
+
 "Render threads": Mesa's software renderer picks its thread count once per process, so
 the same env step (GT mask, 64 px, 224 px, and 224 px plus an 800 px detector frame) is
 timed in child processes with ``LP_NUM_THREADS`` = the core count (Mesa's default) and 0
@@ -51,6 +55,7 @@ import numpy as np  # noqa: E402
 from record import write_json  # noqa: E402
 
 from actors.sim import ReachGraspEnv  # noqa: E402
+from actors.sim import frames  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 
 # Every setting names its control mode: the env's default is joint_velocity, and until
@@ -270,6 +275,50 @@ def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, floa
             "draw_order_steps_whose_physics_differ": float(physics_differs), "draw_order_steps": float(steps * rounds)}
 
 
+def model_buffer_camera(model: mujoco.MjModel, size: int) -> OffscreenCamera:
+    """A camera with the buffer MuJoCo gives by default (the model's offwidth x offheight), as
+    every camera had before 2026-12-17."""
+    sized = frames.frame_sized_context
+    frames.frame_sized_context = lambda m, w, h: mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+    try:
+        return OffscreenCamera(model, size, size)
+    finally:
+        frames.frame_sized_context = sized
+
+
+def env_loop(env: ReachGraspEnv, actions: np.ndarray) -> None:
+    for a in actions:
+        if any(env.step(a)[2:4]):
+            env.reset()
+
+
+def buffer_size_costs(steps: int, rounds: int, image_size: int) -> dict[str, float]:
+    """CPU ms per env step (GT mask, ee_delta) with the camera's buffer the frame's size (as
+    built) and the model's (the detector's size), on the same seeds and actions; and whether
+    their pixels differ."""
+    sized = ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control="ee_delta")
+    whole = ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control="ee_delta")
+    whole._rgb.close()
+    whole._rgb = model_buffer_camera(whole.model, image_size)
+    buffer = whole.model.vis.global_.offwidth
+    rng, differing, samples = np.random.default_rng(0), 0, {"frame_sized": [], "model_sized": []}
+    for _ in range(rounds):
+        seed, actions = int(rng.integers(1 << 30)), rng.uniform(-0.5, 0.5, (steps, 4))
+        for name, env in (("frame_sized", sized), ("model_sized", whole)):
+            env.reset(seed=seed)
+            samples[name].append(timed(functools.partial(env_loop, env, actions))[1] / steps * 1e3)
+        differing += int((sized.observation()["rgb"] != whole.observation()["rgb"]).sum())
+    frame, model = (statistics.median(samples[k]) for k in ("frame_sized", "model_sized"))
+    print(f"\nbuffer size, one env step (224 camera + GT mask, ee_delta): the buffer {image_size} px (the frame's) "
+          f"{frame:.3f} ms of CPU, {buffer} px (the model's) {model:.3f} ({frame / model:.2f}x); differing pixel "
+          f"values over {rounds} final states: {differing}")
+    sized.close()
+    whole.close()
+    return {"buffer_cpu_ms_frame_sized": round(frame, 3), "buffer_cpu_ms_model_sized": round(model, 3),
+            "buffer_model_px": float(buffer), "buffer_frame_over_model": round(frame / model, 3),
+            "buffer_differing_values": float(differing)}
+
+
 RENDER_THREADS_CHILD = """
 import sys, time
 import numpy as np
@@ -391,6 +440,7 @@ def main() -> int:
     figures.update(envs_per_actor_costs(args.envs_per_actor, args.steps // args.envs_per_actor, args.rounds,
                                         args.image_size))
     figures.update(draw_order_costs(args.steps, args.rounds, args.image_size))
+    figures.update(buffer_size_costs(args.steps, args.rounds, args.image_size))
     if not args.skip_render_threads:
         figures.update(render_thread_costs(args.steps, args.rounds))
     figures["load_average_1min"] = round(os.getloadavg()[0], 2)

@@ -62,11 +62,30 @@ def test_each_frame_is_a_new_array():
     env.close()
 
 
-def test_too_large_a_frame_and_a_closed_camera_say_what_to_do():
+def test_a_camera_renders_any_frame_size_the_model_names_or_not():
+    # Each camera's buffer is its frame's size, so a frame wider than the model's <global
+    # offwidth> renders, with the pixels mujoco.Renderer gives from a model that allows it.
+    env = ReachGraspEnv(image_size=32, detector_size=64, n_objects=3)
+    env.reset(seed=2)
+    width = env.model.vis.global_.offwidth + 16
+    camera = OffscreenCamera(env.model, 24, width)
+    frame = camera.render(env.data, env.cam)
+    assert env.model.vis.global_.offwidth == width - 16, "the model is left as it was"
+    env.model.vis.global_.offwidth = width
+    reference = mujoco.Renderer(env.model, 24, width)
+    reference.update_scene(env.data, camera=env.cam)
+    np.testing.assert_array_equal(frame, reference.render())
+    reference.close()
+    camera.close()
+    env.close()
+
+
+def test_an_empty_or_huge_frame_and_a_closed_camera_say_what_to_do():
     env = ReachGraspEnv(image_size=32, detector_size=64, camera=False)
-    width = env.model.vis.global_.offwidth
-    with pytest.raises(ConfigError, match="offscreen buffer.*offwidth"):
-        OffscreenCamera(env.model, 32, width + 1)
+    with pytest.raises(ConfigError, match="no pixels"):
+        OffscreenCamera(env.model, 0, 32)
+    with pytest.raises(ConfigError, match="smaller frame"):
+        OffscreenCamera(env.model, 32, 1 << 16)  # past any driver's frame buffer
     camera = OffscreenCamera(env.model, 32, 32)
     camera.close()
     with pytest.raises(RuntimeError, match="closed"):

@@ -39,12 +39,8 @@ class OffscreenCamera:
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000,
                  upright_reads: bool = True):
-        offscreen = model.vis.global_
-        if width > offscreen.offwidth or height > offscreen.offheight:
-            raise ConfigError(
-                f"a {width}x{height} frame is larger than the model's offscreen buffer "
-                f"({offscreen.offwidth}x{offscreen.offheight}); raise <visual><global offwidth=... "
-                "offheight=.../></visual> in the scene, or ask for a smaller frame")
+        if width < 1 or height < 1:
+            raise ConfigError(f"a {width}x{height} frame has no pixels; ask for a width and height of 1 or more")
         if mujoco.GLContext is None:
             raise ConfigError(f"MUJOCO_GL = {os.environ.get('MUJOCO_GL')!r} gives MuJoCo no OpenGL context; "
                               "use MUJOCO_GL=egl (headless) or glfw (with a display)")
@@ -52,7 +48,13 @@ class OffscreenCamera:
         self._model = model
         self._gl = mujoco.GLContext(width, height)
         self._gl.make_current()
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        try:
+            self._context = frame_sized_context(model, width, height)
+        except mujoco.FatalError as error:
+            self._gl.free()
+            self._gl = None
+            raise ConfigError(f"the GL driver cannot make a {width}x{height} frame buffer ({error}); "
+                              "ask for a smaller frame") from None
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
         self._option = mujoco.MjvOption()
@@ -108,6 +110,23 @@ class OffscreenCamera:
         mujoco.mjr_render(self._rect, self._scene, self._context)
         mujoco.mjr_readPixels(self._read, None, self._rect, self._context)
         return self._read
+
+
+def frame_sized_context(model: mujoco.MjModel, width: int, height: int) -> mujoco.MjrContext:
+    """A rendering context whose offscreen buffer is the frame's size.
+
+    MuJoCo sizes the buffer from the model's ``<global offwidth offheight>``: the largest frame
+    any camera of the model renders (the detector's 800 px). The software renderer works over
+    the whole buffer each frame: with a 224 px frame in an 800 px buffer, an env step costs about
+    a tenth more CPU (benchmarks/env_speed.py, "buffer size"). The pixels are the same.
+    """
+    visual = model.vis.global_
+    model_size = visual.offwidth, visual.offheight
+    visual.offwidth, visual.offheight = width, height
+    try:
+        return mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+    finally:
+        visual.offwidth, visual.offheight = model_size
 
 
 def invert_reads() -> bool:
