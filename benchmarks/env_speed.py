@@ -54,8 +54,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from record import write_json  # noqa: E402
 
-from actors.sim import ReachGraspEnv  # noqa: E402
-from actors.sim import frames  # noqa: E402
+from actors.sim import ReachGraspEnv, frames  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 
 # Every setting names its control mode: the env's default is joint_velocity, and until
