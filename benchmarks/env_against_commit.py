@@ -1,136 +1,197 @@
-"""One env step of this checkout's ``actors/sim/env.py`` beside the same file at another commit.
+"""One env step of this checkout beside the same env at another commit.
 
-For changes to the env's own step: both versions run in this process on the same model (only
-``env.py`` is taken from the commit; the robot, scene and renderer are this checkout's), on the
-same seeds and actions, rounds interleaved. It first checks that both give bit-identical
-observations, rewards, flags and infos over a few episodes in several settings (so a speed-up
-changed nothing a user sees), then times the 224 camera + GT mask step in both control modes,
-and the same step without the camera, where the step's own Python is most of the cost and a
-change to it shows above the renderer's noise.
+For changes to the env's own step: this checkout's ``actors`` and ``protocol`` and the same
+packages exported from the commit each run in a worker process of their own (the same
+interpreter and libraries), on the same seeds and actions, rounds interleaved. It first checks
+that both give the same observations, rewards, flags and infos over a few episodes in several
+settings (bit for bit, or within ``--tolerance`` for a change that reorders floating-point
+sums), so a speed-up changed nothing a user sees; then it times the 224 camera + GT mask step in
+both control modes, and the same step without the camera, where the step's own code is most
+of the cost and a change to it shows above the renderer's noise.
 
-    .venv/bin/python benchmarks/env_against_commit.py --commit fba6de6 [--rounds 7] [--json out.json]
+    .venv/bin/python benchmarks/env_against_commit.py --commit fba6de6 [--rounds 7] [--tolerance 1e-9] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import io
 import os
+import pickle
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
-import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-from record import ROOT, write_json  # noqa: E402
-
-from actors.sim.env import ReachGraspEnv  # noqa: E402
+import numpy as np
+from record import ROOT, write_json
 
 CHECKED = [dict(control="ee_delta"), dict(control="joint_velocity"), dict(n_objects=3), dict(goal_mode="onehot"),
            dict(proprio_time=False, control="joint_velocity"), dict(camera=False, n_objects=1),
            dict(mask_source="external"), dict(detector_frame=True, n_objects=3), dict(goal_mode="image")]
+TIMED = {"ee_delta": dict(control="ee_delta"), "joint_velocity": dict(control="joint_velocity"),
+         "no_camera_ee_delta": dict(control="ee_delta", camera=False)}
+
+# A worker: the env of the checkout on its PYTHONPATH, driven by pickled commands on stdin.
+WORKER = """
+import os, pickle, sys, time
+os.environ.setdefault("MUJOCO_GL", "egl")
+from actors.sim import ReachGraspEnv
+envs = {}
+inp, out = sys.stdin.buffer, sys.stdout.buffer
+while True:
+    try:
+        command, settings, seed, actions, masks = pickle.load(inp)
+    except EOFError:
+        break
+    key = repr(sorted(settings.items()))
+    if key not in envs:
+        envs[key] = ReachGraspEnv(**settings)
+    env = envs[key]
+    if command == "episode":  # every reset and step, for the identity check
+        results = [env.reset(seed=seed)]
+        for step, action in enumerate(actions):
+            if step in masks:
+                env.set_goal_mask(masks[step], 2)
+            results.append(env.step(action))
+            if results[-1][2] or results[-1][3]:
+                break
+        reply = results
+    else:  # "time": CPU ms per step
+        env.reset(seed=seed)
+        start = time.process_time()
+        for action in actions:
+            if any(env.step(action)[2:4]):
+                env.reset()
+        reply = (time.process_time() - start) / len(actions) * 1e3
+    pickle.dump(reply, out)
+    out.flush()
+"""
 
 
-def env_class_at(commit: str) -> type:
-    source = subprocess.run(["git", "show", f"{commit}:actors/sim/env.py"], cwd=ROOT, capture_output=True,
-                            text=True, check=True).stdout
-    path = Path(tempfile.mkdtemp()) / "env_at_commit.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("env_at_commit", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.ReachGraspEnv
+class Worker:
+    """One version of the env in a process of its own."""
+
+    def __init__(self, root: Path) -> None:
+        env = dict(os.environ, PYTHONPATH=str(root), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        self.process = subprocess.Popen([sys.executable, "-c", WORKER], cwd=root, env=env, stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE)
+
+    def ask(self, command: str, settings: dict, seed: int, actions: np.ndarray, masks: dict | None = None):
+        assert self.process.stdin is not None and self.process.stdout is not None
+        pickle.dump((command, settings, seed, actions, masks or {}), self.process.stdin)
+        self.process.stdin.flush()
+        try:
+            return pickle.load(self.process.stdout)
+        except EOFError:
+            raise SystemExit(f"the env worker in {self.process.args} stopped (its error is above)") from None
+
+    def close(self) -> None:
+        assert self.process.stdin is not None
+        self.process.stdin.close()
+        self.process.wait(timeout=60)
 
 
-def identical(a, b) -> bool:
+def export(commit: str) -> Path:
+    """The commit's ``actors`` and ``protocol`` in a temporary folder."""
+    archive = subprocess.run(["git", "archive", commit, "actors", "protocol"], cwd=ROOT, capture_output=True,
+                             check=True).stdout
+    folder = Path(tempfile.mkdtemp(prefix=f"env_at_{commit}_"))
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder, filter="data")
+    return folder
+
+
+def difference(a, b) -> float:
+    """0.0 where ``a`` and ``b`` are the same, the largest absolute difference of their floats where
+    only floats differ, inf where anything else does (a key, a shape, a flag, a name)."""
     if isinstance(a, dict):
-        return a.keys() == b.keys() and all(identical(a[k], b[k]) for k in a)
+        return max((difference(a[k], b[k]) for k in a), default=0.0) if a.keys() == b.keys() else np.inf
     if isinstance(a, (list, tuple)):
-        return type(a) is type(b) and len(a) == len(b) and all(identical(x, y) for x, y in zip(a, b))
+        if type(a) is not type(b) or len(a) != len(b):
+            return np.inf
+        return max((difference(x, y) for x, y in zip(a, b)), default=0.0)
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         a, b = np.asarray(a), np.asarray(b)
-        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
-    return type(a) is type(b) and (a == b or (a != a and b != b))
+        if a.dtype != b.dtype or a.shape != b.shape:
+            return np.inf
+        if a.dtype.kind != "f":
+            return 0.0 if np.array_equal(a, b) else np.inf
+        if not np.array_equal(np.isnan(a), np.isnan(b)):
+            return np.inf
+        return float(np.nanmax(np.abs(a - b), initial=0.0))
+    if isinstance(a, float) and isinstance(b, float):
+        return 0.0 if a == b or (a != a and b != b) else abs(a - b)
+    return 0.0 if type(a) is type(b) and a == b else np.inf
 
 
-def first_difference(old_class: type, settings: dict, steps: int) -> str:
-    """'' when both versions agree on every reset and step of three episodes, else where they part."""
+def compare(old: Worker, new: Worker, settings: dict, steps: int) -> tuple[float, str]:
+    """-> (the largest difference over three episodes, where it first appeared: '' if nowhere)."""
     settings = {"image_size": 64, "goal_mode": "mask", "mask_source": "gt", **settings}
-    old, new = old_class(**settings), ReachGraspEnv(**settings)
-    rng = np.random.default_rng(1)
-    try:
-        for episode in range(3):
-            if not identical(old.reset(seed=episode), new.reset(seed=episode)):
-                return f"{settings}: reset of episode {episode}"
-            for step in range(steps):
-                action = rng.uniform(-1, 1, old.action_space.shape).astype(np.float32)
-                if settings["mask_source"] == "external" and step % 5 == 0:
-                    mask = rng.integers(0, 2, (64, 64))
-                    old.set_goal_mask(mask, 2)
-                    new.set_goal_mask(mask, 2)
-                a, b = old.step(action), new.step(action)
-                if not identical(a, b):
-                    return f"{settings}: episode {episode}, step {step}"
-                if a[2] or a[3]:
-                    break
-        return ""
-    finally:
-        old.close()
-        new.close()
-
-
-def cpu_ms_per_step(env, actions: np.ndarray, seed: int) -> float:
-    env.reset(seed=seed)
-    start = time.process_time()
-    for a in actions:
-        if any(env.step(a)[2:4]):
-            env.reset()
-    return (time.process_time() - start) / len(actions) * 1e3
+    rng, worst, first = np.random.default_rng(1), 0.0, ""
+    width = 7 if settings.get("control", "joint_velocity") == "joint_velocity" else 4
+    for episode in range(3):
+        actions = rng.uniform(-1, 1, (steps, width)).astype(np.float32)
+        masks = ({s: rng.integers(0, 2, (64, 64)) for s in range(0, steps, 5)}
+                 if settings["mask_source"] == "external" else {})
+        a, b = (w.ask("episode", settings, episode, actions, masks) for w in (old, new))
+        for step, (x, y) in enumerate(zip(a, b) if len(a) == len(b) else [(a, b)]):
+            gap = difference(x, y)
+            if gap > 0 and not first:
+                first = f"episode {episode}, {'reset' if step == 0 else f'step {step}'}"
+            worst = max(worst, gap)
+    return worst, first
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--commit", required=True, help="the commit whose env.py to compare with")
+    parser.add_argument("--commit", required=True, help="the commit whose env to compare with")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--steps", type=int, default=300, help="env steps per measurement")
     parser.add_argument("--check-steps", type=int, default=100, help="steps per episode of the identity check")
+    parser.add_argument("--tolerance", type=float, default=0.0,
+                        help="the largest difference of any float a user sees that still counts as the same")
     parser.add_argument("--json", metavar="PATH")
     args = parser.parse_args()
-    old_class = env_class_at(args.commit)
+    old, new = Worker(export(args.commit)), Worker(ROOT)
 
-    differences = [d for d in (first_difference(old_class, s, args.check_steps) for s in CHECKED) if d]
-    print(f"identity check, {len(CHECKED)} settings x 3 episodes: "
-          + ("bit-identical" if not differences else "DIFFERENT at " + "; ".join(differences)))
-    figures: dict[str, float] = {"identical_settings": float(len(CHECKED) - len(differences)),
-                                 "checked_settings": float(len(CHECKED)), "rounds": args.rounds}
+    worst, failed = 0.0, []
+    for settings in CHECKED:
+        gap, where = compare(old, new, settings, args.check_steps)
+        worst = max(worst, gap)
+        if gap > args.tolerance:
+            failed.append(f"{settings}: {where} (by {gap:.3g})")
+    verdict = ("bit-identical" if worst == 0 else f"the same within {worst:.3g}" if not failed
+               else "DIFFERENT at " + "; ".join(failed))
+    print(f"identity check, {len(CHECKED)} settings x 3 episodes: {verdict}")
+    figures: dict[str, float] = {"same_settings": float(len(CHECKED) - len(failed)),
+                                 "checked_settings": float(len(CHECKED)), "largest_difference": worst,
+                                 "tolerance": args.tolerance, "rounds": args.rounds}
     print(f"{'setting':<20}{'at commit ms':>14}{'here ms':>10}{'here/commit':>13}   (CPU per step, medians)")
-    timed_settings = {"ee_delta": dict(control="ee_delta"), "joint_velocity": dict(control="joint_velocity"),
-                      "no_camera_ee_delta": dict(control="ee_delta", camera=False)}
-    for name, chosen in timed_settings.items():
+    for name, chosen in TIMED.items():
         settings = dict(image_size=224, goal_mode="mask", mask_source="gt", **chosen)
-        envs = {"commit": old_class(**settings), "here": ReachGraspEnv(**settings)}
         samples: dict[str, list[float]] = {"commit": [], "here": []}
         rng = np.random.default_rng(0)
+        width = 7 if chosen["control"] == "joint_velocity" else 4
+        for worker in (old, new):  # build the envs (and compile what they compile) before timing
+            worker.ask("time", settings, 0, rng.uniform(-0.3, 0.3, (5, width)))
         for round_index in range(args.rounds):
-            actions = rng.uniform(-0.3, 0.3, (args.steps, envs["here"].action_space.shape[0]))
-            order = list(envs) if round_index % 2 == 0 else list(envs)[::-1]
-            for version in order:
-                samples[version].append(cpu_ms_per_step(envs[version], actions, seed=round_index))
+            actions = rng.uniform(-0.3, 0.3, (args.steps, width))
+            versions = [("commit", old), ("here", new)]
+            for version, worker in versions if round_index % 2 == 0 else versions[::-1]:
+                samples[version].append(worker.ask("time", settings, round_index, actions))
         ratio = statistics.median(h / c for h, c in zip(samples["here"], samples["commit"]))
         commit_ms, here_ms = (statistics.median(samples[k]) for k in ("commit", "here"))
         figures.update({f"{name}_cpu_ms_at_commit": round(commit_ms, 3), f"{name}_cpu_ms_here": round(here_ms, 3),
                         f"{name}_here_over_commit": round(ratio, 3)})
         print(f"{name:<20}{commit_ms:>14.3f}{here_ms:>10.3f}{ratio:>13.3f}")
-        for env in envs.values():
-            env.close()
+    old.close()
+    new.close()
     if args.json:
         write_json(args.json, "env_against_commit", figures)  # the commit is in the provenance's command
-    return 0 if not differences else 1
+    return 0 if not failed else 1
 
 
 if __name__ == "__main__":

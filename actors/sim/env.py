@@ -22,6 +22,7 @@ from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_points  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
+from actors.sim.ik import ee_joint_speeds  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
@@ -29,11 +30,11 @@ from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
 from protocol.spaces import PROPRIO_WITHOUT_TIME, action_dim, observation_specs  # noqa: E402
 
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
+WORK_BOX_FLOATS = tuple(corner.tolist() for corner in WORK_BOX)
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
-DOWN = np.diag([1.0, -1.0, -1.0])  # tool frame for ee_delta: fingers close along world x, tool z down
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
 INVERSE_VMAX = 1.0 / np.array(robot.VMAX)
-DAMPING_6 = 1e-4 * np.eye(6)  # damped least squares for the 6x6 IK solve
+IK_DAMPING = 1e-4  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
 
 
@@ -107,8 +108,7 @@ class ReachGraspEnv(gym.Env):
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
-        self._ik_solution = np.zeros(6)
-        self._ik_error = np.zeros(6)
+        self._ik_speeds = np.zeros(6)
 
     def _episode_lookups(self) -> None:
         """What every step of an episode reads about its objects and goal, worked out once."""
@@ -193,8 +193,7 @@ class ReachGraspEnv(gym.Env):
 
         saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
         mujoco.mj_step(m, d, nstep=self.cfg.substeps)
-        xpos = d.xpos[self._box_rows]
-        if (xpos < WORK_BOX[0]).any() or (xpos > WORK_BOX[1]).any():
+        if outside_work_box(d.xpos[self._box_rows].tolist()):
             # The original code undoes a step that takes the arm out of its work box.
             d.qpos[:], d.qvel[:], d.act[:] = saved[0], saved[1], saved[2]
             d.time = saved[3]
@@ -402,26 +401,18 @@ class ReachGraspEnv(gym.Env):
     # --- end-effector control -------------------------------------------------------------------
     def _ik_velocity(self, pinch_velocity: np.ndarray) -> np.ndarray:
         """Joint speeds that move the pinch point at ``pinch_velocity`` and keep the tool pointing down."""
-        m, d, dt = self.model, self.data, self.cfg.control_period_s
-        p = d.site_xpos[self.pinch]
-        wanted = np.minimum(np.maximum(p + pinch_velocity * dt, EE_BOX[0]), EE_BOX[1])
-        # The rotation error, half the sum over the axes n of cross(tool axis n, wanted axis n),
-        # is half the skew part of M = rot @ DOWN.T: (M[1,2] - M[2,1], M[2,0] - M[0,2], M[0,1] - M[1,0]).
-        # DOWN only flips the signs of rot's last two columns, so M's entries are rot's, in plain floats.
-        r = d.site_xmat[self.pinch].tolist()  # row-major 3x3
-        gain = 0.2 / max(dt, 1e-6)
-        err = self._ik_error
-        err[:3] = (wanted - p) / dt
-        err[3:] = ((r[7] - r[5]) * gain, (r[6] + r[2]) * gain, (-r[1] - r[3]) * gain)
-        full = self._jacobian
-        mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
-        jac = full[:, self.arm_dof]  # a contiguous copy: BLAS then sums as it always did
-        # Damped least squares through MuJoCo's Cholesky: a fifth of np.linalg.solve's cost at 6x6.
-        normal = jac @ jac.T + DAMPING_6
-        mujoco.mju_cholFactor(normal, 0.0)
-        mujoco.mju_cholSolve(self._ik_solution, normal, err)
-        qdot = jac.T @ self._ik_solution
-        return qdot / max(1.0, float((np.abs(qdot) * INVERSE_VMAX).max()))  # within vmax, same direction
+        d, full = self.data, self._jacobian
+        mujoco.mj_jacSite(self.model, d, full[:3], full[3:], self.pinch)
+        ee_joint_speeds(full, self.arm_dof, d.site_xpos[self.pinch], d.site_xmat[self.pinch], pinch_velocity,
+                        self.cfg.control_period_s, EE_BOX[0], EE_BOX[1], INVERSE_VMAX, IK_DAMPING, self._ik_speeds)
+        return self._ik_speeds
+
+
+def outside_work_box(points: list[list[float]]) -> bool:
+    """Is any of these points outside ``WORK_BOX``? (Plain floats: four points, fewer operations
+    than the numpy calls it replaces.)"""
+    (lx, ly, lz), (hx, hy, hz) = WORK_BOX_FLOATS
+    return any(x < lx or y < ly or z < lz or x > hx or y > hy or z > hz for x, y, z in points)
 
 
 def contiguous(ids: np.ndarray) -> slice | np.ndarray:

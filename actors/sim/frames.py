@@ -53,6 +53,8 @@ class OffscreenCamera:
         except mujoco.FatalError as error:
             self._gl.free()
             self._gl = None
+            if "framebuffer" not in str(error).lower():
+                raise
             raise ConfigError(f"the GL driver cannot make a {width}x{height} frame buffer ({error}); "
                               "ask for a smaller frame") from None
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
