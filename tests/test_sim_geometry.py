@@ -53,11 +53,14 @@ def test_object_boxes_are_the_pinhole_boxes_of_their_corners(seed, spread):
     cam_pos, cam_rot = rng.normal(0, 0.2, 3), rotation(rng.uniform(-np.pi, np.pi, 3))
     fovy, size = float(rng.uniform(30, 90)), int(rng.choice([64, 224, 800]))
 
-    out = np.empty((k, 4))
-    project_object_boxes(xmat, xpos, bodies, local, cam_pos, cam_rot.ravel(), fovy, size, out)
+    rows = rng.permutation(k + 3)[:k]  # each object's row of the answer; the other rows stay
+    out = np.full((k + 3, 4), -7.0)
+    project_object_boxes(xmat, xpos, bodies, local, cam_pos, cam_rot.ravel(), fovy, size, rows, out)
     for i, b in enumerate(bodies):
         world = local[i] @ xmat[b].reshape(3, 3).T + xpos[b]
-        np.testing.assert_allclose(out[i], pinhole_box(world, cam_pos, cam_rot, fovy, size), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(out[rows[i]], pinhole_box(world, cam_pos, cam_rot, fovy, size), rtol=1e-9,
+                                   atol=1e-9)
+    assert (np.delete(out, rows, axis=0) == -7.0).all()
 
 
 def test_ik_joint_speeds_are_damped_least_squares_within_vmax():

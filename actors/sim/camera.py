@@ -23,8 +23,9 @@ def box_corners(half: np.ndarray, centre: np.ndarray) -> np.ndarray:
 @njit(cache=True)
 def project_object_boxes(xmat: np.ndarray, xpos: np.ndarray, bodies: np.ndarray, local_corners: np.ndarray,
                          cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float, size: int,
-                         out: np.ndarray) -> None:
-    """Each object's box x0, y0, x1, y1 in a ``size`` x ``size`` image, written into ``out`` (K, 4).
+                         rows: np.ndarray, out: np.ndarray) -> None:
+    """Each object's box x0, y0, x1, y1 in a ``size`` x ``size`` image, written into row ``rows[i]``
+    of ``out`` (N, 4) for object ``i``; the other rows are left as they are.
 
     Object ``i`` is body ``bodies[i]`` (its pose from MuJoCo's ``xmat``, ``xpos``), with the
     (8, 3) bounding-box corners ``local_corners[i]`` in its own frame; ``cam_mat`` is the
@@ -61,7 +62,8 @@ def project_object_boxes(xmat: np.ndarray, xpos: np.ndarray, bodies: np.ndarray,
             x0 = y0 = x1 = y1 = np.nan
         elif near > 0:
             x0, y0, x1, y1 = 0.0, 0.0, float(size), float(size)
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = x0, y0, x1, y1
+        row = out[rows[i]]
+        row[0], row[1], row[2], row[3] = x0, y0, x1, y1
 
 
 def project_points(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float, size: int):

@@ -109,6 +109,8 @@ class ReachGraspEnv(gym.Env):
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
         self._ik_speeds = np.zeros(6)
+        # Boxes come at the detector's size; masks are the policy's (protocol.masks.scale_boxes's factors).
+        self._detector_to_image = scale_boxes(np.ones(4), (self.cfg.detector_size,) * 2, (self.cfg.image_size,) * 2)[0]
 
     def _episode_lookups(self) -> None:
         """What every step of an episode reads about its objects and goal, worked out once."""
@@ -308,7 +310,7 @@ class ReachGraspEnv(gym.Env):
         if goal_box is None:
             return np.zeros((1, size, size), np.uint8)
         if self.cfg.mask_style == "bbox":
-            return boxes_to_mask(scale_boxes(goal_box, (self.cfg.detector_size,) * 2, (size, size)), (size, size))
+            return boxes_to_mask(goal_box * self._detector_to_image, (size, size))
         # The original code: a square on the projected centre, half-side 4/d pixels (at 224).
         centre = self.object_centres()[self.names.index(self.goal)]
         uv, _ = project_points(centre[None], self.data.cam_xpos[self.cam],

@@ -41,27 +41,29 @@ class VisibleBoxes:
 
     def start_episode(self, on_table: np.ndarray) -> None:
         """What every step of an episode reads about its objects, worked out once."""
-        self._on_table = on_table
+        self._on_table, self._on_table_list = on_table, on_table.tolist()
         self._bodies = self.object_bodies[on_table]
         self._corners = self.local_corners[on_table]
-        self._first_geoms = np.array([self.object_geoms[k][0] for k in on_table.tolist()], np.int64)
-        self._projected = np.empty((len(on_table), 4))
+        self._first_geoms = np.array([self.object_geoms[k][0] for k in self._on_table_list], np.int64)
 
     def boxes(self, data: mujoco.MjData, size: int) -> tuple[np.ndarray, list[int]]:
         """-> ((n_objects, 4) boxes at ``size`` pixels, NaN rows for objects out of view, occluded
         or off the table; the indices of the objects seen, ascending)."""
-        d, ks = data, self._on_table
+        d, boxes = data, self._no_boxes.copy()
         cam_pos = d.cam_xpos[self.camera]
-        projected = self._projected
         project_object_boxes(d.xmat, d.xpos, self._bodies, self._corners, cam_pos, d.cam_xmat[self.camera],
-                             robot.CAMERA_FOVY, size, projected)
-        in_view = (projected[:, 0] == projected[:, 0]).tolist()  # NaN rows are out of view
+                             robot.CAMERA_FOVY, size, self._on_table, boxes)
+        in_view = (boxes[:, 0] == boxes[:, 0]).tolist()  # NaN rows are out of view, or off the table
         first_rays = d.geom_xpos[self._first_geoms] - cam_pos  # every object's first ray at once
-        seen = [row for row, k in enumerate(ks.tolist())
-                if in_view[row] and self._in_sight(d, k, cam_pos, first_rays[row])]
-        boxes = self._no_boxes.copy()
-        boxes[ks[seen]] = projected[seen]
-        return boxes, sorted(ks[seen].tolist())
+        seen = []
+        for row, k in enumerate(self._on_table_list):
+            if in_view[k]:
+                if self._in_sight(d, k, cam_pos, first_rays[row]):
+                    seen.append(k)
+                else:
+                    boxes[k] = np.nan
+        seen.sort()
+        return boxes, seen
 
     def _in_sight(self, d: mujoco.MjData, k: int, cam_pos: np.ndarray, first_ray: np.ndarray) -> bool:
         """Does a ray from the camera to one of object ``k``'s geom centres meet ``k`` first?
