@@ -4,7 +4,7 @@ For changes to the env's own step: this checkout's ``actors`` and ``protocol`` a
 packages exported from the commit each run in a worker process of their own (the same
 interpreter and libraries), on the same seeds and actions, rounds interleaved. It first checks
 that both give the same observations, rewards, flags and infos over a few episodes in several
-settings (bit for bit, or within ``--tolerance`` for a change that reorders floating-point
+settings (one of them with full actions held, so that the env undoes steps that leave the work box) (bit for bit, or within ``--tolerance`` for a change that reorders floating-point
 sums), so a speed-up changed nothing a user sees; then it times the 224 camera + GT mask step in
 both control modes, and the same step without the camera, where the step's own code is most
 of the cost and a change to it shows above the renderer's noise.
@@ -31,6 +31,7 @@ from record import ROOT, write_json
 CHECKED = [dict(control="ee_delta"), dict(control="joint_velocity"), dict(n_objects=3), dict(goal_mode="onehot"),
            dict(proprio_time=False, control="joint_velocity"), dict(camera=False, n_objects=1),
            dict(mask_source="external"), dict(detector_frame=True, n_objects=3), dict(goal_mode="image")]
+CHECKED_HELD = [dict(control="joint_velocity")]  # full actions held: steps out of the work box, undone
 TIMED = {"ee_delta": dict(control="ee_delta"), "joint_velocity": dict(control="joint_velocity"),
          "no_camera_ee_delta": dict(control="ee_delta", camera=False)}
 
@@ -127,13 +128,17 @@ def difference(a, b) -> float:
     return 0.0 if type(a) is type(b) and a == b else np.inf
 
 
-def compare(old: Worker, new: Worker, settings: dict, steps: int) -> tuple[float, str]:
-    """-> (the largest difference over three episodes, where it first appeared: '' if nowhere)."""
+def compare(old: Worker, new: Worker, settings: dict, steps: int, held: bool = False) -> tuple[float, str]:
+    """-> (the largest difference over three episodes, where it first appeared: '' if nowhere).
+    ``held``: each episode holds one full action, which drives the arm out of its work box (the
+    env undoes those steps) and the gripper shut."""
     settings = {"image_size": 64, "goal_mode": "mask", "mask_source": "gt", **settings}
     rng, worst, first = np.random.default_rng(1), 0.0, ""
     width = 7 if settings.get("control", "joint_velocity") == "joint_velocity" else 4
     for episode in range(3):
         actions = rng.uniform(-1, 1, (steps, width)).astype(np.float32)
+        if held:
+            actions[:] = rng.choice([-1.0, 1.0], width)
         masks = ({s: rng.integers(0, 2, (64, 64)) for s in range(0, steps, 5)}
                  if settings["mask_source"] == "external" else {})
         a, b = (w.ask("episode", settings, episode, actions, masks) for w in (old, new))
@@ -158,16 +163,16 @@ def main() -> int:
     old, new = Worker(export(args.commit)), Worker(ROOT)
 
     worst, failed = 0.0, []
-    for settings in CHECKED:
-        gap, where = compare(old, new, settings, args.check_steps)
+    for settings, held in [(c, False) for c in CHECKED] + [(c, True) for c in CHECKED_HELD]:
+        gap, where = compare(old, new, settings, args.check_steps, held)
         worst = max(worst, gap)
         if gap > args.tolerance:
-            failed.append(f"{settings}: {where} (by {gap:.3g})")
+            failed.append(f"{settings}{' held' if held else ''}: {where} (by {gap:.3g})")
     verdict = ("bit-identical" if worst == 0 else f"the same within {worst:.3g}" if not failed
                else "DIFFERENT at " + "; ".join(failed))
-    print(f"identity check, {len(CHECKED)} settings x 3 episodes: {verdict}")
-    figures: dict[str, float] = {"same_settings": float(len(CHECKED) - len(failed)),
-                                 "checked_settings": float(len(CHECKED)), "largest_difference": worst,
+    checked = len(CHECKED) + len(CHECKED_HELD)
+    print(f"identity check, {checked} settings x 3 episodes: {verdict}")
+    figures: dict[str, float] = {"same_settings": float(checked - len(failed)), "checked_settings": float(checked), "largest_difference": worst,
                                  "tolerance": args.tolerance, "rounds": args.rounds}
     print(f"{'setting':<20}{'at commit ms':>14}{'here ms':>10}{'here/commit':>13}   (CPU per step, medians)")
     for name, chosen in TIMED.items():

@@ -4,8 +4,8 @@ Five settings: physics only (camera off), the 224 wrist camera, the camera plus 
 goal mask (end-effector control, and joint-velocity control), and the camera plus the GT
 mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj_step``
 (the same substeps, from the env's own states and actuator commands) plus one render of the same
-scene at the same size(s), measured in the same run, rounds interleaved so that other
-load on the machine hits both alike. The bare render is MuJoCo's own work only (update the
+scene at the same size(s), measured in the same run, the two taking turns every 20 steps (and
+the settings in interleaved rounds) so that other load on the machine hits both alike. The bare render is MuJoCo's own work only (update the
 scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the split into
 the policy's planes; beside it, the policy's planes as the env makes them (read upright where
 the driver inverts the read) and flipped by OpenCV instead, and what ``mujoco.Renderer.render``
@@ -76,44 +76,50 @@ def timed(loop) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def env_rate(env: ReachGraspEnv, steps: int, rng: np.random.Generator) -> tuple[float, float, dict]:
-    """-> (steps/s, steps per CPU-second, the trajectory: the physics state before every step and
-    the actuator commands of it), for the bare loop to replay state for state."""
+def paired_rates(env: ReachGraspEnv, renderers: list, steps: int, rng: np.random.Generator,
+                 block: int = 20) -> tuple[float, float, float, float]:
+    """-> (env steps/s, env steps per CPU-second, bare steps/s, bare steps per CPU-second).
+
+    The env and its bare loop take turns every ``block`` steps: the env steps (keeping the physics
+    state before every step and its actuator commands), then the bare loop replays those states,
+    ``mj_step`` x substeps + one render per renderer (so the same contacts, the same views, across
+    the env's resets and its undone steps): what the env costs at the very least. Turns this short
+    put both under the same load, where this machine's speed drifts from one second to the next.
+    """
     env.reset(seed=int(rng.integers(1 << 30)))
-    actions = rng.uniform(-0.3, 0.3, (steps, env.action_space.shape[0]))
-    d = env.data
-    trajectory = {"qpos": np.zeros((steps, env.model.nq)), "qvel": np.zeros((steps, env.model.nv)),
-                  "act": np.zeros((steps, env.model.na)), "ctrl": np.zeros((steps, env.model.nu))}
-
-    def loop() -> None:
-        for i, a in enumerate(actions):
-            trajectory["qpos"][i], trajectory["qvel"][i], trajectory["act"][i] = d.qpos, d.qvel, d.act
-            _, _, terminated, truncated, _ = env.step(a)
-            trajectory["ctrl"][i] = d.ctrl
-            if terminated or truncated:
-                env.reset()
-
-    wall, cpu = timed(loop)
-    return steps / wall, steps / cpu, trajectory
-
-
-def bare_rate(env: ReachGraspEnv, renderers: list, trajectory: dict) -> tuple[float, float]:
-    """mj_step x substeps + one render per renderer from the env's own states and commands
-    (so the same contacts, the same views, across its resets and its undone steps): what the
-    env costs at the very least."""
     m, d = env.model, env.data
-    steps = len(trajectory["ctrl"])
+    totals = np.zeros(4)  # env wall, env CPU, bare wall, bare CPU
+    for start in range(0, steps, block):
+        actions = rng.uniform(-0.3, 0.3, (min(block, steps - start), env.action_space.shape[0]))
+        states: list[tuple] = []
+        totals[:2] += timed(functools.partial(env_block, env, actions, states))
+        after = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy(), d.time)
+        totals[2:] += timed(functools.partial(bare_block, env, renderers, states))
+        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = after[:4]
+        d.time = after[4]
+        mujoco.mj_forward(m, d)  # the env goes on from where it was
+    return steps / totals[0], steps / totals[1], steps / totals[2], steps / totals[3]
 
-    def loop() -> None:
-        for i in range(steps):
-            d.qpos[:], d.qvel[:], d.act[:] = trajectory["qpos"][i], trajectory["qvel"][i], trajectory["act"][i]
-            d.ctrl[:] = trajectory["ctrl"][i]
-            mujoco.mj_step(m, d, nstep=env.cfg.substeps)
-            for r in renderers:
-                r.render_raw(d, env.cam)
 
-    wall, cpu = timed(loop)
-    return steps / wall, steps / cpu
+def env_block(env: ReachGraspEnv, actions: np.ndarray, states: list) -> None:
+    """Step the env, keeping its physics state before every step and its commands."""
+    d = env.data
+    for a in actions:
+        states.append((d.qpos.copy(), d.qvel.copy(), d.act.copy()))
+        _, _, terminated, truncated, _ = env.step(a)
+        states[-1] += (d.ctrl.copy(),)
+        if terminated or truncated:
+            env.reset()
+
+
+def bare_block(env: ReachGraspEnv, renderers: list, states: list) -> None:
+    """mj_step x substeps + one render per renderer from each of those states."""
+    m, d = env.model, env.data
+    for qpos, qvel, act, ctrl in states:
+        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = qpos, qvel, act, ctrl
+        mujoco.mj_step(m, d, nstep=env.cfg.substeps)
+        for r in renderers:
+            r.render_raw(d, env.cam)
 
 
 def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCamera, wrapper: mujoco.Renderer,
@@ -398,8 +404,7 @@ def main() -> int:
                                             "mujoco_renderer": []}
     for _ in range(args.rounds):
         for k, env in envs.items():
-            env_steps_s, env_steps_cpu_s, trajectory = env_rate(env, args.steps, rng)
-            runs[k].append((env_steps_s, env_steps_cpu_s) + bare_rate(env, bare[k], trajectory))
+            runs[k].append(paired_rates(env, bare[k], args.steps, rng))
         for name, ms in frame_costs(envs["camera224"], cam, flipping, wrapper, args.steps).items():
             frame_cpu_ms[name].append(ms)
 

@@ -34,6 +34,7 @@ WORK_BOX_FLOATS = tuple(corner.tolist() for corner in WORK_BOX)
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
 INVERSE_VMAX = 1.0 / np.array(robot.VMAX)
+PHYSICS_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # time, qpos, qvel, act (and plugins': none here)
 IK_DAMPING = 1e-4  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
 
@@ -109,6 +110,7 @@ class ReachGraspEnv(gym.Env):
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
         self._ik_speeds = np.zeros(6)
+        self._state_before = np.zeros(mujoco.mj_stateSize(m, PHYSICS_STATE))  # a step's, to undo it
         # Boxes come at the detector's size; masks are the policy's (protocol.masks.scale_boxes's factors).
         self._detector_to_image = scale_boxes(np.ones(4), (self.cfg.detector_size,) * 2, (self.cfg.image_size,) * 2)[0]
 
@@ -193,12 +195,11 @@ class ReachGraspEnv(gym.Env):
                                robot.GRIPPER_DRIVER_MAX)
         d.ctrl[6:8] = self.gripper_cmd / robot.GRIPPER_DRIVER_MAX * robot.FINGER_STROKE
 
-        saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
+        mujoco.mj_getState(m, d, self._state_before, PHYSICS_STATE)
         mujoco.mj_step(m, d, nstep=self.cfg.substeps)
         if outside_work_box(d.xpos[self._box_rows].tolist()):
             # The original code undoes a step that takes the arm out of its work box.
-            d.qpos[:], d.qvel[:], d.act[:] = saved[0], saved[1], saved[2]
-            d.time = saved[3]
+            mujoco.mj_setState(m, d, self._state_before, PHYSICS_STATE)
             mujoco.mj_forward(m, d)
         self.steps += 1
         if self._mask_age >= 0:
