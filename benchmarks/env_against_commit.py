@@ -7,7 +7,8 @@ that both give the same observations, rewards, flags and infos over a few episod
 settings (one of them with full actions held, so that the env undoes steps that leave the work box) (bit for bit, or within ``--tolerance`` for a change that reorders floating-point
 sums), so a speed-up changed nothing a user sees; then it times the 224 camera + GT mask step in
 both control modes, and the same step without the camera, where the step's own code is most
-of the cost and a change to it shows above the renderer's noise.
+of the cost and a change to it shows above the renderer's noise. The versions take turns every
+20 steps.
 
     .venv/bin/python benchmarks/env_against_commit.py --commit fba6de6 [--rounds 7] [--tolerance 1e-9] [--json out.json]
 """
@@ -32,6 +33,7 @@ CHECKED = [dict(control="ee_delta"), dict(control="joint_velocity"), dict(n_obje
            dict(proprio_time=False, control="joint_velocity"), dict(camera=False, n_objects=1),
            dict(mask_source="external"), dict(detector_frame=True, n_objects=3), dict(goal_mode="image")]
 CHECKED_HELD = [dict(control="joint_velocity")]  # full actions held: steps out of the work box, undone
+TURN = 20  # env steps per turn of each version
 TIMED = {"ee_delta": dict(control="ee_delta"), "joint_velocity": dict(control="joint_velocity"),
          "no_camera_ee_delta": dict(control="ee_delta", camera=False)}
 
@@ -60,8 +62,9 @@ while True:
             if results[-1][2] or results[-1][3]:
                 break
         reply = results
-    else:  # "time": CPU ms per step
-        env.reset(seed=seed)
+    else:  # "time": CPU ms per step, from a reset (seed) or on from where the env was (seed None)
+        if seed is not None:
+            env.reset(seed=seed)
         start = time.process_time()
         for action in actions:
             if any(env.step(action)[2:4]):
@@ -183,10 +186,17 @@ def main() -> int:
         for worker in (old, new):  # build the envs (and compile what they compile) before timing
             worker.ask("time", settings, 0, rng.uniform(-0.3, 0.3, (5, width)))
         for round_index in range(args.rounds):
-            actions = rng.uniform(-0.3, 0.3, (args.steps, width))
-            versions = [("commit", old), ("here", new)]
-            for version, worker in versions if round_index % 2 == 0 else versions[::-1]:
-                samples[version].append(worker.ask("time", settings, round_index, actions))
+            # The versions take turns every TURN steps: this machine's speed drifts from one second
+            # to the next, and short turns put both under the same load.
+            round_ms = {"commit": 0.0, "here": 0.0}
+            for turn in range(0, args.steps, TURN):
+                actions = rng.uniform(-0.3, 0.3, (min(TURN, args.steps - turn), width))
+                versions = [("commit", old), ("here", new)]
+                for version, worker in versions if turn % (2 * TURN) == 0 else versions[::-1]:
+                    seed = round_index if turn == 0 else None
+                    round_ms[version] += worker.ask("time", settings, seed, actions) * len(actions) / args.steps
+            for version, ms in round_ms.items():
+                samples[version].append(ms)
         ratio = statistics.median(h / c for h, c in zip(samples["here"], samples["commit"]))
         commit_ms, here_ms = (statistics.median(samples[k]) for k in ("commit", "here"))
         figures.update({f"{name}_cpu_ms_at_commit": round(commit_ms, 3), f"{name}_cpu_ms_here": round(here_ms, 3),

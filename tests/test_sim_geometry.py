@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from actors.sim.camera import NEAR, box_corners, project_object_boxes
-from actors.sim.ik import ee_joint_speeds
+from actors.sim.control import ee_joint_speeds
 
 
 def rotation(angles: np.ndarray) -> np.ndarray:

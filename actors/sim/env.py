@@ -20,9 +20,9 @@ import mujoco  # noqa: E402
 from actors.sim import objects as objs  # noqa: E402
 from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_points  # noqa: E402
+from actors.sim.control import ee_delta_targets, ee_joint_speeds, joint_velocity_targets  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
-from actors.sim.ik import ee_joint_speeds  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
@@ -33,7 +33,8 @@ WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, r
 WORK_BOX_FLOATS = tuple(corner.tolist() for corner in WORK_BOX)
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
-INVERSE_VMAX = 1.0 / np.array(robot.VMAX)
+VMAX = np.array(robot.VMAX)
+INVERSE_VMAX = 1.0 / VMAX
 PHYSICS_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # time, qpos, qvel, act (and plugins': none here)
 IK_DAMPING = 1e-4  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
@@ -183,14 +184,14 @@ class ReachGraspEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action has shape {action.shape}; this env ({self.cfg.control}) takes {self.action_space.shape}")
         m, d, dt = self.model, self.data, self.cfg.control_period_s
-        q = d.qpos[self._arm_q]
         if self.cfg.control == "joint_velocity":
-            # The original code: position target = q + v dt with v = a * vmax.
-            target = q + action[:6] * robot.VMAX * dt
+            joint_velocity_targets(action, VMAX, dt, d.qpos, self.arm_qpos, JOINT_LIMITS, d.ctrl)
         else:
-            velocity = self._ik_velocity(action[:3] * self.cfg.ee_step_m / dt)
-            target = q + velocity / self.servo_gain  # servo error that holds this joint speed
-        d.ctrl[:6] = np.minimum(np.maximum(target, -JOINT_LIMITS), JOINT_LIMITS)
+            full = self._jacobian
+            mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
+            ee_delta_targets(action, self.cfg.ee_step_m, full, self.arm_dof, d.site_xpos[self.pinch],
+                             d.site_xmat[self.pinch], dt, EE_BOX[0], EE_BOX[1], INVERSE_VMAX, IK_DAMPING, d.qpos,
+                             self.arm_qpos, self.servo_gain, JOINT_LIMITS, d.ctrl)
         self.gripper_cmd = min(max(self.gripper_cmd + float(action[-1]) * robot.GRIPPER_SPEED * dt, 0.0),
                                robot.GRIPPER_DRIVER_MAX)
         d.ctrl[6:8] = self.gripper_cmd / robot.GRIPPER_DRIVER_MAX * robot.FINGER_STROKE

@@ -1,10 +1,14 @@
-"""End-effector control: the joint speeds that move the pinch point as asked and keep the tool down.
+"""The env's actions as actuator commands: servo targets for the arm's six joints.
 
-``ee_delta`` actions are pinch-point velocities. Every env step turns one into arm joint
-speeds by damped least squares on the pinch site's 6 x 6 Jacobian (MuJoCo's ``mj_jacSite``):
-the wanted motion is the velocity (its target clipped to the reachable box) and a rotation that
-turns the tool back to pointing down. Compiled (numba, cached on disk): in numpy this was a
-dozen calls on 6-vectors and a 6 x 6 solve, every step.
+``joint_velocity`` actions are joint speeds as fractions of each joint's vmax. ``ee_delta``
+actions are pinch-point velocities: every env step turns one into joint speeds by damped least
+squares on the pinch site's 6 x 6 Jacobian (MuJoCo's ``mj_jacSite``), the wanted motion being
+the velocity (its target clipped to the reachable box) and a rotation that turns the tool back
+to pointing down. Either way the servo target is the joint position plus the lead that holds
+the speed, within the joint's limits.
+
+Compiled (numba, cached on disk): in numpy this was some twenty calls on 6-vectors and a 6 x 6
+solve every step, each call's dispatch costing more than its arithmetic.
 """
 
 from __future__ import annotations
@@ -73,3 +77,31 @@ def ee_joint_speeds(jacobian: np.ndarray, dofs: np.ndarray, pinch: np.ndarray, p
         over = max(over, abs(s) * inverse_vmax[k])
     for k in range(6):
         out[k] /= over
+
+
+@njit(cache=True)
+def ee_delta_targets(action: np.ndarray, ee_step: float, jacobian: np.ndarray, dofs: np.ndarray,
+                     pinch: np.ndarray, pinch_rot: np.ndarray, dt: float, box_low: np.ndarray,
+                     box_high: np.ndarray, inverse_vmax: np.ndarray, damping: float, qpos: np.ndarray,
+                     arm_qpos: np.ndarray, servo_gain: float, limits: np.ndarray, ctrl: np.ndarray) -> None:
+    """The arm's servo targets into ``ctrl[:6]`` for an ``ee_delta`` action (clipped to [-1, 1]):
+    the pinch point moves ``action[:3] * ee_step`` this step. ``servo_gain`` is the steady joint
+    speed per radian of servo error."""
+    velocity = np.empty(3)
+    for i in range(3):
+        velocity[i] = action[i] * ee_step / dt
+    speeds = np.empty(6)
+    ee_joint_speeds(jacobian, dofs, pinch, pinch_rot, velocity, dt, box_low, box_high, inverse_vmax, damping, speeds)
+    for k in range(6):
+        target = qpos[arm_qpos[k]] + speeds[k] / servo_gain  # the servo error that holds this speed
+        ctrl[k] = min(max(target, -limits[k]), limits[k])
+
+
+@njit(cache=True)
+def joint_velocity_targets(action: np.ndarray, vmax: np.ndarray, dt: float, qpos: np.ndarray,
+                           arm_qpos: np.ndarray, limits: np.ndarray, ctrl: np.ndarray) -> None:
+    """The arm's servo targets into ``ctrl[:6]`` for a ``joint_velocity`` action (clipped to
+    [-1, 1]). The original code: target = q + v dt with v = a * vmax."""
+    for k in range(6):
+        target = qpos[arm_qpos[k]] + action[k] * vmax[k] * dt
+        ctrl[k] = min(max(target, -limits[k]), limits[k])
