@@ -27,9 +27,10 @@ from actors.sim.scene import build_model, object_local_box, render_goal_image  #
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
-from protocol.spaces import PROPRIO_WITHOUT_TIME, action_dim, observation_specs  # noqa: E402
+from protocol.spaces import action_dim, observation_specs  # noqa: E402
 
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
+FINGERS_TO_DRIVER = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # the mean finger travel, as the driver's
 WORK_BOX_FLOATS = tuple(corner.tolist() for corner in WORK_BOX)
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
@@ -111,6 +112,7 @@ class ReachGraspEnv(gym.Env):
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
         self._ik_speeds = np.zeros(6)
+        self._finger_q, self._finger_v = self.finger_qpos.tolist(), self.finger_dof.tolist()
         self._state_before = np.zeros(mujoco.mj_stateSize(m, PHYSICS_STATE))  # a step's, to undo it
         # Boxes come at the detector's size; masks are the policy's (protocol.masks.scale_boxes's factors).
         self._detector_to_image = scale_boxes(np.ones(4), (self.cfg.detector_size,) * 2, (self.cfg.image_size,) * 2)[0]
@@ -118,6 +120,7 @@ class ReachGraspEnv(gym.Env):
     def _episode_lookups(self) -> None:
         """What every step of an episode reads about its objects and goal, worked out once."""
         self._goal_k = self.names.index(self.goal)
+        self._goal_body, self._goal_centre_local = int(self.obj_body[self._goal_k]), self.centre_local[self._goal_k]
         self._goal_geoms = frozenset(self.gt.object_geoms[self._goal_k].tolist())
         self.gt.start_episode(self.on_table_idx)
 
@@ -324,19 +327,15 @@ class ReachGraspEnv(gym.Env):
     def _observe_state(self) -> tuple[dict, dict]:
         """Everything of an observation but its frames."""
         cfg, d = self.cfg, self.data
-        obs: dict = {"rgb": None}
-        to_driver = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # mean of the two fingers
-        fingers = (d.qpos[self.finger_qpos[0]] + d.qpos[self.finger_qpos[1]]) * to_driver
-        finger_v = (d.qvel[self.finger_dof[0]] + d.qvel[self.finger_dof[1]]) * to_driver
-        # [time,] joint positions, fingers, joint speeds, fingers' speed: written in place.
-        proprio = np.empty(PROPRIO_WITHOUT_TIME + cfg.proprio_time, np.float32)
-        if cfg.proprio_time:
-            proprio[0] = self.steps / cfg.max_steps
-        joints = len(self.arm_qpos)
-        rows = proprio[cfg.proprio_time:].reshape(2, joints + 1)  # a view: the positions row, the speeds row
-        rows[0, :joints], rows[0, joints], rows[1, :joints], rows[1, joints] = (d.qpos[self._arm_q], fingers,
-                                                                               d.qvel[self._arm_v], finger_v)
-        obs["proprio"] = proprio
+        qpos, qvel = d.qpos, d.qvel
+        (left_q, right_q), (left_v, right_v) = self._finger_q, self._finger_v
+        # [time,] joint positions, fingers, joint speeds, fingers' speed (fingers: the mean of the two).
+        values = [self.steps / cfg.max_steps] if cfg.proprio_time else []
+        values += qpos[self._arm_q].tolist()
+        values.append((qpos[left_q] + qpos[right_q]) * FINGERS_TO_DRIVER)
+        values += qvel[self._arm_v].tolist()
+        values.append((qvel[left_v] + qvel[right_v]) * FINGERS_TO_DRIVER)
+        obs: dict = {"rgb": None, "proprio": np.array(values, np.float32)}
 
         boxes, visible = self.gt.boxes(d, cfg.detector_size)
         goal_k = self._goal_k
@@ -350,7 +349,7 @@ class ReachGraspEnv(gym.Env):
             obs["goal_mask"] = self._goal_mask(goal_box)
 
         left, right = self._pads_touching()
-        goal_centre = self.object_centre(goal_k)
+        goal_centre = d.xmat[self._goal_body].reshape(3, 3) @ self._goal_centre_local + d.xpos[self._goal_body]
         info = {
             "success": left and right,
             "touched": left or right,
@@ -361,7 +360,7 @@ class ReachGraspEnv(gym.Env):
             "distance": math.dist(goal_centre.tolist(), d.site_xpos[self.pinch].tolist()),
             "seed": self.episode_seed,
             "goal_box": goal_box,
-            "gt_boxes": boxes[visible].astype(np.float32).reshape(-1, 4),
+            "gt_boxes": boxes[visible].astype(np.float32),  # (0, 4) when none is seen
             "gt_labels": [self.prompts[k] for k in visible],
             "gt_names": [self.names[k] for k in visible],
             "mask_age": self._mask_age if cfg.mask_source == "external" else 0,
