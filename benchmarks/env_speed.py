@@ -18,7 +18,7 @@ CPU, in both control modes; >= 400 steps/s.
 run back to back, and so do the renders. Four envs (224 camera + GT mask, both control
 modes) stepped that way and stepped one after the other (``step``), beside the bare loop in
 both orders (each env's ``mj_step`` then its render; all the ``mj_step`` then all the
-renders); the floor is the cheaper of the two.
+renders); the floor is the cheaper of the two. The four take turns every 5 steps of all the envs.
 
 "Draw order": the wrist frame's render cost (MuJoCo's own work) with the scene as built,
 the floor last, against the same scene with the floor first, as it was before 2026-12-17;
@@ -147,6 +147,9 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCam
             "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
 
 
+TURN_ROWS = 5  # steps of all an actor's envs per turn of each loop in "envs per actor"
+
+
 def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) -> dict[str, float]:
     """CPU ms per env step of ``n_envs`` envs stepped one by one and in two runs, beside the bare floors."""
     figures: dict[str, float] = {}
@@ -158,18 +161,30 @@ def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) 
                 for _ in range(n_envs)]
         rng = np.random.default_rng(0)
         samples: dict[str, list[float]] = {"one_by_one": [], "two_runs": [], "bare_by_env": [], "bare_in_runs": []}
+        width = envs[0].action_space.shape[0]
         for _ in range(rounds):
-            for mode in ("one_by_one", "two_runs"):
-                seeds = rng.integers(1 << 30, size=n_envs)
-                for env, seed in zip(envs, seeds):
-                    env.reset(seed=int(seed))
-                actions = rng.uniform(-0.3, 0.3, (steps, n_envs, envs[0].action_space.shape[0]))
+            for env, seed in zip(envs, rng.integers(1 << 30, size=n_envs)):
+                env.reset(seed=int(seed))
+            # The four loops take turns every TURN_ROWS steps of all the envs, in alternating
+            # order: this machine's speed drifts from one second to the next.
+            cpu = dict.fromkeys(samples, 0.0)
+            for turn in range(0, steps, TURN_ROWS):
+                rows = min(TURN_ROWS, steps - turn)
                 states: list[list[tuple]] = [[] for _ in envs]
-                loop = functools.partial(multi_env_loop, envs, actions, states, mode == "two_runs")
-                samples[mode].append(timed(loop)[1] / (steps * n_envs) * 1e3)
-            for mode in ("bare_by_env", "bare_in_runs"):
-                bare = functools.partial(multi_bare_loop, envs, states, mode == "bare_in_runs")
-                samples[mode].append(timed(bare)[1] / (steps * n_envs) * 1e3)
+                for mode in ("one_by_one", "two_runs")[:: 1 if turn % (2 * TURN_ROWS) == 0 else -1]:
+                    kept: list[list[tuple]] = states if mode == "two_runs" else [[] for _ in envs]
+                    actions = rng.uniform(-0.3, 0.3, (rows, n_envs, width))
+                    cpu[mode] += timed(functools.partial(multi_env_loop, envs, actions, kept, mode == "two_runs"))[1]
+                after = [(e.data.qpos.copy(), e.data.qvel.copy(), e.data.act.copy(), e.data.ctrl.copy(), e.data.time)
+                         for e in envs]
+                for mode in ("bare_by_env", "bare_in_runs")[:: 1 if turn % (2 * TURN_ROWS) == 0 else -1]:
+                    cpu[mode] += timed(functools.partial(multi_bare_loop, envs, states, mode == "bare_in_runs"))[1]
+                for env, (qpos, qvel, act, ctrl, t) in zip(envs, after):
+                    env.data.qpos[:], env.data.qvel[:], env.data.act[:], env.data.ctrl[:] = qpos, qvel, act, ctrl
+                    env.data.time = t
+                    mujoco.mj_forward(env.model, env.data)  # each env goes on from where it was
+            for mode, seconds in cpu.items():
+                samples[mode].append(seconds / (steps * n_envs) * 1e3)
         row = {k: statistics.median(v) for k, v in samples.items()}
         floor = min(row["bare_by_env"], row["bare_in_runs"])
         for k, v in row.items():
