@@ -1,15 +1,20 @@
-"""The env's compiled per-step geometry against the plain formulas it implements."""
+"""The env's per-step geometry against the plain formulas it implements."""
 
 from __future__ import annotations
 
 import math
+import os
 
-import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
+os.environ.setdefault("MUJOCO_GL", "egl")
 
-from actors.sim.camera import NEAR, box_corners, project_object_boxes
-from actors.sim.control import ee_joint_speeds
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from actors.sim import ReachGraspEnv  # noqa: E402
+from actors.sim.camera import NEAR, box_corners, project_boxes  # noqa: E402
+from actors.sim.env import DOWN, EE_BOX, INVERSE_VMAX  # noqa: E402
 
 
 def rotation(angles: np.ndarray) -> np.ndarray:
@@ -45,42 +50,33 @@ def pinhole_box(corners_world: np.ndarray, cam_pos: np.ndarray, cam_rot: np.ndar
 def test_object_boxes_are_the_pinhole_boxes_of_their_corners(seed, spread):
     # Objects in front of, beside, across and behind the camera; boxes in view, clipped and gone.
     rng = np.random.default_rng(seed)
-    k = 5
-    xmat = np.stack([rotation(rng.uniform(-np.pi, np.pi, 3)).ravel() for _ in range(k + 2)])
-    xpos = rng.normal(0, spread, (k + 2, 3))
-    bodies = rng.permutation(k + 2)[:k]
-    local = np.stack([box_corners(rng.uniform(0.01, 0.3, 3), rng.normal(0, 0.05, 3)) for _ in range(k)])
+    corners = np.stack([box_corners(rng.uniform(0.01, 0.3, 3), rng.normal(0, spread, 3)) for _ in range(5)])
     cam_pos, cam_rot = rng.normal(0, 0.2, 3), rotation(rng.uniform(-np.pi, np.pi, 3))
     fovy, size = float(rng.uniform(30, 90)), int(rng.choice([64, 224, 800]))
-
-    rows = rng.permutation(k + 3)[:k]  # each object's row of the answer; the other rows stay
-    out = np.full((k + 3, 4), -7.0)
-    project_object_boxes(xmat, xpos, bodies, local, cam_pos, cam_rot.ravel(), fovy, size, rows, out)
-    for i, b in enumerate(bodies):
-        world = local[i] @ xmat[b].reshape(3, 3).T + xpos[b]
-        np.testing.assert_allclose(out[rows[i]], pinhole_box(world, cam_pos, cam_rot, fovy, size), rtol=1e-9,
-                                   atol=1e-9)
-    assert (np.delete(out, rows, axis=0) == -7.0).all()
+    boxes = project_boxes(corners, cam_pos, cam_rot, fovy, size)
+    for box, world in zip(boxes, corners):
+        np.testing.assert_allclose(box, pinhole_box(world, cam_pos, cam_rot, fovy, size), rtol=1e-9, atol=1e-9)
 
 
-def test_ik_joint_speeds_are_damped_least_squares_within_vmax():
+def test_ee_delta_joint_speeds_are_damped_least_squares_within_vmax():
+    env = ReachGraspEnv(image_size=32, camera=False, control="ee_delta")
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        nv = 14
-        jacobian = rng.normal(0, 0.5, (6, nv))
-        dofs = np.sort(rng.permutation(nv)[:6])
-        pinch, rot = rng.normal(0, 0.5, 3), rotation(rng.uniform(-0.5, 0.5, 3))
-        velocity, dt = rng.normal(0, 0.3, 3), 0.024
-        low, high = pinch - rng.uniform(0, 0.01, 3), pinch + rng.uniform(0, 0.01, 3)
-        inverse_vmax, damping = 1 / rng.uniform(1, 3, 6), 1e-4
-        out = np.empty(6)
-        ee_joint_speeds(jacobian, dofs, pinch, rot.ravel(), velocity, dt, low, high, inverse_vmax, damping, out)
+    d = env.data
+    for _ in range(30):
+        env.reset(seed=int(rng.integers(1000)))
+        d.qpos[env.arm_qpos] += rng.uniform(-0.4, 0.4, 6)
+        mujoco.mj_forward(env.model, d)
+        velocity, dt = rng.normal(0, 0.5, 3), env.cfg.control_period_s
+        speeds = env._ik_velocity(velocity)
 
-        wanted_position = np.clip(pinch + velocity * dt, low, high)
-        down = np.diag([1.0, -1.0, -1.0])  # the tool frame pointing down
-        turn = sum(np.cross(rot[:, n], down[:, n]) for n in range(3))  # from each tool axis to its wanted one
-        wanted = np.concatenate([(wanted_position - pinch) / dt, 0.2 / dt * turn])
-        j = jacobian[:, dofs]
-        qdot = j.T @ np.linalg.solve(j @ j.T + damping * np.eye(6), wanted)
-        qdot /= max(1.0, np.max(np.abs(qdot) * inverse_vmax))
-        np.testing.assert_allclose(out, qdot, rtol=1e-7, atol=1e-10)
+        pinch, rot = d.site_xpos[env.pinch], d.site_xmat[env.pinch].reshape(3, 3)
+        move = (np.clip(pinch + velocity * dt, *EE_BOX) - pinch) / dt
+        turn = sum(np.cross(rot[:, n], DOWN[:, n]) for n in range(3))  # each tool axis to its wanted one
+        wanted = np.concatenate([move, 0.2 / dt * turn])
+        jacp, jacr = np.zeros((3, env.model.nv)), np.zeros((3, env.model.nv))
+        mujoco.mj_jacSite(env.model, d, jacp, jacr, env.pinch)
+        j = np.vstack([jacp, jacr])[:, env.arm_dof]
+        qdot = j.T @ np.linalg.solve(j @ j.T + 1e-4 * np.eye(6), wanted)
+        np.testing.assert_allclose(speeds, qdot / max(1.0, np.max(np.abs(qdot) * INVERSE_VMAX)), rtol=1e-7,
+                                   atol=1e-10)
+    env.close()

@@ -20,7 +20,6 @@ import mujoco  # noqa: E402
 from actors.sim import objects as objs  # noqa: E402
 from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_points  # noqa: E402
-from actors.sim.control import ee_delta_targets, ee_joint_speeds, joint_velocity_targets  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
@@ -30,14 +29,15 @@ from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
 from protocol.spaces import action_dim, observation_specs  # noqa: E402
 
 WORK_BOX = (np.array([-0.3, -0.9, robot.TABLE_Z + 0.02]), np.array([1.35, 0.9, robot.TABLE_Z + 1.5]))
-FINGERS_TO_DRIVER = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # the mean finger travel, as the driver's
 WORK_BOX_FLOATS = tuple(corner.tolist() for corner in WORK_BOX)
+DOWN = np.diag([1.0, -1.0, -1.0])  # tool frame for ee_delta: fingers close along world x, tool z down
+FINGERS_TO_DRIVER = 0.5 * robot.GRIPPER_DRIVER_MAX / robot.FINGER_STROKE  # the mean finger travel, as the driver's
 EE_BOX = (np.array([0.35, -0.6, robot.TABLE_Z + 0.01]), np.array([1.2, 0.6, robot.TABLE_Z + 0.8]))
 JOINT_LIMITS = np.array(robot.JOINT_LIMITS)
 VMAX = np.array(robot.VMAX)
 INVERSE_VMAX = 1.0 / VMAX
 PHYSICS_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # time, qpos, qvel, act (and plugins': none here)
-IK_DAMPING = 1e-4  # damped least squares for the 6x6 IK solve
+DAMPING_6 = 1e-4 * np.eye(6)  # damped least squares for the 6x6 IK solve
 HOME_PINCH = np.array([objs.SLOT_LINE_X, robot.CAMERA_OFFSET, robot.TABLE_Z + 0.62])
 
 
@@ -111,7 +111,8 @@ class ReachGraspEnv(gym.Env):
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error
         self._jacobian = np.zeros((6, m.nv))  # filled by mj_jacSite every ee_delta step
-        self._ik_speeds = np.zeros(6)
+        self._ik_solution = np.zeros(6)
+        self._ik_error = np.zeros(6)
         self._finger_q, self._finger_v = self.finger_qpos.tolist(), self.finger_dof.tolist()
         self._state_before = np.zeros(mujoco.mj_stateSize(m, PHYSICS_STATE))  # a step's, to undo it
         # Boxes come at the detector's size; masks are the policy's (protocol.masks.scale_boxes's factors).
@@ -187,14 +188,14 @@ class ReachGraspEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action has shape {action.shape}; this env ({self.cfg.control}) takes {self.action_space.shape}")
         m, d, dt = self.model, self.data, self.cfg.control_period_s
+        q = d.qpos[self._arm_q]
         if self.cfg.control == "joint_velocity":
-            joint_velocity_targets(action, VMAX, dt, d.qpos, self.arm_qpos, JOINT_LIMITS, d.ctrl)
+            # The original code: position target = q + v dt with v = a * vmax.
+            target = q + action[:6] * VMAX * dt
         else:
-            full = self._jacobian
-            mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
-            ee_delta_targets(action, self.cfg.ee_step_m, full, self.arm_dof, d.site_xpos[self.pinch],
-                             d.site_xmat[self.pinch], dt, EE_BOX[0], EE_BOX[1], INVERSE_VMAX, IK_DAMPING, d.qpos,
-                             self.arm_qpos, self.servo_gain, JOINT_LIMITS, d.ctrl)
+            velocity = self._ik_velocity(action[:3] * self.cfg.ee_step_m / dt)
+            target = q + velocity / self.servo_gain  # servo error that holds this joint speed
+        d.ctrl[:6] = np.minimum(np.maximum(target, -JOINT_LIMITS), JOINT_LIMITS)
         self.gripper_cmd = min(max(self.gripper_cmd + float(action[-1]) * robot.GRIPPER_SPEED * dt, 0.0),
                                robot.GRIPPER_DRIVER_MAX)
         d.ctrl[6:8] = self.gripper_cmd / robot.GRIPPER_DRIVER_MAX * robot.FINGER_STROKE
@@ -404,11 +405,26 @@ class ReachGraspEnv(gym.Env):
     # --- end-effector control -------------------------------------------------------------------
     def _ik_velocity(self, pinch_velocity: np.ndarray) -> np.ndarray:
         """Joint speeds that move the pinch point at ``pinch_velocity`` and keep the tool pointing down."""
-        d, full = self.data, self._jacobian
-        mujoco.mj_jacSite(self.model, d, full[:3], full[3:], self.pinch)
-        ee_joint_speeds(full, self.arm_dof, d.site_xpos[self.pinch], d.site_xmat[self.pinch], pinch_velocity,
-                        self.cfg.control_period_s, EE_BOX[0], EE_BOX[1], INVERSE_VMAX, IK_DAMPING, self._ik_speeds)
-        return self._ik_speeds
+        m, d, dt = self.model, self.data, self.cfg.control_period_s
+        p = d.site_xpos[self.pinch]
+        wanted = np.minimum(np.maximum(p + pinch_velocity * dt, EE_BOX[0]), EE_BOX[1])
+        # The rotation error, half the sum over the axes n of cross(tool axis n, wanted axis n),
+        # is half the skew part of M = rot @ DOWN.T: (M[1,2] - M[2,1], M[2,0] - M[0,2], M[0,1] - M[1,0]).
+        # DOWN only flips the signs of rot's last two columns, so M's entries are rot's, in plain floats.
+        r = d.site_xmat[self.pinch].tolist()  # row-major 3x3
+        gain = 0.2 / max(dt, 1e-6)
+        err = self._ik_error
+        err[:3] = (wanted - p) / dt
+        err[3:] = ((r[7] - r[5]) * gain, (r[6] + r[2]) * gain, (-r[1] - r[3]) * gain)
+        full = self._jacobian
+        mujoco.mj_jacSite(m, d, full[:3], full[3:], self.pinch)
+        jac = full[:, self.arm_dof]  # a contiguous copy: BLAS then sums as it always did
+        # Damped least squares through MuJoCo's Cholesky: a fifth of np.linalg.solve's cost at 6x6.
+        normal = jac @ jac.T + DAMPING_6
+        mujoco.mju_cholFactor(normal, 0.0)
+        mujoco.mju_cholSolve(self._ik_solution, normal, err)
+        qdot = jac.T @ self._ik_solution
+        return qdot / max(1.0, float((np.abs(qdot) * INVERSE_VMAX).max()))  # within vmax, same direction
 
 
 def outside_work_box(points: list[list[float]]) -> bool:

@@ -1,6 +1,6 @@
 """Ground-truth boxes: which objects on the table the wrist camera sees, and where.
 
-Every env step projects each object's bounding box into the camera (``camera.project_object_boxes``)
+Every env step projects each object's bounding box into the camera (``camera.project_boxes``)
 and casts a ray from the camera to the object's geom centres, so an object hidden behind
 another, or behind the arm, has no box. The env's GT masks, the oracle detector's answers and
 the archive's true boxes all come from here.
@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
 from actors.sim import robot  # noqa: E402
-from actors.sim.camera import project_object_boxes  # noqa: E402
+from actors.sim.camera import project_boxes  # noqa: E402
 
 
 class VisibleBoxes:
@@ -50,9 +50,11 @@ class VisibleBoxes:
         """-> ((n_objects, 4) boxes at ``size`` pixels, NaN rows for objects out of view, occluded
         or off the table; the indices of the objects seen, ascending)."""
         d, boxes = data, self._no_boxes.copy()
+        corners = self._corners @ d.xmat[self._bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
+        corners += d.xpos[self._bodies][:, None, :]
         cam_pos = d.cam_xpos[self.camera]
-        project_object_boxes(d.xmat, d.xpos, self._bodies, self._corners, cam_pos, d.cam_xmat[self.camera],
-                             robot.CAMERA_FOVY, size, self._on_table, boxes)
+        boxes[self._on_table] = project_boxes(corners, cam_pos, d.cam_xmat[self.camera].reshape(3, 3),
+                                              robot.CAMERA_FOVY, size)
         in_view = (boxes[:, 0] == boxes[:, 0]).tolist()  # NaN rows are out of view, or off the table
         first_rays = d.geom_xpos[self._first_geoms] - cam_pos  # every object's first ray at once
         seen = []
