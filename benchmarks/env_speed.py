@@ -5,7 +5,8 @@ goal mask (end-effector control, and joint-velocity control), and the camera plu
 mask plus an 800x800 detector frame every step. Beside each: a bare loop of ``mj_step``
 (the same substeps, from the env's own states and actuator commands) plus one render of the same
 scene at the same size(s), measured in the same run, the two taking turns every 20 steps (and
-the settings in interleaved rounds) so that other load on the machine hits both alike. The bare render is MuJoCo's own work only (update the
+the settings in interleaved rounds) so that other load on the machine hits both alike. The
+bare render is MuJoCo's own work only (update the
 scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the split into
 the policy's planes; beside it, the policy's planes as the env makes them (read upright where
 the driver inverts the read) and flipped by OpenCV instead, and what ``mujoco.Renderer.render``
