@@ -88,18 +88,30 @@ def paired_rates(env: ReachGraspEnv, renderers: list, steps: int, rng: np.random
     put both under the same load, where this machine's speed drifts from one second to the next.
     """
     env.reset(seed=int(rng.integers(1 << 30)))
-    m, d = env.model, env.data
     totals = np.zeros(4)  # env wall, env CPU, bare wall, bare CPU
     for start in range(0, steps, block):
         actions = rng.uniform(-0.3, 0.3, (min(block, steps - start), env.action_space.shape[0]))
         states: list[tuple] = []
         totals[:2] += timed(functools.partial(env_block, env, actions, states))
-        after = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy(), d.time)
+        after = state_of(env)
         totals[2:] += timed(functools.partial(bare_block, env, renderers, states))
-        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = after[:4]
-        d.time = after[4]
-        mujoco.mj_forward(m, d)  # the env goes on from where it was
+        go_on_from(env, after)
     return steps / totals[0], steps / totals[1], steps / totals[2], steps / totals[3]
+
+
+KEPT_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_CTRL)
+
+
+def state_of(env: ReachGraspEnv) -> np.ndarray:
+    """The env's physics state and commands, for it to go on from after a bare loop used its data."""
+    state = np.empty(mujoco.mj_stateSize(env.model, KEPT_STATE))
+    mujoco.mj_getState(env.model, env.data, state, KEPT_STATE)
+    return state
+
+
+def go_on_from(env: ReachGraspEnv, state: np.ndarray) -> None:
+    mujoco.mj_setState(env.model, env.data, state, KEPT_STATE)
+    mujoco.mj_forward(env.model, env.data)
 
 
 def env_block(env: ReachGraspEnv, actions: np.ndarray, states: list) -> None:
@@ -176,14 +188,11 @@ def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) 
                     kept: list[list[tuple]] = states if mode == "two_runs" else [[] for _ in envs]
                     actions = rng.uniform(-0.3, 0.3, (rows, n_envs, width))
                     cpu[mode] += timed(functools.partial(multi_env_loop, envs, actions, kept, mode == "two_runs"))[1]
-                after = [(e.data.qpos.copy(), e.data.qvel.copy(), e.data.act.copy(), e.data.ctrl.copy(), e.data.time)
-                         for e in envs]
+                after = [state_of(env) for env in envs]
                 for mode in ("bare_by_env", "bare_in_runs")[:: 1 if turn % (2 * TURN_ROWS) == 0 else -1]:
                     cpu[mode] += timed(functools.partial(multi_bare_loop, envs, states, mode == "bare_in_runs"))[1]
-                for env, (qpos, qvel, act, ctrl, t) in zip(envs, after):
-                    env.data.qpos[:], env.data.qvel[:], env.data.act[:], env.data.ctrl[:] = qpos, qvel, act, ctrl
-                    env.data.time = t
-                    mujoco.mj_forward(env.model, env.data)  # each env goes on from where it was
+                for env, state in zip(envs, after):
+                    go_on_from(env, state)
             for mode, seconds in cpu.items():
                 samples[mode].append(seconds / (steps * n_envs) * 1e3)
         row = {k: statistics.median(v) for k, v in samples.items()}

@@ -121,7 +121,6 @@ class ReachGraspEnv(gym.Env):
     def _episode_lookups(self) -> None:
         """What every step of an episode reads about its objects and goal, worked out once."""
         self._goal_k = self.names.index(self.goal)
-        self._goal_body, self._goal_centre_local = int(self.obj_body[self._goal_k]), self.centre_local[self._goal_k]
         self._goal_geoms = frozenset(self.gt.object_geoms[self._goal_k].tolist())
         self.gt.start_episode(self.on_table_idx)
 
@@ -350,7 +349,7 @@ class ReachGraspEnv(gym.Env):
             obs["goal_mask"] = self._goal_mask(goal_box)
 
         left, right = self._pads_touching()
-        goal_centre = d.xmat[self._goal_body].reshape(3, 3) @ self._goal_centre_local + d.xpos[self._goal_body]
+        goal_centre = self.object_centre(goal_k)
         info = {
             "success": left and right,
             "touched": left or right,
