@@ -4,8 +4,9 @@ For changes to the env's own step: this checkout's ``actors`` and ``protocol`` a
 packages exported from the commit each run in a worker process of their own (the same
 interpreter and libraries), on the same seeds and actions, rounds interleaved. It first checks
 that both give the same observations, rewards, flags and infos over a few episodes in several
-settings (one of them with full actions held, so that the env undoes steps that leave the work box) (bit for bit, or within ``--tolerance`` for a change that reorders floating-point
-sums), so a speed-up changed nothing a user sees; then it times the 224 camera + GT mask step in
+settings, one of them with full actions held so that the env undoes steps that leave the work
+box (bit for bit, or within ``--tolerance`` for a change that reorders floating-point sums), so
+a speed-up changed nothing a user sees; then it times the 224 camera + GT mask step in
 both control modes, and the same step without the camera, where the step's own code is most
 of the cost and a change to it shows above the renderer's noise. The versions take turns every
 20 steps.
@@ -19,6 +20,7 @@ import argparse
 import io
 import os
 import pickle
+import shutil
 import statistics
 import subprocess
 import sys
@@ -28,6 +30,9 @@ from pathlib import Path
 
 import numpy as np
 from record import ROOT, write_json
+
+from protocol.config import EnvConfig
+from protocol.spaces import action_dim
 
 CHECKED = [dict(control="ee_delta"), dict(control="joint_velocity"), dict(n_objects=3), dict(goal_mode="onehot"),
            dict(proprio_time=False, control="joint_velocity"), dict(camera=False, n_objects=1),
@@ -94,14 +99,21 @@ class Worker:
 
     def close(self) -> None:
         assert self.process.stdin is not None
-        self.process.stdin.close()
-        self.process.wait(timeout=60)
+        try:
+            self.process.stdin.close()  # the worker's end of input: it returns
+            self.process.wait(timeout=60)
+        except (OSError, subprocess.TimeoutExpired):
+            self.process.kill()
+            self.process.wait()
 
 
 def export(commit: str) -> Path:
     """The commit's ``actors`` and ``protocol`` in a temporary folder."""
-    archive = subprocess.run(["git", "archive", commit, "actors", "protocol"], cwd=ROOT, capture_output=True,
-                             check=True).stdout
+    done = subprocess.run(["git", "archive", commit, "actors", "protocol"], cwd=ROOT, capture_output=True)
+    if done.returncode != 0:
+        raise SystemExit(f"cannot export actors/ and protocol/ at commit {commit!r}: "
+                         f"{done.stderr.decode().strip()}; name a commit of this repository (git log --oneline)")
+    archive = done.stdout
     folder = Path(tempfile.mkdtemp(prefix=f"env_at_{commit}_"))
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(folder, filter="data")
@@ -137,7 +149,7 @@ def compare(old: Worker, new: Worker, settings: dict, steps: int, held: bool = F
     env undoes those steps) and the gripper shut."""
     settings = {"image_size": 64, "goal_mode": "mask", "mask_source": "gt", **settings}
     rng, worst, first = np.random.default_rng(1), 0.0, ""
-    width = 7 if settings.get("control", "joint_velocity") == "joint_velocity" else 4
+    width = action_dim(EnvConfig(**settings))
     for episode in range(3):
         actions = rng.uniform(-1, 1, (steps, width)).astype(np.float32)
         if held:
@@ -145,7 +157,10 @@ def compare(old: Worker, new: Worker, settings: dict, steps: int, held: bool = F
         masks = ({s: rng.integers(0, 2, (64, 64)) for s in range(0, steps, 5)}
                  if settings["mask_source"] == "external" else {})
         a, b = (w.ask("episode", settings, episode, actions, masks) for w in (old, new))
-        for step, (x, y) in enumerate(zip(a, b) if len(a) == len(b) else [(a, b)]):
+        if len(a) != len(b):  # one version's episode ended sooner
+            first = first or f"episode {episode}, its length ({len(a) - 1} steps at the commit, {len(b) - 1} here)"
+            worst = np.inf
+        for step, (x, y) in enumerate(zip(a, b)):
             gap = difference(x, y)
             if gap > 0 and not first:
                 first = f"episode {episode}, {'reset' if step == 0 else f'step {step}'}"
@@ -163,8 +178,18 @@ def main() -> int:
                         help="the largest difference of any float a user sees that still counts as the same")
     parser.add_argument("--json", metavar="PATH")
     args = parser.parse_args()
-    old, new = Worker(export(args.commit)), Worker(ROOT)
+    exported = export(args.commit)
+    old, new = Worker(exported), Worker(ROOT)
+    try:
+        return measure(args, old, new)
+    finally:
+        old.close()
+        new.close()
+        shutil.rmtree(exported)
 
+
+def measure(args: argparse.Namespace, old: Worker, new: Worker) -> int:
+    """The identity check, then the timings; -> the exit status (1 where the versions differ)."""
     worst, failed = 0.0, []
     for settings, held in [(c, False) for c in CHECKED] + [(c, True) for c in CHECKED_HELD]:
         gap, where = compare(old, new, settings, args.check_steps, held)
@@ -175,14 +200,14 @@ def main() -> int:
                else "DIFFERENT at " + "; ".join(failed))
     checked = len(CHECKED) + len(CHECKED_HELD)
     print(f"identity check, {checked} settings x 3 episodes: {verdict}")
-    figures: dict[str, float] = {"same_settings": float(checked - len(failed)), "checked_settings": float(checked), "largest_difference": worst,
-                                 "tolerance": args.tolerance, "rounds": args.rounds}
+    figures: dict[str, float] = {"same_settings": float(checked - len(failed)), "checked_settings": float(checked),
+                                 "largest_difference": worst, "tolerance": args.tolerance, "rounds": args.rounds}
     print(f"{'setting':<20}{'at commit ms':>14}{'here ms':>10}{'here/commit':>13}   (CPU per step, medians)")
     for name, chosen in TIMED.items():
         settings = dict(image_size=224, goal_mode="mask", mask_source="gt", **chosen)
         samples: dict[str, list[float]] = {"commit": [], "here": []}
         rng = np.random.default_rng(0)
-        width = 7 if chosen["control"] == "joint_velocity" else 4
+        width = action_dim(EnvConfig(**settings))
         for worker in (old, new):  # build the envs (and compile what they compile) before timing
             worker.ask("time", settings, 0, rng.uniform(-0.3, 0.3, (5, width)))
         for round_index in range(args.rounds):
@@ -202,8 +227,6 @@ def main() -> int:
         figures.update({f"{name}_cpu_ms_at_commit": round(commit_ms, 3), f"{name}_cpu_ms_here": round(here_ms, 3),
                         f"{name}_here_over_commit": round(ratio, 3)})
         print(f"{name:<20}{commit_ms:>14.3f}{here_ms:>10.3f}{ratio:>13.3f}")
-    old.close()
-    new.close()
     if args.json:
         write_json(args.json, "env_against_commit", figures)  # the commit is in the provenance's command
     return 0 if not failed else 1
