@@ -5,4 +5,7 @@ cd "$(dirname "$0")/.."
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
 .venv/bin/mypy protocol
-.venv/bin/python -m pytest -q "$@"
+# Two workers, each given whole files (a file's module fixtures then run once): most tests wait
+# on launched processes, so two at a time finish in about two thirds of the time on 2 cores.
+# GCRL_TEST_WORKERS=0 runs them one after another in this process (e.g. for pdb).
+.venv/bin/python -m pytest -q -n "${GCRL_TEST_WORKERS:-2}" --dist loadfile "$@"
