@@ -92,6 +92,14 @@ def ppo(f: dict) -> str:
             f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}; {f['device']}, {threads})")
 
 
+def policy_act(f: dict) -> str:
+    rows = {(r["image_size"], r["batch"]): r for r in f["settings"]}
+    parts = [f"{rows[size, batch]['ratio_act_over_normal']:.2f}x the CPU a call at {size} px, {batch} obs "
+             f"({rows[size, batch]['act_us'] / 1e3:.2f} ms)"
+             for size, batch in ((64, 1), (64, 4), (224, 1)) if (size, batch) in rows]
+    return "; ".join(parts) + f" (medians of {f['rounds']} alternating turns, 1 torch thread)"
+
+
 def slow_detector(f: dict) -> str:
     return (f"`latest` {num(f['slow_detector_latest_steps_per_s'])} steps/s,"
             f" `block` {num(f['slow_detector_block_steps_per_s'])},"
@@ -141,6 +149,9 @@ ROWS = [
     ("PPO update vs stable-baselines3's, same network and batch",
      "python benchmarks/ppo_update.py --repeats 7 --json results/benchmarks/ppo_update.json",
      "results/benchmarks/ppo_update.json", ppo),
+    ("an actor's forward pass: `policy.act` vs the same step through `torch.distributions.Normal`",
+     "python benchmarks/policy_act.py --json results/benchmarks/policy_act.json",
+     "results/benchmarks/policy_act.json", policy_act),
     ("with a 100 ms detector: `latest` vs `block` vs SB3 PPO calling the same detector synchronously",
      SYSTEM, "results/benchmarks/system_throughput.json", slow_detector),
     ("whole system vs the same number of bare env loops (1, 2, 4 actors)", SYSTEM,

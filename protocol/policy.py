@@ -16,6 +16,7 @@ weights, the initialisation only shapes version 0.
 from __future__ import annotations
 
 import io
+import math
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ import torch
 from torch import nn
 
 IMAGE_KEYS = ("rgb", "goal_image", "goal_mask")
+HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 # The order is part of the protocol: ``architecture["activation_id"]`` indexes it.
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -152,13 +154,22 @@ class GoalConditionedPolicy(nn.Module):
     def act(
         self, obs: dict[str, np.ndarray], deterministic: bool = False
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Batched numpy observations -> (actions, log_probs, values) as numpy."""
-        tensors = {k: torch.as_tensor(np.asarray(obs[k])) for k in self.obs_shapes}
+        """Batched numpy observations -> (actions, log_probs, values) as numpy.
+
+        The same Gaussian as :meth:`distribution`, written out: building a
+        ``torch.distributions.Normal`` and checking its arguments is a fifth of an actor's
+        forward pass of one observation on a CPU (``benchmarks/policy_act.py``).
+        """
         device = self.log_std.device
-        tensors = {k: v.to(device) for k, v in tensors.items()}
-        dist, value = self.distribution(tensors)
-        action = dist.mean if deterministic else dist.sample()
-        log_prob = dist.log_prob(action).sum(-1)
+        tensors = {k: torch.as_tensor(np.asarray(obs[k])).to(device) for k in self.obs_shapes}
+        mean, log_std, value = self(tensors)
+        if not bool(torch.isfinite(mean).all()):
+            raise ValueError("the policy's action means are not all finite: its weights have diverged (NaN or "
+                             "inf); lower learner.learning_rate or resume from an earlier checkpoint")
+        noise = torch.zeros_like(mean) if deterministic else torch.randn_like(mean)
+        action = mean + noise * log_std.exp()
+        # log N(action; mean, std) = -noise^2 / 2 - log std - log sqrt(2 pi), per dimension.
+        log_prob = (noise.square().mul_(-0.5) - log_std - HALF_LOG_2PI).sum(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
 
     @torch.inference_mode()

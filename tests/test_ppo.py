@@ -247,3 +247,32 @@ def test_an_update_of_zero_epochs_reports_every_loss_as_nan():
                                                                             0.95), cfg, 3e-4, 0.2)
     assert metrics[PPO.GRADIENT_STEPS] == 0.0
     assert all(np.isnan(metrics[name]) for name in (PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.APPROX_KL))
+
+
+def test_acting_samples_the_policys_gaussian_and_gives_its_log_probabilities():
+    """``act`` writes the Gaussian out (for speed): its log-probabilities must be those
+    ``torch.distributions.Normal`` gives its actions (what the PPO loss recomputes), its
+    actions spread as that Normal does, and the deterministic action be the mean."""
+    torch.manual_seed(3)
+    policy = build_policy(SHAPES, ACTION_DIM, LearnerConfig(hidden=32, log_std_init=-0.7))
+    obs = random_obs(8, np.random.default_rng(3))
+    actions, log_probs, values = policy.act(obs)
+    with torch.no_grad():
+        dist, reference_values = policy.distribution({k: torch.as_tensor(v) for k, v in obs.items()})
+    np.testing.assert_allclose(log_probs, dist.log_prob(torch.as_tensor(actions)).sum(-1).numpy(), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(values, reference_values.numpy(), rtol=1e-6, atol=1e-6)
+    mean_actions, _, _ = policy.act(obs, deterministic=True)
+    np.testing.assert_allclose(mean_actions, dist.mean.numpy(), rtol=1e-6, atol=1e-6)
+
+    one = {k: np.repeat(v[:1], 4000, axis=0) for k, v in obs.items()}
+    many, _, _ = policy.act(one)
+    np.testing.assert_allclose(many.mean(0), dist.mean[0].numpy(), atol=0.05)
+    np.testing.assert_allclose(many.std(0), np.exp(-0.7), rtol=0.06)
+
+
+def test_acting_with_diverged_weights_says_so():
+    policy = build_policy(SHAPES, ACTION_DIM, LearnerConfig(hidden=32))
+    with torch.no_grad():
+        policy.policy_head[-1].bias.fill_(float("nan"))
+    with pytest.raises(ValueError, match="diverged"):
+        policy.act(random_obs(2, np.random.default_rng(0)))
