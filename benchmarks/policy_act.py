@@ -69,7 +69,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(1)  # as actors/process.py runs it
     rng = np.random.default_rng(0)
-    figures: dict = {"torch_threads": 1, "rounds": args.rounds, "calls_per_turn": args.calls, "settings": []}
+    figures: dict = {"torch_threads": 1, "rounds": args.rounds, "calls_per_turn": args.calls}
     print(f"{'image':>6} {'hidden':>6} {'batch':>5} {'act us':>8} {'Normal us':>9} {'ratio':>6}")
     for image_size, hidden in SETTINGS:
         env = EnvConfig(image_size=image_size, goal_mode="mask")
@@ -87,14 +87,14 @@ def main() -> int:
             for _ in range(args.rounds):
                 for name, act in sides.items():
                     turns[name].append(cpu_per_call(act, args.calls))
-            ratios = [a / b for a, b in zip(turns["act"], turns["normal"])]
-            row = {"image_size": image_size, "hidden": hidden, "batch": batch,
-                   "act_us": statistics.median(turns["act"]) * 1e6,
-                   "normal_us": statistics.median(turns["normal"]) * 1e6,
-                   "ratio_act_over_normal": statistics.median(ratios)}
-            figures["settings"].append(row)
-            print(f"{image_size:>6} {hidden:>6} {batch:>5} {row['act_us']:>8.0f} {row['normal_us']:>9.0f} "
-                  f"{row['ratio_act_over_normal']:>5.2f}x")
+            key = f"{image_size}px_{batch}"
+            figures[f"hidden_{image_size}px"] = hidden
+            figures[f"act_us_{key}"] = statistics.median(turns["act"]) * 1e6
+            figures[f"normal_us_{key}"] = statistics.median(turns["normal"]) * 1e6
+            figures[f"ratio_act_over_normal_{key}"] = statistics.median(
+                a / b for a, b in zip(turns["act"], turns["normal"]))
+            print(f"{image_size:>6} {hidden:>6} {batch:>5} {figures[f'act_us_{key}']:>8.0f} "
+                  f"{figures[f'normal_us_{key}']:>9.0f} {figures[f'ratio_act_over_normal_{key}']:>5.2f}x")
     if args.json:
         write_json(args.json, "policy_act", figures)
     return 0

@@ -93,11 +93,10 @@ def ppo(f: dict) -> str:
 
 
 def policy_act(f: dict) -> str:
-    rows = {(r["image_size"], r["batch"]): r for r in f["settings"]}
-    parts = [f"{rows[size, batch]['ratio_act_over_normal']:.2f}x the CPU a call at {size} px, {batch} obs "
-             f"({rows[size, batch]['act_us'] / 1e3:.2f} ms)"
-             for size, batch in ((64, 1), (64, 4), (224, 1)) if (size, batch) in rows]
-    return "; ".join(parts) + f" (medians of {f['rounds']} alternating turns, 1 torch thread)"
+    parts = [f"{f[f'ratio_act_over_normal_{key}']:.2f}x the CPU a call at {size} px, {batch} obs"
+             f" ({f[f'act_us_{key}'] / 1e3:.2f} ms)"
+             for size, batch in ((64, 1), (64, 4), (224, 1)) for key in [f"{size}px_{batch}"]]
+    return "; ".join(parts) + f" (medians of {f['rounds']:.0f} alternating turns, 1 torch thread)"
 
 
 def slow_detector(f: dict) -> str:
