@@ -25,6 +25,8 @@ Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
        [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
+       [--counts 1 --image-size 224 --hidden 512 --envs-per-actor 2 --skip-slow-detector --skip-ppo]
+           (one actor as paper.toml runs it: the capacity plan's 224 px actor)
 """
 
 from __future__ import annotations
@@ -146,19 +148,19 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _bare_loop(seconds: float, seed: int, queue: mp.Queue) -> None:
+def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> None:
     import torch
 
     from actors.sim import ReachGraspEnv
-    from protocol.config import LearnerConfig, SystemConfig
+    from protocol.config import SystemConfig
     from protocol.config_loading import load_config
     from protocol.policy import build_policy
     from protocol.spaces import action_dim, observation_shapes
 
     torch.set_num_threads(1)
-    cfg = load_config(SystemConfig, None, BASE + ["actors.mask_sync='gt_local'"])
+    cfg = load_config(SystemConfig, None, BASE + extra + ["actors.mask_sync='gt_local'"])
     env = ReachGraspEnv(cfg.env)
-    policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), LearnerConfig(hidden=256))
+    policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), cfg.learner)
     obs, _ = env.reset(seed=seed)
     steps, start, cpu = 0, time.monotonic(), time.process_time()
     while time.monotonic() - start < seconds:
@@ -170,11 +172,12 @@ def _bare_loop(seconds: float, seed: int, queue: mp.Queue) -> None:
     queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / max(steps, 1)))
 
 
-def bare_rate(n: int, seconds: float) -> tuple[float, float]:
-    """(steps/s of ``n`` bare loops together, their mean CPU us per step: all threads, the renderer's too)."""
+def bare_rate(n: int, seconds: float, extra: list[str] | None = None) -> tuple[float, float]:
+    """(steps/s of ``n`` bare loops together, their mean CPU us per step: all threads, the renderer's too);
+    ``extra``: overrides on top of ``BASE`` (the image size, say)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue)) for i in range(n)]
+    procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue, extra or [])) for i in range(n)]
     for p in procs:
         p.start()
     results = [queue.get(timeout=seconds + 120) for _ in procs]
@@ -306,10 +309,10 @@ def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, 
         print(f"{name}: in-thread / threads = {ratio:.3f} (medians of {rounds} rounds)")
 
 
-def measure_count(n: int, envs_per_actor: int, seconds: float) -> dict[str, float]:
+def measure_count(n: int, envs_per_actor: int, seconds: float, extra: list[str]) -> dict[str, float]:
     """One round at ``n`` actors: n bare loops, the system training, the system collect-only."""
-    bare, bare_cpu_us = bare_rate(n, seconds)
-    system = system_overrides(n, envs_per_actor)
+    bare, bare_cpu_us = bare_rate(n, seconds, extra)
+    system = system_overrides(n, envs_per_actor) + extra
     trained = system_rate(system, seconds)
     split: dict[str, float] = {}
     roles: dict[str, float] = {}
@@ -341,11 +344,15 @@ def main() -> None:
     parser.add_argument("--skip-slow-detector", action="store_true", help="skip the 100 ms detector comparison")
     parser.add_argument("--render-threads-rounds", type=int, default=0,
                         help="only compare the renderer's thread settings, in this many rounds")
+    parser.add_argument("--image-size", type=int, default=64, help="the policy's image side (paper: 224)")
+    parser.add_argument("--hidden", type=int, default=256, help="the policy's head width (paper: 512)")
     parser.add_argument("--envs-per-actor", type=int, default=1,
                         help="envs each actor steps behind one batched policy forward (the bare loops keep one)")
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
-    fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor}
+    fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor, "image_size": args.image_size,
+                             "hidden": args.hidden}
+    policy_size = [f"env.image_size={args.image_size}", f"learner.hidden={args.hidden}"]
     if args.render_threads_rounds:
         render_threads_comparison(args.render_threads_rounds, args.seconds, args.envs_per_actor, fig)
         if args.json_path:
@@ -358,7 +365,7 @@ def main() -> None:
     rounds: dict[int, list[dict[str, float]]] = {n: [] for n in counts}
     for r in range(args.rounds):
         for n in counts:
-            got = measure_count(n, args.envs_per_actor, args.seconds)
+            got = measure_count(n, args.envs_per_actor, args.seconds, policy_size)
             rounds[n].append(got)
             print(f"{r:>5} {n:>6} {rate_row(got)}")
     fig["rounds"] = args.rounds
