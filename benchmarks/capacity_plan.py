@@ -9,7 +9,9 @@ Reads, from ``results/benchmarks/``:
   requests/s as clients grow, for its cost model (a fixed cost per call plus a cost per image);
 - ``router_throughput.json`` (``benchmarks/router_throughput.py``): one Zenoh router's
   delivered MB/s for 224 px chunks and 800 px frames, raw and JPEG;
-- ``system_throughput.json`` and ``env_speed.json``: env steps/s of one actor.
+- ``system_throughput.json``: env steps/s of one actor at 64 px; ``system_throughput_224.json``
+  (``--image-size 224 --hidden 512``) at 224 px, the paper's network, or where that file is
+  missing the 224 px env alone from ``env_speed.json`` (which leaves the policy's forward out).
 
 Prints the plan as markdown (how many actors one learner, one detector and one router
 feed; what 8, 64 and 512 actors need) and draws ``docs/images/scaling.png``. Every figure
@@ -58,7 +60,16 @@ def plan(results: Path) -> dict[str, Any]:
     env = load(results, "env_speed")["figures"]
 
     actor_48 = system["collect_only_steps_per_s_1"]  # one actor, small image (its config's), collect-only
-    actor_224 = env["camera224_gtmask_env_steps_per_cpu_s"]  # one env process with a core to itself
+    if (results / "system_throughput_224.json").exists():
+        # One actor as paper.toml runs it: the env, the paper's network's forward (twice the
+        # env's CPU at 224 px), masks and chunks; collect-only, so the learner leaves it a core.
+        system_224 = load(results, "system_throughput_224")["figures"]
+        actor_224 = system_224["collect_only_steps_per_s_1"]
+        actor_224_is = (f"one actor of {system_224['envs_per_actor']:.0f} envs, 224 px, heads 2x"
+                        f"{system_224['hidden']:.0f}, collect-only")
+    else:
+        actor_224 = env["camera224_gtmask_env_steps_per_cpu_s"]  # one env process with a core to itself
+        actor_224_is = "the 224 px env alone, no policy forward"
     learner_48 = intake["intake_limit_steps_per_s"]
     trained_48 = max(r["trained_steps_per_s"] for r in intake["rates"])
     clients = sorted(int(k.split("_")[1]) for k in detector if k.startswith("gathered_") and k.endswith("_clients_rps"))
@@ -92,6 +103,7 @@ def plan(results: Path) -> dict[str, Any]:
                         "learner_trained_steps_per_s_224": trained_224}
         per["actors_per_learner_224"] = measured_224["learner_trained_steps_per_s_224"] / actor_224
     return {"measured": {**measured_224, "actor_steps_per_s_48": actor_48, "actor_steps_per_s_224": actor_224,
+                         "actor_224_is": actor_224_is,
                          "learner_intake_steps_per_s_48": learner_48, "learner_trained_steps_per_s_48": trained_48,
                          "detector_requests_per_s": detector_rps, "detector_full_batch_cost_ms":
                          detector["full_batch_cost_ms"], "detector_max_batch": detector["max_batch"],
@@ -108,12 +120,12 @@ def markdown(p: dict[str, Any]) -> str:
              f"{m['actor_steps_per_s_48']:.0f} steps/s (one actor, one env, 64 px, collect-only) |",
              *([f"| learner, 224 px: env steps/s taken in (trained) | {m['learner_intake_steps_per_s_224']:.0f} "
                 f"({m['learner_trained_steps_per_s_224']:.0f}) | {per['actors_per_learner_224']:.2f} actors of "
-                f"{m['actor_steps_per_s_224']:.0f} steps/s (the 224 px env alone; what it trains on sets the pace) |"]
+                f"{m['actor_steps_per_s_224']:.0f} steps/s ({m['actor_224_is']}; what it trains on sets the pace) |"]
                if "learner_intake_steps_per_s_224" in m else []),
              f"| detector, {m['detector_full_batch_cost_ms']:.0f} ms a batch of {m['detector_max_batch']:.0f}: "
              f"requests/s | {m['detector_requests_per_s']:.0f} | {per['actors_per_detector_one_mask_a_step_48']:.1f} "
              f"actors at 48 px, {per['actors_per_detector_one_mask_a_step_224']:.1f} at 224 px (one mask a step; "
-             f"224 px: the env alone, {m['actor_steps_per_s_224']:.0f} steps per CPU-second) |",
+             f"224 px: {m['actor_steps_per_s_224']:.0f} steps/s, {m['actor_224_is']}) |",
              f"| router: MB/s of 224 px chunks / raw frames / JPEG frames | "
              f"{m['router_mb_per_s']['chunk_224']:.0f} / {m['router_mb_per_s']['frame_raw']:.0f} / "
              f"{m['router_mb_per_s']['frame_jpeg']:.0f} | {per['actors_per_router_224']:.1f} actors at 224 px "
