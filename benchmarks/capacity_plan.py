@@ -151,6 +151,7 @@ def draw(results: Path, out: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     intake = load(results, "learner_intake_48")["figures"]["rates"]
     detector = load(results, "detector_service")["figures"]
@@ -168,6 +169,7 @@ def draw(results: Path, out: Path) -> None:
     axes[0].plot(offered, offered, ":", color="grey", label="offered")
     axes[0].set(xscale="log", yscale="log", xlabel="offered env steps/s", ylabel="env steps/s",
                 title="one learner (48 px; dashed 224 px)")
+    axes[0].xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the minor labels overlap
     clients = sorted(int(k.split("_")[1]) for k in detector if k.startswith("gathered_") and k.endswith("_clients_rps"))
     for mode in ("unbatched", "batched", "gathered"):
         axes[1].plot(clients, [detector[f"{mode}_{n}_clients_rps"] for n in clients], "o-", label=mode)
