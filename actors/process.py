@@ -46,6 +46,7 @@ class Actor:
         import torch
 
         from actors.sim import ReachGraspEnv
+        from protocol.devices import pick_device
         from protocol.policy import build_policy
         from protocol.spaces import action_dim, observation_shapes
 
@@ -60,7 +61,8 @@ class Actor:
         self.is_eval, self.on_episode = is_eval, on_episode
         self.n_envs = config.actors.envs_per_actor
         self.envs = [ReachGraspEnv(config.env) for _ in range(self.n_envs)]
-        self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
+        device = pick_device(config.actors.device, "actors.device")
+        self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner).to(device)
         self.policy.eval()
         self.detectors_alive: set[str] = set()
         self.detector_seen = False

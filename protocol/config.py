@@ -8,6 +8,7 @@ detector and the learner always agree. ``gcrl config`` prints every key with its
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -220,6 +221,11 @@ class ActorsConfig(Section):
 
     count: int = setting(2, "Actor processes to launch.")
     envs_per_actor: int = setting(1, "Environments each actor process steps in turn.")
+    device: str = setting(
+        "cpu", "Where each actor runs its policy's forward: 'cpu' (one torch thread), 'cuda' / 'cuda:N', or "
+        "'auto' (CUDA when present). At 224 px the paper's network is most of an actor's CPU (docs/scaling.md); "
+        "on a GPU every actor holds a CUDA context of its own.",
+    )
     chunk_steps: int = setting(128, "Steps per env in each trajectory chunk sent to the learner.")
     mask_sync: Literal["latest", "block", "bounded", "gt_local"] = setting(
         "latest",
@@ -436,6 +442,10 @@ class SystemConfig(Section):
             raise ConfigError(f"actors.envs_per_actor = {self.actors.envs_per_actor} must be at least 1")
         if self.actors.chunk_steps < 1:
             raise ConfigError(f"actors.chunk_steps = {self.actors.chunk_steps} must be at least 1")
+        for key, device in (("actors.device", self.actors.device), ("learner.device", self.learner.device),
+                            ("detector.device", self.detector.device)):
+            if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", device):
+                raise ConfigError(f"{key} = {device!r} is not a device; use 'auto', 'cpu', 'cuda' or 'cuda:N'")
         if self.learner.minibatch_size > self.learner.steps_per_update:
             raise ConfigError(
                 f"learner.minibatch_size = {self.learner.minibatch_size} is larger than "

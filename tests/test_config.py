@@ -36,6 +36,8 @@ def test_override_changes_actor_count_and_lists(tmp_path: Path) -> None:
         ("learner.minibatch_size=9999", "larger than"),
         ("run.id='a/b'", "run.id"),
         ("nosuchsection.x=1", "unknown key 'nosuchsection'"),
+        ("actors.device='gpu'", "actors.device = 'gpu' is not a device"),
+        ("learner.device='cuda0'", "learner.device = 'cuda0' is not a device"),
     ],
 )
 def test_bad_settings_name_the_key(override: str, message: str) -> None:
