@@ -157,17 +157,17 @@ class GoalConditionedPolicy(nn.Module):
         """Batched numpy observations -> (actions, log_probs, values) as numpy.
 
         The same Gaussian as :meth:`distribution`, written out: building a
-        ``torch.distributions.Normal`` and checking its arguments is a fifth of an actor's
-        forward pass of one observation on a CPU (``benchmarks/policy_act.py``).
+        ``torch.distributions.Normal`` and checking its arguments cost an actor at 64 px a
+        seventh of its forward pass on a CPU (``benchmarks/policy_act.py``).
         """
         device = self.log_std.device
         tensors = {k: torch.as_tensor(np.asarray(obs[k])).to(device) for k in self.obs_shapes}
         mean, log_std, value = self(tensors)
-        if not bool(torch.isfinite(mean).all()):
-            raise ValueError("the policy's action means are not all finite: its weights have diverged (NaN or "
-                             "inf); lower learner.learning_rate or resume from an earlier checkpoint")
         noise = torch.zeros_like(mean) if deterministic else torch.randn_like(mean)
         action = mean + noise * log_std.exp()
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("the policy's actions are not all finite: its weights have diverged (NaN or inf); "
+                             "lower learner.learning_rate or resume from an earlier checkpoint")
         # log N(action; mean, std) = -noise^2 / 2 - log std - log sqrt(2 pi), per dimension.
         log_prob = (noise.square().mul_(-0.5) - log_std - HALF_LOG_2PI).sum(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()

@@ -276,3 +276,8 @@ def test_acting_with_diverged_weights_says_so():
         policy.policy_head[-1].bias.fill_(float("nan"))
     with pytest.raises(ValueError, match="diverged"):
         policy.act(random_obs(2, np.random.default_rng(0)))
+    policy = build_policy(SHAPES, ACTION_DIM, LearnerConfig(hidden=32))
+    with torch.no_grad():
+        policy.log_std.fill_(float("inf"))
+    with pytest.raises(ValueError, match="diverged"):
+        policy.act(random_obs(2, np.random.default_rng(0)))
