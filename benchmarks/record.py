@@ -28,7 +28,26 @@ def _git(*args: str) -> str:
         return ""
 
 
+# The instruction sets that move this project's figures: the renderer's and torch's kernels
+# (bfloat16 runs several times slower than float32 without the last four).
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_description() -> dict[str, Any]:
+    """The CPU's model name and which of ``SIMD_FLAGS`` it has (Linux; empty elsewhere): this
+    project's machines change between sessions, and the same code then measures differently."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    fields = dict(line.split(":", 1) for line in text.splitlines()[:40] if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = set(fields.get("flags", "").split())
+    return {"model": fields.get("model name", ""), "simd": [f for f in SIMD_FLAGS if f in flags]}
+
+
 def provenance() -> dict[str, Any]:
+    cpu = cpu_description()
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "commit": _git("rev-parse", "HEAD") or "unknown",
@@ -36,7 +55,8 @@ def provenance() -> dict[str, Any]:
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results")),
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"host": platform.node(), "cpu": platform.processor() or platform.machine(),
-                    "cpu_count": os.cpu_count(), "python": platform.python_version()},
+                    "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                    "cpu_model": cpu.get("model", ""), "cpu_simd": cpu.get("simd", [])},
         "load_average": list(os.getloadavg()),
     }
 
