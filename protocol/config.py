@@ -380,7 +380,8 @@ class LearnerConfig(Section):
         "float32", "Arithmetic of the update's forward and backward passes. 'bfloat16' runs them under "
         "torch.autocast (convolutions and matrix products in bfloat16; weights, optimizer, losses and acting "
         "stay float32): about 1.4x faster on CPUs with AMX or AVX512-BF16 and on CUDA (benchmarks/ppo_update.py), "
-        "slower on CPUs without them. Not yet shown to learn as well as float32 here."
+        "about 8x slower on CPUs without them (results/benchmarks/ppo_update_avx2.json: keep float32 there). "
+        "Not yet shown to learn as well as float32 here."
     )
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
     checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
