@@ -737,12 +737,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="accepted below (1 - this) x offered is past the knee")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="any config setting, e.g. learner.device='cuda' or actors.chunk_steps=256 (repeatable)")
+    parser.add_argument("--drain", type=float, default=120.0,
+                        help="seconds to wait at the end for every chunk sent to be taken in (a slow CPU's "
+                             "224 px update takes longer than the default)")
     parser.add_argument("--json", dest="json_path", help="write the figures (with provenance) here")
     args = parser.parse_args(argv)
     rates = [float(r) for r in (args.rates or DEFAULT_RATES.get(args.image_size, DEFAULT_RATES[48])).split(",")]
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     figures = measure(args.image_size, args.producers, rates, args.window, args.warmup, args.mode,
-                      args.overrides, args.tolerance)
+                      args.overrides, args.tolerance, drain_s=args.drain)
     print(table(figures))
     if args.json_path:
         write_json(args.json_path, "learner_intake", figures)
