@@ -36,14 +36,15 @@ SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_
 def cpu_description() -> dict[str, Any]:
     """The CPU's model name and which of ``SIMD_FLAGS`` it has (Linux; empty elsewhere): this
     project's machines change between sessions, and the same code then measures differently."""
+    from protocol.devices import cpu_flags
+
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return {}
-    fields = dict(line.split(":", 1) for line in text.splitlines()[:40] if ":" in line)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    flags = set(fields.get("flags", "").split())
-    return {"model": fields.get("model name", ""), "simd": [f for f in SIMD_FLAGS if f in flags]}
+    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "")
+    flags = cpu_flags()
+    return {"model": model, "simd": [f for f in SIMD_FLAGS if f in flags]}
 
 
 def provenance() -> dict[str, Any]:

@@ -43,7 +43,7 @@ from learner.exchange import POLL_S, ChunkInbox, WeightsServer
 from learner.intake import ChunkIntake, marks_from_checkpoint, marks_to_checkpoint
 from protocol.config import SystemConfig
 from protocol.config_loading import ConfigError, add_config_arguments, config_from_args, to_dict
-from protocol.devices import pick_device
+from protocol.devices import cpu_flags, pick_device, slow_bfloat16
 from protocol.metric_names import PPO, Episodes
 from protocol.metric_names import Learner as M
 from protocol.role import RoleHarness, setup_logging
@@ -110,6 +110,9 @@ class Learner:
         if self.cfg.torch_threads:
             torch.set_num_threads(self.cfg.torch_threads)
         self.device = pick_device(self.cfg.device, "learner.device")
+        slow = slow_bfloat16(self.device.type, self.cfg.precision, cpu_flags())
+        if slow:
+            log.warning(slow)
         self.obs_shapes, self.action_dim = observation_shapes(config.env), action_dim(config.env)
         self.policy = build_policy(self.obs_shapes, self.action_dim, self.cfg).to(self.device)
         self.optimizer = make_optimizer(self.policy, self.cfg)

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
+
+# CPU features that make bfloat16 matrix products fast; without them torch emulates them.
+BFLOAT16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
 def pick_device(name: str, key: str) -> Any:
@@ -24,3 +28,23 @@ def pick_device(name: str, key: str) -> Any:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"{key} = {name!r} but no CUDA device is visible; use 'auto' or 'cpu'")
     return torch.device(name)
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
+    """The CPU's feature flags (Linux's ``/proc/cpuinfo``; empty where it cannot be read)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return set()
+    return next((set(line.split(":", 1)[1].split()) for line in text.splitlines() if line.startswith("flags")), set())
+
+
+def slow_bfloat16(device_type: str, precision: str, flags: set[str]) -> str | None:
+    """Why ``precision`` will be slow on this device, or None: bfloat16 on a CPU whose ``flags``
+    (known, not empty) name no bfloat16 instructions runs several times slower than float32
+    (results/benchmarks/ppo_update_avx2.json: 0.11x SB3's float32 on an AVX2-only CPU)."""
+    if precision != "bfloat16" or device_type != "cpu" or not flags or flags & set(BFLOAT16_CPU_FLAGS):
+        return None
+    return ("learner.precision = 'bfloat16' on a CPU without bfloat16 instructions (no "
+            f"{' or '.join(BFLOAT16_CPU_FLAGS)}): its update runs about 8x slower than in float32 "
+            "(results/benchmarks/ppo_update_avx2.json); set learner.precision = 'float32' here")
