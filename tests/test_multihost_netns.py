@@ -25,10 +25,13 @@ from pathlib import Path
 import pytest
 from launching import ROOT, TINY, wait_for
 
-pytestmark = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None,
-    reason="needs root and iproute2 to make network namespaces (ip netns)",
-)
+pytestmark = [
+    pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
+                       reason="needs root and iproute2 to make network namespaces (ip netns)"),
+    # It cuts a link for 10 s and then waits by the clock for both hosts' actors: beside
+    # another worker's launched systems it once saw actor0 stall (tests/check.sh runs it alone).
+    pytest.mark.alone,
+]
 
 SUBNET = "10.213.0"
 ROUTER = f"{SUBNET}.1"
