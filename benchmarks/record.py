@@ -36,14 +36,9 @@ SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_
 def cpu_description() -> dict[str, Any]:
     """The CPU's model name and which of ``SIMD_FLAGS`` it has (Linux; empty elsewhere): this
     project's machines change between sessions, and the same code then measures differently."""
-    from protocol.devices import cpu_flags
+    from protocol.devices import cpu_info
 
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {}
-    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "")
-    flags = cpu_flags()
+    model, flags = cpu_info()
     return {"model": model, "simd": [f for f in SIMD_FLAGS if f in flags]}
 
 

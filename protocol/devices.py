@@ -30,13 +30,20 @@ def pick_device(name: str, key: str) -> Any:
     return torch.device(name)
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
-    """The CPU's feature flags (Linux's ``/proc/cpuinfo``; empty where it cannot be read)."""
+def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, set[str]]:
+    """The CPU's model name and feature flags (Linux's ``/proc/cpuinfo``; empty where it cannot be read)."""
     try:
-        text = cpuinfo.read_text()
+        lines = cpuinfo.read_text().splitlines()
     except OSError:
-        return set()
-    return next((set(line.split(":", 1)[1].split()) for line in text.splitlines() if line.startswith("flags")), set())
+        return "", set()
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "")
+    flags = next((set(line.split(":", 1)[1].split()) for line in lines if line.startswith("flags")), set())
+    return model, flags
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
+    """The CPU's feature flags (empty where ``/proc/cpuinfo`` cannot be read)."""
+    return cpu_info(cpuinfo)[1]
 
 
 def slow_bfloat16(device_type: str, precision: str, flags: set[str]) -> str | None:

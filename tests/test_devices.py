@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from protocol.devices import cpu_flags, slow_bfloat16
+from protocol.devices import cpu_flags, cpu_info, slow_bfloat16
 
 AVX2_ONLY = {"sse4_2", "avx", "avx2", "fma"}
 
@@ -27,4 +27,5 @@ def test_cpu_flags_come_from_cpuinfo_and_are_empty_without_it(tmp_path: Path):
     cpuinfo.write_text("processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu sse4_2 avx2 fma\n\n"
                        "processor\t: 1\nflags\t\t: fpu sse4_2 avx2 fma\n")
     assert cpu_flags(cpuinfo) == {"fpu", "sse4_2", "avx2", "fma"}
+    assert cpu_info(cpuinfo) == ("Some CPU", {"fpu", "sse4_2", "avx2", "fma"})
     assert cpu_flags(tmp_path / "missing") == set()
