@@ -172,12 +172,12 @@ def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> 
     queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / max(steps, 1)))
 
 
-def bare_rate(n: int, seconds: float, extra: list[str] | None = None) -> tuple[float, float]:
+def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float]:
     """(steps/s of ``n`` bare loops together, their mean CPU us per step: all threads, the renderer's too);
     ``extra``: overrides on top of ``BASE`` (the image size, say)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue, extra or [])) for i in range(n)]
+    procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue, extra)) for i in range(n)]
     for p in procs:
         p.start()
     results = [queue.get(timeout=seconds + 120) for _ in procs]
@@ -276,10 +276,11 @@ def system_overrides(n: int, envs_per_actor: int) -> list[str]:
             "detector.backend='oracle'"]
 
 
-def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, fig: dict[str, float]) -> None:
+def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, fig: dict[str, float],
+                              extra: list[str]) -> None:
     """Collect-only at 2 actors and 2 bare loops, LP_NUM_THREADS = the core count against 0."""
     settings = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
-    system = system_overrides(2, envs_per_actor) + ["learner.epochs=0"]
+    system = system_overrides(2, envs_per_actor) + extra + ["learner.epochs=0"]
     runs: dict[str, list[tuple[float, float, float]]] = {mode: [] for mode in settings}
     before = os.environ.get("LP_NUM_THREADS")
     print(f"render threads: LP_NUM_THREADS {settings['threads']} (Mesa's default) against 0, 2 actors collect-only")
@@ -288,7 +289,7 @@ def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, 
         for r in range(rounds):
             for mode, value in settings.items():
                 os.environ["LP_NUM_THREADS"] = value  # the launcher and the bare loops inherit it
-                bare, _ = bare_rate(2, seconds)
+                bare, _ = bare_rate(2, seconds, extra)
                 roles: dict[str, float] = {}
                 collect = system_rate(system, seconds, role_cpu_us_per_step=roles)
                 runs[mode].append((bare, collect, roles.get("actors", float("nan"))))
@@ -354,7 +355,7 @@ def main() -> None:
                              "hidden": args.hidden}
     policy_size = [f"env.image_size={args.image_size}", f"learner.hidden={args.hidden}"]
     if args.render_threads_rounds:
-        render_threads_comparison(args.render_threads_rounds, args.seconds, args.envs_per_actor, fig)
+        render_threads_comparison(args.render_threads_rounds, args.seconds, args.envs_per_actor, fig, policy_size)
         if args.json_path:
             write_json(args.json_path, "system_throughput", fig)
         return
