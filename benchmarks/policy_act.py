@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import torch
+from ppo_update import random_obs  # noqa: E402
 from record import write_json  # noqa: E402
 
 from protocol.config import EnvConfig, LearnerConfig
@@ -37,11 +38,6 @@ def act_through_normal(policy: GoalConditionedPolicy, obs: dict[str, np.ndarray]
     dist, value = policy.distribution(tensors)
     action = dist.sample()
     return action.numpy(), dist.log_prob(action).sum(-1).numpy(), value.numpy()
-
-
-def random_obs(shapes: dict, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    return {k: rng.integers(0, 256, (batch, *s), dtype=np.uint8) if len(s) == 3
-            else rng.standard_normal((batch, *s)).astype(np.float32) for k, s in shapes.items()}
 
 
 def cpu_per_call(act, calls: int) -> float:

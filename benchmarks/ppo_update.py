@@ -36,11 +36,16 @@ from protocol.spaces import action_dim, observation_shapes
 CHUNK_STEPS = 128
 
 
+def random_obs(shapes: dict, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """``batch`` random observations: uint8 images, float32 vectors."""
+    return {k: rng.integers(0, 256, (batch, *s), dtype=np.uint8) if len(s) == 3
+            else rng.standard_normal((batch, *s)).astype(np.float32) for k, s in shapes.items()}
+
+
 def fake_chunks(shapes: dict, n_actions: int, steps: int, rng: np.random.Generator) -> list[TrajectoryChunk]:
     chunks = []
     for index in range(steps // CHUNK_STEPS):
-        obs = {k: rng.integers(0, 256, (CHUNK_STEPS, *s), dtype=np.uint8) if len(s) == 3
-               else rng.standard_normal((CHUNK_STEPS, *s)).astype(np.float32) for k, s in shapes.items()}
+        obs = random_obs(shapes, CHUNK_STEPS, rng)
         chunks.append(TrajectoryChunk(
             run_id="bench", actor_id=index % 4, env_id=0, chunk_index=index,
             actions=rng.standard_normal((CHUNK_STEPS, n_actions)).astype(np.float32),
