@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -244,20 +245,30 @@ LAUNCH_KINDS = {
 }
 
 
-def _check_archive(run_dir: Path, kind: str) -> None:
+STOP_KINDS = {"shutdown", "no_service"}  # what the run's own stop may add, once per env in flight
+
+
+def _check_archive(run_dir: Path, kind: str, stop_refusals: int = 0) -> None:
+    """Every refusal archived is the injected kind, but for at most `stop_refusals` of the stop's."""
     infos = read_infos(run_dir)
     assert infos, "no episode archived"
     refused = sum(i.mask_refusals.get(kind, 0) for i in infos)
-    assert refused > 0 and all(set(i.mask_refusals) <= {kind} for i in infos), [i.mask_refusals for i in infos]
+    assert refused > 0, [i.mask_refusals for i in infos]
+    events: Counter[str] = Counter()
     for file in sorted((run_dir / "rollouts").glob("*.mcap")):
         with open(file, "rb") as f:  # finished files: the stock seeking reader opens them
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
             assert reader.get_summary() is not None
             topics = [c.topic for c in reader.get_summary().channels.values()
                       if c.topic.endswith("/" + fmt.REFUSAL_TOPIC)]
-            kinds = {{kv.key: kv.value for kv in event.metadata}["kind"]
-                     for _, _, _, event in reader.iter_decoded_messages(topics=topics)}
-            assert kinds <= {kind}
+            events.update({kv.key: kv.value for kv in event.metadata}["kind"]
+                          for _, _, _, event in reader.iter_decoded_messages(topics=topics))
+    # The stop's refusal lands on the step in flight: in the raw events, and in an episode's
+    # summary only if that step ended one.
+    for counts in [events] + [Counter(i.mask_refusals) for i in infos]:
+        others = {k: v for k, v in counts.items() if k != kind}
+        assert set(others) <= STOP_KINDS and sum(others.values()) <= stop_refusals, (kind, dict(events))
+    assert events[kind] >= refused, (dict(events), refused)
 
 
 @pytest.mark.parametrize("kind", list(LAUNCH_KINDS))
@@ -285,7 +296,7 @@ def test_a_launch_whose_detector_only_refuses_runs_to_its_budget(tmp_path: Path,
     assert figures["mask_errors"] == figures[f"mask_error/{kind}"] + sum(others.values()), figures
     log = (tmp_path / run_id / "logs" / "actor0.log").read_text()
     assert "Traceback" not in log, log[-3000:]
-    _check_archive(tmp_path / run_id, kind)
+    _check_archive(tmp_path / run_id, kind, stop_refusals=sum(others.values()))
 
 
 def _by_hand(tmp_path: Path, run_id: str, endpoint: str) -> list[str]:
