@@ -79,6 +79,7 @@ class Actor:
                                    max_held=held_chunks_bound(config.actors.max_chunks_in_flight,
                                                               config.learner.steps_per_update,
                                                               config.actors.chunk_steps, config.actors.count))
+        self.loop_watch = role.watch_loop("collect loop")  # waits for weights and pauses come round too
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()
         self.writer = self._archive_writer()
@@ -156,6 +157,7 @@ class Actor:
     def fetch_initial_weights(self, timeout_s: float = 600.0) -> bool:
         def waiting(seconds: float) -> None:
             log.info("%s waiting for the learner's weights (%.0f s)", self.name, seconds)
+            self.loop_watch.came_round()
             self.publish_stats("waiting for learner")
 
         return self.learner.fetch_initial_weights(self.stop_event, waiting, timeout_s)
@@ -184,6 +186,7 @@ class Actor:
                 self.publish_stats(reason)
                 last_report = time.monotonic()
             time.sleep(0.01)
+            self.loop_watch.came_round()
             self.learner.swap_weights()
             reason = self._must_pause()
         self.paused_s += time.monotonic() - start
@@ -264,6 +267,7 @@ class Actor:
             if max_episodes and self.episodes_done >= max_episodes:
                 break
             loop_start = time.monotonic()
+            self.loop_watch.came_round()
             if cfg.actors.weights_poll:
                 self.learner.swap_weights()
             self._pause_while_needed()

@@ -28,6 +28,7 @@ import threading
 import time
 import typing
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -203,6 +204,7 @@ class DetectorService:
             threading.Thread(target=self._intake_loop, name="detector-intake", daemon=True),
             threading.Thread(target=self._batch_loop, name="detector-batches", daemon=True),
         ]
+        self.batch_came_round: Callable[[], None] = lambda: None  # the role's stall watch, once it has one
 
     def start(self) -> None:
         for thread in self.threads:
@@ -255,6 +257,7 @@ class DetectorService:
 
     def _batch_loop(self) -> None:
         while not self.batcher.closed:
+            self.batch_came_round()
             batch = self.batcher.take(timeout_s=0.25)
             now = time.monotonic()
             for pending in batch.expired:
@@ -364,6 +367,7 @@ def _serve(role: RoleHarness, service: DetectorService, stats_interval_s: float)
     """Answer until the role is stopped, publishing (and logging) stats every interval."""
     role.on_bad_message = lambda kind: service.stats.error(f"bad_{kind}")  # as total_errors_bad_control
     try:
+        service.batch_came_round = role.watch_loop("batch loop", service.threads[1]).came_round
         service.start()
         role.declare_alive()
         log.info("detector %r serving %s with backend %s", role.name, service.key, service.backend.name)

@@ -333,7 +333,9 @@ def _loop(learner: Learner, role: RoleHarness) -> None:
     """Take chunks in, update when a batch is full, stats and checkpoints on their timers."""
     run, cfg = learner.config.run, learner.cfg
     last_checkpoint = last_stats = last_waiting_log = time.monotonic()
+    watch = role.watch_loop("training loop")  # an update comes round through stats_while_busy
     while True:
+        watch.came_round()
         if learner.progress.env_steps >= run.total_steps:
             role.request_stop(f"total_steps {run.total_steps} trained")
         if run.time_budget_s and time.monotonic() - learner.started >= run.time_budget_s:

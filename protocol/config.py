@@ -213,6 +213,10 @@ class RunConfig(Section):
         "(a resumed run goes on with what is left; 0: no limit)."
     )
     log_level: str = setting("INFO", "Logging level of every process.")
+    stall_warn_s: float = setting(
+        30.0, "A role's loop that has not come round for this long logs its stack and reports "
+        "'stalled' in its stats (again every as long while it lasts); 0: never."
+    )
 
 
 @dataclass
@@ -460,6 +464,8 @@ class SystemConfig(Section):
             raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
         if self.detector.queue_size < 1:
             raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
+        if self.run.stall_warn_s < 0:
+            raise ConfigError(f"run.stall_warn_s = {self.run.stall_warn_s} must be 0 (never) or more")
         if self.actors.weights_check_s < 0:
             raise ConfigError(f"actors.weights_check_s = {self.actors.weights_check_s} must be 0 (never) or more")
         if not 0 <= self.actors.restart_limit < 1000:

@@ -12,6 +12,12 @@ a run writes, so readers of older runs must be changed with it.
 from __future__ import annotations
 
 
+class Role:
+    """Figures every role's Stats carry (``protocol.role.RoleHarness``)."""
+
+    LOOP_STALLS = "loop_stalls"  # times one of its loops went quiet for run.stall_warn_s
+
+
 class PPO:
     """What one PPO update measures (``learner.ppo.ppo_update``), CleanRL's namespacing."""
 

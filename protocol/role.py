@@ -11,6 +11,9 @@ The harness
 * declares the liveliness token ``keys.liveliness(run, role, name)`` when the role says
   it is ready (:meth:`RoleHarness.declare_alive`), so nobody counts on a half-built role;
 * publishes :class:`Stats` on ``keys.stats(run, role, name)`` (:meth:`publish_stats`);
+* watches the role's loops (:meth:`watch_loop`): one that stops coming round for
+  ``run.stall_warn_s`` is logged with its stack and published as ``stalled``
+  (``protocol/stall_watch.py``); ``SIGUSR1`` dumps every thread's stack to the log;
 * counts malformed messages by kind and logs them at a bounded rate
   (:meth:`bad_message`): a flood must not fill the disk;
 * restores the signal handlers it replaced, undeclares what it declared and closes the
@@ -31,6 +34,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import ctypes
+import faulthandler
 import logging
 import os
 import signal
@@ -41,6 +45,8 @@ from typing import Any
 
 from protocol import keys
 from protocol.codec import ProtocolError
+from protocol.metric_names import Role as M
+from protocol.stall_watch import StallWatch
 
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -71,6 +77,19 @@ def handle_signals(handler: Callable[[int, Any], Any], signals: tuple[int, ...] 
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextlib.contextmanager
+def _stack_dumps_on_sigusr1() -> Iterator[None]:
+    """``kill -USR1 <pid>`` writes every thread's Python stack to stderr (the role's log)."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGUSR1"):
+        yield
+        return
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    try:
+        yield
+    finally:
+        faulthandler.unregister(signal.SIGUSR1)
 
 
 def interrupt_on_signals() -> contextlib.AbstractContextManager[None]:
@@ -123,6 +142,11 @@ class RoleHarness:
         self._token: Any = None
         self._declared: list[Any] = []
         self._stats_pub: Any = None
+        self._stats_lock = threading.Lock()  # the loop and the stall watcher both publish
+        self._last_figures: dict[str, float] = {}
+        self._watches: list[StallWatch] = []
+        self._watcher: threading.Thread | None = None
+        self._closing = threading.Event()
         self._trimmed_at = time.monotonic()
         self._exits = contextlib.ExitStack()
 
@@ -136,8 +160,10 @@ class RoleHarness:
         if self.session is None:
             self.session = open_session(self.config.zenoh, **self._session_kwargs)
         self._opened = True
+        self._closing.clear()
         try:
             self._exits.enter_context(handle_signals(self._on_signal))
+            self._exits.enter_context(_stack_dumps_on_sigusr1())
             if self._control:
                 self._declared.append(subscribe(self.session, keys.control(self.run_id), self._on_control))
         except BaseException:
@@ -149,6 +175,10 @@ class RoleHarness:
         return self.open()
 
     def __exit__(self, *exc_info: Any) -> None:
+        self._closing.set()
+        if self._watcher is not None:
+            self._watcher.join()
+            self._watcher = None
         try:
             for entity in reversed([self._token, self._stats_pub, *self._declared]):
                 if entity is not None:
@@ -217,11 +247,42 @@ class RoleHarness:
             self._trimmed_at = time.monotonic()
             release_freed_memory()
 
-        if self._stats_pub is None:
-            self._stats_pub = self.session.declare_publisher(keys.stats(self.run_id, self.role, self.name))
+        if self._watches:
+            figures = {**figures, M.LOOP_STALLS: float(sum(w.stalls for w in self._watches))}
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
                       status=status, figures=figures)
-        self._stats_pub.put(stats.encode())
+        with self._stats_lock:
+            self._last_figures = figures
+            if self._stats_pub is None:
+                self._stats_pub = self.session.declare_publisher(keys.stats(self.run_id, self.role, self.name))
+            publisher = self._stats_pub
+        publisher.put(stats.encode())
+
+    # --- stalls -----------------------------------------------------------------------
+    def watch_loop(self, loop: str, thread: threading.Thread | None = None) -> StallWatch:
+        """Watch a loop (on ``thread``, the caller's by default), which must then call
+        ``came_round()`` every turn: quiet for ``run.stall_warn_s``, it is reported."""
+        watch = StallWatch(f"{self.name}'s {loop}", self.config.run.stall_warn_s, thread, log=self.log)
+        self._watches.append(watch)
+        if self._watcher is None and watch.after_s:
+            self._watcher = threading.Thread(target=self._watch_stalls, name=f"{self.role}-stall-watch", daemon=True)
+            self._watcher.start()
+        return watch
+
+    def _watch_stalls(self) -> None:
+        period = min(1.0, self.config.run.stall_warn_s / 4)
+        while not self._closing.wait(period):
+            for watch in list(self._watches):
+                if self.stop.is_set():  # winding down: the launcher's stop timeouts watch that
+                    break
+                stall = watch.check()
+                if stall is None:
+                    continue
+                try:
+                    self.publish_stats(f"stalled {stall.quiet_s:.0f} s in {watch.loop}: {stall.where}",
+                                       self._last_figures)
+                except Exception as exc:  # a closing session: the loop's own path reports it
+                    self.log.debug("stall not published: %s", exc)
 
     @contextlib.contextmanager
     def stats_while_busy(self, status: Callable[[], str], figures: Callable[[], dict[str, float]],
@@ -230,9 +291,13 @@ class RoleHarness:
         long call (a learner's update takes minutes on a CPU at 224 px): the role then reads
         as busy with what it says, never as silent."""
         done = threading.Event()
+        caller = threading.current_thread()
 
         def beat() -> None:
             while not done.wait(interval_s):
+                for watch in self._watches:
+                    if watch.thread is caller:  # busy as it says, not stalled
+                        watch.came_round()
                 try:
                     self.publish_stats(status(), figures())
                 except Exception as exc:  # a closing session: the caller's own path reports it

@@ -50,7 +50,8 @@ from protocol.session import open_session
 session = open_session(ZenohConfig(mode="client", connect=[sys.argv[2]]))
 def show(sample):
     s = Stats.decode(sample.payload.to_bytes())
-    print(json.dumps({"name": s.name, "status": s.status, "figures": s.figures}), flush=True)
+    print(json.dumps({"name": s.name, "status": s.status, "unix_time": s.unix_time, "figures": s.figures}),
+          flush=True)
 sub = session.declare_subscriber(keys.stats(sys.argv[1], "*", "*"), show)
 while True:
     time.sleep(1)
@@ -135,6 +136,7 @@ def overrides(run_id: str, run_dir: Path) -> list[str]:
         f"run.id='{run_id}'", f"run.dir='{run_dir}'", "run.total_steps=100000000",
         "learner.device='cpu'", "learner.stats_interval_s=1", "learner.max_policy_lag=100",
         "archive.enabled=false", "actors.mask_timeout_s=1.0", "detector.stats_interval_s=1",
+        "run.stall_warn_s=5",  # a loop held past this logs its stack: what a failure below shows
         f"zenoh.connect=['tcp/{ROUTER}:{PORT}']", "zenoh.lease_s=3",
     ]
     return [arg for s in settings for arg in ("--set", s)]
@@ -165,7 +167,16 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
         probe = StatsProbe(probe_proc)
 
         def dump() -> str:
-            return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(logs.glob("*.log")))
+            """Every role's stack (SIGUSR1: the harness's faulthandler), log tail and last stats."""
+            for name in ("learner", "detector", "actor0", "actor1"):
+                if procs[name].poll() is None:
+                    os.kill(procs[name].pid, signal.SIGUSR1)
+            time.sleep(1.0)  # the dumps are written in the signal handler; let the logs take them
+            with probe.lock:
+                last = {name: (item["status"], f"{time.time() - item.get('unix_time', 0):.0f} s ago")
+                        for name, item in probe.latest.items()}
+            return "\n".join([f"last stats: {last}"] + [f"--- {p.name}\n{p.read_text()[-4000:]}"
+                                                          for p in sorted(logs.glob("*.log"))])
 
         def received(i: int) -> float:
             return probe.figure("learner", f"chunks_received/actor{i}")

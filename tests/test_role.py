@@ -148,3 +148,130 @@ def test_freed_heap_pages_go_back_to_the_os():
     assert release_freed_memory()
     assert rss_mb() < before - 50, "malloc_trim gave back less than a third of the freed 150 MB"
     assert pins
+
+
+# --- stalls: a loop that stops coming round is reported, with the line it waits on ----------
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _a_backend_that_never_answers(release: threading.Event) -> None:
+    release.wait()
+
+
+def _blocked_thread() -> tuple[threading.Thread, threading.Event]:
+    release = threading.Event()
+    thread = threading.Thread(target=_a_backend_that_never_answers, args=(release,), daemon=True)
+    thread.start()
+    return thread, release
+
+
+def test_a_loop_quiet_past_the_limit_is_warned_of_with_its_stack_then_again_then_back(caplog):
+    from protocol.stall_watch import StallWatch
+
+    clock = FakeClock()
+    thread, release = _blocked_thread()
+    try:
+        watch = StallWatch("actor0's collect loop", 10.0, thread, clock=clock, log=logging.getLogger("gcrl.t"))
+        clock.now = 9.9
+        assert watch.check() is None
+        with caplog.at_level(logging.INFO, logger="gcrl.t"):
+            clock.now = 10.5
+            stall = watch.check()
+            assert stall is not None and stall.quiet_s == 10.5
+            assert "_a_backend_that_never_answers" in stall.stack and "in wait" in stall.where
+            clock.now = 15.0
+            assert watch.check() is not None  # the same stall: no second warning yet
+            clock.now = 21.0
+            assert watch.check() is not None  # ten seconds on: warned again
+            warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+            assert len(warnings) == 2 and all("_a_backend_that_never_answers" in w for w in warnings)
+            assert warnings[0].startswith("actor0's collect loop has not come round for 10 s")
+            clock.now = 22.0
+            watch.came_round()
+            clock.now = 23.0
+            assert watch.check() is None
+            assert "actor0's collect loop moves again, after 22 s" in caplog.text
+        assert watch.stalls == 1
+    finally:
+        release.set()
+
+
+def test_a_loop_that_came_round_between_two_checks_is_a_new_stall_and_zero_never_warns():
+    from protocol.stall_watch import StallWatch
+
+    clock = FakeClock()
+    watch = StallWatch("loop", 5.0, clock=clock)
+    clock.now = 6.0
+    assert watch.check() is not None
+    clock.now = 7.0
+    watch.came_round()  # it moved once, then went quiet again before the next check
+    clock.now = 13.0
+    assert watch.check() is not None and watch.stalls == 2
+    never = StallWatch("loop", 0.0, clock=clock)
+    clock.now = 1e6
+    assert never.check() is None and never.stalls == 0
+
+
+def test_a_stalled_loop_is_published_as_stalled_with_where_it_waits(loopback_config, peer_session):
+    loopback_config.run.stall_warn_s = 0.2
+    peer = peer_session(loopback_config)
+    received: list[Stats] = []
+    sub = peer.declare_subscriber(keys.stats(loopback_config.run.id, "detector", "det0"),
+                                  lambda s: received.append(Stats.decode(s.payload.to_bytes())))
+    thread, release = _blocked_thread()
+    try:
+        with RoleHarness(loopback_config, "detector", "det0") as role:
+            watch = role.watch_loop("batch loop", thread)
+            # The thread never comes round until released: the stall only grows, whatever the load.
+            assert eventually(lambda: any(s.status.startswith("stalled") for s in received), 30.0), received
+            stalled = next(s for s in received if s.status.startswith("stalled"))
+            assert "det0's batch loop: threading.py" in stalled.status and "in wait" in stalled.status
+            assert stalled.figures["loop_stalls"] == 1.0
+            release.set()
+            watch.came_round()
+            role.publish_stats("serving", {"x": 1.0})
+            assert eventually(lambda: received[-1].status == "serving")
+            assert received[-1].figures == {"x": 1.0, "loop_stalls": 1.0}
+        assert not [t for t in threading.enumerate() if t.name == "detector-stall-watch"]
+    finally:
+        release.set()
+        sub.undeclare()
+
+
+def test_sigusr1_writes_every_threads_stack_to_the_roles_log(loopback_config, tmp_path):
+    import subprocess
+    import sys
+
+    script = f"""
+import sys, threading
+from protocol.config import SystemConfig, RunConfig, ZenohConfig
+from protocol.role import RoleHarness
+config = SystemConfig(run=RunConfig(id="usr1"), zenoh=ZenohConfig(listen={loopback_config.zenoh.listen!r},
+                                                                   gossip_scouting=False))
+def waiting_in_the_main_loop():
+    print("ready", flush=True)
+    threading.Event().wait()
+with RoleHarness(config, "actor", "actor0"):
+    waiting_in_the_main_loop()
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGUSR1)
+        lines = []
+        for line in proc.stderr:  # faulthandler writes the dump at once; read until our frame
+            lines.append(line)
+            if "waiting_in_the_main_loop" in line:
+                break
+        assert lines[0].startswith("Current thread") and "waiting_in_the_main_loop" in lines[-1], lines
+        assert proc.poll() is None, "the dump does not stop the role"
+    finally:
+        proc.kill()
+        proc.wait()

@@ -1,0 +1,77 @@
+"""A role's main loop that stops coming round is reported, with where it stands.
+
+Each role's loop calls :meth:`StallWatch.came_round` once a turn. A side thread of the
+:class:`~protocol.role.RoleHarness` asks :meth:`StallWatch.check` every second; once the
+loop has been quiet for ``run.stall_warn_s`` it logs a warning with the loop thread's
+Python stack (a put held by Zenoh, a backend that never returns: the line it waits on),
+and the harness publishes the role's stats with the status ``stalled N s in ...``, so a
+live view and a stats probe see it too. The warning comes again every ``stall_warn_s``
+while the stall lasts, and an info line says when the loop moves again.
+
+A wait the role means (an actor paused for the learner, a learner's minutes-long update)
+comes round too: those loops call :meth:`came_round` while they wait.
+
+``SIGUSR1`` dumps every thread's stack of any role to its log at any time
+(:func:`faulthandler.register`), even while the loop holds the interpreter in C code.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+
+
+@dataclass
+class Stall:
+    quiet_s: float
+    where: str  # the innermost frame: "file.py:123 in function"
+    stack: str  # the whole stack of the loop's thread, outermost first
+
+
+class StallWatch:
+    """When one loop (on ``thread``) last came round, and whether that is too long ago."""
+
+    def __init__(self, loop: str, after_s: float, thread: threading.Thread | None = None,
+                 clock: Callable[[], float] = time.monotonic, log: logging.Logger | None = None) -> None:
+        self.loop, self.after_s, self.clock = loop, after_s, clock
+        self.thread = thread or threading.current_thread()
+        self.log = log or logging.getLogger("gcrl")
+        self.stalls = 0  # stalls seen so far (each counted once, however long)
+        self._last = clock()
+        self._reported_at: float | None = None  # quiet_s of the last warning in the current stall
+        self._stalled_from = 0.0  # when the loop last came round before the current stall
+
+    def came_round(self) -> None:
+        self._last = self.clock()
+
+    def check(self) -> Stall | None:
+        """The current stall (warned of now, or again every ``after_s``), or None when the loop moves."""
+        last = self._last
+        quiet = self.clock() - last
+        if self._reported_at is not None and last != self._stalled_from:  # it came round since
+            self.log.info("%s moves again, after %.0f s", self.loop, last - self._stalled_from)
+            self._reported_at = None
+        if not self.after_s or quiet < self.after_s:
+            return None
+        stall = Stall(quiet, *self._where())
+        if self._reported_at is None:
+            self.stalls += 1
+            self._stalled_from = last
+        if self._reported_at is None or quiet - self._reported_at >= self.after_s:
+            self._reported_at = quiet
+            self.log.warning("%s has not come round for %.0f s; it is in %s:\n%s", self.loop, quiet,
+                             stall.where, stall.stack)
+        return stall
+
+    def _where(self) -> tuple[str, str]:
+        frame = sys._current_frames().get(self.thread.ident or -1)
+        if frame is None:
+            return "a thread that has ended", ""
+        frames = traceback.extract_stack(frame)
+        last = frames[-1]
+        return f"{last.filename.rsplit('/', 1)[-1]}:{last.lineno} in {last.name}", "".join(frames.format())
