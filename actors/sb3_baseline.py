@@ -392,7 +392,7 @@ def train(config: Any) -> dict[str, Any]:
 
     import tomli_w
     from stable_baselines3 import PPO
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from learner.metrics import MetricsLog
@@ -416,7 +416,7 @@ def train(config: Any) -> dict[str, Any]:
         vec = SubprocVecEnv(factories, start_method="spawn")  # never fork a process that uses Zenoh
         model = PPO("MultiInputPolicy", vec, verbose=0, **hyper)
         model.policy.features_extractor.channels_last()
-        model.set_logger(configure(folder=None, format_strings=[]))
+        model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's figures reach MetricsLog; no SB3-* dir in /tmp
         metrics = MetricsLog(run_dir, tensorboard=False)
         callback = MetricsCallback(metrics, started, config.run.time_budget_s, config.run.total_steps)
         log.info("SB3 PPO: %d envs (SubprocVecEnv, spawn), n_steps %d per env, minibatch %d, %d epochs; "
