@@ -19,6 +19,7 @@ from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.learner")
 POLL_S = 0.05
+ACK_REPEAT_S = 1.0  # every actor's acks again, unchanged: a lost one must not hold an actor paused
 
 
 class ChunkInbox:
@@ -31,6 +32,14 @@ class ChunkInbox:
     through :meth:`settle`) is acknowledged whenever it moves: only then may an actor
     forget a chunk. A chunk addressed to another learner (sent before the actor noticed
     this one) is ignored and counted: the actor resends it, addressed to this learner.
+
+    Acks go out once when they change, and again every ``ACK_REPEAT_S`` for every actor
+    (the same counts: a receipt held back for the backlog stays held). They say where things
+    stand, not what happened, so a repeat is harmless; and a lost ack would otherwise stay
+    lost: acks travel on Zenoh's DROP congestion control, and a router holding a dead
+    link's traffic drops them. An actor paused on its last acks, beside a learner waiting
+    for that actor's chunks to fill its batch, was a deadlock (seen in
+    ``tests/test_multihost_netns.py`` under load).
     """
 
     def __init__(self, session: Any, run_id: str, backlog_steps: int,
@@ -50,6 +59,7 @@ class ChunkInbox:
         self.done_sent: dict[int, tuple[str, int]] = {}
         self.steps_received = 0
         self.last_arrival = time.monotonic()
+        self.acks_repeated_at = time.monotonic()
         self.version = 0  # the learner's, sent back with each ack
         self.closing = threading.Event()
         self.subscriber = subscribe(session, keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes()))
@@ -57,44 +67,45 @@ class ChunkInbox:
         self.thread.start()
 
     def _loop(self) -> None:
+        while not self.closing.is_set():
+            try:
+                self._take(self.raw.get(timeout=POLL_S))
+            except queue.Empty:
+                pass
+            self._send_acks()
+
+    def _take(self, payload: bytes) -> None:
         from protocol.codec import ProtocolError
         from protocol.messages import TrajectoryChunk
 
-        while not self.closing.is_set():
-            try:
-                payload = self.raw.get(timeout=POLL_S)
-            except queue.Empty:
-                self._send_acks()
-                continue
-            try:
-                chunk = TrajectoryChunk.decode(payload)
-                if chunk.run_id != self.run_id:
-                    raise ProtocolError(f"chunk of run {chunk.run_id!r} on run {self.run_id!r}'s key")
-                if chunk.steps == 0:
-                    raise ProtocolError("chunk has no steps")
-                self._check_shapes(chunk)
-            except ProtocolError as exc:
-                reason = "wrong_run" if "chunk of run" in str(exc) else (
-                    "empty" if "no steps" in str(exc) else
-                    "wrong_shape" if "config" in str(exc) else "malformed")
-                with self.lock:
-                    self.rejected[reason] += 1
-                total = sum(self.rejected.values())
-                if total <= 10 or total % 1000 == 0:  # a flood of garbage must not fill the disk with logs
-                    log.warning("rejected a trajectory payload (%d bytes; %d rejected so far): %s",
-                                len(payload), total, exc)
-                continue
-            if chunk.to_learner and chunk.to_learner != self.learner_id:
-                with self.lock:
-                    self.for_another_learner += 1
-                continue
+        try:
+            chunk = TrajectoryChunk.decode(payload)
+            if chunk.run_id != self.run_id:
+                raise ProtocolError(f"chunk of run {chunk.run_id!r} on run {self.run_id!r}'s key")
+            if chunk.steps == 0:
+                raise ProtocolError("chunk has no steps")
+            self._check_shapes(chunk)
+        except ProtocolError as exc:
+            reason = "wrong_run" if "chunk of run" in str(exc) else (
+                "empty" if "no steps" in str(exc) else
+                "wrong_shape" if "config" in str(exc) else "malformed")
             with self.lock:
-                self.pending.append(chunk)
-                self.pending_steps += chunk.steps
-                self.received[chunk.actor_id] += 1
-                self.steps_received += chunk.steps
-                self.last_arrival = time.monotonic()
-            self._send_acks()
+                self.rejected[reason] += 1
+            total = sum(self.rejected.values())
+            if total <= 10 or total % 1000 == 0:  # a flood of garbage must not fill the disk with logs
+                log.warning("rejected a trajectory payload (%d bytes; %d rejected so far): %s",
+                            len(payload), total, exc)
+            return
+        if chunk.to_learner and chunk.to_learner != self.learner_id:
+            with self.lock:
+                self.for_another_learner += 1
+            return
+        with self.lock:
+            self.pending.append(chunk)
+            self.pending_steps += chunk.steps
+            self.received[chunk.actor_id] += 1
+            self.steps_received += chunk.steps
+            self.last_arrival = time.monotonic()
 
     def _check_shapes(self, chunk: Any) -> None:
         from protocol.codec import ProtocolError
@@ -110,16 +121,21 @@ class ChunkInbox:
     def _send_acks(self) -> None:
         from protocol.messages import ChunkAck
 
+        now = time.monotonic()
         with self.lock:
             received = {} if self.pending_steps > self.backlog_steps else {
                 a: n for a, n in self.received.items() if n > self.acked[a]}
             self.acked.update({a: n - self.acked[a] for a, n in received.items()})
             settled = {a: mark for a, mark in self.done.items() if self.done_sent.get(a) != mark}
             self.done_sent.update(settled)
+            actors = set(received) | set(settled)
+            if now - self.acks_repeated_at >= ACK_REPEAT_S:
+                self.acks_repeated_at = now
+                actors |= {a for a, n in self.acked.items() if n} | set(self.done_sent)
             acks = [ChunkAck(actor_id=a, chunks_received=self.acked[a], policy_version=self.version,
                              learner_id=self.learner_id, sender_id=self.done.get(a, ("", -1))[0],
                              trained_through=self.done.get(a, ("", -1))[1])
-                    for a in sorted(set(received) | set(settled))]
+                    for a in sorted(actors)]
         for ack in acks:
             self.session.put(keys.chunk_acks(self.run_id, ack.actor_id), ack.encode())
 

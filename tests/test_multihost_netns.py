@@ -38,6 +38,8 @@ ROUTER = f"{SUBNET}.1"
 PORT = 7447
 HOSTS = {"router": 1, "gpu": 2, "cpu0": 3, "cpu1": 4}  # namespace -> last address byte
 GCRL = [sys.executable, "-m", "deploy.cli"]
+FLOW_FIGURES = {"chunks_sent", "chunks_acked", "chunks_unacknowledged", "chunks_held", "chunks_resent", "version",
+                "policy_version", "loop_stalls"}  # what a failure shows of each role's last stats
 CONFIG = str(ROOT / "deploy/configs/multihost/run.toml")
 
 # Prints the learner's and actors' Stats as JSON lines; runs inside the router's namespace.
@@ -173,7 +175,8 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
                     os.kill(procs[name].pid, signal.SIGUSR1)
             time.sleep(1.0)  # the dumps are written in the signal handler; let the logs take them
             with probe.lock:
-                last = {name: (item["status"], f"{time.time() - item.get('unix_time', 0):.0f} s ago")
+                last = {name: (item["status"], f"{time.time() - item.get('unix_time', 0):.0f} s ago",
+                               {k: v for k, v in item["figures"].items() if k in FLOW_FIGURES})
                         for name, item in probe.latest.items()}
             return "\n".join([f"last stats: {last}"] + [f"--- {p.name}\n{p.read_text()[-4000:]}"
                                                           for p in sorted(logs.glob("*.log"))])
