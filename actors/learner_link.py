@@ -131,8 +131,11 @@ class LearnerLink:
             self.count_bad("ack")
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
-            self._acked = max(self._acked, ack.chunks_received)
             self._learner_version = max(self._learner_version, ack.policy_version)
+            # Counts of this actor id's earlier process (we were restarted) are not ours: taken
+            # for ours, they would hide sends lost in a cut from the resend.
+            if ack.sender_id in ("", self.sender_id):
+                self._acked = max(self._acked, ack.chunks_received)
             if ack.sender_id == self.sender_id:
                 self._trained_through = max(self._trained_through, ack.trained_through)
 

@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from protocol import keys
+from protocol.role import should_log
 from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.learner")
@@ -32,6 +33,8 @@ class ChunkInbox:
     through :meth:`settle`) is acknowledged whenever it moves: only then may an actor
     forget a chunk. A chunk addressed to another learner (sent before the actor noticed
     this one) is ignored and counted: the actor resends it, addressed to this learner.
+    Both counts are of one actor process (``TrajectoryChunk.sender_id``): a restarted actor
+    starts from 0, so its predecessor's count cannot hide its own lost sends.
 
     Acks go out once when they change, and again every ``ACK_REPEAT_S`` for every actor
     (the same counts: a receipt held back for the backlog stays held). They say where things
@@ -57,6 +60,8 @@ class ChunkInbox:
         self.for_another_learner = 0
         self.done: dict[int, tuple[str, int]] = {}  # per actor: (sender_id, trained_through)
         self.done_sent: dict[int, tuple[str, int]] = {}
+        self.sender: dict[int, str] = {}  # per actor: the process whose chunks came last
+        self.new_senders = 0
         self.steps_received = 0
         self.last_arrival = time.monotonic()
         self.acks_repeated_at = time.monotonic()
@@ -101,11 +106,25 @@ class ChunkInbox:
                 self.for_another_learner += 1
             return
         with self.lock:
+            self._note_sender(chunk.actor_id, chunk.sender_id)
             self.pending.append(chunk)
             self.pending_steps += chunk.steps
             self.received[chunk.actor_id] += 1
             self.steps_received += chunk.steps
             self.last_arrival = time.monotonic()
+
+    def _note_sender(self, actor: int, sender: str) -> None:
+        """Receipt is counted per actor process: a restarted actor (a new ``sender_id``) starts
+        from 0, as its own count of sends does (under ``self.lock``)."""
+        if not sender or self.sender.get(actor) == sender:
+            return
+        if actor in self.sender:
+            self.new_senders += 1
+            if should_log(self.new_senders):  # two live processes with one actor id would flip it
+                log.info("actor %d is a new process (%s, was %s): its receipt count starts again",
+                         actor, sender, self.sender[actor])
+        self.sender[actor] = sender
+        self.received[actor] = self.acked[actor] = 0
 
     def _check_shapes(self, chunk: Any) -> None:
         from protocol.codec import ProtocolError
@@ -119,8 +138,6 @@ class ChunkInbox:
             )
 
     def _send_acks(self) -> None:
-        from protocol.messages import ChunkAck
-
         now = time.monotonic()
         with self.lock:
             received = {} if self.pending_steps > self.backlog_steps else {
@@ -132,12 +149,20 @@ class ChunkInbox:
             if now - self.acks_repeated_at >= ACK_REPEAT_S:
                 self.acks_repeated_at = now
                 actors |= {a for a, n in self.acked.items() if n} | set(self.done_sent)
-            acks = [ChunkAck(actor_id=a, chunks_received=self.acked[a], policy_version=self.version,
-                             learner_id=self.learner_id, sender_id=self.done.get(a, ("", -1))[0],
-                             trained_through=self.done.get(a, ("", -1))[1])
-                    for a in sorted(actors)]
+            acks = [self._ack(a) for a in sorted(actors)]
         for ack in acks:
             self.session.put(keys.chunk_acks(self.run_id, ack.actor_id), ack.encode())
+
+    def _ack(self, actor: int) -> Any:
+        """Where ``actor``'s current process stands (under ``self.lock``): its chunks taken in,
+        and done through which of its sequence numbers (-1 while none of this process's is)."""
+        from protocol.messages import ChunkAck
+
+        done_by, through = self.done.get(actor, ("", -1))
+        sender = self.sender.get(actor, done_by)
+        return ChunkAck(actor_id=actor, chunks_received=self.acked[actor], policy_version=self.version,
+                        learner_id=self.learner_id, sender_id=sender,
+                        trained_through=through if done_by == sender else -1)
 
     def settle(self, done: dict[int, tuple[str, int]]) -> None:
         """The trainer's marks of what is done, acknowledged by the inbox thread within POLL_S."""

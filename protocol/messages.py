@@ -226,7 +226,7 @@ class ChunkAck(Message):
     chunks_received: int
     policy_version: int
     learner_id: str = ""  # counts restart from 0 with each learner process
-    sender_id: str = ""  # the actor process trained_through is about ("" : none yet)
+    sender_id: str = ""  # the actor process both counts are about (a restarted one starts from 0; "": none yet)
     trained_through: int = -1
 
 

@@ -160,3 +160,23 @@ def test_a_cut_after_a_restart_still_resends_to_the_new_learner():
     session.token(True)
     poll(session, link)
     assert to(session, "L2") == [0, 1, 2, 2] and link.chunks_resent == 3
+
+
+def test_a_restarted_actor_takes_no_count_of_its_predecessors_and_still_resends_after_a_cut():
+    session, link = started_link()
+    # The learner's acks of this actor id's earlier process (it counted 50 of those chunks),
+    # still in flight or repeated: they are not about our sends.
+    old = ChunkAck(actor_id=0, chunks_received=50, policy_version=0, learner_id="L1", sender_id="dead-process",
+                   trained_through=49)
+    session.callbacks[keys.chunk_acks(RUN, 0)](sample(old.encode()))
+    session.token(False)  # the link is cut: the chunk sent meanwhile goes nowhere
+    link.send(chunk())
+    assert link.unacknowledged() == 1 and len(link._held) == 3
+    session.token(True)
+    poll(session, link)
+    assert to(session, "L1") == [0, 1, 2, 2] and link.chunks_resent == 1
+    # Our own process's ack counts, and forgets what is done.
+    mine = ChunkAck(actor_id=0, chunks_received=3, policy_version=0, learner_id="L1", sender_id=link.sender_id,
+                    trained_through=1)
+    session.callbacks[keys.chunk_acks(RUN, 0)](sample(mine.encode()))
+    assert link.unacknowledged() == 0 and [h.chunk.sequence for h in link._held] == [2]
