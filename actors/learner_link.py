@@ -10,6 +10,12 @@ nothing lost; the learner still has them all and trains on them, which frees the
 Only past twice that, a guard against a learner that takes in and never trains, is the
 oldest given up and counted (``chunks_written_off``: the one way a chunk is lost).
 
+``max_held`` is this actor's share of what the learner may need at once (two batches),
+so it depends on how many actors share it: the actors alive in the run (their liveliness
+tokens), not ``actors.count``, which on several hosts only says what was meant. Sized for
+eight actors while two ran, the two held less than one batch, all waiting in the learner's
+batch for more: a deadlock.
+
 A restarted learner (a new ``learner_id``) resumes from its checkpoint, so its versions
 may be older than ours and it counts our chunks from zero: its weights replace ours, the
 counts start afresh, and every chunk we still hold is resent to it, addressed to it, in
@@ -67,13 +73,17 @@ class HeldChunk:
 
 class LearnerLink:
     def __init__(self, session: Any, run_id: str, actor_id: int, name: str, policy: Any,
-                 count_bad: Callable[[str], None], check_every_s: float = 5.0, max_held: int = 64) -> None:
+                 count_bad: Callable[[str], None], check_every_s: float = 5.0, max_held: int = 64,
+                 held_for: Callable[[int], int] | None = None) -> None:
+        """``max_held`` until the actors alive are known; then ``held_for(actors alive)``."""
         import zenoh
 
         self.session, self.run_id, self.name = session, run_id, name
         self.policy, self.count_bad = policy, count_bad
         self.sender_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"  # sequence numbers start at 0 per process
-        self.max_held = max_held
+        self.configured_max_held, self.held_for = max_held, held_for
+        self.actors_alive: set[str] = set()  # Zenoh's thread keeps it
+        self._bound_logged = self._peak_max_held = max_held
         self._held: collections.deque[HeldChunk] = collections.deque()
         self._trained_through = -1  # set by Zenoh's thread; the held chunks up to it are forgotten
         self.chunks_resent = 0
@@ -106,6 +116,9 @@ class LearnerLink:
             session.liveliness().declare_subscriber(keys.liveliness(run_id, "learner", "*"),
                                                     self._on_liveliness, history=True),
         ]
+        if held_for is not None:
+            self._subs.append(session.liveliness().declare_subscriber(
+                keys.liveliness(run_id, "actor", "*"), self._on_actor_liveliness, history=True))
 
     # --- Zenoh callbacks: they only record ------------------------------------------------
     def _decode_weights(self, payload: Any) -> PolicyWeights | None:
@@ -158,7 +171,27 @@ class LearnerLink:
             self._absences += 1
         self._present = present
 
+    def _on_actor_liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.actors_alive.add(str(sample.key_expr))
+        else:
+            self.actors_alive.discard(str(sample.key_expr))
+
     # --- on the actor's thread -----------------------------------------------------------
+    @property
+    def max_held(self) -> int:
+        alive = len(self.actors_alive)
+        if self.held_for is None or not alive:
+            return self.configured_max_held
+        bound = self.held_for(alive)
+        if bound != self._bound_logged:
+            self._bound_logged = bound
+            log.info("%s holds up to %d chunks for a resend: %d actors alive share the learner's batches",
+                     self.name, bound, alive)
+        return bound
+
     def _query_latest(self, timeout_s: float) -> PolicyWeights | None:
         latest = None
         for reply in self.session.get(keys.latest_weights(self.run_id), timeout=timeout_s):
@@ -244,12 +277,16 @@ class LearnerLink:
         self.chunks_sent += 1
         self._publish(chunk)
         self._forget_done()
-        while len(self._held) > 2 * self.max_held:  # must_pause stops us at max_held; this is the guard
+        # must_pause stops us at max_held; this is the guard. Against the largest bound so far:
+        # more actors coming lower it, and what we held for fewer must not be written off.
+        self._peak_max_held = max(self._peak_max_held, self.max_held)
+        while len(self._held) > 2 * self._peak_max_held:
             lost = self._held.popleft().chunk
             self.chunks_written_off += 1
             if self.chunks_written_off <= 10 or self.chunks_written_off % 100 == 0:
                 log.warning("%s holds more than %d chunks the learner has not trained on: gave up chunk %d "
-                            "(%d so far)", self.name, 2 * self.max_held, lost.sequence, self.chunks_written_off)
+                            "(%d so far)", self.name, 2 * self._peak_max_held, lost.sequence,
+                            self.chunks_written_off)
 
     def _publish(self, chunk: TrajectoryChunk) -> None:
         chunk.to_learner = self.learner_id or ""
@@ -312,7 +349,8 @@ class LearnerLink:
             M.CHUNKS_SENT: float(self.chunks_sent), M.CHUNKS_ACKED: float(self._acked),
             M.POLICY_VERSION: float(self.version), M.LEARNER_RESTARTS: float(self.learner_restarts),
             M.CHUNKS_UNACKNOWLEDGED: float(self._sent_to_learner - self._acked),
-            M.CHUNKS_HELD: float(len(self._held)), M.CHUNKS_RESENT: float(self.chunks_resent),
+            M.CHUNKS_HELD: float(len(self._held)), M.CHUNKS_HELD_BOUND: float(self.max_held),
+            M.CHUNKS_RESENT: float(self.chunks_resent),
             M.CHUNKS_WRITTEN_OFF: float(self.chunks_written_off),
             M.WEIGHTS_CAUGHT_UP: float(self.weights_caught_up),
         }

@@ -74,11 +74,13 @@ class Actor:
         self.bad_messages = 0
         self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
         self._declare(self.session)
+        def held_for(actors: int) -> int:
+            return held_chunks_bound(config.actors.max_chunks_in_flight, config.learner.steps_per_update,
+                                     config.actors.chunk_steps, actors)
+
         self.learner = LearnerLink(self.session, config.run.id, actor_id, self.name, self.policy, self._count_bad,
                                    check_every_s=0.0 if is_eval else config.actors.weights_check_s,
-                                   max_held=held_chunks_bound(config.actors.max_chunks_in_flight,
-                                                              config.learner.steps_per_update,
-                                                              config.actors.chunk_steps, config.actors.count))
+                                   max_held=held_for(config.actors.count), held_for=None if is_eval else held_for)
         self.loop_watch = role.watch_loop("collect loop")  # waits for weights and pauses come round too
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()

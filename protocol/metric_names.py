@@ -137,6 +137,7 @@ class Actor:
     CHUNKS_ACKED = "chunks_acked"  # taken in by the current learner (flow control)
     CHUNKS_UNACKNOWLEDGED = "chunks_unacknowledged"
     CHUNKS_HELD = "chunks_held"  # sent, not yet trained on: kept for a resend
+    CHUNKS_HELD_BOUND = "chunks_held_bound"  # it pauses holding this many (its share of two batches)
     CHUNKS_RESENT = "chunks_resent"
     CHUNKS_WRITTEN_OFF = "chunks_written_off"  # given up untrained (more held than the cap): lost
     LEARNER_RESTARTS = "learner_restarts"

@@ -180,3 +180,40 @@ def test_a_restarted_actor_takes_no_count_of_its_predecessors_and_still_resends_
                     trained_through=1)
     session.callbacks[keys.chunk_acks(RUN, 0)](sample(mine.encode()))
     assert link.unacknowledged() == 0 and [h.chunk.sequence for h in link._held] == [2]
+
+
+def actor_token(name: str, present: bool = True) -> SimpleNamespace:
+    kind = zenoh.SampleKind.PUT if present else zenoh.SampleKind.DELETE
+    return SimpleNamespace(kind=kind, key_expr=keys.liveliness(RUN, "actor", name))
+
+
+def test_the_holding_bound_follows_the_actors_alive_not_the_configured_count():
+    from actors.learner_link import held_chunks_bound
+
+    def held_for(actors: int) -> int:  # 1024 steps a batch, chunks of 32
+        return held_chunks_bound(4, steps_per_update=1024, chunk_steps=32, actors=actors)
+
+    session = FakeSession()
+    configured = held_for(8)  # actors.count = 8, as a multi-host config says, while only we run
+    link = LearnerLink(session, RUN, 0, "actor0", torch.nn.Linear(1, 1), lambda what: None, check_every_s=0.0,
+                       max_held=configured, held_for=held_for)
+    alive = session.callbacks[keys.liveliness(RUN, "actor", "*")]
+    assert link.max_held == configured == 14, "nothing known yet: the configured count"
+    alive(actor_token("actor0"))
+    # Alone, we must be able to hold two batches (64 chunks) beyond flow control: 14 held
+    # less than one, and the learner would wait for more while we waited for it to train.
+    assert link.max_held == held_for(1) == 70 and 70 * 32 >= 2 * 1024
+    session.token(True)
+    session.weights("L1")
+    assert link.fetch_initial_weights(threading.Event(), lambda waited_s: None, timeout_s=10)
+    for n in range(40):
+        link.send(chunk())
+        session.ack("L1", received=n + 1)
+        assert not link.must_pause(4)
+    for i in range(1, 8):
+        alive(actor_token(f"actor{i}"))
+    assert link.max_held == configured and link.must_pause(4), "eight alive: back to the smaller share"
+    link.send(chunk())  # more than twice the new bound held: still within what we held for one
+    assert link.chunks_written_off == 0 and len(link._held) == 41
+    alive(actor_token("actor7", present=False))
+    assert link.max_held == held_for(7) and link.figures()["chunks_held_bound"] == held_for(7)
