@@ -99,6 +99,12 @@ def policy_act(f: dict) -> str:
     return "; ".join(parts) + f" (medians of {f['rounds']:.0f} alternating turns, 1 torch thread)"
 
 
+def cut_link(f: dict) -> str:
+    load = f["load"]
+    beside = "nothing beside it" if load is None else f"beside {load['rounds']} rounds of `{load['tests']}`"
+    return f"{f['passed']} of {f['of']} runs passed, {beside}"
+
+
 def slow_detector(f: dict) -> str:
     return (f"`latest` {num(f['slow_detector_latest_steps_per_s'])} steps/s,"
             f" `block` {num(f['slow_detector_block_steps_per_s'])},"
@@ -162,6 +168,9 @@ ROWS = [
      "python benchmarks/system_throughput.py --envs-per-actor 4 --skip-slow-detector --skip-ppo"
      " --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_4envs.json",
      "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
+    ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
+     "sudo python benchmarks/cut_link_under_load.py --runs 10 --json results/benchmarks/cut_link_under_load.json",
+     "results/benchmarks/cut_link_under_load.json", cut_link),
     ("faults in the soak: kills, SIGSTOP and bursts of bad messages",
      "python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md",
      "results/soak/soak.json", soak),

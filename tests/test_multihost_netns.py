@@ -29,8 +29,8 @@ pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                        reason="needs root and iproute2 to make network namespaces (ip netns)"),
     # It cuts a link for 10 s and reads its timeline by the clock: tests/check.sh runs it with
-    # nothing beside it. (Beside launched systems it failed 2 runs in 4, both actors paused on
-    # acks the router had dropped, until the learner repeated its acks: 8 in 8 passed then.)
+    # nothing beside it. (Beside launched systems it once failed 2 runs in 4, both actors paused
+    # on acks the router had dropped; the learner now repeats its acks. deploy/README.md.)
     pytest.mark.alone,
 ]
 
