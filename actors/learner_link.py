@@ -344,6 +344,14 @@ class LearnerLink:
             self._sent_to_learner = self._acked  # those sends were lost: their resends count instead
             self._resend(unacknowledged, taken_in_before=0)
 
+    def describe_flow(self, max_in_flight: int) -> str:
+        """Why ``must_pause`` holds, in words, for a log line."""
+        alive = len(self.actors_alive)
+        return (f"{self.unacknowledged()} chunks unacknowledged (flow control allows {max_in_flight}), "
+                f"{len(self._held)} held untrained (bound {self.max_held}"
+                + (f", {alive} actors alive" if alive else "") + f"); the learner's acks name version "
+                f"{self._learner_version}, ours is {self.version}")
+
     def figures(self) -> dict[str, float]:
         return {
             M.CHUNKS_SENT: float(self.chunks_sent), M.CHUNKS_ACKED: float(self._acked),

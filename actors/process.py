@@ -182,11 +182,17 @@ class Actor:
         if not reason:
             return
         start, last_report = time.monotonic(), 0.0
+        last_told = start
         log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self.learner.unacknowledged())
         while reason and not self.stop_event.is_set():
             if time.monotonic() - last_report > 2.0:
                 self.publish_stats(reason)
                 last_report = time.monotonic()
+            if self.config.run.stall_warn_s and time.monotonic() - last_told >= self.config.run.stall_warn_s:
+                # Meant (a learner's long update holds receipt back), but say what it waits on.
+                last_told = time.monotonic()
+                log.info("%s still %s after %.0f s: %s", self.name, reason, last_told - start,
+                         self.learner.describe_flow(self.config.actors.max_chunks_in_flight))
             time.sleep(0.01)
             self.loop_watch.came_round()
             self.learner.swap_weights()

@@ -217,3 +217,10 @@ def test_the_holding_bound_follows_the_actors_alive_not_the_configured_count():
     assert link.chunks_written_off == 0 and len(link._held) == 41
     alive(actor_token("actor7", present=False))
     assert link.max_held == held_for(7) and link.figures()["chunks_held_bound"] == held_for(7)
+
+
+def test_a_pause_is_explained_in_words():
+    session, link = started_link()
+    link.send(chunk())
+    assert link.describe_flow(4) == ("1 chunks unacknowledged (flow control allows 4), 3 held untrained (bound 64); "
+                                     "the learner's acks name version 0, ours is 0")
