@@ -41,6 +41,7 @@ from typing import Any
 
 from learner.exchange import POLL_S, ChunkInbox, WeightsServer
 from learner.intake import ChunkIntake, marks_from_checkpoint, marks_to_checkpoint
+from protocol import keys
 from protocol.config import SystemConfig
 from protocol.config_loading import ConfigError, add_config_arguments, config_from_args, to_dict
 from protocol.devices import cpu_flags, pick_device, slow_bfloat16
@@ -163,6 +164,9 @@ class Learner:
                                 self.action_dim, learner_id)
         self.inbox.version = self.progress.version
         self.inbox.settle(self.intake.done)
+        self.actors_alive: set[str] = set()  # to tell "none running" from "all paused" when waiting
+        self.actor_tokens = session.liveliness().declare_subscriber(
+            keys.liveliness(run_id, "actor", "*"), self._on_actor_liveliness, history=True)
         self.metrics = MetricsLog(self.config.run_dir)
         threading.Thread(target=preload_plotting, name="preload-plotting", daemon=True).start()
         self.weights.publish(self.policy, self.progress.version)
@@ -170,6 +174,12 @@ class Learner:
         self.steps_at_start = self.inbox.steps_received
         self.cycle = Cycle(steps_at_start=self.inbox.steps_received)
         log.info("learner up: run %s, device %s, version %d published", run_id, self.device, self.progress.version)
+
+    def _on_actor_liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        (self.actors_alive.add if sample.kind == zenoh.SampleKind.PUT else self.actors_alive.discard)(
+            str(sample.key_expr))
 
     # --- intake ---------------------------------------------------------------------------
     def take_in(self) -> bool:
@@ -292,7 +302,9 @@ class Learner:
         """Say so when no chunk came for ``waiting_log_s`` -> when it last said so."""
         silent_s = now - self.inbox.last_arrival
         if silent_s >= self.cfg.waiting_log_s and now - last_log >= self.cfg.waiting_log_s:
-            log.info("waiting for actors: none seen for %.0f s", silent_s)
+            alive = len(self.actors_alive)
+            log.info("waiting for actors: none seen for %.0f s (%d alive%s)", silent_s, alive,
+                     ": their stats say why they send nothing" if alive else "")
             self.status = f"waiting for actors ({silent_s:.0f} s)"
             last_log = now
         self.role.stop.wait(POLL_S)
@@ -309,6 +321,7 @@ class Learner:
         except Exception as exc:  # the session may be going down with the network
             log.warning("could not publish the final stats: %s", exc)
         log.info("learning curves: %s", self.metrics.close())
+        self.actor_tokens.undeclare()
         self.inbox.close()
         self.weights.close()
 

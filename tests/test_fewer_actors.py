@@ -4,7 +4,7 @@ On several hosts ``actors.count`` only says what was meant: each host starts its
 hand. Each actor holds the chunks the learner has not trained on yet, up to its share of
 two batches; sized by ``actors.count = 8`` while one actor ran, it held less than one batch
 and paused, while the learner waited for that batch: a deadlock. The share now follows
-the actors alive in the run.
+the actors alive in the run, and a learner waiting for chunks says how many are alive.
 """
 
 from __future__ import annotations
@@ -52,3 +52,34 @@ def test_one_actor_where_eight_are_configured_fills_the_learners_batch(tmp_path:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+
+
+def test_a_learner_waiting_for_chunks_says_how_many_actors_are_alive(tmp_path: Path) -> None:
+    """Alive but sending nothing (paused: their stats say why) is not the same as none running."""
+    from launching import wait_for
+
+    from protocol import keys
+    from protocol.config import ZenohConfig
+    from protocol.session import open_session
+
+    port, run_id = free_port(), f"waiting{free_port()}"
+    args = [str(ROOT / "deploy/configs/local.toml")]
+    for item in SETTINGS + [f"run.id='{run_id}'", f"run.dir='{tmp_path}'", "learner.waiting_log_s=0.5",
+                            f"zenoh.listen=['tcp/127.0.0.1:{port}']"]:
+        args += ["--set", item]
+    log = tmp_path / "learner.log"
+    learner = subprocess.Popen([sys.executable, "-m", "deploy.cli", "learner", *args], cwd=ROOT,
+                               env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=open(log, "w"),
+                               stderr=subprocess.STDOUT, start_new_session=True)
+    session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"], listen=[], gossip_scouting=False))
+    try:
+        wait_for(lambda: "(0 alive)" in log.read_text(), 60, "the learner to wait with no actor alive")
+        token = session.liveliness().declare_token(keys.liveliness(run_id, "actor", "actor0"))  # alive, silent
+        wait_for(lambda: "(1 alive: their stats say why they send nothing)" in log.read_text(), 60,
+                 "the learner to count the silent actor")
+        token.undeclare()
+    finally:
+        session.close()
+        os.killpg(learner.pid, signal.SIGTERM)
+        learner.wait(30)
+    assert learner.returncode == 0, log.read_text()[-3000:]
