@@ -244,7 +244,15 @@ class Launcher:
               f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'version'):.0f}  "
               f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'recent_success_rate'):.2f}  "
               f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}"
-              f"{self._mask_refusals(monitor, actors)}", flush=True)
+              f"{self._mask_refusals(monitor, actors)}{self._stalled(monitor)}", flush=True)
+
+    def _stalled(self, monitor: Any) -> str:
+        """'  STALLED actor0 (stalled 31 s in actor0's collect loop: ...)' for each role whose
+        last stats say its loop is held (protocol/stall_watch.py), or ''."""
+        with monitor.lock:
+            held = [(p.name, stats.status) for p in self.processes
+                    if (stats := monitor.stats.get((p.role, p.name))) and stats.status.startswith("stalled")]
+        return "".join(f"  STALLED {name} ({status})" for name, status in held)
 
     @staticmethod
     def _mask_refusals(monitor: Any, actors: list[Any]) -> str:

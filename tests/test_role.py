@@ -275,3 +275,18 @@ with RoleHarness(config, "actor", "actor0"):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_the_launchers_status_line_names_a_stalled_role():
+    from types import SimpleNamespace
+
+    from deploy.launch import Launcher
+
+    processes = [SimpleNamespace(role="actor", name="actor0"), SimpleNamespace(role="learner", name="learner")]
+    stats = {("actor", "actor0"): SimpleNamespace(status="stalled 31 s in actor0's collect loop: x.py:3 in put"),
+             ("learner", "learner"): SimpleNamespace(status="gathering")}
+    monitor = SimpleNamespace(lock=threading.Lock(), stats=stats)
+    line = Launcher._stalled(SimpleNamespace(processes=processes), monitor)
+    assert line == "  STALLED actor0 (stalled 31 s in actor0's collect loop: x.py:3 in put)"
+    stats[("actor", "actor0")].status = "collecting"
+    assert Launcher._stalled(SimpleNamespace(processes=processes), monitor) == ""
