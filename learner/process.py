@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if lock.moved_aside is not None:
             print(f"--fresh: moved the earlier run to {lock.moved_aside}", flush=True)
-        return main(config, resume=args.resume)
+        return main(config, resume=args.resume, end_run_at_budget=True)
     finally:
         lock.release()
 
@@ -327,34 +327,62 @@ class Learner:
 
 
 def main(config: SystemConfig, resume: bool = False, stop_event: threading.Event | None = None,
-         resume_if_present: bool = False) -> int:
+         resume_if_present: bool = False, end_run_at_budget: bool = False) -> int:
     """The learner until its budget, a stop or a signal. ``resume``: continue from the run's
     checkpoint (an error without one); ``resume_if_present``: the same when there is one (a
-    restart by the launcher, which may come before the first checkpoint)."""
+    restart by the launcher, which may come before the first checkpoint). ``end_run_at_budget``
+    (``gcrl learner`` by hand, several hosts): at its budget, tell every role of the run to
+    stop, as ``gcrl launch`` does on one host."""
     setup_logging(config.run.log_level)
     learner = Learner(config, resume=resume, resume_if_present=resume_if_present)  # ConfigError: EXIT_CONFIG
     with RoleHarness(config, "learner", "learner", stop_event=stop_event, log=log) as role:
         learner.connect(role)
         try:
-            _loop(learner, role)
+            budget = _loop(learner, role)
         finally:
             learner.close()
+        if budget and end_run_at_budget:
+            _end_run(role, budget)
     return 0
 
 
-def _loop(learner: Learner, role: RoleHarness) -> None:
-    """Take chunks in, update when a batch is full, stats and checkpoints on their timers."""
+def _end_run(role: RoleHarness, budget: str) -> None:
+    """The run is over: a stop on its control key for actors and detectors on every host.
+    Said three times (it is idempotent): one lost would leave the actors waiting for a
+    learner that will not come back."""
+    import zenoh
+
+    from protocol.messages import Control
+
+    stop = Control(command="stop", reason=f"the learner's budget is reached: {budget}").encode()
+    publisher = role.session.declare_publisher(keys.control(role.run_id),
+                                               congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        for _ in range(3):
+            publisher.put(stop)
+            time.sleep(0.2)
+    finally:
+        publisher.undeclare()
+    log.info("told every role of run %r to stop (%s)", role.run_id, budget)
+
+
+def _loop(learner: Learner, role: RoleHarness) -> str:
+    """Take chunks in, update when a batch is full, stats and checkpoints on their timers;
+    -> the budget that ended it, or "" when something else stopped it."""
     run, cfg = learner.config.run, learner.cfg
     last_checkpoint = last_stats = last_waiting_log = time.monotonic()
     watch = role.watch_loop("training loop")  # an update comes round through stats_while_busy
     while True:
         watch.came_round()
+        budgets = []
         if learner.progress.env_steps >= run.total_steps:
-            role.request_stop(f"total_steps {run.total_steps} trained")
+            budgets.append(f"total_steps {run.total_steps} trained")
         if run.time_budget_s and time.monotonic() - learner.started >= run.time_budget_s:
-            role.request_stop(f"time budget {run.time_budget_s:.0f} s spent")
+            budgets.append(f"time budget {run.time_budget_s:.0f} s spent")
+        for budget in budgets:
+            role.request_stop(budget)
         if role.stop.is_set():
-            return
+            return role.stop_reason if role.stop_reason in budgets else ""
         now = time.monotonic()
         if now - last_stats >= cfg.stats_interval_s:
             learner.publish_stats()

@@ -43,9 +43,9 @@ def test_one_actor_where_eight_are_configured_fills_the_learners_batch(tmp_path:
     try:
         learner_out = finish(learner, 240)  # it stops at its budget: one update
         assert learner.returncode == 0 and "total_steps 1024 trained" in learner_out, learner_out[-3000:]
-        os.killpg(actor.pid, signal.SIGTERM)
-        actor_out = finish(actor, 60)
-        assert actor.returncode == 0, actor_out[-3000:]
+        assert "told every role of run" in learner_out, learner_out[-3000:]
+        actor_out = finish(actor, 60)  # by hand the learner ends the run: the actor stops by itself
+        assert actor.returncode == 0 and "Traceback" not in actor_out, actor_out[-3000:]
         assert "holds up to 70 chunks for a resend: 1 actors alive" in actor_out, actor_out[-3000:]
     finally:
         for proc in (learner, actor):
