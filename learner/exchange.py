@@ -61,7 +61,8 @@ class ChunkInbox:
         self.done: dict[int, tuple[str, int]] = {}  # per actor: (sender_id, trained_through)
         self.done_sent: dict[int, tuple[str, int]] = {}
         self.sender: dict[int, str] = {}  # per actor: the process whose chunks came last
-        self.new_senders = 0
+        self.senders_seen: dict[int, set[str]] = {}
+        self.shared_ids = 0  # chunks from a replaced process of an actor id: two share the id
         self.steps_received = 0
         self.last_arrival = time.monotonic()
         self.acks_repeated_at = time.monotonic()
@@ -118,11 +119,17 @@ class ChunkInbox:
         from 0, as its own count of sends does (under ``self.lock``)."""
         if not sender or self.sender.get(actor) == sender:
             return
-        if actor in self.sender:
-            self.new_senders += 1
-            if should_log(self.new_senders):  # two live processes with one actor id would flip it
-                log.info("actor %d is a new process (%s, was %s): its receipt count starts again",
-                         actor, sender, self.sender[actor])
+        earlier = self.senders_seen.setdefault(actor, set())
+        if sender in earlier:  # back to one that was replaced: both are alive
+            self.shared_ids += 1
+            if should_log(self.shared_ids):
+                log.warning("two actor processes send as actor %d (%s and %s): give each `gcrl actor` its "
+                            "own --id; their chunks mix and their flow control is lost", actor, sender,
+                            self.sender[actor])
+        elif actor in self.sender:
+            log.info("actor %d is a new process (%s, was %s): its receipt count starts again",
+                     actor, sender, self.sender[actor])
+        earlier.add(sender)
         self.sender[actor] = sender
         self.received[actor] = self.acked[actor] = 0
 

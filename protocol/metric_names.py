@@ -56,6 +56,7 @@ class Learner:
     CHUNKS_RESENT = "chunks_resent"  # of those, resent by an actor after an earlier learner had taken them in
     CHUNKS_DUPLICATE = "chunks_duplicate"  # already trained on (or taken in) once: dropped, acknowledged as done
     CHUNKS_FOR_ANOTHER_LEARNER = "chunks_for_another_learner"  # addressed to an earlier learner: the actor resends
+    ACTOR_IDS_SHARED = "actor_ids_shared"  # chunks from a replaced process of an actor id: two run with one --id
     CHUNKS_REJECTED = "chunks_rejected"
     CHUNKS_USED = "chunks_used"
     CHUNKS_DROPPED = "chunks_dropped"  # every sample too old for max_policy_lag

@@ -103,3 +103,15 @@ def test_a_restarted_actor_is_counted_from_zero_and_told_nothing_of_its_predeces
     theirs = [a for a in wire.acks if a.sender_id == "second"]
     assert all((a.chunks_received, a.trained_through) == (1, -1) for a in theirs), theirs
     assert all(a.chunks_received <= 3 for a in wire.acks if a.sender_id == "first")
+
+
+def test_two_live_processes_sharing_an_actor_id_are_named_in_a_warning(wire, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="gcrl.learner"):
+        for sequence, sender in enumerate(["host-a", "host-b", "host-a"]):
+            wire.send(sequence, sender=sender)
+        wait_for(lambda: wire.inbox.shared_ids == 1, 30, "the id shared by two processes noticed")
+    assert "actor 0 is a new process (host-b, was host-a)" in caplog.text
+    assert "two actor processes send as actor 0 (host-a and host-b): give each `gcrl actor` its own --id" \
+        in caplog.text
