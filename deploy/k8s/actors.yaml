@@ -2,6 +2,9 @@
 # gcrl-actor-1, ...; each actor takes its --id from that ordinal (the part after the last
 # '-' of its hostname), so ids are distinct and stable across restarts.
 #   kubectl scale statefulset gcrl-actor --replicas=16
+# When the learner reaches its budget it tells every role to stop and the actors exit 0,
+# but a StatefulSet restarts them whatever they exit with: end the run with
+#   kubectl scale statefulset gcrl-actor --replicas=0
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:
