@@ -113,7 +113,8 @@ def _key_figures(role: str, f: dict[str, float]) -> str:
     if role == "actor":
         return (f"v{f.get(A.POLICY_VERSION, -1):.0f} eps {f.get(A.EPISODES, 0):.0f} "
                 f"succ {f.get(A.SUCCESS_RATE, 0):.2f} {mask_refusals(f)}"
-                f"paused {f.get(A.PAUSED_S, 0):.0f}s")
+                f"paused {f.get(A.PAUSED_S, 0):.0f}s held {f.get(A.CHUNKS_HELD, 0):.0f}/"
+                f"{f.get(A.CHUNKS_HELD_BOUND, 0):.0f}")
     if role == "learner":
         return (f"upd {f.get(L.UPDATE, 0):.0f} learn {f.get(L.LEARN_STEPS_PER_S, 0):.0f}/s "
                 f"dropped {f.get(L.CHUNKS_DROPPED, 0):.0f} rejected {f.get(L.CHUNKS_REJECTED, 0):.0f}")
