@@ -28,7 +28,6 @@ import threading
 import time
 import typing
 from collections import Counter
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -43,6 +42,7 @@ from protocol.messages import MaskReply, MaskRequest
 from protocol.metric_names import Detector as D
 from protocol.role import RoleHarness, setup_logging
 from protocol.session import declare_queryable
+from protocol.stall_watch import StallWatch
 
 log = logging.getLogger("gcrl.detector")
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)  # histogram bucket b holds sizes in [b, next b)
@@ -204,7 +204,7 @@ class DetectorService:
             threading.Thread(target=self._intake_loop, name="detector-intake", daemon=True),
             threading.Thread(target=self._batch_loop, name="detector-batches", daemon=True),
         ]
-        self.batch_came_round: Callable[[], None] = lambda: None  # the role's stall watch, once it has one
+        self.batch_watch: StallWatch | None = None  # the role's, once it has one
 
     def start(self) -> None:
         for thread in self.threads:
@@ -257,7 +257,8 @@ class DetectorService:
 
     def _batch_loop(self) -> None:
         while not self.batcher.closed:
-            self.batch_came_round()
+            if self.batch_watch is not None:
+                self.batch_watch.came_round()
             batch = self.batcher.take(timeout_s=0.25)
             now = time.monotonic()
             for pending in batch.expired:
@@ -287,6 +288,8 @@ class DetectorService:
                 self._refuse(pending.item[0], pending.item[1], "backend", f"{type(exc).__name__}: {exc}")
             return
         inference_ms = (time.monotonic() - started) * 1000
+        if self.batch_watch is not None:
+            self.batch_watch.expect(inference_ms / 1000)  # slow is not stalled
         # Encode every reply before sending any: the answers then leave together, the
         # clients' next requests arrive close together and fill the next batch.
         replies = []
@@ -367,7 +370,7 @@ def _serve(role: RoleHarness, service: DetectorService, stats_interval_s: float)
     """Answer until the role is stopped, publishing (and logging) stats every interval."""
     role.on_bad_message = lambda kind: service.stats.error(f"bad_{kind}")  # as total_errors_bad_control
     try:
-        service.batch_came_round = role.watch_loop("batch loop", service.threads[1]).came_round
+        service.batch_watch = role.watch_loop("batch loop", service.threads[1])
         service.start()
         role.declare_alive()
         log.info("detector %r serving %s with backend %s", role.name, service.key, service.backend.name)

@@ -9,7 +9,9 @@ live view and a stats probe see it too. The warning comes again every ``stall_wa
 while the stall lasts, and an info line says when the loop moves again.
 
 A wait the role means (an actor paused for the learner, a learner's minutes-long update)
-comes round too: those loops call :meth:`came_round` while they wait.
+comes round too: those loops call :meth:`came_round` while they wait. Work that is only
+slow (a detector's batch on a CPU) raises the limit to three times the longest turn seen
+(:meth:`expect`), so a backend that never returns is still told from one that is slow.
 
 ``SIGUSR1`` dumps every thread's stack of any role to its log at any time
 (:func:`faulthandler.register`), even while the loop holds the interpreter in C code.
@@ -48,6 +50,12 @@ class StallWatch:
 
     def came_round(self) -> None:
         self._last = self.clock()
+
+    def expect(self, turn_s: float) -> None:
+        """A turn took ``turn_s`` doing its work (a detector's batch on a CPU): from now on warn
+        only past three times that, if that is longer than ``after_s``."""
+        if self.after_s:
+            self.after_s = max(self.after_s, 3 * turn_s)
 
     def check(self) -> Stall | None:
         """The current stall (warned of now, or again every ``after_s``), or None when the loop moves."""

@@ -218,6 +218,23 @@ def test_a_loop_that_came_round_between_two_checks_is_a_new_stall_and_zero_never
     assert never.check() is None and never.stalls == 0
 
 
+def test_a_slow_turn_raises_the_limit_to_three_times_it_and_zero_stays_off():
+    from protocol.stall_watch import StallWatch
+
+    clock = FakeClock()
+    watch = StallWatch("det0's batch loop", 30.0, clock=clock)
+    watch.expect(5.0)  # a batch of 5 s: within the limit, which stays
+    assert watch.after_s == 30.0
+    watch.expect(40.0)  # G.DINO on a CPU: 40 s a batch is slow, not stalled
+    clock.now = 100.0
+    assert watch.after_s == 120.0 and watch.check() is None
+    clock.now = 121.0
+    assert watch.check() is not None, "a backend that never returns is still told"
+    off = StallWatch("loop", 0.0, clock=clock)
+    off.expect(40.0)
+    assert off.after_s == 0.0
+
+
 def test_a_stalled_loop_is_published_as_stalled_with_where_it_waits(loopback_config, peer_session):
     loopback_config.run.stall_warn_s = 0.2
     peer = peer_session(loopback_config)
