@@ -139,6 +139,14 @@ def soak(f: dict) -> str:
             f" window; verdict {s['verdict']}")
 
 
+def fault_report(f: dict) -> str:
+    return (f"{f['faults_survived']:.0f} of {f['faults_injected']:.0f} faults survived in {f['minutes']:.0f} minutes"
+            f" (kills of an actor, the detector and the learner, a SIGSTOP, a burst of bad messages);"
+            f" {f['chunks_lost']:.0f} chunks lost of {f['chunks_accepted']:.0f} accepted;"
+            f" {f['episodes_archived']:.0f} of {f['episodes_finished']:.0f} finished episodes archived;"
+            f" {f['bad_receptions_counted']:.0f} of {f['bad_receptions_to_count']:.0f} bad messages counted")
+
+
 ENV = "python benchmarks/env_speed.py --json results/benchmarks/env_speed.json"
 DETECTOR = "python benchmarks/detector_service.py --replica-clients 32 --json results/benchmarks/detector_service.json"
 SYSTEM = "python benchmarks/system_throughput.py --json results/benchmarks/system_throughput.json"
@@ -171,6 +179,9 @@ ROWS = [
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python benchmarks/cut_link_under_load.py --runs 10 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),
+    ("the fault report: one of each fault in a short run",
+     "python benchmarks/faults.py --minutes 4 --json results/benchmarks/faults.json",
+     "results/benchmarks/faults.json", fault_report),
     ("faults in the soak: kills, SIGSTOP and bursts of bad messages",
      "python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md",
      "results/soak/soak.json", soak),
