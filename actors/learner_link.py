@@ -50,8 +50,8 @@ from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
 from protocol.role import should_log
+from protocol.session import LiveTokens, subscribe
 from protocol.session import get as session_get
-from protocol.session import subscribe
 
 log = logging.getLogger("gcrl.actor")
 ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
@@ -82,7 +82,7 @@ class LearnerLink:
         self.policy, self.count_bad = policy, count_bad
         self.sender_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"  # sequence numbers start at 0 per process
         self.configured_max_held, self.held_for = max_held, held_for
-        self.actors_alive: set[str] = set()  # Zenoh's thread keeps it
+        self.actors_alive: Any = ()  # LiveTokens of the run's actors, when held_for is given
         self._bound_logged = self._peak_max_held = max_held
         self._held: collections.deque[HeldChunk] = collections.deque()
         self._trained_through = -1  # set by Zenoh's thread; the held chunks up to it are forgotten
@@ -117,8 +117,8 @@ class LearnerLink:
                                                     self._on_liveliness, history=True),
         ]
         if held_for is not None:
-            self._subs.append(session.liveliness().declare_subscriber(
-                keys.liveliness(run_id, "actor", "*"), self._on_actor_liveliness, history=True))
+            self.actors_alive = LiveTokens(session, keys.liveliness(run_id, "actor", "*"))
+            self._subs.append(self.actors_alive)
 
     # --- Zenoh callbacks: they only record ------------------------------------------------
     def _decode_weights(self, payload: Any) -> PolicyWeights | None:
@@ -170,14 +170,6 @@ class LearnerLink:
         elif not present and self._present is not False:
             self._absences += 1
         self._present = present
-
-    def _on_actor_liveliness(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.actors_alive.add(str(sample.key_expr))
-        else:
-            self.actors_alive.discard(str(sample.key_expr))
 
     # --- on the actor's thread -----------------------------------------------------------
     @property

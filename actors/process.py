@@ -24,6 +24,7 @@ from protocol.config import SystemConfig
 from protocol.config_loading import add_config_arguments, config_from_args
 from protocol.messages import EpisodeReport, EpisodeSummary
 from protocol.role import RoleHarness, setup_logging
+from protocol.session import LiveTokens
 
 log = logging.getLogger("gcrl.actor")
 
@@ -64,8 +65,7 @@ class Actor:
         device = pick_device(config.actors.device, "actors.device")
         self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner).to(device)
         self.policy.eval()
-        self.detectors_alive: set[str] = set()
-        self.detector_seen = False
+        self.detectors_alive: Any = ()  # LiveTokens of the detectors, when the run uses the service
         self.steps = 0
         self.episodes_done = 0
         self.paused_s = 0.0
@@ -98,18 +98,8 @@ class Actor:
         )
         self.role.declare_alive()
         if self.config.uses_detector_service:
-            self._subs.append(session.liveliness().declare_subscriber(
-                keys.liveliness(run, "detector", "*"), self._on_detector_liveliness, history=True))
-
-    def _on_detector_liveliness(self, sample: Any) -> None:
-        import zenoh
-
-        name = str(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.detectors_alive.add(name)
-            self.detector_seen = True
-        else:
-            self.detectors_alive.discard(name)
+            self.detectors_alive = LiveTokens(session, keys.liveliness(run, "detector", "*"))
+            self._subs.append(self.detectors_alive)
 
     def _count_bad(self, kind: str) -> None:
         self.bad_messages += 1
@@ -172,7 +162,7 @@ class Actor:
         if not self.is_eval and self.learner.must_pause(self.config.actors.max_chunks_in_flight):
             return "paused: learner behind"
         if (self.config.actors.on_detector_loss == "pause" and self.config.uses_detector_service
-                and self.detector_seen and not self.detectors_alive):
+                and self.detectors_alive.seen and not self.detectors_alive):
             return "paused: detector gone"
         return ""
 

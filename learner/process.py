@@ -48,6 +48,7 @@ from protocol.devices import cpu_flags, pick_device, slow_bfloat16
 from protocol.metric_names import PPO, Episodes
 from protocol.metric_names import Learner as M
 from protocol.role import RoleHarness, setup_logging
+from protocol.session import LiveTokens
 
 log = logging.getLogger("gcrl.learner")
 
@@ -164,9 +165,8 @@ class Learner:
                                 self.action_dim, learner_id)
         self.inbox.version = self.progress.version
         self.inbox.settle(self.intake.done)
-        self.actors_alive: set[str] = set()  # to tell "none running" from "all paused" when waiting
-        self.actor_tokens = session.liveliness().declare_subscriber(
-            keys.liveliness(run_id, "actor", "*"), self._on_actor_liveliness, history=True)
+        # To tell "none running" from "all paused" when waiting for chunks.
+        self.actors_alive = LiveTokens(session, keys.liveliness(run_id, "actor", "*"))
         self.metrics = MetricsLog(self.config.run_dir)
         threading.Thread(target=preload_plotting, name="preload-plotting", daemon=True).start()
         self.weights.publish(self.policy, self.progress.version)
@@ -174,12 +174,6 @@ class Learner:
         self.steps_at_start = self.inbox.steps_received
         self.cycle = Cycle(steps_at_start=self.inbox.steps_received)
         log.info("learner up: run %s, device %s, version %d published", run_id, self.device, self.progress.version)
-
-    def _on_actor_liveliness(self, sample: Any) -> None:
-        import zenoh
-
-        (self.actors_alive.add if sample.kind == zenoh.SampleKind.PUT else self.actors_alive.discard)(
-            str(sample.key_expr))
 
     # --- intake ---------------------------------------------------------------------------
     def take_in(self) -> bool:
@@ -323,7 +317,7 @@ class Learner:
         except Exception as exc:  # the session may be going down with the network
             log.warning("could not publish the final stats: %s", exc)
         log.info("learning curves: %s", self.metrics.close())
-        self.actor_tokens.undeclare()
+        self.actors_alive.undeclare()
         self.inbox.close()
         self.weights.close()
 

@@ -113,6 +113,32 @@ def subscribe(session: Any, key_expr: str, on_sample: Any) -> Any:
     return session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
 
 
+class LiveTokens:
+    """The liveliness tokens under ``key_expr`` alive now (``names``; ``len()``), and whether
+    one ever was (``seen``): kept by Zenoh's thread from a subscription with history, so the
+    tokens already declared count from the start."""
+
+    def __init__(self, session: Any, key_expr: str) -> None:
+        self.names: set[str] = set()
+        self.seen = False
+        self._subscriber = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
+
+    def _on_sample(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.names.add(str(sample.key_expr))
+            self.seen = True
+        else:
+            self.names.discard(str(sample.key_expr))
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
 def get(session: Any, key_expr: str, on_reply: Any, on_done: Any = None, **options: Any) -> None:
     """``session.get`` whose ``on_reply`` (each reply) and ``on_done`` (once, at the end) run on
     Zenoh's own threads.
