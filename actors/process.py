@@ -130,6 +130,10 @@ class Actor:
             from actors.mask_reprojection import MaskReprojection
 
             tracking = MaskReprojection(self.config.env.image_size, self.n_envs)
+        elif self.config.actors.mask_tracking == "fused":
+            from actors.mask_fusion import MaskFusion
+
+            tracking = MaskFusion(self.config.env.image_size, self.n_envs)
         cfg = self.config.actors
         return tracking, MaskTiming(self.masks, cfg.mask_sync, cfg.max_mask_age, tracking,
                                     first_frame_wait=cfg.first_frame == "wait")

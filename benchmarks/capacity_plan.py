@@ -5,7 +5,7 @@ Reads, from ``results/benchmarks/``:
 - ``learner_intake_48.json`` (``benchmarks/learner_intake.py``): the env steps/s one learner
   takes in and trains on, 48 px, as offered load grows (and ``learner_intake_224.json``,
   224 px, where it has been measured);
-- ``detector_service.json`` (``benchmarks/detector_service.py``): one detector service's
+- ``detector_service.json`` (``benchmarks/detector_batching.py``): one detector service's
   requests/s as clients grow, for its cost model (a fixed cost per call plus a cost per image);
 - ``router_throughput.json`` (``benchmarks/router_throughput.py``): one Zenoh router's
   delivered MB/s for 224 px chunks and 800 px frames, raw and JPEG;

@@ -148,7 +148,7 @@ def fault_report(f: dict) -> str:
 
 
 ENV = "python benchmarks/env_speed.py --json results/benchmarks/env_speed.json"
-DETECTOR = "python benchmarks/detector_service.py --replica-clients 32 --json results/benchmarks/detector_service.json"
+DETECTOR = "python benchmarks/detector_batching.py --replica-clients 32 --json results/benchmarks/detector_service.json"
 SYSTEM = "python benchmarks/system_throughput.py --json results/benchmarks/system_throughput.json"
 ROWS = [
     ("env steps/s, 224 camera + GT mask", ENV, "results/benchmarks/env_speed.json", env_speed),

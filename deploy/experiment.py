@@ -72,6 +72,7 @@ class EvalSpec:
     actors: int = 2
     modes: list[str] = field(default_factory=list)
     set: list[str] = field(default_factory=list)
+    label: str = ""  # ends the eval's directory name: two evaluations of one setting that differ in `set`
 
 
 @dataclass
@@ -205,6 +206,7 @@ def eval_plan(spec: Spec, run: RunSpec) -> list[tuple[Path, list[str]]]:
     for e in run.evals:
         source = trained if e.mask_source == "trained" or trained == "none" else e.mask_source
         tag = f"{e.objects}-n{e.n_objects}-{source}-{'det' if e.deterministic else 'sto'}-{e.episodes}"
+        tag += f"-{e.label}" if e.label else ""
         out = run.run_dir / "eval" / tag
         cmd = [sys.executable, "-m", "deploy.cli", "eval", str(run.run_dir), "--objects", e.objects,
                "--n-objects", str(e.n_objects), "--episodes", str(e.episodes), "--actors", str(e.actors),

@@ -241,12 +241,15 @@ class ActorsConfig(Section):
         4, "mask_sync='bounded': the oldest mask (in env steps since the frame the detector saw) an env may "
         "act on; past it the env waits for its request in flight (0 behaves like 'block').",
     )
-    mask_tracking: Literal["off", "lk", "pose"] = setting(
+    mask_tracking: Literal["off", "lk", "pose", "fused"] = setting(
         "off", "Between detector replies carry the last detected box forward onto each new camera frame: "
         "'lk' (pyramidal Lucas-Kanade optical flow on points inside the box, OpenCV) or 'pose' (the box's "
         "corners lifted onto the table plane from the camera pose its frame was taken at, the arm's forward "
         "kinematics, and projected from the current pose: actors/mask_reprojection.py); each reply re-anchors "
-        "it. A lost track gives an empty mask (counted: mask_track_lost). mask_age stays the detector's age.",
+        "it. A lost track gives an empty mask (counted: mask_track_lost). 'fused' lifts every reply the same "
+        "way but keeps one estimate per episode of where the goal lies: a box elsewhere (a distractor under "
+        "the prompt) is held as a candidate until a second reply confirms it, a miss keeps the estimate "
+        "(actors/mask_fusion.py). mask_age stays the detector's age.",
     )
     first_frame: Literal["wait", "empty"] = setting(
         "wait", "At an episode's first step wait for its mask, or act on an empty one. While an env "
@@ -288,7 +291,7 @@ class DetectorConfig(Section):
     max_batch: int = setting(16, "Most requests run in one backend call.")
     max_wait_ms: float = setting(
         20.0, "Longest wait for a batch to fill, counted from its first queued request (with gather, a batch "
-        "goes sooner, once every client env expected is in: benchmarks/detector_service.py)."
+        "goes sooner, once every client env expected is in: benchmarks/detector_batching.py)."
     )
     gather: bool = setting(
         True, "Release a batch as soon as every client env expected (one seen in either of the last two "

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # after the packages: benchmarks/detector_service.py must not shadow them
+sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import learner_intake  # noqa: E402
 from record import write_json  # noqa: E402
 

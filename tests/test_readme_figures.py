@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # after the packages: benchmarks/detector_service.py must not shadow them
+sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from readme_table import BEGIN, END, ROWS, MissingFiles, num, render, replaced, section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # after the packages: benchmarks/detector_service.py must not shadow them
+sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from soak import (  # noqa: E402
     block,
     combine_bursts,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # after the packages: benchmarks/detector_service.py must not shadow them
+sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from time_to_success import estimate_minutes, first_crossing, run_figures, value_at  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,6 +1,6 @@
 """Detector service throughput with and without batching, and what a frame costs on the wire.
 
-    .venv/bin/python benchmarks/detector_service.py [--seconds 3] [--json PATH]
+    .venv/bin/python benchmarks/detector_batching.py [--seconds 3] [--json PATH]
 
 1. Throughput. The service runs in its own (spawned) process with a backend whose cost
    is fixed - 20 ms a call plus 2 ms an image (``noisy_oracle`` with every error off) -
