@@ -29,7 +29,7 @@ the paper's), ``success_vs_steps.png`` and ``success_vs_minutes.png``, and
 ``runs/<run>/`` (config, metrics.csv, every evaluation's result.json) behind each number.
 ``tests/test_committed_reports.py`` rebuilds the README from those files.
 
-    python benchmarks/gdino_row.py --steps 200000 --seeds 0 1 2 --out results/gdino_row
+    python benchmarks/gdino_row.py --steps 250000 --seeds 0 1 2 --out results/gdino_row
     python benchmarks/gdino_row.py ... --report-only     # the report again, from the work dir
     python benchmarks/gdino_row.py --rebuild results/gdino_row   # the report from its committed raw files
 """
@@ -65,7 +65,7 @@ BASE_CONFIG = ROOT / "deploy/configs/cpu_learn.toml"
 ERROR_MODEL = ROOT / "deploy/configs/gdino_errors.toml"
 G_DINO_MS = 120.0  # G.DINO-T unbatched on a GPU: about 8 images/s (deploy/configs/slow_detector.toml names the source)
 COMMON = ["env.n_objects=3", "archive.enabled=false", "learner.checkpoint_interval_s=60"]
-CHECKPOINTS = (50_000, 100_000, 150_000, 200_000)  # env steps at which every arm's training success is compared
+CHECKPOINTS = (50_000, 100_000, 150_000, 200_000, 250_000)  # env steps at which every arm's training success is compared
 EVAL_SETTINGS = (("train", 3), ("ood", 1), ("ood", 2), ("ood", 3))
 EVAL_WAYS = ("gt", "raw", "fused")  # ground truth; the calibrated detector as it comes; the same fused
 PAPER = {  # the paper's success rates (any pad on the goal), in distribution with 3 objects; out with 1 / 2 / 3
@@ -158,7 +158,8 @@ def run_entry(run_dir: Path, stack: str, episodes: int) -> dict[str, Any] | None
         "steps_per_s": last["env_steps"] / last["wall_s"] if last["wall_s"] > 0 else math.nan,
         "steps_to_half": crossing["env_steps"] if crossing else None,
         "minutes_to_half": crossing["wall_s"] / 60 if crossing else None,
-        "success_at": {str(s): value_at(rows, "env_steps", s) for s in CHECKPOINTS},
+        "success_at": {str(s): value_at(rows, "env_steps", s) if last["env_steps"] >= s else math.nan
+                       for s in CHECKPOINTS},
         "final_success": value_at(rows, "env_steps", last["env_steps"]),
         "final_touched": value_at(rows, "env_steps", last["env_steps"], "recent_touched_rate"),
         "policy_lag_mean": float(np.mean(lags)) if lags else math.nan,
@@ -317,7 +318,7 @@ def write_report(raw: Path, meta: dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    parser.add_argument("--steps", type=int, default=200_000, help="env steps per gcrl run (default 200000)")
+    parser.add_argument("--steps", type=int, default=250_000, help="env steps per gcrl run (default 250000)")
     parser.add_argument("--sb3-minutes", type=float, default=5.0, help="wall-clock minutes per SB3 run (default 5)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--arms", nargs="+", default=None, help=f"arms to run (default all: {', '.join(arms())})")
