@@ -64,13 +64,19 @@ def figures_of(result: dict) -> dict[str, Any]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", help="run directory of a policy trained with ground-truth masks")
+    parser.add_argument("run", nargs="?", help="run directory of a policy trained with ground-truth masks")
     parser.add_argument("--episodes", type=int, default=60)
     parser.add_argument("--model", action="append", default=[], metavar="NAME=TOML",
                         help=f"an error model: a config file's [detector] table (default: calibrated={CALIBRATED})")
     parser.add_argument("--out", default="results/detector_error_model")
     parser.add_argument("--skip-ground-truth", action="store_true", help="evaluate the error models only")
+    parser.add_argument("--rebuild", metavar="DIR", help="rebuild DIR's README from its report.json's settings and "
+                        "its evals/*/*/result.json alone; evaluate nothing")
     args = parser.parse_args()
+    if args.rebuild:
+        return rebuild(Path(args.rebuild))
+    if not args.run:
+        parser.error("give the RUN directory to evaluate, or --rebuild DIR")
     models = dict(item.split("=", 1) for item in args.model) or {"calibrated": str(CALIBRATED)}
     out = Path(args.out)
     arms: dict[str, tuple[str, list[str]]] = {} if args.skip_ground_truth else {"ground_truth": ("gt", [])}
@@ -91,6 +97,20 @@ def main() -> int:
                "models": {n: arms[n][1] for n in models}, "paper_train_gt_eval_gdino": PAPER, "table": table}
     write_json(out / "report.json", "detector_error_model", figures)
     (out / "README.md").write_text(readme(figures, args.run))
+    print((out / "README.md").read_text())
+    return 0
+
+
+def rebuild(out: Path) -> int:
+    """The table again from the committed evaluation results (every figure recomputed from them)."""
+    report = json.loads((out / "report.json").read_text())
+    figures = report["figures"]
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for arm in figures["table"]:
+        for objects, n in SETTINGS:
+            result = out / "evals" / arm / f"{objects}-n{n}" / "result.json"
+            table.setdefault(arm, {})[f"{objects}-n{n}"] = figures_of(json.loads(result.read_text()))
+    (out / "README.md").write_text(readme({**figures, "table": table}, figures["run"]))
     print((out / "README.md").read_text())
     return 0
 

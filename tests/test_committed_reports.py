@@ -1,0 +1,111 @@
+"""Every committed report under results/ is rebuilt from its committed raw files, and its tables match.
+
+A report's numbers are only as good as the files behind them: each test here copies a
+report's raw files (metrics.csv, evaluation result.json, the report's own settings) to a
+scratch directory, runs the script that made the report in its rebuild mode, and checks
+that every table row comes out as committed. (The CPU grid and goal-image reports have
+their own tests: tests/test_eval_report.py.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocol.metrics_csv import read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+
+
+def table_rows(readme: Path) -> list[str]:
+    return [line for line in readme.read_text().splitlines() if line.startswith("|")]
+
+
+def run_script(*args: str) -> None:
+    env = {**os.environ, "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
+    done = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+
+
+def harness_args(report: dict) -> list[str]:
+    """The committed command's table, budget, seeds and arms (the report says how it was made)."""
+    words = shlex.split(report["command"])[1:]
+    keep, i = [], 0
+    while i < len(words):
+        if words[i] in ("--out", "--work-dir"):
+            i += 2
+            continue
+        if words[i] != "--report-only":
+            keep.append(words[i])
+        i += 1
+    return keep
+
+
+@pytest.mark.parametrize("name", ["time_to_success", "staleness"])
+def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
+    committed = RESULTS / name
+    report = json.loads((committed / "report.json").read_text())
+    shutil.copytree(committed / "runs", tmp_path / "runs")
+    run_script("benchmarks/time_to_success.py", *harness_args(report), "--work-dir", str(tmp_path / "runs"),
+               "--out", str(tmp_path / "out"), "--report-only")
+    assert table_rows(tmp_path / "out" / "README.md") == table_rows(committed / "README.md")
+
+
+@pytest.mark.parametrize("name", ["detector_error_model", "detector_error_model/held_out"])
+def test_detector_error_model_tables_rebuild_from_their_evaluations(tmp_path: Path, name: str) -> None:
+    committed = RESULTS / name
+    if not (committed / "report.json").is_file():
+        pytest.skip(f"{name} is not committed")
+    out = tmp_path / "out"
+    shutil.copytree(committed, out)
+    (out / "README.md").unlink()
+    run_script("benchmarks/detector_error_model.py", "--rebuild", str(out))
+    assert table_rows(out / "README.md") == table_rows(committed / "README.md")
+
+
+def test_gdino_row_rebuilds_from_its_runs(tmp_path: Path) -> None:
+    committed = RESULTS / "gdino_row"
+    if not (committed / "report.json").is_file():
+        pytest.skip("results/gdino_row is not committed")
+    out = tmp_path / "out"
+    shutil.copytree(committed, out)
+    for made in ("README.md", "success_vs_steps.png", "success_vs_minutes.png"):
+        (out / made).unlink()
+    run_script("benchmarks/gdino_row.py", "--rebuild", str(out))
+    assert table_rows(out / "README.md") == table_rows(committed / "README.md")
+    assert (out / "success_vs_steps.png").is_file() and (out / "success_vs_minutes.png").is_file()
+
+
+def test_joint_velocity_table_holds_what_its_runs_say() -> None:
+    # A hand-written table: each of its figures recomputed from the run's metrics.csv and evaluations.
+    committed = RESULTS / "joint_velocity"
+    rows = {row.split("|")[1]: row for row in table_rows(committed / "README.md")}
+    for run, key in (("touch_reward_0.1", "`touch_reward = 0.1`"), ("touch_reward_1", "`touch_reward = 1`")):
+        row = next(text for label, text in rows.items() if label.strip().startswith(key))
+        metrics = read_metrics(committed / run / "metrics.csv")
+        steps = metrics[-1]["env_steps"]
+        assert f"{steps / 1000:.0f}k" in row
+        first_half = next(r for r in metrics if r["recent_success_rate"] >= 0.5)
+        assert f"{first_half['env_steps'] / 1000:.0f}k ({first_half['wall_s']:.0f} s)" in row
+        assert f"{metrics[-1]['recent_success_rate']:.2f}" in row
+        evals = {}
+        for result in (committed / run / "eval").glob("*/result.json"):
+            data = json.loads(result.read_text())
+            evals[data["objects"]] = (data["success"]["rate"], data["touched"]["rate"])
+        cells = re.findall(r"\*{0,2}(\d\.\d\d)\*{0,2} / (\d\.\d\d)", row)
+        assert [(float(a), float(b)) for a, b in cells] == [
+            (round(evals[o][0], 2), round(evals[o][1], 2)) for o in ("train", "ood")]
+
+
+def test_the_cpu_grid_count_of_evaluations_is_what_its_runs_hold() -> None:
+    held = len(list((RESULTS / "cpu_grid" / "runs").glob("*/eval/*/result.json")))
+    assert f"12 runs, {held} evaluations" in (RESULTS / "README.md").read_text()
