@@ -5,7 +5,11 @@
 #   bash deploy/setup.sh gpu    a CUDA build of torch and the detector extra (transformers),
 #                               for a GPU box with an NVIDIA driver
 # The CPU build of torch is installed first and pinned: a bare torch requirement would
-# otherwise pull a multi-GB CUDA build on a machine without a GPU.
+# otherwise pull a multi-GB CUDA build on a machine without a GPU. Where pip's own
+# configuration would give that CUDA build, the CPU build comes from PyTorch's CPU wheel
+# index (deploy/torch_choice.py decides; GCRL_TORCH_CPU_INDEX names a mirror of it).
+# Afterwards deploy/gl_check.py makes a MuJoCo EGL context and names the system packages
+# (apt-get line) if it cannot.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extra="${1:-}"
@@ -36,7 +40,20 @@ if [ "$extra" = "gpu" ]; then
     .venv/bin/python -m pip install -q -e ".[detector]"
     .venv/bin/python -c "import torch; print('CUDA available:', torch.cuda.is_available(), '| devices:', torch.cuda.device_count())"
 elif ! .venv/bin/python -c "import torch" 2>/dev/null; then
-    .venv/bin/python -m pip install -q "torch==2.13.0" || .venv/bin/python -m pip install -q "torch>=2.2"
+    # What pip would install decides (deploy/torch_choice.py reads its dry-run report): a
+    # configuration that gives the CPU build (a local wheel directory, a mirror) is used as
+    # it is; one that gives the CUDA build (a stock machine's) gets PyTorch's CPU wheel index.
+    read -r choice requirement cpu_index < <(.venv/bin/python deploy/torch_choice.py "torch==2.13.0" "torch>=2.2")
+    if [ "$choice" = "default" ]; then
+        .venv/bin/python -m pip install -q "$requirement"
+    elif .venv/bin/python -m pip install -q --index-url "$cpu_index" "$requirement"; then
+        echo "torch: installed $requirement from $cpu_index"
+    else
+        echo "deploy/setup.sh: WARNING: PyTorch's CPU wheel index ($cpu_index) could not be used (see pip's" >&2
+        echo "  message above); installing torch from pip's own index instead, a CUDA build of several GB." >&2
+        echo "  To avoid it, set GCRL_TORCH_CPU_INDEX to a reachable mirror of that index and run setup again." >&2
+        .venv/bin/python -m pip install -q "$requirement" || .venv/bin/python -m pip install -q "torch>=2.2"
+    fi
 fi
 if [ "$extra" = "dev" ]; then
     .venv/bin/python -m pip install -q -e ".[dev]"
@@ -44,3 +61,7 @@ elif [ -z "$extra" ]; then
     .venv/bin/python -m pip install -q -e .
 fi
 echo "gcrl installed in .venv ($(.venv/bin/python -c 'import torch; print("torch", torch.__version__)'))"
+# The env renders through EGL; its system libraries do not come from pip (deploy/gl_check.py:
+# libegl1 libegl-mesa0 libgl1 libopengl0 libgl1-mesa-dri on Debian/Ubuntu). Said, not fatal:
+# the Python side is installed either way.
+.venv/bin/python -m deploy.gl_check || echo "deploy/setup.sh: gcrl is installed, but its env cannot render until the libraries above are installed" >&2
