@@ -101,7 +101,7 @@ class EnvConfig(Section):
     objects: str | list[str] = setting(
         "train", "Object set the goal and distractors are drawn from: 'train', 'ood', 'all' or a list of names."
     )
-    n_objects: int = setting(5, "Objects on the table each episode (1 to 5); the goal is always one of them.")
+    n_objects: int = setting(5, "Objects on the table each episode (1 to 5); the goal is always one of them.", ge=1, le=5)
     goal_mode: GoalMode = setting("mask", "How the goal is given to the policy: 'onehot', 'image' or 'mask'.")
     goal_image_framing: GoalImageFraming = setting(
         "table", "goal_mode 'image': 'table' (the object alone on the table, about half the picture) or 'object' "
@@ -115,8 +115,8 @@ class EnvConfig(Section):
     mask_style: MaskStyle = setting(
         "bbox", "GT mask shape: 'bbox' (projected bounding box, the paper) or 'paper_code' (the original code's square)."
     )
-    image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.")
-    detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.")
+    image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.", ge=1)
+    detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.", ge=1)
     detector_frame: bool = setting(False, "Render the detector-resolution frame into info['detector_frame'] every step.")
     camera: bool = setting(
         True, "Render the wrist camera into obs['rgb'] each step; False leaves it black (state-only experts, physics benchmarks)."
@@ -125,11 +125,11 @@ class EnvConfig(Section):
         "joint_velocity", "'joint_velocity' (the paper: 7 joint velocity targets) or 'ee_delta' (xyz + gripper, IK)."
     )
     ee_step_m: float = setting(
-        0.02, "ee_delta control: pinch-point displacement (m) per step at full action (|a| = 1)."
+        0.02, "ee_delta control: pinch-point displacement (m) per step at full action (|a| = 1).", gt=0
     )
-    control_period_s: float = setting(0.024, "Seconds of simulated time per env step.")
-    substeps: int = setting(12, "Physics steps per env step (timestep = control_period_s / substeps).")
-    max_steps: int = setting(250, "Steps before an episode is truncated.")
+    control_period_s: float = setting(0.024, "Seconds of simulated time per env step.", gt=0)
+    substeps: int = setting(12, "Physics steps per env step (timestep = control_period_s / substeps).", ge=1)
+    max_steps: int = setting(250, "Steps before an episode is truncated.", ge=1)
     touch_reward: float = setting(
         1.0, "Reward per step while a pad touches the goal (the original code's '+1', read as a touch bonus). "
         "A grasp ends the episode, so at gamma 0.99 a policy that keeps touching for 1 a step gains more than "
@@ -137,26 +137,19 @@ class EnvConfig(Section):
     )
     proprio_time: bool = setting(True, "Append the episode time (fraction of max_steps) to proprioception.")
     prompts: dict[str, str] = setting({}, "Prompt per object name, overriding the default (the name, spaces for '_').")
-    layout_offset_m: float = setting(0.10, "Half-range of the random common xy offset of the object slots (m).")
+    layout_offset_m: float = setting(0.10, "Half-range of the random common xy offset of the object slots (m).", ge=0)
     robot_assets_dir: str = setting(
         "", "Directory holding MuJoCo Menagerie's universal_robots_ur10e and robotiq_2f85; empty uses the built-in model."
     )
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        names = resolve_objects(self.objects)
-        if not 1 <= self.n_objects <= 5:
-            raise ConfigError(f"n_objects = {self.n_objects} must be between 1 and 5")
+        names = resolve_objects(self.objects)  # the ranges of single values: declared on the fields
         if self.n_objects > len(names):
             raise ConfigError(
                 f"n_objects = {self.n_objects} but the object set has only {len(names)} objects "
                 f"({', '.join(names)}); lower n_objects or widen objects"
             )
-        for key in ("image_size", "detector_size", "substeps", "max_steps"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key} = {getattr(self, key)} must be a positive integer")
-        if self.control_period_s <= 0:
-            raise ConfigError(f"control_period_s = {self.control_period_s} must be positive")
         unknown = [k for k in self.prompts if k not in DEFAULT_PROMPTS]
         if unknown:
             raise ConfigError(f"prompts name unknown objects {unknown}; valid: {', '.join(ALL_OBJECTS)}")
@@ -176,14 +169,14 @@ class ZenohConfig(Section):
     )
     multicast_scouting: bool = setting(False, "Discover peers by UDP multicast (off: never reaches other machines).")
     gossip_scouting: bool = setting(True, "Learn about peers from the ones already connected (stays on known links).")
-    hub_port: int = setting(0, "Port of the launcher's loopback hub; 0 picks a free one at launch.")
-    lease_s: float = setting(10.0, "Seconds after which a silent peer is declared gone.")
+    hub_port: int = setting(0, "Port of the launcher's loopback hub; 0 picks a free one at launch.", ge=0, le=65535)
+    lease_s: float = setting(10.0, "Seconds after which a silent peer is declared gone.", gt=0)
     shared_memory: bool = setting(
         False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
         "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "
         "that read from it (Zenoh 1.10; benchmarks/soak.py saw actors grow 18 MB at every learner restart).",
     )
-    shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).")
+    shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).", ge=0)
     user: str = setting("", "User name for Zenoh user/password authentication (empty: no auth).")
     password: str = setting("", "Password for Zenoh user/password authentication.")
     tls_root_ca: str = setting("", "Root CA certificate file for TLS endpoints (tls/host:port).")
@@ -206,16 +199,16 @@ class RunConfig(Section):
 
     id: str = setting("local", "Run id: prefixes every Zenoh key, so two runs on one network never hear each other.")
     dir: str = setting("", "Run directory; empty means runs/<id>.")
-    seed: int = setting(0, "Base seed; each env's seed derives from it, its actor id and env index.")
-    total_steps: int = setting(200_000, "Stop after this many environment steps have been trained on.")
+    seed: int = setting(0, "Base seed; each env's seed derives from it, its actor id and env index.", ge=0)
+    total_steps: int = setting(200_000, "Stop after this many environment steps have been trained on.", ge=1)
     time_budget_s: float = setting(
         0.0, "Stop after this many seconds of wall-clock time, counted over the run's launches "
-        "(a resumed run goes on with what is left; 0: no limit)."
+        "(a resumed run goes on with what is left; 0: no limit).", ge=0
     )
     log_level: str = setting("INFO", "Logging level of every process.")
     stall_warn_s: float = setting(
         30.0, "A role's loop that has not come round for this long logs its stack and reports "
-        "'stalled' in its stats (again every as long while it lasts); 0: never."
+        "'stalled' in its stats (again every as long while it lasts); 0: never.", ge=0
     )
 
 
@@ -223,14 +216,14 @@ class RunConfig(Section):
 class ActorsConfig(Section):
     """Simulation actors."""
 
-    count: int = setting(2, "Actor processes to launch.")
-    envs_per_actor: int = setting(1, "Environments each actor process steps in turn.")
+    count: int = setting(2, "Actor processes to launch.", ge=1)
+    envs_per_actor: int = setting(1, "Environments each actor process steps in turn.", ge=1)
     device: str = setting(
         "cpu", "Where each actor runs its policy's forward: 'cpu' (one torch thread), 'cuda' / 'cuda:N', or "
         "'auto' (CUDA when present). At 224 px the paper's network is most of an actor's CPU (docs/scaling.md); "
         "on a GPU every actor holds a CUDA context of its own.",
     )
-    chunk_steps: int = setting(128, "Steps per env in each trajectory chunk sent to the learner.")
+    chunk_steps: int = setting(128, "Steps per env in each trajectory chunk sent to the learner.", ge=1)
     mask_sync: Literal["latest", "block", "bounded", "gt_local"] = setting(
         "latest",
         "'latest': act on the newest mask (async); 'block': wait for this frame's mask (all of an actor's "
@@ -239,7 +232,7 @@ class ActorsConfig(Section):
     )
     max_mask_age: int = setting(
         4, "mask_sync='bounded': the oldest mask (in env steps since the frame the detector saw) an env may "
-        "act on; past it the env waits for its request in flight (0 behaves like 'block').",
+        "act on; past it the env waits for its request in flight (0 behaves like 'block').", ge=0,
     )
     mask_tracking: Literal["off", "lk", "pose", "fused"] = setting(
         "off", "Between detector replies carry the last detected box forward onto each new camera frame: "
@@ -255,17 +248,17 @@ class ActorsConfig(Section):
         "wait", "At an episode's first step wait for its mask, or act on an empty one. While an env "
         "waits, the actor's other envs go on acting; the actor itself waits only when all of them do."
     )
-    mask_timeout_s: float = setting(2.0, "Seconds to wait for a detector reply before going on with the last mask.")
+    mask_timeout_s: float = setting(2.0, "Seconds to wait for a detector reply before going on with the last mask.", gt=0)
     max_chunks_in_flight: int = setting(
-        4, "Chunks an actor may send beyond what the learner acknowledged before it pauses."
+        4, "Chunks an actor may send beyond what the learner acknowledged before it pauses.", ge=1
     )
     weights_poll: bool = setting(True, "Swap in newly published policy weights between steps (never waits).")
     weights_check_s: float = setting(
         5.0, "Seconds between an actor's asks for weights newer than its own (it also asks a second after "
-        "an ack names a version it lacks): recovers a version its link dropped or missed. 0: never ask.",
+        "an ack names a version it lacks): recovers a version its link dropped or missed. 0: never ask.", ge=0,
     )
     deterministic: bool = setting(False, "Act with the policy mean instead of sampling.")
-    restart_limit: int = setting(3, "Times the launcher restarts a crashed (or hung) process before giving up on it.")
+    restart_limit: int = setting(3, "Times the launcher restarts a crashed (or hung) process before giving up on it.", ge=0, le=999)
     on_detector_loss: Literal["continue", "pause"] = setting(
         "continue", "When no detector service is alive: go on with the last mask (counted) or pause until one is back."
     )
@@ -286,20 +279,20 @@ class DetectorConfig(Section):
     replicas: int = setting(
         1, "Detector services gcrl launch starts for the run, each its own process (one per GPU, say; a "
         "multi-host run starts them by hand, each with its own --name): actors spread their requests over the "
-        "live ones, and drop one that dies within zenoh.lease_s."
+        "live ones, and drop one that dies within zenoh.lease_s.", ge=1
     )
-    max_batch: int = setting(16, "Most requests run in one backend call.")
+    max_batch: int = setting(16, "Most requests run in one backend call.", ge=1)
     max_wait_ms: float = setting(
         20.0, "Longest wait for a batch to fill, counted from its first queued request (with gather, a batch "
-        "goes sooner, once every client env expected is in: benchmarks/detector_batching.py)."
+        "goes sooner, once every client env expected is in: benchmarks/detector_batching.py).", ge=0
     )
     gather: bool = setting(
         True, "Release a batch as soon as every client env expected (one seen in either of the last two "
         "batches) has a request queued, not only at max_wait_ms: a long max_wait_ms then gathers every actor's "
         "next requests into one backend call, and costs nothing once all are in."
     )
-    queue_size: int = setting(256, "Requests held waiting; beyond this new ones are refused with 'overloaded'.")
-    deadline_ms: float = setting(5000.0, "Requests queued longer than this are answered with an error, not run.")
+    queue_size: int = setting(256, "Requests held waiting; beyond this new ones are refused with 'overloaded'.", ge=1)
+    deadline_ms: float = setting(5000.0, "Requests queued longer than this are answered with an error, not run.", gt=0)
     frame_encoding: Literal["raw", "png", "jpeg"] = setting(
         "raw",
         "How actors encode detector frames: 'raw' is cheapest on one host (3 ms vs 15 ms jpeg for 800x800); "
@@ -309,43 +302,43 @@ class DetectorConfig(Section):
         "", "Local directory of the transformers model (grounding_dino / owlvit), as written by save_pretrained; "
         "never downloaded. Empty: the environment variable GCRL_DETECTOR_MODEL_DIR."
     )
-    box_threshold: float = setting(0.55, "Minimum box score.")
-    text_threshold: float = setting(0.25, "Minimum text-token score (GroundingDINO).")
+    box_threshold: float = setting(0.55, "Minimum box score (above 1: no box passes).", ge=0)
+    text_threshold: float = setting(0.25, "Minimum text-token score (GroundingDINO).", ge=0, le=1)
     box_select: Literal["top", "all"] = setting("top", "Draw the top-scoring box or every box above threshold.")
     max_box_area_frac: float = setting(
         0.8, "Reject boxes covering more than this fraction of the frame (often the gripper's own fingers). "
-        "From the paper's follow-up work, not the paper: 1.0 turns it off (paper.toml)."
+        "From the paper's follow-up work, not the paper: 1.0 turns it off (paper.toml); 0 rejects every box.", ge=0, le=1
     )
     device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
     half_precision: bool = setting(True, "Use float16 on CUDA.")
-    miss_prob: float = setting(0.05, "noisy_oracle: chance a visible goal is not detected.")
+    miss_prob: float = setting(0.05, "noisy_oracle: chance a visible goal is not detected.", ge=0, le=1)
     confusion_prob_per_distractor: float = setting(
-        0.05, "noisy_oracle: chance, per visible distractor, that a distractor's box is returned instead."
+        0.05, "noisy_oracle: chance, per visible distractor, that a distractor's box is returned instead.", ge=0, le=1
     )
     edge_miss_prob: float = setting(
         0.0, "noisy_oracle: chance a goal whose box touches the frame's edge (a partial view) is not detected; "
-        "replaces miss_prob where larger. G.DINO finds cut-off objects less often."
+        "replaces miss_prob where larger. G.DINO finds cut-off objects less often.", ge=0, le=1
     )
     similar_confusion_prob: float = setting(
         0.0, "noisy_oracle: extra confusion chance per visible distractor of a size similar to the goal's "
-        "(box areas within a factor 2), added to confusion_prob_per_distractor's."
+        "(box areas within a factor 2), added to confusion_prob_per_distractor's.", ge=0, le=1
     )
     finger_box_prob: float = setting(
         0.0, "noisy_oracle: chance the box lands on the gripper's own fingers (the lower 90% of the frame, "
-        "as in a wrist camera that sees them); max_box_area_frac drops it when below 0.9."
+        "as in a wrist camera that sees them); max_box_area_frac drops it when below 0.9.", ge=0, le=1
     )
-    jitter_frac: float = setting(0.05, "noisy_oracle: box corner noise, as a fraction of the box size (std).")
-    latency_ms: float = setting(0.0, "noisy_oracle: added latency per backend call (ms).")
-    latency_per_image_ms: float = setting(0.0, "noisy_oracle: added latency per image in a call (ms).")
-    seed: int = setting(0, "noisy_oracle: seed of its error model.")
+    jitter_frac: float = setting(0.05, "noisy_oracle: box corner noise, as a fraction of the box size (std).", ge=0)
+    latency_ms: float = setting(0.0, "noisy_oracle: added latency per backend call (ms).", ge=0)
+    latency_per_image_ms: float = setting(0.0, "noisy_oracle: added latency per image in a call (ms).", ge=0)
+    seed: int = setting(0, "noisy_oracle: seed of its error model.", ge=0)
     refuse_kind: Literal["bad_request", "deadline", "overloaded", "backend", "shutdown", "never_answer"] = setting(
         "backend", "refusing: how a refused batch is answered: with that service error kind, or 'never_answer' "
         "(the batch is held until the service stops; actors see timeouts).",
     )
     refuse_prob: float = setting(
-        1.0, "refusing: chance that a batch is refused (seeded by detector.seed); the others get the oracle's boxes.",
+        1.0, "refusing: chance that a batch is refused (seeded by detector.seed); the others get the oracle's boxes.", ge=0, le=1,
     )
-    stats_interval_s: float = setting(2.0, "Seconds between published stats.")
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
 
 
 @dataclass
@@ -353,27 +346,27 @@ class LearnerConfig(Section):
     """The PPO learner."""
 
     device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
-    steps_per_update: int = setting(2048, "Environment steps gathered per PPO update (all actors together).")
-    minibatch_size: int = setting(64, "Samples per gradient step.")
-    epochs: int = setting(10, "Passes over each batch.")
-    learning_rate: float = setting(3e-4, "Initial learning rate.")
+    steps_per_update: int = setting(2048, "Environment steps gathered per PPO update (all actors together).", ge=1)
+    minibatch_size: int = setting(64, "Samples per gradient step.", ge=1)
+    epochs: int = setting(10, "Passes over each batch (0: no gradient step, as benchmarks measure the rest).", ge=0)
+    learning_rate: float = setting(3e-4, "Initial learning rate.", gt=0)
     lr_schedule: Literal["linear", "constant"] = setting("linear", "Learning-rate schedule over total_steps.")
-    clip_range: float = setting(0.1, "Initial PPO clip range.")
+    clip_range: float = setting(0.1, "Initial PPO clip range.", gt=0)
     clip_schedule: Literal["linear", "constant"] = setting("linear", "Clip-range schedule over total_steps.")
-    gamma: float = setting(0.99, "Discount factor.")
-    gae_lambda: float = setting(0.95, "GAE lambda.")
+    gamma: float = setting(0.99, "Discount factor.", ge=0, le=1)
+    gae_lambda: float = setting(0.95, "GAE lambda.", ge=0, le=1)
     reward_scale: float = setting(
         1.0, "Rewards are multiplied by this before GAE. Returns of -20 and more (the paper's reward over "
         "long episodes) make the value loss swamp the policy's gradient under grad-norm clipping and "
-        "saturate the value head; 0.1 keeps them near 1.",
+        "saturate the value head; 0.1 keeps them near 1.", gt=0,
     )
-    entropy_coef: float = setting(0.01, "Entropy bonus.")
-    value_coef: float = setting(0.5, "Value-loss weight.")
-    max_grad_norm: float = setting(0.5, "Gradient-norm clip.")
-    ratio_clamp: float = setting(20.0, "Hard clamp of the importance ratio to [1/x, x] for stale samples.")
-    max_policy_lag: int = setting(8, "Samples from policies more than this many versions old are dropped.")
-    hidden: int = setting(512, "Units in each of the two layers of the policy and value heads (paper: 512; 1024 goal image).")
-    vector_features: int = setting(16, "Units of the linear layer over proprioception and one-hot goal.")
+    entropy_coef: float = setting(0.01, "Entropy bonus.", ge=0)
+    value_coef: float = setting(0.5, "Value-loss weight.", ge=0)
+    max_grad_norm: float = setting(0.5, "Gradient-norm clip.", gt=0)
+    ratio_clamp: float = setting(20.0, "Hard clamp of the importance ratio to [1/x, x] for stale samples.", ge=1)
+    max_policy_lag: int = setting(8, "Samples from policies more than this many versions old are dropped.", ge=0)
+    hidden: int = setting(512, "Units in each of the two layers of the policy and value heads (paper: 512; 1024 goal image).", ge=1)
+    vector_features: int = setting(16, "Units of the linear layer over proprioception and one-hot goal.", ge=1)
     log_std_init: float = setting(0.0, "Initial log standard deviation of the Gaussian policy.")
     activation: Literal["tanh", "relu"] = setting(
         "tanh", "Activation of the policy and value heads' hidden layers: the paper's heads use 'relu'; "
@@ -391,18 +384,18 @@ class LearnerConfig(Section):
         "Not yet shown to learn as well as float32 here."
     )
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
-    checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).")
+    checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).", gt=0)
     weights_congestion: Literal["block", "drop"] = setting(
         "block", "Zenoh congestion control of published weights. 'block': every version reaches every live "
         "actor, but a host that drops off can hold the router (and so every host) until Zenoh gives its link "
         "up, up to zenoh.lease_s. 'drop': no such stall, but large weights on slow links may be dropped "
         "(actors then fetch them about a second later by asking; see actors.weights_check_s).",
     )
-    stats_interval_s: float = setting(2.0, "Seconds between published stats.")
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
     torch_threads: int = setting(
-        0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors."
+        0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors.", ge=0
     )
-    waiting_log_s: float = setting(10.0, "Log 'waiting for actors' (and say so in stats) after this long without a chunk.")
+    waiting_log_s: float = setting(10.0, "Log 'waiting for actors' (and say so in stats) after this long without a chunk.", gt=0)
 
 
 @dataclass
@@ -410,19 +403,19 @@ class ArchiveConfig(Section):
     """The MCAP rollout archive."""
 
     enabled: bool = setting(True, "Archive rollouts to runs/<id>/rollouts/*.mcap.")
-    every_k_episodes: int = setting(1, "Archive every k-th episode of each env (1: all).")
+    every_k_episodes: int = setting(1, "Archive every k-th episode of each env (1: all).", ge=1)
     only_eval: bool = setting(False, "Archive only evaluation runs.")
     image_encoding: Literal["png", "jpeg", "raw"] = setting(
         "raw",
         "How camera frames are stored: 'raw' (foxglove.RawImage; with lz4 chunks as small as png and ~30x "
         "cheaper to write, see docs/archive.md), 'png' or 'jpeg' (foxglove.CompressedImage; masks stay png).",
     )
-    rotate_episodes: int = setting(50, "Start a new file after this many episodes.")
-    rotate_mib: float = setting(256.0, "Start a new file (at the next episode boundary) past this size.")
+    rotate_episodes: int = setting(50, "Start a new file after this many episodes.", ge=1)
+    rotate_mib: float = setting(256.0, "Start a new file (at the next episode boundary) past this size.", gt=0)
     compression: Literal["zstd", "lz4", "none"] = setting("lz4", "MCAP chunk compression.")
     chunk_kib: int = setting(
         256, "MCAP chunk size; a crash loses at most the unfinished chunk (at 224 px, 1024 costs the same "
-        "CPU a step: docs/archive.md)."
+        "CPU a step: docs/archive.md).", ge=1
     )
     chunk_crc: bool = setting(
         True, "Write each chunk's CRC-32, which readers and `gcrl recover` check to tell damage from data. "
@@ -443,13 +436,7 @@ class SystemConfig(Section):
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.actors.count < 1:
-            raise ConfigError(f"actors.count = {self.actors.count} must be at least 1")
-        if self.actors.envs_per_actor < 1:
-            raise ConfigError(f"actors.envs_per_actor = {self.actors.envs_per_actor} must be at least 1")
-        if self.actors.chunk_steps < 1:
-            raise ConfigError(f"actors.chunk_steps = {self.actors.chunk_steps} must be at least 1")
+        super().__post_init__()  # each section checked its own values and ranges; what follows spans keys
         for key, device in (("actors.device", self.actors.device), ("learner.device", self.learner.device),
                             ("detector.device", self.detector.device)):
             if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", device):
@@ -458,25 +445,6 @@ class SystemConfig(Section):
             raise ConfigError(
                 f"learner.minibatch_size = {self.learner.minibatch_size} is larger than "
                 f"learner.steps_per_update = {self.learner.steps_per_update}"
-            )
-        if self.learner.minibatch_size < 1:
-            raise ConfigError("learner.minibatch_size must be at least 1")
-        if self.detector.replicas < 1:
-            raise ConfigError(f"detector.replicas = {self.detector.replicas} must be at least 1")
-        if self.detector.max_batch < 1:
-            raise ConfigError(f"detector.max_batch = {self.detector.max_batch} must be at least 1")
-        if self.detector.queue_size < 1:
-            raise ConfigError(f"detector.queue_size = {self.detector.queue_size} must be at least 1")
-        if self.run.stall_warn_s < 0:
-            raise ConfigError(f"run.stall_warn_s = {self.run.stall_warn_s} must be 0 (never) or more")
-        if self.actors.weights_check_s < 0:
-            raise ConfigError(f"actors.weights_check_s = {self.actors.weights_check_s} must be 0 (never) or more")
-        if not 0 <= self.actors.restart_limit < 1000:
-            raise ConfigError(f"actors.restart_limit = {self.actors.restart_limit} must be between 0 and 999")
-        if self.actors.max_mask_age < 0:
-            raise ConfigError(
-                f"actors.max_mask_age = {self.actors.max_mask_age} must be 0 or more (steps a mask may age "
-                "before an env waits for the detector; 0 waits every step, like mask_sync='block')"
             )
         if self.actors.mask_tracking != "off" and self.actors.mask_sync == "gt_local":
             raise ConfigError(
@@ -489,10 +457,6 @@ class SystemConfig(Section):
                 f"'detector.backend' = {self.detector.backend!r} is not allowed; choose one of "
                 f"{', '.join(map(repr, DETECTOR_BACKENDS))} (a new backend: a row in protocol.config.DETECTOR_BACKENDS)"
             )
-        if self.detector.seed < 0:
-            raise ConfigError(f"detector.seed = {self.detector.seed} must be 0 or more")
-        if not 0.0 <= self.detector.refuse_prob <= 1.0:
-            raise ConfigError(f"detector.refuse_prob = {self.detector.refuse_prob} must be between 0 and 1")
         if self.env.mask_source != self.derived_mask_source:
             # A new section, not an edit of the caller's (an EnvConfig may serve elsewhere too).
             self.env = dataclasses.replace(self.env, mask_source=self.derived_mask_source)

@@ -3,13 +3,17 @@
 Every section of the system's config is a dataclass whose fields are declared with
 :func:`setting`, so each one carries its own documentation (``gcrl config --help``
 prints it). :func:`load_config` reads a TOML file, applies ``--set key=value``
-overrides, and validates as it builds: an unknown key, a wrong type or a value outside
-its choices raises :class:`ConfigError` naming the key and what is allowed.
+overrides, and validates as it builds: an unknown key (with the closest valid name), a
+wrong type, a value outside its choices or outside the range its field declares
+(``setting(..., ge=0)``) raises :class:`ConfigError` naming the key and what is allowed.
+Values are taken by meaning where that is unambiguous: a float that is a whole number
+fills an int field (``1e6``), one string fills a list of strings (one Zenoh locator).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import types
 import typing
 from pathlib import Path
@@ -24,9 +28,17 @@ class ConfigError(ValueError):
     """A config file or override names an unknown key or holds an impossible value."""
 
 
-def setting(default: Any, help: str, **kwargs: Any) -> Any:
-    """Declare a config field with its help text (mutable defaults are copied per instance)."""
-    metadata = {"help": help}
+BOUNDS = ("ge", "gt", "le", "lt")  # >=, >, <=, < : the range a numeric setting may take
+
+
+def setting(default: Any, help: str, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None, lt: float | None = None, **kwargs: Any) -> Any:
+    """Declare a config field with its help text and, for numbers, the range it may take
+    (``ge``/``gt``: at least / more than, ``le``/``lt``: at most / less than). Every way of
+    building a section checks the range (:func:`check_settings`), and ``gcrl config`` shows
+    it. Mutable defaults are copied per instance."""
+    metadata: dict[str, Any] = {"help": help}
+    metadata.update({name: bound for name, bound in zip(BOUNDS, (ge, gt, le, lt)) if bound is not None})
     if isinstance(default, (list, dict)):
         return dataclasses.field(
             default_factory=lambda: type(default)(default), metadata=metadata, **kwargs
@@ -45,8 +57,40 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+def _number(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else repr(x)
+
+
+def range_text(metadata: Any) -> str:
+    """The range a field declares, in words ("" when it declares none): 'between 0 and 1',
+    '1 or more', 'more than 0', 'more than 0 and at most 1'."""
+    lo = (("ge", metadata["ge"]) if "ge" in metadata else ("gt", metadata["gt"]) if "gt" in metadata else None)
+    hi = (("le", metadata["le"]) if "le" in metadata else ("lt", metadata["lt"]) if "lt" in metadata else None)
+    if lo and hi and lo[0] == "ge" and hi[0] == "le":
+        return f"between {_number(lo[1])} and {_number(hi[1])}"
+    words = {"ge": "at least", "gt": "more than", "le": "at most", "lt": "less than"}
+    if lo and not hi:
+        return f"{_number(lo[1])} or more" if lo[0] == "ge" else f"more than {_number(lo[1])}"
+    if hi and not lo:
+        return f"{_number(hi[1])} or less" if hi[0] == "le" else f"less than {_number(hi[1])}"
+    if lo and hi:
+        return f"{words[lo[0]]} {_number(lo[1])} and {words[hi[0]]} {_number(hi[1])}"
+    return ""
+
+
+def check_range(value: Any, metadata: Any, key: str) -> None:
+    """Raise ConfigError when a number lies outside the range its field declares."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    inside = (("ge" not in metadata or value >= metadata["ge"]) and ("gt" not in metadata or value > metadata["gt"])
+              and ("le" not in metadata or value <= metadata["le"]) and ("lt" not in metadata or value < metadata["lt"]))
+    if not inside:  # NaN too: it compares false with every bound
+        raise ConfigError(f"{key} = {value!r} must be {range_text(metadata)}")
+
+
 def _coerce(value: Any, tp: Any, key: str) -> Any:
-    """Check ``value`` against annotation ``tp``; return it (ints widen to float)."""
+    """Check ``value`` against annotation ``tp``; return it (ints widen to float, a whole
+    float narrows to int, one string becomes a list of one)."""
     origin = get_origin(tp)
     if tp is Any:
         return value
@@ -74,6 +118,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         raise ConfigError(f"'{key}' = {value!r} must be {_type_name(tp)}")
     if origin is list:
         (item_tp,) = get_args(tp)
+        if isinstance(value, str) and item_tp is str:
+            value = [value]  # zenoh.connect=tcp/host:7447: one locator
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"'{key}' must be a list of {_type_name(item_tp)}, got {value!r}")
         return [_coerce(v, item_tp, f"{key}[{i}]") for i, v in enumerate(value)]
@@ -87,6 +133,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"'{key}' must be a number, got {value!r}")
         return float(value)
     if tp is int:
+        if isinstance(value, float) and value.is_integer():
+            return int(value)  # run.total_steps=1e6
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"'{key}' must be an integer, got {value!r}")
         return value
@@ -110,6 +158,7 @@ def check_settings(instance: Any) -> None:
     for f in dataclasses.fields(instance):
         value = getattr(instance, f.name)
         checked = _coerce(value, hints[f.name], f.name)
+        check_range(checked, f.metadata, f.name)
         if checked is not value and not dataclasses.is_dataclass(checked):
             object.__setattr__(instance, f.name, checked)  # ints widen to float, as the loader does
 
@@ -121,10 +170,11 @@ def _build(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     for key, value in data.items():
         full = f"{prefix}.{key}" if prefix else key
         if key not in fields:
-            raise ConfigError(
-                f"unknown key '{full}'; valid keys here: {', '.join(sorted(fields))}"
-            )
+            close = difflib.get_close_matches(key, list(fields), n=1, cutoff=0.6)
+            hint = f"did you mean '{prefix + '.' if prefix else ''}{close[0]}'? " if close else ""
+            raise ConfigError(f"unknown key '{full}'; {hint}valid keys here: {', '.join(sorted(fields))}")
         kwargs[key] = _coerce(value, hints[key], full)
+        check_range(kwargs[key], fields[key].metadata, full)
     try:
         return cls(**kwargs)
     except ConfigError as exc:
@@ -209,7 +259,8 @@ def to_dict(config: Any) -> dict[str, Any]:
 
 
 def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
-    """(key, type, default, help) for every setting, recursing into sections."""
+    """(key, type, default, help) for every setting, recursing into sections; the type
+    names the range a number may take ('float, more than 0')."""
     rows = []
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -219,12 +270,16 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
             rows.extend(describe(tp, key + "."))  # type: ignore[arg-type]
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
-        rows.append((key, _type_name(tp), default, str(f.metadata.get("help", ""))))
+        allowed = range_text(f.metadata)
+        type_name = f"{_type_name(tp)}, {allowed}" if allowed else _type_name(tp)
+        rows.append((key, type_name, default, str(f.metadata.get("help", ""))))
     return rows
 
 
-def add_config_arguments(parser: Any, default_config: str | None = None) -> None:
-    """The ``CONFIG [--set key=value ...]`` arguments every gcrl role takes."""
+def add_config_arguments(parser: Any, default_config: str | None = None, connect: bool = False) -> None:
+    """The ``CONFIG [--set key=value ...]`` arguments every gcrl role takes; ``connect``
+    adds ``--connect ENDPOINT`` (repeatable: ``zenoh.connect``), for the commands that
+    start a role on the Zenoh network (actor, learner, detector, router, launch)."""
     parser.add_argument(
         "config", nargs="?", default=default_config,
         help="TOML config file (see deploy/configs/); omitted: built-in defaults",
@@ -233,7 +288,21 @@ def add_config_arguments(parser: Any, default_config: str | None = None) -> None
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
         help="override one setting, e.g. --set actors.count=8 (repeatable)",
     )
+    if connect:
+        parser.add_argument(
+            "--connect", action="append", default=[], metavar="ENDPOINT",
+            help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable; replaces zenoh.connect)",
+        )
 
 
 def config_from_args(cls: type[T], args: Any) -> T:
-    return load_config(cls, args.config, args.overrides)
+    """The config a command's arguments name: file, then ``--set``, then ``--connect``."""
+    data = read_toml(args.config) if args.config is not None else {}
+    data = apply_overrides(data, list(args.overrides or []))
+    endpoints = list(getattr(args, "connect", None) or [])
+    if endpoints:
+        zenoh = data.setdefault("zenoh", {})
+        if not isinstance(zenoh, dict):
+            raise ConfigError("--connect: 'zenoh' is a value, not a section")
+        zenoh["connect"] = endpoints
+    return _build(cls, data)

@@ -124,3 +124,71 @@ def test_the_goal_condition_and_the_frame_a_backend_needs_come_from_the_backend_
     assert small.detector_frame_size == small.env.image_size and full.detector_frame_size == full.env.detector_size
     with pytest.raises(ConfigError, match="'detector.backend' = 'yolo' is not allowed"):
         config("detector.backend='yolo'")
+
+
+# --- values checked by meaning (issue 30) ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("learner.learning_rate=-1", "learner.learning_rate = -1.0 must be more than 0"),
+        ("learner.gamma=1.5", "learner.gamma = 1.5 must be between 0 and 1"),
+        ("detector.miss_prob=-0.1", "detector.miss_prob = -0.1 must be between 0 and 1"),
+        ("zenoh.hub_port=70000", "zenoh.hub_port = 70000 must be between 0 and 65535"),
+        ("run.total_steps=0", "run.total_steps = 0 must be 1 or more"),
+        ("archive.rotate_mib=0", "archive.rotate_mib = 0.0 must be more than 0"),
+        ("learner.learning_rate=nan", "learner.learning_rate = nan must be more than 0"),
+    ],
+)
+def test_a_value_outside_its_declared_range_names_the_key_and_the_range(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(SystemConfig, None, [override])
+
+
+def test_ranges_are_declared_on_the_fields_and_checked_however_a_section_is_made() -> None:
+    from protocol.config import LearnerConfig
+
+    rows = {key: type_name for key, type_name, _, _ in describe(SystemConfig)}
+    assert rows["learner.learning_rate"] == "float, more than 0"
+    assert rows["env.n_objects"] == "int, between 1 and 5"
+    with pytest.raises(ConfigError, match="learning_rate = -1.0 must be more than 0"):
+        LearnerConfig(learning_rate=-1.0)
+    assert LearnerConfig(learning_rate=1e-3).learning_rate == 1e-3
+    assert load_config(SystemConfig, None, ["learner.epochs=0"]).learner.epochs == 0, "0 epochs: benchmarks"
+
+
+def test_a_whole_float_fills_an_int_field_and_a_fraction_does_not() -> None:
+    config = load_config(SystemConfig, None, ["run.total_steps=1e6", "actors.count=4.0"])
+    assert config.run.total_steps == 1_000_000 and type(config.run.total_steps) is int
+    assert config.actors.count == 4 and type(config.actors.count) is int
+    with pytest.raises(ConfigError, match="'run.total_steps' must be an integer, got 1000000.5"):
+        load_config(SystemConfig, None, ["run.total_steps=1000000.5"])
+
+
+def test_one_locator_string_is_a_list_of_one() -> None:
+    config = load_config(SystemConfig, None, ["zenoh.connect=tcp/host:7447", "zenoh.listen='tcp/0.0.0.0:7447'"])
+    assert config.zenoh.connect == ["tcp/host:7447"]
+    assert config.zenoh.listen == ["tcp/0.0.0.0:7447"]
+    both = load_config(SystemConfig, None, ['zenoh.connect=["tcp/a:7447", "tcp/b:7447"]'])
+    assert both.zenoh.connect == ["tcp/a:7447", "tcp/b:7447"]
+
+
+@pytest.mark.parametrize(
+    "override, suggestion",
+    [
+        ("learner.learning_rte=1e-3", "did you mean 'learner.learning_rate'?"),
+        ("actors.cout=3", "did you mean 'actors.count'?"),
+        ("lerner.epochs=1", "did you mean 'learner'?"),
+    ],
+)
+def test_an_unknown_key_suggests_the_closest_name(override: str, suggestion: str) -> None:
+    with pytest.raises(ConfigError, match=f"unknown key .*; {suggestion}"):
+        load_config(SystemConfig, None, [override])
+
+
+def test_cross_field_checks_still_hold() -> None:
+    with pytest.raises(ConfigError, match="larger than"):
+        load_config(SystemConfig, None, ["learner.minibatch_size=4096", "learner.steps_per_update=2048"])
+    with pytest.raises(ConfigError, match="object set has only 3 objects"):
+        load_config(SystemConfig, None, ["env.objects='ood'", "env.n_objects=4"])
