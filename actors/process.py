@@ -394,18 +394,14 @@ def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eva
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_config_arguments(parser)
+    add_config_arguments(parser, connect=True)
     parser.add_argument("--id", type=int, default=0, help="actor id (distinct per actor of a run)")
     parser.add_argument("--incarnation", type=int, default=0,
                         help="raise it when restarting an actor by hand, so it plays new episodes (new env seeds)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(SystemConfig, args)
-    if args.connect:
-        config.zenoh.connect = list(args.connect)
     setup_logging(config.run.log_level)
     if args.incarnation < 0:
         raise SystemExit(f"--incarnation {args.incarnation} must be 0 or more")

@@ -331,7 +331,7 @@ class Launcher:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_config_arguments(parser, default_config=None)
+    add_config_arguments(parser, default_config=None, connect=True)
     parser.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     parser.add_argument("--fresh", action="store_true",
                         help="start over in a run directory that holds an earlier run: the old run is moved "

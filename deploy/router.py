@@ -2,8 +2,9 @@
 
 No ``zenohd`` binary is installable from PyPI, but a Python session opened in mode
 "router" routes between clients and peers just as well. Start it on a host every other
-host can reach, then point each process at it with ``--set zenoh.connect=[...]`` (or
-``gcrl actor --connect tcp/ROUTER:7447``). It prints who is connected every few seconds
+host can reach, then point each process at it with ``--connect tcp/ROUTER:7447`` (every
+role command takes it: actor, learner, detector, router, launch) or ``--set
+zenoh.connect=[...]``. It prints who is connected every few seconds
 and exits cleanly on Ctrl-C / SIGTERM.
 """
 
@@ -44,7 +45,7 @@ def main(config: SystemConfig, listen: list[str], stop_event: threading.Event | 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_config_arguments(parser)
+    add_config_arguments(parser, connect=True)
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on (repeatable); default tcp/0.0.0.0:7447")
 

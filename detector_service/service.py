@@ -49,7 +49,7 @@ BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)  # histogram bucket b holds sizes in [b
 
 
 def add_arguments(parser: Any) -> None:
-    add_config_arguments(parser)
+    add_config_arguments(parser, connect=True)
     parser.add_argument("--name", default="detector", help="service name in stats and liveliness keys")
     parser.add_argument("--check", action="store_true",
                         help="only load the configured backend and say whether it works (exit 0) or exactly "

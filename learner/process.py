@@ -54,7 +54,7 @@ log = logging.getLogger("gcrl.learner")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_config_arguments(parser)
+    add_config_arguments(parser, connect=True)
     parser.add_argument("--resume", action="store_true",
                         help="continue from <run dir>/checkpoints/latest.pt (version and step counts go on)")
     parser.add_argument("--fresh", action="store_true",
