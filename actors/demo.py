@@ -1,8 +1,7 @@
 """``gcrl demo``: the scripted expert grasps; writes what the wrist camera saw.
 
 For each episode the wrist camera's frames get the goal mask tinted green and the
-ground-truth goal box drawn; they go into one video (mp4, or gif where no mp4 encoder
-is available) and a PNG strip of a few frames per episode (one row each).
+ground-truth goal box drawn; they go into one video (H.264 mp4) and a PNG strip of a few frames per episode (one row each).
 """
 
 from __future__ import annotations
@@ -47,23 +46,10 @@ def annotate(rgb_chw, mask_chw, box, prompt: str):
 
 
 def write_video(frames, path_stem: Path, fps: float) -> Path:
-    import cv2
+    """The frames as an H.264 MP4 (``protocol.video``: plays in browsers, unlike OpenCV's mp4v)."""
+    from protocol.video import write_mp4
 
-    h, w = frames[0].shape[:2]
-    path = path_stem.with_suffix(".mp4")
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    if writer.isOpened():
-        for f in frames:
-            writer.write(swap_rgb_bgr(f))
-        writer.release()
-        if path.exists() and path.stat().st_size > 0:
-            return path
-    from PIL import Image  # matplotlib's dependency; no mp4 encoder here
-
-    path = path_stem.with_suffix(".gif")
-    images = [Image.fromarray(f) for f in frames[::2]]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(2000 / fps), loop=0)
-    return path
+    return write_mp4(frames, path_stem.with_suffix(".mp4"), fps)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -2,7 +2,7 @@
 
 Each frame puts the wrist camera (with the detector's boxes drawn on it) beside the goal
 mask (or goal image), with step, reward, return and success written under them. ``K`` is
-the ``#`` column of ``gcrl inspect PATH --episodes``. ``.mp4`` and ``.gif`` hold every
+the ``#`` column of ``gcrl inspect PATH --episodes``. ``.mp4`` (H.264) and ``.gif`` hold every
 step; ``.png`` is a contact sheet of ``--frames`` evenly spaced steps.
 
 ``--format minari|lerobot --out DIR`` writes episodes as a dataset instead
@@ -101,13 +101,9 @@ def write_output(frames: list[np.ndarray], out: Path, fps: float, sheet_frames: 
         images = [Image.fromarray(f) for f in frames]
         images[0].save(out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     elif suffix == ".mp4":
-        h, w = frames[0].shape[:2]
-        video = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
-        if not video.isOpened():
-            raise OSError(f"could not open an mp4 writer for {out}")
-        for f in frames:
-            video.write(swap_rgb_bgr(f))
-        video.release()
+        from protocol.video import write_mp4
+
+        write_mp4(frames, out, fps)  # H.264: plays in browsers (OpenCV's mp4v does not)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -337,6 +337,12 @@ def test_export_writes_sheet_gif_and_video(tmp_path):
 
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     assert sheet.shape[1] == 4 * (2 * 224 + 4 + 6)  # four frames a row, camera and mask side by side
+    import av
+
+    with av.open(str(tmp_path / "ep.mp4")) as video:  # H.264, which browsers play (not OpenCV's mp4v)
+        stream = video.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.width == 2 * 224 + 4
+        assert sum(1 for _ in video.decode(stream)) == len(next(iter_episodes(tmp_path)).observations["rgb"])
     assert gcrl(["export", str(tmp_path), "--episode", "7", "--out", str(tmp_path / "x.png")]) == 2
 
 

@@ -98,6 +98,10 @@ def test_gcrl_demo_writes_a_video_and_a_strip(tmp_path, capsys):
     videos = list(tmp_path.glob("wrist_camera.*"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
     assert str(videos[0]) in printed
+    from protocol.video import video_codec
+
+    codec, frames = video_codec(videos[0])  # H.264, which browsers play (not OpenCV's mp4v)
+    assert videos[0].suffix == ".mp4" and codec == "h264" and frames > 2
 
 
 def test_reward_pays_touch_reward_per_touching_step_and_ten_for_the_grasp():
