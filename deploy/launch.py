@@ -379,6 +379,11 @@ def run(args: argparse.Namespace) -> int:
         if lock.moved_aside is not None:
             print(f"--fresh: moved the earlier run to {lock.moved_aside}", flush=True)
         launcher = Launcher(config, resume=args.resume, live=False if args.no_live else None)
-        return launcher.run()
+        code = launcher.run()
     finally:
         lock.release()
+    if code == 0 and config.run.finish_eval_episodes > 0 and "budget" in launcher.stop_reason:
+        from deploy.finish import finish
+
+        finish(config, lambda text: print(text, flush=True))
+    return code

@@ -205,6 +205,11 @@ class RunConfig(Section):
         0.0, "Stop after this many seconds of wall-clock time, counted over the run's launches "
         "(a resumed run goes on with what is left; 0: no limit).", ge=0
     )
+    finish_eval_episodes: int = setting(
+        0, "After a run that reached its budget, gcrl launch evaluates the final policy in and out of "
+        "distribution with this many episodes each and writes one archived grasp as grasp.mp4 and grasp.png "
+        "(deploy/finish.py); 0: neither.", ge=0
+    )
     log_level: str = setting("INFO", "Logging level of every process.")
     stall_warn_s: float = setting(
         30.0, "A role's loop that has not come round for this long logs its stack and reports "
