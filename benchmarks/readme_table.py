@@ -1,4 +1,4 @@
-"""The README's "## Measured here" table, rendered from the committed benchmark files.
+"""The "## Measured here" table of results/README.md, rendered from the committed benchmark files.
 
 Each row names what is measured, the command that makes its file, the file (a
 ``record.write_json`` record) and a function from the file's "figures" to the figure text,
@@ -6,7 +6,7 @@ so no figure in the table rests on anything but a file. A missing file is an err
 the file and its command.
 
     python benchmarks/readme_table.py              # print the table
-    python benchmarks/readme_table.py --write      # put it between the markers in README.md
+    python benchmarks/readme_table.py --write      # put it between the markers in results/README.md
 
 ``--write`` on a README without the markers replaces the first table under "## Measured
 here" with the markers around the rendered table (the paragraph above it is kept).
@@ -231,7 +231,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--write", action="store_true", help="write the table into the README")
     parser.add_argument("--results-root", type=Path, default=ROOT, help="where results/ lies (the repository)")
-    parser.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    parser.add_argument("--readme", type=Path, default=ROOT / "results/README.md")
     args = parser.parse_args()
     try:
         table = render(args.results_root)

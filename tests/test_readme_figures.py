@@ -120,8 +120,8 @@ def test_numbers_are_rounded_without_scientific_notation():
     assert [num(x) for x in (1428.7, 347.2, 81.73, 10.6, 8.4, 5.2158)] == ["1429", "347", "81.7", "10.6", "8.4", "5.22"]
 
 
-README = (ROOT / "README.md").read_text()
-NO_MARKERS = ("README.md has no measured-here markers yet: run `python benchmarks/readme_table.py --write`"
+README = (ROOT / "results/README.md").read_text()
+NO_MARKERS = ("results/README.md has no measured-here markers yet: run `python benchmarks/readme_table.py --write`"
               " once every file the table names is committed")
 
 
@@ -131,7 +131,7 @@ def test_the_readme_table_is_the_one_the_committed_files_render():
         table = render(ROOT)
     except MissingFiles as e:
         pytest.fail(str(e))
-    assert section(README) == table, "README.md's table differs from the files: run python benchmarks/readme_table.py --write"
+    assert section(README) == table, "results/README.md's table differs from the files: run python benchmarks/readme_table.py --write"
 
 
 @pytest.mark.parametrize("path", FILES)
