@@ -8,7 +8,9 @@ a time, so an archive larger than memory exports in the memory of one episode:
   the archive's metadata), T+1 observations and T actions per episode (the archive's
   own alignment), per-step infos (policy version, log-probability, value, mask age) and
   per-episode metadata (goal, prompt, objects, mask source, policy versions, success).
-  Written lossless (no JPEG): masks must stay exact.
+  Written lossless (no JPEG): masks must stay exact. The env's gymnasium spec
+  (``gcrl/ReachGrasp-v0`` with the run's env config) is stored too, so
+  ``dataset.recover_environment()`` makes the env (:func:`env_spec`).
 - **LeRobot**: not offered. Every ``lerobot`` 0.4.x release on PyPI pins ``torch<2.11``
   (0.4.0 to 0.4.3: ``torch<2.8``), ``opencv-python-headless<4.13``, ``packaging<26`` and
   ``huggingface-hub<0.36``; this project runs torch 2.13.0, OpenCV 5.1 and
@@ -215,6 +217,24 @@ def episode_metadata(number: int, episode: Any, source: str) -> dict[str, Any]:
     }
 
 
+def env_spec(config: Any) -> Any:
+    """The gymnasium spec of the run's env (``gcrl/ReachGrasp-v0`` with the run's EnvConfig as
+    kwargs), stored in the dataset so ``dataset.recover_environment()`` makes that env.
+
+    A run whose masks came from the detector service has ``mask_source = "external"``: the
+    env alone would give empty masks, so the recovered env draws its own ground-truth masks
+    (``"gt"``); the episode metadata's ``mask_source`` says where the recorded masks came from."""
+    from gymnasium.envs.registration import EnvSpec
+
+    from actors.sim.registration import ENV_ID
+    from protocol.config_loading import to_dict
+
+    kwargs = to_dict(config.env)
+    if kwargs.get("mask_source") == "external":
+        kwargs["mask_source"] = "gt"
+    return EnvSpec(id=ENV_ID, entry_point="actors.sim.env:ReachGraspEnv", kwargs=kwargs, max_episode_steps=None)
+
+
 def default_name(selection: Selection) -> str:
     run_id = selection.metadata.get("run_id") or selection.config.run.id or "run"
     return re.sub(r"[^A-Za-z0-9_]+", "_", run_id).strip("_") or "run"
@@ -254,8 +274,10 @@ def write_minari(selection: Selection, out: Path, dataset_id: str | None) -> dic
     observation_space, action_space = spaces(selection.config)
     source = mask_source(selection.config)
     metadata: list[dict[str, Any]] = []
+    streaming_from: list[float] = []  # when Minari first asked for an episode: start-up ends there
 
     def buffers() -> Iterator[EpisodeBuffer]:
+        streaming_from.append(time.perf_counter())
         for number, episode in stream(selection):
             metadata.append(episode_metadata(number, episode, source))
             steps = len(episode.actions)
@@ -272,12 +294,20 @@ def write_minari(selection: Selection, out: Path, dataset_id: str | None) -> dic
 
     import warnings
 
+    import gymnasium as gym
+
     config = selection.config
+    # Made once here: Minari reads the spec from a made env (and would otherwise make one
+    # itself and leave it open); the spaces it declares are checked against the archive's.
+    env = gym.make(env_spec(config))
     try:
+        if env.observation_space != observation_space or env.action_space != action_space:
+            raise ExportError("the env the run's config makes has other spaces than the archive's "
+                              f"({env.observation_space} / {env.action_space}); was it written by another gcrl?")
         with minari_root(out), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # reminders of fields we set or cannot know (eval_env)
             dataset = minari.create_dataset_from_buffers(
-                dataset_id, buffers(), observation_space=observation_space, action_space=action_space,
+                dataset_id, buffers(), env=env, observation_space=observation_space, action_space=action_space,
                 algorithm_name=f"gcrl ({selection.metadata.get('run_id', '?')})", author="gcrl export",
                 author_email="-", code_permalink=f"gcrl {selection.metadata.get('git_commit', '')}".strip(),
                 description=(f"gcrl rollout archive of run {selection.metadata.get('run_id', '?')}: UR10e "
@@ -286,11 +316,14 @@ def write_minari(selection: Selection, out: Path, dataset_id: str | None) -> dic
                              "metadata holds goal, prompt, mask source, policy versions and success"),
                 data_format="hdf5", jpeg_encoding=False)
             dataset.storage.update_episode_metadata(metadata, range(len(metadata)))
+        finished = time.perf_counter()
     except BaseException:
         shutil.rmtree(target, ignore_errors=True)  # never leave a half-written dataset Minari would load
         raise
+    finally:
+        env.close()
     return {"dataset_id": dataset_id, "path": str(target), "episodes": dataset.total_episodes,
-            "steps": dataset.total_steps}
+            "steps": dataset.total_steps, "writing_s": finished - (streaming_from or [finished])[0]}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -311,10 +344,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"gcrl export: error: {exc}", file=sys.stderr)
         return 2
     seconds = time.perf_counter() - started
+    # Per step of the export itself (read, decode, check, write): start-up (imports, reading
+    # the archive's index, making the env) is paid once and would swamp a small export's figure.
+    writing_s = written["writing_s"]
     print(f"wrote {args.format} dataset {written['dataset_id']} to {written['path']}: {written['episodes']} "
-          f"episodes, {written['steps']} steps in {seconds:.1f} s "
-          f"({1000 * seconds / max(written['steps'], 1):.2f} s per 1,000 steps)")
+          f"episodes, {written['steps']} steps in {seconds:.1f} s: start-up {seconds - writing_s:.1f} s, "
+          f"then {1000 * writing_s / max(written['steps'], 1):.2f} s per 1,000 steps")
     print(f"load it with:  MINARI_DATASETS_PATH={out} python -c \"import minari; "
           f"ds = minari.load_dataset('{written['dataset_id']}'); print(ds.total_episodes)\"")
     print(f"           or  minari.MinariDataset('{written['path']}/data')  (no variable needed)")
+    print("the env: ds.recover_environment() (gcrl/ReachGrasp-v0 with the run's env config)")
     return 0

@@ -140,6 +140,8 @@ def test_demo_archives_the_expert_and_exports_it(tmp_path, monkeypatch, capsys):
                  "ee_delta", "--image-size", "32", "--max-steps", "80"]) == 0
     assert "success 2/2" in capsys.readouterr().out
     assert _export(archive, tmp_path / "ds") == 0
+    printed = capsys.readouterr().out
+    assert "start-up" in printed and "s per 1,000 steps" in printed  # the export's own pace, start-up apart
     dataset = minari.MinariDataset(tmp_path / "ds/gcrl/expert-v0/data")
     archived = list(iter_episodes(archive))
     assert dataset.total_episodes == 2
@@ -149,3 +151,39 @@ def test_demo_archives_the_expert_and_exports_it(tmp_path, monkeypatch, capsys):
         assert got.terminations[-1] and want.summary.success
         assert (got.infos["mask_age"] == 0).all()  # ground-truth masks from the env, fresh every step
     assert {m["mask_source"] for m in dataset.storage.get_episode_metadata(range(2))} == {"gt"}
+
+
+RECOVER = """
+import sys
+import minari
+import numpy as np
+dataset = minari.MinariDataset(sys.argv[1])
+env = dataset.recover_environment()
+assert env.spec.id == "gcrl/ReachGrasp-v0", env.spec
+assert env.observation_space == dataset.observation_space and env.action_space == dataset.action_space
+episode = next(dataset.iterate_episodes())
+obs, info = env.reset(seed=int(next(iter(dataset.storage.get_episode_metadata([0])))["seed"]))
+np.testing.assert_array_equal(obs["proprio"], episode.observations["proprio"][0])  # the archived episode's start
+obs, reward, terminated, truncated, info = env.step(episode.actions[0])
+assert np.isfinite(reward) and obs["goal_mask"].max() == 255, reward
+env.close()
+print("recovered", env.spec.kwargs["n_objects"], env.spec.kwargs["image_size"])
+"""
+
+
+def test_the_dataset_recovers_its_env_in_a_fresh_process(tmp_path, monkeypatch, capsys):
+    """``recover_environment()`` (Minari's own) makes gcrl/ReachGrasp-v0 with the run's env config,
+    in a process that never imported gcrl: the same spaces, and the archived episode's first
+    observation from its seed."""
+    import subprocess
+
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    archive = tmp_path / "expert"
+    assert gcrl(["demo", "--archive", str(archive), "--episodes", "1", "--n-objects", "2", "--control",
+                 "ee_delta", "--image-size", "32", "--max-steps", "40"]) == 0
+    assert _export(archive, tmp_path / "ds") == 0
+    capsys.readouterr()
+    done = subprocess.run([sys.executable, "-c", RECOVER, str(tmp_path / "ds/gcrl/expert-v0/data")],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == ["recovered", "2", "32"]
