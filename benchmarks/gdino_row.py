@@ -233,6 +233,48 @@ def fmt(stat: dict[str, float], digits: int = 2) -> str:
     return f"{stat['mean']:.{digits}f}{se}"
 
 
+def goals(report: dict[str, Any]) -> list[str]:
+    """The issue's goals, each checked against the figures: what was met and what was not."""
+    arms_ = report["arms"]
+    gt, fused, sb3 = arms_.get("gt_local"), arms_.get("fused"), arms_.get("sb3_sync")
+    out = ["### Against the goals", ""]
+    if gt and fused:
+        gaps = {s: fused["success_at"][s]["mean"] - gt["success_at"][s]["mean"] for s in map(str, report["checkpoints"])
+                if finite(fused["success_at"][s]["mean"]) and finite(gt["success_at"][s]["mean"])}
+        if gaps:
+            worst = min(gaps, key=lambda s: gaps[s])
+            out.append(f"- Fused training success minus gt_local's at equal steps: "
+                       + ", ".join(f"{int(s) // 1000}k {gap:+.2f}" for s, gap in gaps.items())
+                       + f" (goal: within 0.05; worst {gaps[worst]:+.2f} at {int(worst) // 1000}k: "
+                       + ("met" if gaps[worst] >= -0.05 else "NOT met") + ").")
+        ratio = fused["minutes_to_half"]["mean"] / gt["minutes_to_half"]["mean"] if (
+            finite(fused["minutes_to_half"]["mean"]) and finite(gt["minutes_to_half"]["mean"])) else math.nan
+        if finite(ratio):
+            out.append(f"- Minutes to 0.5, fused over gt_local: {ratio:.2f}x (goal <= 1.5x: "
+                       + ("met" if ratio <= 1.5 else "NOT met") + f"; seeds that reached it: fused {fused['reached_half']}, "
+                       f"gt_local {gt['reached_half']}).")
+        for key, goal, what in (("train-n3-fused", 0.85, "in distribution"), ("ood-n1-fused", 0.80, "OOD 1 object"),
+                                ("ood-n2-fused", 0.80, "OOD 2 objects"), ("ood-n3-fused", 0.80, "OOD 3 objects")):
+            cell = fused["evals"].get(key)
+            if cell and finite(cell["touched"]["mean"]):
+                out.append(f"- Fused-trained, evaluated through the fused detector, {what}: {cell['touched']['mean']:.2f} "
+                           f"(goal >= {goal:.2f}: {'met' if cell['touched']['mean'] >= goal else 'NOT met'}).")
+    if gt:
+        paper = report["paper"]["GT-trained, G.DINO masks"]
+        for key, value in paper.items():
+            cell = gt["evals"].get(f"{key}-fused")
+            if cell and finite(cell["touched"]["mean"]):
+                out.append(f"- GT-trained through the fused detector, {key}: {cell['touched']['mean']:.2f} against the "
+                           f"paper's GT-trained with G.DINO {value:.2f} ({'above' if cell['touched']['mean'] > value else 'NOT above'}).")
+    if fused and sb3 and gt and finite(gt["steps_to_half"]["mean"]) and finite(sb3["steady_steps_per_s"]["mean"]) \
+            and finite(fused["minutes_to_half"]["mean"]):
+        sb3_minutes = gt["steps_to_half"]["mean"] / sb3["steady_steps_per_s"]["mean"] / 60
+        speedup = sb3_minutes / fused["minutes_to_half"]["mean"]
+        out.append(f"- Time to 0.5, the SB3 arm's estimate over fused's measured: {speedup:.1f}x (goal >= 5x: "
+                   + ("met" if speedup >= 5 else "NOT met") + "; the SB3 figure is an estimate from its steady rate).")
+    return out
+
+
 def readme(report: dict[str, Any]) -> str:
     arms_ = report["arms"]
     lines = [
@@ -276,6 +318,7 @@ def readme(report: dict[str, Any]) -> str:
             minutes = ref["mean"] / sb3["steady_steps_per_s"]["mean"] / 60
             lines.append(f"At that rate it would need {minutes:.0f} minutes for the {ref['mean']:.0f} steps "
                          "`gt_local` needed to reach 0.5 (an estimate: it learns no faster per step than gt_local).")
+    lines += ["", *goals(report)]
     lines += ["", "## Evaluation (the paper's Tables 1 and 2)", "",
               f"Success with any pad on the goal (the paper's criterion; both pads in brackets), "
               f"{report['eval_episodes']} stochastic episodes per policy and setting, mean ± s.e. over seeds. "
