@@ -70,11 +70,16 @@ def main() -> int:
                         help=f"an error model: a config file's [detector] table (default: calibrated={CALIBRATED})")
     parser.add_argument("--out", default="results/detector_error_model")
     parser.add_argument("--skip-ground-truth", action="store_true", help="evaluate the error models only")
+    parser.add_argument("--held-out", metavar="GDINO_ROW", help="the check on held-out policies: the calibrated "
+                        "model's evaluations of GDINO_ROW's (results/gdino_row) ground-truth-trained policies, other "
+                        "seeds and settings than the one it was fitted on; writes OUT/held_out.md and held_out.json")
     parser.add_argument("--rebuild", metavar="DIR", help="rebuild DIR's README from its report.json's settings and "
                         "its evals/*/*/result.json alone; evaluate nothing")
     args = parser.parse_args()
     if args.rebuild:
         return rebuild(Path(args.rebuild))
+    if args.held_out:
+        return held_out(Path(args.held_out), Path(args.out))
     if not args.run:
         parser.error("give the RUN directory to evaluate, or --rebuild DIR")
     models = dict(item.split("=", 1) for item in args.model) or {"calibrated": str(CALIBRATED)}
@@ -98,6 +103,57 @@ def main() -> int:
     write_json(out / "report.json", "detector_error_model", figures)
     (out / "README.md").write_text(readme(figures, args.run))
     print((out / "README.md").read_text())
+    return 0
+
+
+def fit_error(cells: dict[str, float]) -> float:
+    """Mean absolute difference from the paper's row over the cells given."""
+    return sum(abs(cells[k] - PAPER[k]) for k in cells) / len(cells)
+
+
+def held_out(gdino_row: Path, out: Path) -> int:
+    """The fitted model on policies it was not fitted on, beside its fit on the one it was."""
+    fitted = json.loads((out / "report.json").read_text())["figures"]["table"]["calibrated"]
+    fitted_cells = {k: fitted[k]["success"] for k in PAPER}
+    policies: dict[str, dict[str, float]] = {}
+    for run in sorted((gdino_row / "runs").glob("gt_local-s*")):
+        cells = {}
+        for result in run.glob("eval/*-detector-*-raw/result.json"):
+            data = json.loads(result.read_text())
+            cells[f"{data['objects']}-n{data['n_objects']}"] = data["touched"]["rate"]
+        if cells:
+            policies[run.name] = cells
+    keys = sorted({k for cells in policies.values() for k in cells})
+    mean = {k: sum(c[k] for c in policies.values() if k in c) / sum(1 for c in policies.values() if k in c)
+            for k in keys}
+    comparable = {k: v for k, v in mean.items() if k in PAPER}
+    report = {"source": str(gdino_row), "fitted_on": fitted_cells, "fit_error_fitted": fit_error(fitted_cells),
+              "held_out": policies, "held_out_mean": mean,
+              "fit_error_held_out": fit_error(comparable) if comparable else None, "paper": PAPER}
+    (out / "held_out.json").write_text(json.dumps(report, indent=1))
+    columns = ["train-n1", "train-n3", "ood-n1", "ood-n2", "ood-n3"]
+
+    def row(name: str, cells: dict[str, float]) -> str:
+        return f"| {name} | " + " | ".join(f"{cells[c]:.2f}" if c in cells else "-" for c in columns) + " |"
+
+    lines = ["# The calibrated error model on held-out policies", "",
+             f"Made by `python benchmarks/detector_error_model.py --held-out {gdino_row}`. The model "
+             "(`deploy/configs/gdino_errors.toml`) was fitted on one ground-truth-trained policy (one object on the "
+             "table in training, seed 0: `README.md` here). Held out: the ground-truth-trained policies of "
+             f"`{gdino_row}` (three objects in training, seeds {', '.join(r.rsplit('-s', 1)[1] for r in policies)}), "
+             "each evaluated with the same model and mask timing (a detector mask every step, `block`). Success: one "
+             "pad on the goal (the paper's criterion). Their in-distribution evaluation has three objects on the "
+             "table (`train-n3`), the fitted one's one (`train-n1`).", "",
+             "| policy | in dist., 1 object | in dist., 3 objects | OOD, 1 object | OOD, 2 objects | OOD, 3 objects |",
+             "|---|---|---|---|---|---|",
+             row("fitted on: time-gt_local-s0", fitted_cells)]
+    lines += [row(f"held out: {name}", cells) for name, cells in policies.items()]
+    lines += [row("held out, mean", mean), row("paper: train GT, evaluate G.DINO", dict(PAPER)), "",
+              f"Fit error (mean absolute difference from the paper's row over the cells both have): fitted policy "
+              f"{report['fit_error_fitted']:.3f}; held-out mean "
+              + (f"{report['fit_error_held_out']:.3f} over {', '.join(comparable)}." if comparable else "none."), ""]
+    (out / "held_out.md").write_text("\n".join(lines))
+    print("\n".join(lines))
     return 0
 
 

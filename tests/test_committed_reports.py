@@ -60,16 +60,25 @@ def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: st
     assert table_rows(tmp_path / "out" / "README.md") == table_rows(committed / "README.md")
 
 
-@pytest.mark.parametrize("name", ["detector_error_model", "detector_error_model/held_out"])
-def test_detector_error_model_tables_rebuild_from_their_evaluations(tmp_path: Path, name: str) -> None:
-    committed = RESULTS / name
-    if not (committed / "report.json").is_file():
-        pytest.skip(f"{name} is not committed")
+def test_detector_error_model_table_rebuilds_from_its_evaluations(tmp_path: Path) -> None:
+    committed = RESULTS / "detector_error_model"
     out = tmp_path / "out"
     shutil.copytree(committed, out)
     (out / "README.md").unlink()
     run_script("benchmarks/detector_error_model.py", "--rebuild", str(out))
     assert table_rows(out / "README.md") == table_rows(committed / "README.md")
+
+
+def test_the_error_models_held_out_check_rebuilds_from_the_gdino_rows_evaluations(tmp_path: Path) -> None:
+    committed = RESULTS / "detector_error_model"
+    if not (committed / "held_out.md").is_file():
+        pytest.skip("the held-out check is not committed")
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copyfile(committed / "report.json", out / "report.json")
+    run_script("benchmarks/detector_error_model.py", "--held-out", "results/gdino_row", "--out", str(out))
+    assert table_rows(out / "held_out.md") == table_rows(committed / "held_out.md")
+    assert (out / "held_out.md").read_text().splitlines()[-1] == (committed / "held_out.md").read_text().splitlines()[-1]
 
 
 def test_gdino_row_rebuilds_from_its_runs(tmp_path: Path) -> None:
