@@ -78,7 +78,10 @@ def test_the_error_models_held_out_check_rebuilds_from_the_gdino_rows_evaluation
     shutil.copyfile(committed / "report.json", out / "report.json")
     run_script("benchmarks/detector_error_model.py", "--held-out", "results/gdino_row", "--out", str(out))
     assert table_rows(out / "held_out.md") == table_rows(committed / "held_out.md")
-    assert (out / "held_out.md").read_text().splitlines()[-1] == (committed / "held_out.md").read_text().splitlines()[-1]
+    def fit(path: Path) -> list[str]:
+        return [line for line in path.read_text().splitlines() if line.startswith("Fit error")]
+
+    assert fit(out / "held_out.md") == fit(committed / "held_out.md") and fit(out / "held_out.md")
 
 
 def test_gdino_row_rebuilds_from_its_runs(tmp_path: Path) -> None:
