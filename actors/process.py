@@ -108,8 +108,8 @@ class Actor:
     def _mask_exchange(self) -> Any:
         if not self.config.uses_detector_service:
             return None
-        from actors.mask_client import MaskClient
-        from actors.masks_in_flight import MaskExchange
+        from actors.masks.client import MaskClient
+        from actors.masks.exchange import MaskExchange
 
         client = MaskClient(self.session, self.config.run.id, self.config.actors.mask_timeout_s,
                             frame_encoding=self.config.detector.frame_encoding)
@@ -119,19 +119,19 @@ class Actor:
         """-> (the box tracker or None, when each env asks and waits) for detector masks."""
         if self.masks is None:
             return None, None
-        from actors.mask_timing import MaskTiming
+        from actors.masks.timing import MaskTiming
 
         tracking: Any = None
         if self.config.actors.mask_tracking == "lk":
-            from actors.mask_tracking import MaskTracking
+            from actors.masks.flow import MaskTracking
 
             tracking = MaskTracking(self.config.env.image_size, self.n_envs)
         elif self.config.actors.mask_tracking == "pose":
-            from actors.mask_reprojection import MaskReprojection
+            from actors.masks.pose import MaskReprojection
 
             tracking = MaskReprojection(self.config.env.image_size, self.n_envs)
         elif self.config.actors.mask_tracking == "fused":
-            from actors.mask_fusion import MaskFusion
+            from actors.masks.fusion import MaskFusion
 
             tracking = MaskFusion(self.config.env.image_size, self.n_envs)
         cfg = self.config.actors

@@ -243,11 +243,11 @@ class ActorsConfig(Section):
         "off", "Between detector replies carry the last detected box forward onto each new camera frame: "
         "'lk' (pyramidal Lucas-Kanade optical flow on points inside the box, OpenCV) or 'pose' (the box's "
         "corners lifted onto the table plane from the camera pose its frame was taken at, the arm's forward "
-        "kinematics, and projected from the current pose: actors/mask_reprojection.py); each reply re-anchors "
+        "kinematics, and projected from the current pose: actors/masks/pose.py); each reply re-anchors "
         "it. A lost track gives an empty mask (counted: mask_track_lost). 'fused' lifts every reply the same "
         "way but keeps one estimate per episode of where the goal lies: a box elsewhere (a distractor under "
         "the prompt) is held as a candidate until a second reply confirms it, a miss keeps the estimate "
-        "(actors/mask_fusion.py). mask_age stays the detector's age.",
+        "(actors/masks/fusion.py). mask_age stays the detector's age.",
     )
     first_frame: Literal["wait", "empty"] = setting(
         "wait", "At an episode's first step wait for its mask, or act on an empty one. While an env "

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ def write_mp4(frames: Iterable[np.ndarray], path: str | Path, fps: float, crf: i
     rate = Fraction(fps).limit_denominator(1000)
     # faststart: the index at the front, so a browser plays it before it has all of it
     with av.open(str(path), mode="w", format="mp4", options={"movflags": "+faststart"}) as container:
-        stream = None
+        stream: Any = None  # a video stream once the first frame gives the size
         for frame in frames:
             frame = even(np.ascontiguousarray(frame, dtype=np.uint8))
             if stream is None:
