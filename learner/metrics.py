@@ -1,4 +1,6 @@
-"""Per-update learner metrics: CSV, TensorBoard event files and a learning-curve plot.
+"""Per-update learner metrics: CSV, TensorBoard event files and a learning-curve plot
+(and, per the run's ``logging`` section, config, hyperparameters, episode videos and W&B:
+:mod:`learner.tracking`).
 
 One row per PPO update, keyed by ``env_steps`` (environment steps trained on so far):
 throughput, policy lag, losses, approximate KL, clip fraction, explained variance, and
@@ -62,9 +64,13 @@ def episode_figures(episodes: Iterable[Any], prefix: str = "") -> dict[str, floa
 
 
 class MetricsLog:
-    """Collects one row per update; writes CSV + TensorBoard as it goes, the plot at exit."""
+    """Collects one row per update; writes CSV + TensorBoard as it goes, the plot at exit.
 
-    def __init__(self, run_dir: str | Path, tensorboard: bool = True) -> None:
+    Given the run's ``config``, its ``logging`` section decides the trackers
+    (:mod:`learner.tracking`): TensorBoard also gets the config as text, the hyperparameters
+    and episode videos; W&B, when on, everything."""
+
+    def __init__(self, run_dir: str | Path, tensorboard: bool = True, config: Any = None) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / CSV_NAME
@@ -72,10 +78,27 @@ class MetricsLog:
         self.columns: list[str] = list(self.rows[0]) if self.rows else []  # the file's header (every row has it)
         self.recent_episodes: deque[Any] = deque(maxlen=RECENT_EPISODES)
         self.writer = None
+        self.videos = None
+        self.wandb = None
+        settings = getattr(config, "logging", None)
+        if settings is not None:
+            tensorboard = tensorboard and settings.tensorboard
+        if settings is not None and settings.wandb:
+            from learner.tracking import WandbLog
+
+            self.wandb = WandbLog(self.run_dir, config)  # first: a missing package is said before anything
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+        if config is not None:
+            from learner.tracking import EpisodeVideos, write_config_and_hparams
+
+            if self.writer is not None:
+                write_config_and_hparams(self.writer, config)
+            if settings.video_every_updates and (self.writer is not None or self.wandb is not None):
+                self.videos = EpisodeVideos(self.run_dir, settings.video_every_updates, settings.video_max_frames,
+                                            config.env.control_period_s)
 
     def add_episodes(self, episodes: Iterable[Any]) -> None:
         self.recent_episodes.extend(e for e in episodes if not e.eval)
@@ -87,18 +110,34 @@ class MetricsLog:
     def log(self, row: dict[str, float]) -> None:
         row = {k: float(v) for k, v in row.items()}
         self.rows.append(row)
+        video = self.videos.take() if self.videos is not None else None  # made since the last update
         if self.writer is not None:
             step = int(row.get("env_steps", len(self.rows)))
             for key, value in row.items():
                 if key != "env_steps" and math.isfinite(value):
                     self.writer.add_scalar(key, value, step)
+            if video is not None:
+                self._tensorboard_video(video)
             self.writer.flush()
+        if self.wandb is not None:
+            self.wandb.log(row, video)
+        if self.videos is not None and self.videos.due(int(row.get("update", len(self.rows)))):
+            self.videos.start(int(row.get("update", len(self.rows))), int(row.get("env_steps", 0)))
         new_columns = [k for k in row if k not in self.columns]
         if new_columns or not self.csv_path.is_file():
             self.columns.extend(new_columns)
             self._write_csv()
         else:
             self._append_csv(row)
+
+    def _tensorboard_video(self, video: Any) -> None:
+        """The video as an animated image (IMAGES tab) at the env steps it was asked at, its caption as text."""
+        from learner.tracking import image_summary
+
+        assert self.writer is not None
+        self.writer._get_file_writer().add_summary(image_summary("episode_video", video.frames, video.fps),
+                                                   video.env_steps)
+        self.writer.add_text("episode_video_caption", f"update {video.update}: {video.caption}", video.env_steps)
 
     def _write_csv(self) -> None:
         # A column can appear later (a goal's first episode): then, and only then, the file is
@@ -118,10 +157,22 @@ class MetricsLog:
             f.write(line.getvalue())  # one write: a killed learner leaves whole rows
 
     def close(self) -> Path:
-        """Write the learning-curve PNG (empty axes before the first update); close TensorBoard."""
+        """Write the learning-curve PNG (empty axes before the first update); close TensorBoard
+        (and W&B), after logging a video still being made."""
+        if self.videos is not None:
+            self.videos.wait(10.0)
+            video = self.videos.take()
+            if video is not None and self.writer is not None:
+                self._tensorboard_video(video)
+            if video is not None and self.wandb is not None:
+                self.wandb.log({"env_steps": float(video.env_steps)}, video)
+            self.videos = None
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+        if self.wandb is not None:
+            self.wandb.close()
+            self.wandb = None
         return plot_learning_curves(self.rows, self.run_dir / PLOT_NAME)
 
 

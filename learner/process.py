@@ -107,6 +107,10 @@ class Learner:
         from protocol.spaces import action_dim, observation_shapes
 
         self.config, self.cfg = config, config.learner
+        if config.logging.wandb:
+            from learner.tracking import import_wandb
+
+            import_wandb()  # ConfigError (says how to install it) before anything starts
         os.makedirs(config.run_dir, exist_ok=True)
         torch.manual_seed(config.run.seed)
         if self.cfg.torch_threads:
@@ -167,7 +171,7 @@ class Learner:
         self.inbox.settle(self.intake.done)
         # To tell "none running" from "all paused" when waiting for chunks.
         self.actors_alive = LiveTokens(session, keys.liveliness(run_id, "actor", "*"))
-        self.metrics = MetricsLog(self.config.run_dir)
+        self.metrics = MetricsLog(self.config.run_dir, config=self.config)  # trackers per config.logging
         threading.Thread(target=preload_plotting, name="preload-plotting", daemon=True).start()
         self.weights.publish(self.policy, self.progress.version)
         role.declare_alive()

@@ -429,6 +429,30 @@ class ArchiveConfig(Section):
 
 
 @dataclass
+class LoggingConfig(Section):
+    """Experiment tracking: the learner's TensorBoard files and, as an option, Weights & Biases."""
+
+    tensorboard: bool = setting(
+        True, "Write TensorBoard event files to runs/<id>/tensorboard: every metric, the resolved config as "
+        "text, the hyperparameters (HPARAMS tab) and episode videos."
+    )
+    video_every_updates: int = setting(
+        10, "Every this many PPO updates the learner takes the newest finished episode from the run's archive "
+        "(on its host) and logs it as a video (wrist camera | goal mask); 0: never.", ge=0
+    )
+    video_max_frames: int = setting(100, "Frames of such a video at most (an episode's steps, evenly thinned).", ge=2)
+    wandb: bool = setting(
+        False, "Also log to Weights & Biases: metrics, config, videos (the optional extra: pip install -e '.[wandb]')."
+    )
+    wandb_project: str = setting("gcrl", "W&B project.")
+    wandb_entity: str = setting("", "W&B entity (user or team); empty: the account's default.")
+    wandb_mode: Literal["", "online", "offline", "disabled"] = setting(
+        "", "W&B mode: 'online', 'offline' (no account needed; `wandb sync` uploads later) or '' (WANDB_MODE, "
+        "else wandb's default)."
+    )
+
+
+@dataclass
 class SystemConfig(Section):
     """A whole run: every process loads this from the same TOML file."""
 
@@ -439,6 +463,7 @@ class SystemConfig(Section):
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     archive: ArchiveConfig = field(default_factory=ArchiveConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()  # each section checked its own values and ranges; what follows spans keys
