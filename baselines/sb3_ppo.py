@@ -4,8 +4,8 @@ The paper trained with SB3 PPO over vectorised envs whose every step called G.DI
 the policy could act. Here the same loop runs against this project's detector service:
 :class:`SynchronousDetectorMask` is a gymnasium wrapper that, at each reset and step, sends
 the new frame to the service as a ``protocol`` ``MaskRequest`` over Zenoh (through the
-actors' own :class:`~actors.masks_in_flight.MaskExchange` and
-:class:`~actors.mask_client.MaskClient`, so requests, replies and their counting are
+actors' own :class:`~actors.masks.exchange.MaskExchange` and
+:class:`~actors.masks.client.MaskClient`, so requests, replies and their counting are
 gcrl's ``block`` path) and waits for the reply before returning the observation. SB3
 drives ``actors.count x actors.envs_per_actor`` such envs through ``SubprocVecEnv``
 (spawn), so one arm of ``benchmarks/time_to_success.py`` is this stack on the same task,
@@ -52,7 +52,7 @@ Where it differs, because SB3 does it its way:
 - **no archive** (gcrl arms in the time-to-success harness run with ``archive.enabled =
   false`` too).
 
-Usage: ``python -m actors.sb3_baseline CONFIG [--set key=value ...] [--fresh]``; the run
+Usage: ``python -m baselines.sb3_ppo CONFIG [--set key=value ...] [--fresh]``; the run
 directory is ``run.dir`` (default ``runs/<run.id>``). The config must say
 ``actors.mask_sync = "block"`` and ``env.goal_mode = "mask"`` (what this stack is).
 """
@@ -99,8 +99,8 @@ class SynchronousDetectorMask(gym.Wrapper):
     def __init__(self, env: gym.Env, config: Any, connect: list[str], env_index: int = 0,
                  service_wait_s: float = SERVICE_WAIT_S) -> None:
         super().__init__(env)
-        from actors.mask_client import MaskClient, wait_for_service
-        from actors.masks_in_flight import MaskExchange
+        from actors.masks.client import MaskClient, wait_for_service
+        from actors.masks.exchange import MaskExchange
         from protocol import keys
         from protocol.session import open_session
 
@@ -442,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.config import SystemConfig
     from protocol.config_loading import add_config_arguments, config_from_args
 
-    parser = argparse.ArgumentParser(prog="python -m actors.sb3_baseline", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m baselines.sb3_ppo", description=__doc__.splitlines()[0])
     add_config_arguments(parser)
     parser.add_argument("--fresh", action="store_true",
                         help="move an earlier (interrupted) attempt's metrics.csv aside and start again")

@@ -17,7 +17,7 @@
 2. Replicas (``--replica-clients``, default 32): that many closed-loop clients against one
    and against two detector services of one run (``detector.replicas``), both sets
    running at once and loaded in turn; the clients spread their requests over the live
-   replicas (``actors/mask_client.py``). The backend's cost is a sleep, as a GPU's is to
+   replicas (``actors/masks/client.py``). The backend's cost is a sleep, as a GPU's is to
    the CPU, so two replicas stand for two GPUs; the clients' CPU is this machine's.
 3. Wire cost of one 800x800 frame rendered by the simulator, raw vs PNG vs JPEG: bytes,
    encode time, Zenoh round trip to a service that decodes it (oracle backend, no
@@ -56,7 +56,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from record import write_json  # noqa: E402
 
-from actors.mask_client import MaskClient, wait_for_service  # noqa: E402
+from actors.masks.client import MaskClient, wait_for_service  # noqa: E402
 from detector_service import service  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig  # noqa: E402

@@ -7,8 +7,8 @@ next frame is sent at once (``mask_sync='latest'``), so the mask shown is ``L`` 
 roughly knows where to go). Per age, side by side: how well the mask the policy sees
 covers the goal now (pixel IoU with the ground-truth mask of the current frame, and the
 share of steps with IoU >= 0.5) for the stale mask and for each way of carrying it
-forward, played on the same episodes: ``lk`` (optical flow, ``actors/mask_tracking.py``)
-and ``pose`` (the box moved with the camera's pose, ``actors/mask_reprojection.py``), with
+forward, played on the same episodes: ``lk`` (optical flow, ``actors/masks/flow.py``)
+and ``pose`` (the box moved with the camera's pose, ``actors/masks/pose.py``), with
 each one's losses. Then the cost: each one's milliseconds per env step beside the rest of
 an actor's step on the same machine (env step with its 48 px render, the policy's
 forward pass per env in a batch of 4), and their ratio. ``--noise`` sets how far the arm
@@ -29,15 +29,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 from record import write_json  # noqa: E402
 
-from actors.mask_fusion import MaskFusion  # noqa: E402
-from actors.mask_reprojection import MaskReprojection  # noqa: E402
-from actors.mask_tracking import MaskTracking  # noqa: E402
-from actors.masks_in_flight import EnvMasks, PendingRequest  # noqa: E402
+from actors.masks.exchange import EnvMasks, PendingRequest  # noqa: E402
+from actors.masks.flow import MaskTracking  # noqa: E402
+from actors.masks.fusion import MaskFusion  # noqa: E402
+from actors.masks.pose import MaskReprojection  # noqa: E402
 from actors.sim import ReachGraspEnv  # noqa: E402
 from actors.sim.scripted import ScriptedGrasper  # noqa: E402
+from detector_service.backends.noisy_oracle import NoisyOracleBackend  # noqa: E402
 from protocol.config import SystemConfig  # noqa: E402
 from protocol.config_loading import load_config  # noqa: E402
-from detector_service.backends.noisy_oracle import NoisyOracleBackend  # noqa: E402
 from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
 from protocol.messages import MaskRequest  # noqa: E402
 

@@ -200,7 +200,7 @@ def sb3_synchronous_detector_rate(latency_ms: float, steps: int) -> float:
     import torch
     from stable_baselines3 import PPO
 
-    from actors.mask_client import MaskClient, reply_to_mask, wait_for_service
+    from actors.masks.client import MaskClient, reply_to_mask, wait_for_service
     from actors.sim import ReachGraspEnv
     from protocol.config import SystemConfig
     from protocol.config_loading import load_config, to_dict

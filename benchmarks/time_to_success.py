@@ -11,13 +11,13 @@ are exact (noisy oracle, every error rate 0) at 120 ms a backend call, about G.D
 unbatched cost on a GPU (its paper: about 8 images/s). Arms:
 
 - ``sb3_sync``: the paper's stack, stable-baselines3 PPO over ``SubprocVecEnv`` (8 envs,
-  spawn), each env step waiting for the detector service (``actors/sb3_baseline.py``);
+  spawn), each env step waiting for the detector service (``baselines/sb3_ppo.py``);
 - ``block``: gcrl, ``mask_sync = "block"`` (an actor's envs ask together and wait for all);
 - ``latest``: gcrl, ``mask_sync = "latest"`` (act on the newest mask, never wait);
 - ``latest_tracking``: ``latest`` with ``actors.mask_tracking = "lk"`` (optical flow
   carries the last box between replies);
 - ``latest_pose``: ``latest`` with ``actors.mask_tracking = "pose"`` (the box moved with the
-  camera's pose, from the arm's kinematics: ``actors/mask_reprojection.py``);
+  camera's pose, from the arm's kinematics: ``actors/masks/pose.py``);
 - ``bounded``: ``mask_sync = "bounded"``, ``actors.max_mask_age = 4``;
 - ``gt_local``: ground truth in the actors, no detector: the ceiling.
 
@@ -97,7 +97,7 @@ def detector(latency_ms: float, exact: bool = True) -> list[str]:
 class Arm:
     what: str
     overrides: list[str]
-    stack: str = "gcrl"  # or "sb3": actors/sb3_baseline.py
+    stack: str = "gcrl"  # or "sb3": baselines/sb3_ppo.py
 
 
 TIME_ARMS = {
@@ -216,7 +216,7 @@ class HarnessRunner(Runner):
         if run_status(run) == "done" or self.stopping.is_set():
             return
         self.say(f"{run.name}: starting training (stable-baselines3)")
-        cmd = [sys.executable, "-m", "actors.sb3_baseline", str(self.spec.base_config), "--fresh"]
+        cmd = [sys.executable, "-m", "baselines.sb3_ppo", str(self.spec.base_config), "--fresh"]
         for override in run.overrides:
             cmd += ["--set", override]
         started = time.monotonic()

@@ -175,7 +175,7 @@ def test_service_refuses_to_start_without_weights():
 
 
 def test_grounding_dino_serves_over_zenoh(tiny_grounding_dino):
-    from actors.mask_client import MaskClient, wait_for_service
+    from actors.masks.client import MaskClient, wait_for_service
     from detector_service import service
     from protocol.session import open_session
 

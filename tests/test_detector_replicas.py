@@ -9,7 +9,7 @@ import time
 
 from test_detector_service import make_config, request
 
-from actors.mask_client import MaskClient
+from actors.masks.client import MaskClient
 from detector_service import service
 from protocol import keys
 from protocol.config import ZenohConfig

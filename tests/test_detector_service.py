@@ -13,7 +13,7 @@ import uuid
 import numpy as np
 import pytest
 
-from actors.mask_client import MaskClient, reply_to_mask, wait_for_service
+from actors.masks.client import MaskClient, reply_to_mask, wait_for_service
 from detector_service import service
 from detector_service.backends.noisy_oracle import NoisyOracleBackend
 from protocol import keys

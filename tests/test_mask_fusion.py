@@ -1,4 +1,4 @@
-"""Fused detector masks (actors/mask_fusion.py) on scripted reply sequences.
+"""Fused detector masks (actors/masks/fusion.py) on scripted reply sequences.
 
 A camera looks straight down at the table; objects are squares on the table plane. Each
 reply is the box a detector would give for one of them (or none), from the frame the
@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from actors.mask_fusion import MaskFusion
-from actors.mask_reprojection import PLANE_Z, MaskReprojection, project_to_box
-from actors.masks_in_flight import EnvMasks, PendingRequest
+from actors.masks.exchange import EnvMasks, PendingRequest
+from actors.masks.fusion import MaskFusion
+from actors.masks.pose import PLANE_Z, MaskReprojection, project_to_box
 from protocol.masks import boxes_to_mask
 
 SIZE = 48

@@ -1,4 +1,4 @@
-"""When envs ask for masks and wait (actors.mask_timing) against a real detector service on loopback.
+"""When envs ask for masks and wait (actors.masks.timing) against a real detector service on loopback.
 
 The assertions hold however fast the machine is: ``block`` is checked by the batches the
 service formed (it releases a batch only when it is full, or after a wait far longer than
@@ -15,10 +15,10 @@ import uuid
 import numpy as np
 import pytest
 
-from actors.mask_client import MaskClient, wait_for_service
-from actors.mask_timing import MaskTiming
-from actors.mask_tracking import MaskTracking
-from actors.masks_in_flight import MaskExchange
+from actors.masks.client import MaskClient, wait_for_service
+from actors.masks.exchange import MaskExchange
+from actors.masks.flow import MaskTracking
+from actors.masks.timing import MaskTiming
 from actors.rollout import EpisodeTracker
 from detector_service import service
 from protocol.config import (

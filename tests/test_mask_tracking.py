@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from actors.mask_tracking import MaskTracking
-from actors.masks_in_flight import EnvMasks
+from actors.masks.exchange import EnvMasks
+from actors.masks.flow import MaskTracking
 from protocol.masks import boxes_to_mask
 
 

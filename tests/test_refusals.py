@@ -21,8 +21,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from actors.mask_client import MaskClient
-from actors.masks_in_flight import MaskExchange
+from actors.masks.client import MaskClient
+from actors.masks.exchange import MaskExchange
 from actors.rollout import EpisodeTracker
 from detector_service.backends import build_backend
 from detector_service.service import DetectorService

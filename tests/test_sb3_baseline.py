@@ -1,4 +1,4 @@
-"""The paper's stack (actors/sb3_baseline.py): its env wrapper against the real detector service.
+"""The paper's stack (baselines/sb3_ppo.py): its env wrapper against the real detector service.
 
 The service runs in a spawned process with the oracle backend on a loopback port; the
 wrapper must show, at every step, exactly the mask the simulator's ground truth gives
@@ -15,8 +15,8 @@ import uuid
 import numpy as np
 import pytest
 
-from actors.sb3_baseline import SynchronousDetectorMask, start_detector, stop_detector
 from actors.sim import ReachGraspEnv
+from baselines.sb3_ppo import SynchronousDetectorMask, start_detector, stop_detector
 from protocol.config import SystemConfig
 from protocol.config_loading import load_config
 

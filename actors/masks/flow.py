@@ -24,12 +24,12 @@ shown was carried forward from it.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from actors.masks.carried import CarriedMasks
 from protocol.masks import boxes_to_mask, scale_boxes
 
 # Flow on a 48x48 image sees a 4-pixel object as one or two corners: tracking runs on
@@ -151,61 +151,6 @@ class EnvTracking:
     anchored_step: int = -1
     last_step: int = -1
     tracked: bool = False  # the mask shown now was carried forward from an older frame
-
-
-class CarriedMasks:
-    """What every way of carrying a detection forward shares: one state per env (a dataclass
-    with ``seen`` and ``tracked``), the counts, the CPU clock, and the actor's interface:
-    ``sent`` (a request's frame and camera pose), ``mask`` (the mask for this step's frame
-    and pose), ``new_episode``, ``figures``. A subclass says how in ``_remember`` and ``_mask``.
-
-    It reads the mask exchange's per-env state (``EnvMasks``: ``replies``, ``mask_step``,
-    ``boxes``, ``frame_size``, ``mask``, ``pending``) and never changes it.
-    """
-
-    def __init__(self, image_size: int, envs: list[Any]) -> None:
-        self.size = image_size
-        self.envs = envs
-        self.lost: dict[str, int] = {}
-        self.tracked_steps = 0
-        self.steps = 0
-        self.seconds = 0.0
-
-    def new_episode(self, env_id: int) -> None:
-        self.envs[env_id] = type(self.envs[env_id])(seen=self.envs[env_id].seen)
-
-    def sent(self, env_id: int, step: int, frame: np.ndarray, pose: np.ndarray | None = None) -> None:
-        """A request went with ``frame`` (3xHxW RGB) seen from ``pose``: its reply's box belongs to them."""
-        self._remember(self.envs[env_id], step, frame, pose)
-
-    def mask(self, env_id: int, state: Any, step: int, frame: np.ndarray,
-             pose: np.ndarray | None = None) -> np.ndarray:
-        """The goal mask for ``frame`` (3xHxW, this env's camera at ``step``, seen from ``pose``)."""
-        started = time.thread_time()  # CPU time: what it takes from the actor, however loaded the machine
-        env = self.envs[env_id]
-        try:
-            return self._mask(env, state, step, frame, pose)
-        finally:
-            self.seconds += time.thread_time() - started
-            self.steps += 1
-            self.tracked_steps += env.tracked
-
-    def _count_lost(self, why: str) -> None:
-        self.lost[why] = self.lost.get(why, 0) + 1
-
-    def _remember(self, env: Any, step: int, frame: np.ndarray, pose: np.ndarray | None) -> None:
-        raise NotImplementedError
-
-    def _mask(self, env: Any, state: Any, step: int, frame: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
-        raise NotImplementedError
-
-    def figures(self) -> dict[str, float]:
-        return {
-            "mask_tracked_steps": float(self.tracked_steps),
-            "mask_track_lost": float(sum(self.lost.values())),
-            "mask_track_cpu_ms": 1000.0 * self.seconds / max(1, self.steps),
-            **{f"mask_track_lost/{why}": float(n) for why, n in self.lost.items()},
-        }
 
 
 class MaskTracking(CarriedMasks):

@@ -2,7 +2,7 @@
 
 A grounded detector is wrong as well as slow: it misses the goal (often when the goal is
 cut off by the frame's edge), boxes the gripper's own fingers, and boxes a distractor
-under the goal's prompt. Pose tracking (:mod:`actors.mask_reprojection`) carries the last
+under the goal's prompt. Pose tracking (:mod:`actors.masks.pose`) carries the last
 reply forward, right or wrong, and a miss empties it. Here every reply is evidence about
 one static fact, where the goal object lies on the table, and the mask drawn each step is
 the best-supported answer projected into the current frame.
@@ -10,7 +10,7 @@ the best-supported answer projected into the current frame.
 The rule, per env and episode (the objects are re-placed every episode):
 
 1. **Lift.** A reply's box is lifted onto the table plane from the camera pose its frame
-   was taken at (:func:`actors.mask_reprojection.lift_to_table`): four world points.
+   was taken at (:func:`actors.masks.pose.lift_to_table`): four world points.
 2. **Associate.** Every place seen so far is a *hypothesis* (its lifted corners, a score,
    its hits). The reply goes to the nearest hypothesis whose centre lies within
    :data:`GATE_M` of the reply's (the training objects stand :data:`~actors.sim.objects.SLOT_SPACING`
@@ -57,8 +57,8 @@ from typing import Any
 
 import numpy as np
 
-from actors.mask_reprojection import MaskReprojection, lift_to_table, project_to_box
-from actors.mask_tracking import CarriedMasks
+from actors.masks.carried import CarriedMasks
+from actors.masks.pose import MaskReprojection, lift_to_table, project_to_box
 from actors.sim.camera import project_points
 from actors.sim.robot import CAMERA_FOVY
 from protocol.masks import boxes_to_mask, scale_boxes

@@ -8,7 +8,7 @@ whose height is known. So each corner of the box is lifted, along its camera ray
 plane just above the table top, from the pose the frame was taken at; every step those
 four points are projected from the current pose, and the mask is the box around them.
 
-Unlike optical flow (:mod:`actors.mask_tracking`) it needs no corners in a 48 px image,
+Unlike optical flow (:mod:`actors.masks.flow`) it needs no corners in a 48 px image,
 costs about 0.1 ms a step (flow 0.5-0.7), and does not lose the track when the arm moves
 fast. ``benchmarks/mask_tracking.py`` (``results/benchmarks/mask_tracking*.json``): with the
 mask 20 steps stale, on the scripted grasp's path with noise 1.0, the mask shown matches
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from actors.mask_tracking import CarriedMasks
+from actors.masks.carried import CarriedMasks
 from actors.sim.camera import project_points
 from actors.sim.robot import CAMERA_FOVY, TABLE_Z
 from protocol.masks import boxes_to_mask, scale_boxes
