@@ -12,9 +12,9 @@ oldest given up and counted (``chunks_written_off``: the one way a chunk is lost
 
 ``max_held`` is this actor's share of what the learner may need at once (two batches),
 so it depends on how many actors share it: the actors alive in the run (their liveliness
-tokens), not ``actors.count``, which on several hosts only says what was meant. Sized for
-eight actors while two ran, the two held less than one batch, all waiting in the learner's
-batch for more: a deadlock.
+tokens), not ``actors.count``, which on several hosts only says what was meant. Shared
+among more actors than run, the shares would add up to less than a batch: the actors would
+pause on their held chunks while the learner waits for them to fill its batch.
 
 A restarted learner (a new ``learner_id``) resumes from its checkpoint, so its versions
 may be older than ours and it counts our chunks from zero: its weights replace ours, the

@@ -1,7 +1,12 @@
-"""``gcrl``: the one command users type. Each subcommand lives in the package it drives.
+"""``gcrl``: the one command users type; ``COMMANDS`` names each subcommand's module.
 
-A subcommand module exposes ``add_arguments(parser)`` and ``run(args) -> int`` and keeps
-heavy imports (torch, mujoco) inside ``run`` so that ``gcrl --help`` stays fast.
+Each command's module is where what it runs lives: a role's in the role's package
+(``actor``, ``learner``, ``detector``; the router's in ``deploy``), ``demo`` in ``actors``,
+the tools around a run in ``deploy``. A subcommand module exposes ``add_arguments(parser)`` and
+``run(args) -> int``. Only the module of the command typed is imported; ``gcrl --help``
+imports them all, so each keeps its heavy imports (torch, mujoco, zenoh) inside ``run``. A
+``ConfigError`` exits with ``EXIT_CONFIG`` (78: a supervisor must not retry it), a protocol
+error or a missing file with 2, Ctrl-C with 130.
 """
 
 from __future__ import annotations

@@ -108,9 +108,9 @@ def release_freed_memory() -> bool:
     """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``): True when some
     went back, False when none did or there is no glibc. A burst of messages (Zenoh's
     buffers, the payloads decoded from them) lifts a process's heap, and glibc keeps the freed
-    part: one 10 s burst of bad messages left the learner 29 MB and the detector 8 MB larger
-    until trimmed. (The actors' larger growth was zenoh-python's callback queue, which no trim
-    returns: ``protocol.session.subscribe``.)"""
+    part until it is trimmed: the harness trims at most every ``TRIM_EVERY_S``, when it
+    publishes stats. (Memory fragmented across malloc arenas is not free, and no trim returns
+    it: ``protocol.session.subscribe`` keeps a flood from queueing up in the first place.)"""
     global _LIBC
     if _LIBC is None:
         try:
