@@ -178,7 +178,14 @@ class ZenohConfig(Section):
     )
     shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).", ge=0)
     user: str = setting("", "User name for Zenoh user/password authentication (empty: no auth).")
-    password: str = setting("", "Password for Zenoh user/password authentication.")
+    password: str = setting(
+        "", "Password for Zenoh user/password authentication. Better not set here nor with --set (both end up "
+        "in files or process listings): use password_file, or the GCRL_ZENOH_PASSWORD environment variable."
+    )
+    password_file: str = setting(
+        "", "File holding the password (its first line), e.g. a mounted Kubernetes or compose secret; read "
+        "when the session opens. Used when password is empty; GCRL_ZENOH_PASSWORD when both are."
+    )
     tls_root_ca: str = setting("", "Root CA certificate file for TLS endpoints (tls/host:port).")
     tls_cert: str = setting("", "This process's TLS certificate file (listen side).")
     tls_key: str = setting("", "This process's TLS private key file (listen side).")

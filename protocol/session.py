@@ -15,6 +15,7 @@ from typing import Any
 from protocol.config import ZenohConfig
 
 HUB_ENV = "GCRL_ZENOH_CONNECT"
+PASSWORD_ENV = "GCRL_ZENOH_PASSWORD"  # the password, where neither zenoh.password nor zenoh.password_file is set
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -50,7 +51,7 @@ def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: 
     # Keys as in Zenoh 1.x's config schema (transport/auth/usrpwd, transport/link/tls).
     if cfg.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(cfg.user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(cfg.password))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(zenoh_password(cfg)))
     if cfg.auth_dictionary_file:
         # The side that checks others' credentials (the router): one "user:password" a line.
         conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(cfg.auth_dictionary_file))
@@ -70,14 +71,29 @@ def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: 
     return conf
 
 
+def zenoh_password(cfg: ZenohConfig) -> str:
+    """The password this process presents: ``zenoh.password``, else the first line of
+    ``zenoh.password_file`` (a mounted secret), else ``$GCRL_ZENOH_PASSWORD``; read here, when
+    the session opens, so it is never on a command line nor in the resolved config."""
+    if cfg.password:
+        return cfg.password
+    if cfg.password_file:
+        with open(cfg.password_file, encoding="utf-8") as f:
+            return f.readline().rstrip("\r\n")
+    return os.environ.get(PASSWORD_ENV, "")
+
+
 def _check_security_files(cfg: ZenohConfig) -> None:
     from protocol.config_loading import ConfigError
 
     if bool(cfg.tls_cert) != bool(cfg.tls_key):
         raise ConfigError("zenoh.tls_cert and zenoh.tls_key go together: set both or neither")
-    if cfg.password and not cfg.user:
+    if (cfg.password or cfg.password_file) and not cfg.user:
         raise ConfigError("zenoh.password is set but zenoh.user is empty: set both for user/password auth")
-    for key in ("auth_dictionary_file", "tls_root_ca", "tls_cert", "tls_key"):
+    if cfg.user and not (cfg.password or cfg.password_file or os.environ.get(PASSWORD_ENV)):
+        raise ConfigError(f"zenoh.user = {cfg.user!r} has no password: set zenoh.password_file (a mounted "
+                          f"secret) or the {PASSWORD_ENV} environment variable")
+    for key in ("auth_dictionary_file", "tls_root_ca", "tls_cert", "tls_key", "password_file"):
         path = getattr(cfg, key)
         if path and not os.path.isfile(path):
             raise ConfigError(f"zenoh.{key} = {path!r}: no such file on this host")
