@@ -1,8 +1,9 @@
 """The container manifests in deploy/ (compose, Kubernetes): they parse, and every gcrl
-command in them is one `gcrl` accepts with the multi-host configs it mounts.
+command in them is one `gcrl` accepts with the cluster configs it mounts.
 
-Docker and Kubernetes do not run here, so this is what can be checked: the YAML, the
-commands and configs, and the shell that turns a StatefulSet pod name into an actor id.
+What is checked here without containers: the YAML, the commands and configs, and the shell
+that turns a StatefulSet pod name into an actor id. tests/test_container_manifests.py checks
+them against their schemas; deploy/container_check.sh runs them with podman.
 """
 
 from __future__ import annotations
@@ -33,6 +34,20 @@ def containers(doc: dict) -> list[dict]:
     return doc.get("spec", {}).get("template", {}).get("spec", {}).get("containers", [])
 
 
+def init_containers(doc: dict) -> list[dict]:
+    return doc.get("spec", {}).get("template", {}).get("spec", {}).get("initContainers", [])
+
+
+def container_command(spec: dict, compose: bool = False) -> list[str]:
+    """What a container runs: the image's entry point is ``gcrl``; compose's ``entrypoint`` /
+    ``command`` and Kubernetes' ``command`` / ``args`` replace it and its arguments."""
+    if compose:
+        entrypoint, args = spec.get("entrypoint", ["gcrl"]), spec["command"]
+    else:
+        entrypoint, args = spec.get("command", ["gcrl"]), spec.get("args", [])
+    return [*entrypoint, *args]
+
+
 def gcrl_argv(command: list[str]) -> list[str]:
     """The gcrl arguments of a container command, as a pod named gcrl-actor-3 would run them."""
     if command[:2] == ["sh", "-c"]:
@@ -42,7 +57,7 @@ def gcrl_argv(command: list[str]) -> list[str]:
         assert command[0] == "exec", script
         command = command[1:]
     assert command[0] == "gcrl", command
-    return [a.replace("/config/", str(DEPLOY / "configs/multihost") + "/") for a in command[1:]]
+    return [a.replace("/config/", str(DEPLOY / "configs/cluster") + "/") for a in command[1:]]
 
 
 def check_gcrl_command(command: list[str]) -> SystemConfig:
@@ -50,25 +65,26 @@ def check_gcrl_command(command: list[str]) -> SystemConfig:
     args = build_parser(only=argv[0]).parse_args(argv)
     config = config_from_args(SystemConfig, args)
     if argv[0] == "actor":
-        assert args.connect and all(e.startswith(("tcp/", "tls/")) for e in args.connect)
+        assert args.connect and all(e.startswith("tls/") for e in args.connect)
     return config
 
 
 def test_compose_file_parses_and_its_commands_run_gcrl() -> None:
     compose = documents(DEPLOY / "compose.yaml")[0]
     services = compose["services"]
-    assert {"router", "learner", "detector", "actor0", "actor1"} <= set(services)
+    assert {"gcrl-router", "learner", "detector", "actor0", "actor1", "config-check"} <= set(services)
     ids = []
     for name, service in services.items():
-        config = check_gcrl_command(service["command"])
+        config = check_gcrl_command(container_command(service, compose=True))
         if name.startswith("actor"):
             ids.append(service["command"][service["command"].index("--id") + 1])
-        elif name != "router":
-            assert config.zenoh.connect == ["tcp/router:7447"], name
+        elif name not in ("gcrl-router", "config-check"):
+            assert config.zenoh.connect == ["tls/gcrl-router:7447"], name
             assert config.zenoh.mode == "client"
     assert len(ids) == len(set(ids)), f"actors share an id: {ids}"
-    assert "7447:7447" in services["router"]["ports"]
-    gpu = services["learner"]["deploy"]["resources"]["reservations"]["devices"][0]
+    assert "7447:7447" in services["gcrl-router"]["ports"]
+    gpu_services = documents(DEPLOY / "compose.gpu.yaml")[0]["services"]
+    gpu = gpu_services["learner"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"]
 
 
@@ -78,8 +94,8 @@ def test_kubernetes_manifests_parse_and_name_what_they_need() -> None:
         for doc in documents(path):
             assert {"apiVersion", "kind", "metadata"} <= set(doc), path
             kinds[f"{doc['kind']}/{doc['metadata']['name']}"] = doc
-            for container in containers(doc):
-                check_gcrl_command(container["command"])
+            for container in containers(doc) + init_containers(doc):
+                check_gcrl_command(container_command(container))
     assert {"Deployment/gcrl-router", "Service/gcrl-router", "Deployment/gcrl-learner",
             "StatefulSet/gcrl-actor"} <= set(kinds)
     router_port = kinds["Service/gcrl-router"]["spec"]["ports"][0]["port"]
