@@ -86,6 +86,7 @@ class LearnerLink:
         self._bound_logged = self._peak_max_held = max_held
         self._held: collections.deque[HeldChunk] = collections.deque()
         self._trained_through = -1  # set by Zenoh's thread; the held chunks up to it are forgotten
+        self._learner_phase = ""  # what the current learner's last ack said it is doing
         self.chunks_resent = 0
         self.version = -1
         self.learner_id: str | None = None
@@ -145,6 +146,7 @@ class LearnerLink:
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
             self._learner_version = max(self._learner_version, ack.policy_version)
+            self._learner_phase = ack.learner_phase
             # Counts of this actor id's earlier process (we were restarted) are not ours: taken
             # for ours, they would hide sends lost in a cut from the resend.
             if ack.sender_id in ("", self.sender_id):
@@ -303,6 +305,11 @@ class LearnerLink:
         through = self._trained_through
         while self._held and self._held[0].chunk.sequence <= through:
             self._held.popleft()
+
+    @property
+    def learner_phase(self) -> str:
+        """What the learner last said it is doing ('updating', ...), '' when unknown or it is gone."""
+        return self._learner_phase if self._present else ""
 
     def must_pause(self, max_in_flight: int) -> bool:
         """More than ``max_in_flight`` chunks not taken in, or ``max_held`` not yet trained on."""

@@ -164,7 +164,9 @@ class Actor:
 
     def _must_pause(self) -> str:
         if not self.is_eval and self.learner.must_pause(self.config.actors.max_chunks_in_flight):
-            return "paused: learner behind"
+            # Busy in an update (or a checkpoint) says what it waits for; otherwise it is behind.
+            phase = self.learner.learner_phase
+            return f"paused: learner {phase}" if phase in ("updating", "checkpointing") else "paused: learner behind"
         if (self.config.actors.on_detector_loss == "pause" and self.config.uses_detector_service
                 and self.detectors_alive.seen and not self.detectors_alive):
             return "paused: detector gone"

@@ -108,6 +108,7 @@ class Launcher:
         self.stop_reason = ""
         self.config_error = ""  # a process's own message when it could not start (printed last)
         self.events: list[str] = []
+        self.notes_said: set[tuple[str, str, str]] = set()  # the roles' notes, printed once each
 
     def _incarnation(self, restarts: int) -> int:
         return self.launch_number * ACTOR_RESTARTS_PER_LAUNCH + restarts
@@ -205,7 +206,7 @@ class Launcher:
     def _watch(self, monitor: Any, start: float) -> int:
         from contextlib import nullcontext
 
-        from deploy.live_view import render_table
+        from deploy.live_view import new_notes, render_table
 
         live_ctx: Any = nullcontext()
         if self.live:
@@ -225,6 +226,8 @@ class Launcher:
                     self.stop_reason = f"time budget of {self.config.run.time_budget_s:.0f} s"
                     return 0
                 self._kill_hung(monitor)
+                for note in new_notes(monitor, self.notes_said):
+                    self._event(note)
                 failure = self._restart_crashed(monitor)
                 if failure:
                     self.stop_reason = failure
@@ -244,7 +247,16 @@ class Launcher:
               f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'version'):.0f}  "
               f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'recent_success_rate'):.2f}  "
               f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}"
-              f"{self._mask_refusals(monitor, actors)}{self._stalled(monitor)}", flush=True)
+              f"{self._mask_refusals(monitor, actors)}{self._stalled(monitor)}{self._learner_doing(monitor)}",
+              flush=True)
+
+    @staticmethod
+    def _learner_doing(monitor: Any) -> str:
+        """'  learner updating v0 -> v1: epoch 3/10, ..., about 4 min left' (its stats' status), or ''."""
+        from deploy.live_view import learner_doing
+
+        doing = learner_doing(monitor)
+        return f"  {doing}" if doing else ""
 
     def _stalled(self, monitor: Any) -> str:
         """'  STALLED actor0 (stalled 31 s in actor0's collect loop: ...)' for each role whose

@@ -100,6 +100,23 @@ def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, to
     return table
 
 
+def learner_doing(monitor: RunMonitor) -> str:
+    """'learner updating v0 -> v1: epoch 3/10, minibatch 5/128, 41%, about 4 min left' (its
+    last stats' status: collecting, updating, checkpointing, waiting), or '' before any."""
+    with monitor.lock:
+        stats = monitor.stats.get(("learner", "learner"))
+    return f"learner {stats.status}" if stats and stats.status else ""
+
+
+def new_notes(monitor: RunMonitor, said: set[tuple[str, str, str]]) -> list[str]:
+    """Notes in the roles' stats (a warning said once at start) not yet in ``said``: 'learner: ...'."""
+    with monitor.lock:
+        notes = [(role, name, note) for (role, name), stats in monitor.stats.items() for note in stats.notes]
+    fresh = [n for n in notes if n not in said]
+    said.update(fresh)
+    return [f"{name}: {note}" for _, name, note in fresh]
+
+
 def mask_refusals(figures: dict[str, float]) -> str:
     """'refused 12 (deadline 10, timeout 2) ': an actor's mask requests that brought no mask, by kind."""
     kinds = {k.split("/", 1)[1]: int(v) for k, v in figures.items() if k.startswith("mask_error/") and v}

@@ -67,6 +67,7 @@ class ChunkInbox:
         self.last_arrival = time.monotonic()
         self.acks_repeated_at = time.monotonic()
         self.version = 0  # the learner's, sent back with each ack
+        self.phase = "collecting"  # the learner's (set by its training thread), sent with each ack
         self.closing = threading.Event()
         self.subscriber = subscribe(session, keys.trajectories(run_id), lambda sample: self.raw.put(sample.payload.to_bytes()))
         self.thread = threading.Thread(target=self._loop, name="chunk-inbox", daemon=True)
@@ -153,7 +154,7 @@ class ChunkInbox:
             settled = {a: mark for a, mark in self.done.items() if self.done_sent.get(a) != mark}
             self.done_sent.update(settled)
             actors = set(received) | set(settled)
-            if now - self.acks_repeated_at >= ACK_REPEAT_S:
+            if now - self.acks_repeated_at >= ACK_REPEAT_S:  # (a new phase reaches paused actors so)
                 self.acks_repeated_at = now
                 actors |= {a for a, n in self.acked.items() if n} | set(self.done_sent)
             acks = [self._ack(a) for a in sorted(actors)]
@@ -169,7 +170,7 @@ class ChunkInbox:
         sender = self.sender.get(actor, done_by)
         return ChunkAck(actor_id=actor, chunks_received=self.acked[actor], policy_version=self.version,
                         learner_id=self.learner_id, sender_id=sender,
-                        trained_through=through if done_by == sender else -1)
+                        trained_through=through if done_by == sender else -1, learner_phase=self.phase)
 
     def settle(self, done: dict[int, tuple[str, int]]) -> None:
         """The trainer's marks of what is done, acknowledged by the inbox thread within POLL_S."""

@@ -15,7 +15,7 @@ huge step.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,11 +167,13 @@ def ppo_update(
     learning_rate: float,
     clip_range: float,
     generator: torch.Generator | None = None,
+    on_minibatch: Callable[[int, int, int, int], None] | None = None,
 ) -> dict[str, float]:
     """One PPO update over ``batch``: ``cfg.epochs`` passes of shuffled minibatches.
 
     Returns the update's metrics (names in :class:`protocol.metric_names.PPO`), the losses
-    averaged over its minibatches.
+    averaged over its minibatches. ``on_minibatch(epoch, epochs, minibatch, minibatches)``
+    (counted from 1) is told after each gradient step: the learner's progress report.
     """
     for group in optimizer.param_groups:
         group["lr"] = learning_rate
@@ -187,9 +189,9 @@ def ppo_update(
     images, vectors = policy.model_inputs(batch.obs)  # once per update (see model_inputs)
     device_type = batch.actions.device.type
     low_precision = cfg.precision == "bfloat16"
-    for _epoch in range(cfg.epochs):
+    for epoch in range(cfg.epochs):
         order = torch.randperm(n_samples, generator=generator).to(batch.actions.device)
-        for start in range(0, n_minibatches * minibatch_size, minibatch_size):
+        for minibatch, start in enumerate(range(0, n_minibatches * minibatch_size, minibatch_size)):
             idx = order[start:start + minibatch_size]
             with torch.autocast(device_type, dtype=torch.bfloat16, enabled=low_precision):
                 new_log_prob, entropy, new_value = policy.evaluate(images[idx], vectors[idx], batch.actions[idx])
@@ -230,6 +232,8 @@ def ppo_update(
                 for name, value in step_metrics.items():
                     sums[name] += value
             gradient_steps += 1
+            if on_minibatch is not None:
+                on_minibatch(epoch + 1, cfg.epochs, minibatch + 1, n_minibatches)
 
     # One transfer from the device for all of them; nan without a gradient step (epochs = 0:
     # the collect-only benchmarks).

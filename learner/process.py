@@ -41,6 +41,7 @@ from typing import Any
 
 from learner.exchange import POLL_S, ChunkInbox, WeightsServer
 from learner.intake import ChunkIntake, marks_from_checkpoint, marks_to_checkpoint
+from learner.update_progress import UpdateProgress
 from protocol import keys
 from protocol.config import SystemConfig
 from protocol.config_loading import ConfigError, add_config_arguments, config_from_args, to_dict
@@ -126,7 +127,8 @@ class Learner:
         self.progress = Progress()
         chunks_done = self._restore(resume, resume_if_present)
         self.intake = ChunkIntake(self.cfg.max_policy_lag, self.cfg.steps_per_update, chunks_done)
-        self.status = "waiting for actors"
+        self.status = "waiting for actors"  # '': what ``doing`` says (collecting, updating, checkpointing)
+        self.doing = UpdateProgress()
         self.figures: dict[str, float] = {}  # of the last update
         self.launched = time.monotonic()
         self.started = self.launched - self.progress.seconds_before
@@ -178,6 +180,20 @@ class Learner:
         self.steps_at_start = self.inbox.steps_received
         self.cycle = Cycle(steps_at_start=self.inbox.steps_received)
         log.info("learner up: run %s, device %s, version %d published", run_id, self.device, self.progress.version)
+        if self.device.type == "cpu":
+            self.warn_if_slow()
+
+    def warn_if_slow(self) -> None:
+        """On a CPU, time a few gradient steps; when one update would take over a minute, say
+        so once: in the log, and in the stats' notes (the launcher prints them)."""
+        from learner.speed_check import estimate_update_s, slow_update_warning
+
+        estimate = estimate_update_s(self.policy, self.cfg, self.obs_shapes, self.action_dim, self.device)
+        log.info("one update estimated at %.1f s here (a few gradient steps timed at start)", estimate)
+        warning = slow_update_warning(estimate, self.cfg, self.config.env.image_size, str(self.device))
+        if warning:
+            log.warning(warning)
+            self.role.notes.append(warning)
 
     # --- intake ---------------------------------------------------------------------------
     def take_in(self) -> bool:
@@ -186,7 +202,8 @@ class Learner:
         if chunks:
             self.intake.take_in(chunks, self.progress.version)
             self.inbox.settle(self.intake.done)
-            self.status = "gathering"
+            self.status = ""
+            self.doing.collecting(self.intake.fresh_steps, self.cfg.steps_per_update)
         return bool(chunks)
 
     # --- the update -----------------------------------------------------------------------
@@ -205,14 +222,18 @@ class Learner:
         episodes = self.intake.episodes()
         self.metrics.add_episodes(episodes)
 
-        self.status = "updating"
+        self.status = ""
         update_started = time.monotonic()
         lr = scheduled(cfg.learning_rate, cfg.lr_schedule, progress.env_steps, total_steps)
         clip = scheduled(cfg.clip_range, cfg.clip_schedule, progress.env_steps, total_steps)
-        with self.role.stats_while_busy(lambda: f"updating ({time.monotonic() - update_started:.0f} s)",
-                                        self.stats_figures, cfg.stats_interval_s):
-            losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator)
+        self.doing.start_update(progress.version, cfg.epochs, len(batch) // min(cfg.minibatch_size, len(batch)))
+        self.inbox.phase = self.doing.phase  # the acks tell paused actors
+        # Stats go out from a side thread at their interval however long the update is.
+        with self.role.stats_while_busy(self.doing.status, self.stats_figures, cfg.stats_interval_s):
+            losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator,
+                                on_minibatch=self.doing.minibatch_done)
         update_s = time.monotonic() - update_started
+        estimates = self.doing.end_update()
 
         progress.version += 1
         progress.updates += 1
@@ -225,7 +246,10 @@ class Learner:
         self.inbox.settle(self.intake.done)
         self.metrics.log(self.figures)
         self._log_update()
-        self.status = "gathering"
+        if update_s >= 10.0 and estimates:  # how good the time left it said was
+            log.info("update %d %s", progress.updates, estimates)
+        self.doing.collecting(self.intake.fresh_steps, cfg.steps_per_update)
+        self.inbox.phase = self.doing.phase
 
     def _update_figures(self, batch: Any, losses: dict[str, float], episodes: list[Any],
                         collect_steps_per_s: float, update_s: float) -> dict[str, float]:
@@ -265,8 +289,16 @@ class Learner:
 
         progress = {"version": self.progress.version, "updates": self.progress.updates,
                     "env_steps": self.progress.env_steps, "wall_s": time.monotonic() - self.started}
-        save_checkpoint(self.config.run_dir, self.policy, self.optimizer, progress, to_dict(self.config),
-                        chunks_done=marks_to_checkpoint(self.intake.done))
+        before = self.doing.checkpointing()
+        self.inbox.phase = self.doing.phase
+        try:
+            with self.role.stats_while_busy(lambda: self.status or self.doing.status(), self.stats_figures,
+                                            self.cfg.stats_interval_s):
+                save_checkpoint(self.config.run_dir, self.policy, self.optimizer, progress, to_dict(self.config),
+                                chunks_done=marks_to_checkpoint(self.intake.done))
+        finally:
+            self.doing.resume(before)
+            self.inbox.phase = before
 
     def stats_figures(self) -> dict[str, float]:
         intake, inbox = self.intake, self.inbox
@@ -293,10 +325,11 @@ class Learner:
             **{M.rejected(reason): float(n) for reason, n in rejected.items()},
             M.SAMPLES_DROPPED_STALE: float(intake.samples_dropped),
             **{M.bad_messages(kind): float(n) for kind, n in self.role.bad_messages.items()},
+            **self.doing.figures(),
         }
 
     def publish_stats(self) -> None:
-        self.role.publish_stats(self.status, self.stats_figures())
+        self.role.publish_stats(self.status or self.doing.status(), self.stats_figures())
 
     def wait_for_actors(self, now: float, last_log: float) -> float:
         """Say so when no chunk came for ``waiting_log_s`` -> when it last said so."""

@@ -221,13 +221,14 @@ class ChunkAck(Message):
     the actor may forget those; it keeps the others to resend to a restarted learner."""
 
     KIND = 5
-    VERSION = 3
+    VERSION = 4  # 4: learner_phase
     actor_id: int
     chunks_received: int
     policy_version: int
     learner_id: str = ""  # counts restart from 0 with each learner process
     sender_id: str = ""  # the actor process both counts are about (a restarted one starts from 0; "": none yet)
     trained_through: int = -1
+    learner_phase: str = ""  # what the learner is doing: one of metric_names.Learner.PHASES ("": not said)
 
 
 @dataclass

@@ -62,6 +62,15 @@ class Learner:
     CHUNKS_DROPPED = "chunks_dropped"  # every sample too old for max_policy_lag
     CHUNKS_WAITING = "chunks_waiting"  # taken in, not yet trained on (the batch being gathered)
     STEPS_RECEIVED = "steps_received"
+    # what it is doing now (learner.update_progress): Stats only, not metrics.csv
+    PHASES = ("collecting", "updating", "checkpointing")  # PHASE is the index in this
+    PHASE = "phase"
+    SAMPLES_IN_HAND, SAMPLES_NEEDED = "progress/samples_in_hand", "progress/samples_needed"
+    UPDATE_EPOCH, UPDATE_EPOCHS = "progress/epoch", "progress/epochs"
+    UPDATE_MINIBATCH, UPDATE_MINIBATCHES = "progress/minibatch", "progress/minibatches"
+    UPDATE_FRACTION = "progress/update_fraction"  # of the update's gradient steps done
+    UPDATE_ELAPSED_S = "progress/update_elapsed_s"
+    UPDATE_LEFT_S = "progress/update_left_s"  # at the pace of its minibatches so far; -1: not known yet
     # chunk figures (learner.metrics.chunk_figures)
     MASK_AGE_MEAN, MASK_AGE_MAX = "mask_age_mean", "mask_age_max"
     DETECTOR_LATENCY_MS = "detector_latency_ms"

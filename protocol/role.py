@@ -144,6 +144,7 @@ class RoleHarness:
         self._stats_pub: Any = None
         self._stats_lock = threading.Lock()  # the loop and the stall watcher both publish
         self._last_figures: dict[str, float] = {}
+        self.notes: list[str] = []  # said once by the role (a warning at start): in every Stats after
         self._watches: list[StallWatch] = []
         self._watcher: threading.Thread | None = None
         self._closing = threading.Event()
@@ -250,7 +251,7 @@ class RoleHarness:
         if self._watches:
             figures = {**figures, M.LOOP_STALLS: float(sum(w.stalls for w in self._watches))}
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
-                      status=status, figures=figures)
+                      status=status, figures=figures, notes=list(self.notes))
         with self._stats_lock:
             self._last_figures = figures
             if self._stats_pub is None:

@@ -178,7 +178,9 @@ def test_learner_process_trains_acks_drops_rejects_checkpoints_and_resumes(tmp_p
             version = train_one_update(actors, version)
         assert version == 2
         wait_until(lambda: len(actors.acks[0]) >= 2 and len(actors.acks[1]) >= 2, 30, "acks")
-        assert [a.chunks_received for a in actors.acks[0]][:2] == [1, 2]
+        # Acks repeat every ACK_REPEAT_S (they say where things stand): the counts as they changed.
+        counts = [a.chunks_received for a in actors.acks[0]]
+        assert [n for i, n in enumerate(counts) if i == 0 or n != counts[i - 1]][:2] == [1, 2], counts
         assert actors.acks[1][-1].policy_version >= 1
 
         # Garbage on the trajectory key is rejected and counted; the learner carries on.
