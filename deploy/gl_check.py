@@ -12,7 +12,12 @@ Mesa's software renderer, llvmpipe; the libraries come from the system, not from
   ``libgallium-*.so``).
 
 ``libgles2`` is not needed (MuJoCo asks for desktop GL), nor ``libosmesa6`` (only for
-``MUJOCO_GL=osmesa``). ``python -m deploy.gl_check`` (what ``deploy/setup.sh`` runs) makes a
+``MUJOCO_GL=osmesa``). Checked on a bare Debian 12 (``mmdebstrap --variant=minbase``, python3
+only, the project's site-packages mounted, December 2026): no context at first (PyOpenGL
+finds no EGL library); with ``libegl1 libopengl0`` (which bring ``libegl-mesa0``) still none
+("Cannot initialize a EGL device display": no driver); with ``libgl1-mesa-dri`` as well the
+context is llvmpipe's and the env renders. ``libgl1`` is in the line for GLX and for PyOpenGL
+builds that load ``libGL``. ``python -m deploy.gl_check`` (what ``deploy/setup.sh`` runs) makes a
 real MuJoCo EGL context in a child process and prints the renderer, or says what is missing
 and the ``apt-get`` line that installs it; exit status 0 or 1.
 """
@@ -95,7 +100,8 @@ def probe(python: str = sys.executable, timeout_s: float = 120.0) -> tuple[bool,
 
 def report(ok: bool, detail: str, gone: list[tuple[str, str]]) -> str:
     if ok:
-        return f"MuJoCo headless rendering (MUJOCO_GL=egl): OK, {detail}"
+        return (f"MuJoCo headless rendering (MUJOCO_GL=egl): OK, {detail} (its system libraries, on "
+                f"Debian/Ubuntu: {' '.join(APT_PACKAGES)})")
     lines = [f"MuJoCo headless rendering (MUJOCO_GL=egl): NOT AVAILABLE ({detail})"]
     for what, package in gone:
         lines.append(f"  missing: {what}, Debian/Ubuntu package {package}")
