@@ -42,11 +42,23 @@ MIN_SIDE = 128  # small policy images (64 px) are enlarged to this for viewing
 
 
 # --- config as text and hyperparameters ----------------------------------------------------
+SECRETS = (("zenoh", "password"),)  # never written to a tracker (W&B is someone else's server)
+
+
+def shareable(config: Any) -> dict[str, Any]:
+    """The resolved config as a dict, its secrets replaced by '(set)'."""
+    values = to_dict(config)
+    for section, key in SECRETS:
+        if values.get(section, {}).get(key):
+            values[section][key] = "(set)"
+    return values
+
+
 def config_text(config: Any) -> str:
     """The resolved config as TOML, indented four spaces (a code block in TensorBoard's markdown)."""
     import tomli_w
 
-    return "\n".join("    " + line for line in tomli_w.dumps(to_dict(config)).splitlines())
+    return "\n".join("    " + line for line in tomli_w.dumps(shareable(config)).splitlines())
 
 
 def hparams(config: Any) -> dict[str, bool | int | float | str]:
@@ -234,7 +246,7 @@ class WandbLog:
         settings = config.logging
         self.run = wandb.init(project=settings.wandb_project, entity=settings.wandb_entity or None,
                               name=config.run.id, id=run_id, resume="allow", dir=str(run_dir),
-                              config=to_dict(config), mode=settings.wandb_mode or None, job_type="learner")
+                              config=shareable(config), mode=settings.wandb_mode or None, job_type="learner")
         self.run.define_metric("env_steps")
         self.run.define_metric("*", step_metric="env_steps")
 

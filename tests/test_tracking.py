@@ -30,7 +30,8 @@ def archived_run(tmp_path_factory) -> Path:
 
 
 def _config(*overrides: str) -> SystemConfig:
-    return load_config(SystemConfig, None, ["run.id=tracked", "learner.learning_rate=0.001", *overrides])
+    return load_config(SystemConfig, None, ["run.id=tracked", "learner.learning_rate=0.001", "zenoh.user=u",
+                                            "zenoh.password=hunter2", *overrides])
 
 
 def _rows(log: MetricsLog, updates: range) -> None:
@@ -60,6 +61,7 @@ def test_tensorboard_gets_config_text_hparams_and_an_episode_video(archived_run,
     assert {"recent_success_rate", "recent_episode_return"} <= set(events.Tags()["scalars"])
     text = events.Tensors("config/text_summary")[0].tensor_proto.string_val[0].decode()
     assert "[learner]" in text and "learning_rate = 0.001" in text and 'id = "tracked"' in text
+    assert "hunter2" not in text and 'password = "(set)"' in text  # no secret in a tracker
     hparams = events.PluginTagToContent("hparams")
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(hparams)
     start = hparams["_hparams_/session_start_info"]
@@ -102,13 +104,14 @@ def test_wandb_offline_gets_config_metrics_and_h264_videos(archived_run, tmp_pat
     log = MetricsLog(run_dir, config=config)
     assert log.writer is None and log.wandb is not None
     assert log.wandb.run.config["learner"]["learning_rate"] == 0.001
+    assert log.wandb.run.config["zenoh"]["password"] == "(set)"
     _rows(log, range(1, 4))
     run_id = (run_dir / "wandb_run_id").read_text().strip()
     log.close()
     [offline] = list((run_dir / "wandb").glob("offline-run-*"))
     assert offline.name.endswith(run_id)
     records = next(offline.glob("run-*.wandb")).read_bytes()
-    assert b"recent_success_rate" in records and b"env_steps" in records
+    assert b"recent_success_rate" in records and b"env_steps" in records and b"hunter2" not in records
     [video] = list(offline.glob("files/media/videos/*.mp4"))
     assert video_codec(video) == ("h264", 10)
 
