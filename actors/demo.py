@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--control", default="joint_velocity", help="joint_velocity (the paper's) or ee_delta")
     parser.add_argument("--image-size", type=int, default=224, help="wrist camera side in pixels")
     parser.add_argument("--max-steps", type=int, default=250, help="step limit per episode")
+    parser.add_argument("--env", default=None, metavar="ID",
+                        help="the env, a gymnasium id as env.id takes it (default the built-in task); the "
+                             "scripted expert drives the built-in task's robot, so it must be that task or a variant of it")
     parser.add_argument("--archive", default=None, metavar="DIR",
                         help="write the episodes as a rollout archive under DIR/rollouts (as a run's) instead "
                              "of a video and strip; `gcrl export DIR --format minari` makes a dataset of it")
@@ -56,29 +59,33 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from actors.sim import ReachGraspEnv, ScriptedGrasper
+    from actors.env_factory import EXPERT_NEEDS, make_env
+    from actors.sim import ScriptedGrasper
+    from protocol.config import EnvConfig
     from protocol.masks import scale_boxes
+    from protocol.progress import bars_wanted, track
 
     if args.archive:
         from actors.expert_archive import run_demo_archive
 
         return run_demo_archive(args)
     objects = args.objects if args.objects in ("train", "ood", "all") else args.objects.split(",")
-    env = ReachGraspEnv(objects=objects, n_objects=args.n_objects, control=args.control,
-                        image_size=args.image_size, max_steps=args.max_steps)
+    cfg = EnvConfig(objects=objects, n_objects=args.n_objects, control=args.control, image_size=args.image_size,
+                    max_steps=args.max_steps, **({"id": args.env} if args.env else {}))
+    env = make_env(cfg, EXPERT_NEEDS)
     expert = ScriptedGrasper()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    size = env.cfg.image_size
+    size = cfg.image_size
     video, rows, wins = [], [], 0
-    for episode in range(args.episodes):
+    for episode in track(range(args.episodes), "demo: episodes", args.episodes, bars_wanted()):
         obs, info = env.reset(seed=args.seed + episode)
         expert.reset(env)
         frames = []
         done = False
         while True:
             box = None if info["goal_box"] is None else scale_boxes(
-                info["goal_box"], (env.cfg.detector_size,) * 2, (size, size))[0]
+                info["goal_box"], (cfg.detector_size,) * 2, (size, size))[0]
             frames.append(annotate(obs["rgb"], obs["goal_mask"], box, info["prompt"]))
             if done:
                 break
@@ -93,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     env.close()
     strip_path = out / "wrist_strip.png"
     cv2.imwrite(str(strip_path), swap_rgb_bgr(np.concatenate(rows, axis=0)))
-    video_path = write_video(video, out / "wrist_camera", fps=1.0 / env.cfg.control_period_s)
+    video_path = write_video(video, out / "wrist_camera", fps=1.0 / cfg.control_period_s)
     print(f"success {wins}/{args.episodes}")
     print(f"wrote {strip_path} (rows: episodes; columns: frames from first to last)")
     print(f"wrote {video_path} ({len(video)} frames of the wrist camera, goal mask green, goal box white)")

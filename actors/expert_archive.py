@@ -22,12 +22,13 @@ def archive_expert_episodes(config: Any, run_dir: str | Path, episodes: int, see
     archive them under ``run_dir/rollouts``; returns their ``EpisodeSummary``s."""
     import numpy as np
 
-    from actors.sim import ReachGraspEnv, ScriptedGrasper
+    from actors.env_factory import EXPERT_NEEDS, make_env
+    from actors.sim import ScriptedGrasper
     from protocol.archive import RolloutWriter
     from protocol.config_loading import to_dict
     from protocol.messages import EpisodeSummary, StepRecord
 
-    env = ReachGraspEnv(config.env)
+    env = make_env(config.env, EXPERT_NEEDS)
     expert = ScriptedGrasper()
     archive_cfg = dataclasses.replace(config.archive, enabled=True, every_k_episodes=1, only_eval=False)
     detector_frame = (config.env.detector_size, config.env.detector_size)
@@ -80,7 +81,8 @@ def run_demo_archive(args: Any) -> int:
     config = dataclasses.replace(
         base, run=dataclasses.replace(base.run, id=Path(args.archive).name or "demo", dir=str(args.archive)),
         env=dataclasses.replace(base.env, objects=objects, n_objects=args.n_objects, control=args.control,
-                                image_size=args.image_size, max_steps=args.max_steps),
+                                image_size=args.image_size, max_steps=args.max_steps,
+                                **({"id": args.env} if getattr(args, "env", None) else {})),
         actors=dataclasses.replace(base.actors, mask_sync="gt_local"))
 
     def say(s: Any) -> None:

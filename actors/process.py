@@ -46,7 +46,7 @@ class Actor:
                  incarnation: int = 0) -> None:
         import torch
 
-        from actors.sim import ReachGraspEnv
+        from actors.env_factory import make_envs
         from protocol.devices import pick_device
         from protocol.policy import build_policy
         from protocol.spaces import action_dim, observation_shapes
@@ -61,7 +61,8 @@ class Actor:
         self.stop_event = role.stop
         self.is_eval, self.on_episode = is_eval, on_episode
         self.n_envs = config.actors.envs_per_actor
-        self.envs = [ReachGraspEnv(config.env) for _ in range(self.n_envs)]
+        self.envs = make_envs(config, self.n_envs)  # env.id's env, checked against what this run reads
+        log.info("%s: %d x env %s", role.name, self.n_envs, config.env.id)
         device = pick_device(config.actors.device, "actors.device")
         self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner).to(device)
         self.policy.eval()

@@ -191,12 +191,12 @@ class EnvFactory:
     def __call__(self) -> gym.Env:
         os.environ.setdefault("MUJOCO_GL", "egl")
         torch.set_num_threads(1)  # the worker only steps MuJoCo; the learner owns the cores
-        from actors.sim import ReachGraspEnv
+        from actors.env_factory import make_env, needs_of
         from protocol.config import SystemConfig
         from protocol.config_loading import from_dict
 
         config = from_dict(SystemConfig, dict(self.config_data))
-        env = SynchronousDetectorMask(ReachGraspEnv(config.env), config, self.connect, self.env_index)
+        env = SynchronousDetectorMask(make_env(config.env, needs_of(config)), config, self.connect, self.env_index)
         return EpisodeRecorder(env, config.learner.reward_scale)
 
 

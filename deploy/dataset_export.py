@@ -9,7 +9,7 @@ a time, so an archive larger than memory exports in the memory of one episode:
   own alignment), per-step infos (policy version, log-probability, value, mask age) and
   per-episode metadata (goal, prompt, objects, mask source, policy versions, success).
   Written lossless (no JPEG): masks must stay exact. The env's gymnasium spec
-  (``gcrl/ReachGrasp-v0`` with the run's env config) is stored too, so
+  (``env.id``'s, ``gcrl/ReachGrasp-v0`` by default, with the run's env config) is stored too, so
   ``dataset.recover_environment()`` makes the env (:func:`env_spec`).
 - **LeRobot**: not offered. Every ``lerobot`` 0.4.x release on PyPI pins ``torch<2.11``
   (0.4.0 to 0.4.3: ``torch<2.8``), ``opencv-python-headless<4.13``, ``packaging<26`` and
@@ -30,7 +30,7 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -218,21 +218,22 @@ def episode_metadata(number: int, episode: Any, source: str) -> dict[str, Any]:
 
 
 def env_spec(config: Any) -> Any:
-    """The gymnasium spec of the run's env (``gcrl/ReachGrasp-v0`` with the run's EnvConfig as
-    kwargs), stored in the dataset so ``dataset.recover_environment()`` makes that env.
+    """The gymnasium spec of the run's env (``env.id``'s, e.g. ``gcrl/ReachGrasp-v0``, with the
+    run's EnvConfig as kwargs), stored in the dataset so ``dataset.recover_environment()`` makes that env.
 
     A run whose masks came from the detector service has ``mask_source = "external"``: the
     env alone would give empty masks, so the recovered env draws its own ground-truth masks
     (``"gt"``); the episode metadata's ``mask_source`` says where the recorded masks came from."""
     from gymnasium.envs.registration import EnvSpec
 
-    from actors.sim.registration import ENV_ID
+    from actors.env_factory import env_spec as registered_spec
     from protocol.config_loading import to_dict
 
     kwargs = to_dict(config.env)
     if kwargs.get("mask_source") == "external":
         kwargs["mask_source"] = "gt"
-    return EnvSpec(id=ENV_ID, entry_point="actors.sim.env:ReachGraspEnv", kwargs=kwargs, max_episode_steps=None)
+    registered = registered_spec(config.env.id)
+    return EnvSpec(id=registered.id, entry_point=registered.entry_point, kwargs=kwargs, max_episode_steps=None)
 
 
 def default_name(selection: Selection) -> str:
@@ -255,7 +256,8 @@ def minari_root(directory: Path) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = before
 
 
-def write_minari(selection: Selection, out: Path, dataset_id: str | None) -> dict[str, Any]:
+def write_minari(selection: Selection, out: Path, dataset_id: str | None,
+                 on_episode: Callable[[], None] | None = None) -> dict[str, Any]:
     minari = require("minari", "minari")
     require("minari", "h5py")  # Minari's hdf5 storage; a bare `pip install minari` lacks it
     from minari.data_collector import EpisodeBuffer
@@ -280,6 +282,8 @@ def write_minari(selection: Selection, out: Path, dataset_id: str | None) -> dic
         streaming_from.append(time.perf_counter())
         for number, episode in stream(selection):
             metadata.append(episode_metadata(number, episode, source))
+            if on_episode is not None:  # a progress bar
+                on_episode()
             steps = len(episode.actions)
             # Minari's infos hold T+1 entries, the first from reset(): infos[t + 1] describes step t.
             infos = {"policy_version": np.concatenate([[episode.policy_versions[0]], episode.policy_versions]),
@@ -331,13 +335,15 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from protocol.archive.reader import ArchiveError
+    from protocol.progress import bars_wanted, progress_bar
 
     out = Path(args.out)
     started = time.perf_counter()
     try:
         selection = select(args.path, args)
         if args.format == "minari":
-            written = write_minari(selection, out, args.dataset_id)
+            with progress_bar("export: episodes", len(selection.numbered), bars_wanted()) as bar:
+                written = write_minari(selection, out, args.dataset_id, on_episode=bar.advance)
         else:
             raise ExportError(LEROBOT_CONFLICT)
     except (ExportError, ArchiveError) as exc:
@@ -353,5 +359,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"load it with:  MINARI_DATASETS_PATH={out} python -c \"import minari; "
           f"ds = minari.load_dataset('{written['dataset_id']}'); print(ds.total_episodes)\"")
     print(f"           or  minari.MinariDataset('{written['path']}/data')  (no variable needed)")
-    print("the env: ds.recover_environment() (gcrl/ReachGrasp-v0 with the run's env config)")
+    print("the env: ds.recover_environment() (the run's env.id with its env config)")
     return 0

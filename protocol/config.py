@@ -96,8 +96,16 @@ class Section:
 
 @dataclass
 class EnvConfig(Section):
-    """The reach-and-grasp task (``actors.sim``)."""
+    """The env (``id``) and its settings: the built-in reach-and-grasp task's (``actors.sim``),
+    which an env of one's own reads as far as it has them."""
 
+    id: str = setting(
+        "actors.sim:gcrl/ReachGrasp-v0", "The env, a gymnasium id: 'module:Namespace/Name-v0' (the module is "
+        "imported first, in every process that builds the env, and registers the id; its entry point gets "
+        "config=this section). The default is the built-in reach-and-grasp task. What the system reads of "
+        "the env (observation keys, info keys, methods) is checked as it is built: docs/ARCHITECTURE.md, "
+        "'Env', and actors/env_factory.py."
+    )
     objects: str | list[str] = setting(
         "train", "Object set the goal and distractors are drawn from: 'train', 'ood', 'all' or a list of names."
     )
