@@ -24,7 +24,7 @@ children's times of the ones reaped, so a role killed and restarted within the w
 counts to its last tick), the machine's busy CPU seconds (/proc/stat), the share of those
 that other processes used (busy less the run's and this script's), and env steps per CPU
 second of the run's own processes; chunks accepted vs used and lost; episodes finished vs
-archived; faults injected and survived. Then a summary judges the goals of issue 15, each
+archived; faults injected and survived. Then a summary judges the soak's goals, each
 pass or FAIL (or not judged, saying why): RSS growth after warm-up under 50 MB and descriptors flat (at most 10 more)
 per role, every window's env steps/s within 20% of the windows' median (every window at
 least half a report interval long is judged, faults and their recoveries included: every
@@ -80,9 +80,9 @@ from record import provenance, write_json
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
 
-RSS_GROWTH_LIMIT_MB = 50.0  # issue 15's goal
+RSS_GROWTH_LIMIT_MB = 50.0  # a goal: growth after warm-up under this, per role
 FD_GROWTH_LIMIT = 10  # "flat": a Zenoh link or a log file more is not a leak, one per fault would be
-STEADY_WITHIN = 0.20  # issue 15's goal: each window within 20% of the median
+STEADY_WITHIN = 0.20  # a goal: each window within 20% of the median
 OTHERS_LOADED = 0.25  # a window whose other processes used more of the busy CPU than this was loaded by them
 SAMPLE_EVERY_S = 10.0  # memory, descriptors, CPU; fine enough to catch each process soon after warm-up
 LAST_FAULT_BEFORE_END_S = 30.0  # no fault so late that its recovery would be the run's end
@@ -388,7 +388,7 @@ def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict
 
 def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict[str, Any],
           warmup_s: float, cpu_steady: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Every goal of issue 15's soak, pass / FAIL / not judged; with ``cpu_steady``, beside the
+    """Every goal of the soak, pass / FAIL / not judged; with ``cpu_steady``, beside the
     wall-clock steadiness, the steadiness per own CPU-second (which does not count)."""
     goals = growth_goals(roles, warmup_s)
     if steady["windows_judged"] < 2:

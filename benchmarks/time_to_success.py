@@ -1,6 +1,6 @@
 """Learning through a slow detector: time to success side by side, and what staleness costs.
 
-Two tables, one harness (issue 11, items 2 and 3). Every arm trains the ``cpu_learn`` task
+Two tables, one harness. Every arm trains the ``cpu_learn`` task
 (``deploy/configs/cpu_learn.toml``: ee_delta, 48 px camera, one object, 100-step episodes,
 2 actors x 4 envs, its PPO settings) with the MCAP archive off, one run per arm and seed,
 one after another, through ``gcrl experiment``'s runner (``deploy/experiment.py``: run
