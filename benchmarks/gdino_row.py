@@ -11,7 +11,7 @@ every arm, then seed 1, ...), all from one commit, the MCAP archive off:
 - ``pose``: the calibrated G.DINO error model (``deploy/configs/gdino_errors.toml``'s
   ``[detector]``) at 120 ms a backend call, ``mask_sync = "latest"``, the box moved with the
   camera's pose between replies (``mask_tracking = "pose"``);
-- ``fused``: the same with ``mask_tracking = "fused"`` (``actors/mask_fusion.py``);
+- ``fused``: the same with ``mask_tracking = "fused"`` (``actors/masks/fusion.py``);
 - ``sb3_sync``: the paper's loop on the same detector: stable-baselines3 PPO over 8
   ``SubprocVecEnv`` envs, every step waiting for its mask; it gets a wall-clock budget
   (``--sb3-minutes``), since at its rate the step budget would take hours.
