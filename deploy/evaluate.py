@@ -190,8 +190,9 @@ class EvalError(RuntimeError):
 
 
 def run_episodes(config: Any, state: bytes, version: int, architecture: dict, episodes: int,
-                 timeout_s: float, progress: Any = None) -> list[Any]:
-    """Spawn the shards, serve weights, collect exactly ``episodes`` episodes, stop everything."""
+                 timeout_s: float, progress: Any = None, counted: Any = None) -> list[Any]:
+    """Spawn the shards, serve weights, collect exactly ``episodes`` episodes, stop everything.
+    ``progress(text)`` every 10 s; ``counted(done)`` at each episode kept (a progress bar)."""
     from deploy.processes import ManagedProcess
     from protocol import keys
     from protocol.messages import Control
@@ -222,7 +223,7 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
         _wait_for_detectors(session, ids, detectors, deadline=started + min(timeout_s, 180.0))
         for proc, shard in zip(workers, shards):
             proc.start(shard)
-        watch = _Watch(started, timeout_s, max(180.0, config.env.max_steps * 1.0), logs, progress)
+        watch = _Watch(started, timeout_s, max(180.0, config.env.max_steps * 1.0), logs, progress, counted)
         _collect(collection, inbox, [*enumerate(detectors), *enumerate(workers)], watch)
     finally:
         for control in collection.controls:
@@ -306,6 +307,7 @@ class _Watch:
     stall_s: float
     logs: Path
     progress: Any = None
+    counted: Any = None
 
 
 def _collect(collection: _Collection, inbox: queue.Queue[bytes], processes: list[tuple[int, Any]],
@@ -328,6 +330,8 @@ def _collect(collection: _Collection, inbox: queue.Queue[bytes], processes: list
         if payload is not None:
             if collection.take(payload):
                 last_arrival = now
+                if watch.counted is not None:
+                    watch.counted(len(collection.kept))
             continue
         _check_exits(processes, collection.stopped, exited, now)
         if now - last_arrival > watch.stall_s:
@@ -372,7 +376,7 @@ def _wait_for_detectors(session: Any, ids: list[str], detectors: list[Any], dead
 def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = None, mask_source: str | None = None,
              episodes: int = 100, deterministic: bool = False, actors: int = 2, overrides: list[str] | None = None,
              out_dir: str | None = None, timeout_s: float = 0.0, progress: Any = None, mask_sync: str = "block",
-             detector_latency_ms: float | None = None) -> dict[str, Any]:
+             detector_latency_ms: float | None = None, counted: Any = None) -> dict[str, Any]:
     """Evaluate a checkpoint -> the result dict (also written to ``<eval dir>/result.json``).
 
     ``mask_sync`` and ``detector_latency_ms``: the mask timing of every evaluation through
@@ -399,7 +403,7 @@ def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = No
     budget = timeout_s or 180.0 + 0.1 * episodes * config.env.max_steps / actors
     started = time.monotonic()
     found = run_episodes(config, state_to_bytes(policy), int(content["progress"]["version"]),
-                         dict(content["architecture"]), episodes, budget, progress)
+                         dict(content["architecture"]), episodes, budget, progress, counted)
     result = {
         "checkpoint": str(file), "train_run_id": train.get("run", {}).get("id", ""), "eval_run_id": config.run.id,
         "env_steps_trained": int(content["progress"]["env_steps"]), "policy_version": int(content["progress"]["version"]),
@@ -477,13 +481,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from protocol.progress import bars_wanted, progress_bar
+
     logging.basicConfig(level="WARNING", format="%(asctime)s %(name)s %(message)s")
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
-        result = evaluate(args.checkpoint, args.objects, args.n_objects, args.mask_source, args.episodes,
-                          args.deterministic, args.actors, args.overrides, args.out, args.timeout_s,
-                          progress=lambda text: print(text, file=sys.stderr, flush=True), mask_sync=args.mask_sync,
-                          detector_latency_ms=args.detector_latency_ms)
+        with progress_bar("eval: episodes", args.episodes, bars_wanted(args.json)) as bar:
+            # A bar on a terminal; else a line on stderr every 10 s (stdout stays the result's).
+            said = None if bar.on else (lambda text: print(text, file=sys.stderr, flush=True))
+            result = evaluate(args.checkpoint, args.objects, args.n_objects, args.mask_source, args.episodes,
+                              args.deterministic, args.actors, args.overrides, args.out, args.timeout_s,
+                              progress=said, mask_sync=args.mask_sync, detector_latency_ms=args.detector_latency_ms,
+                              counted=bar.update)
     except EvalError as exc:
         print(f"gcrl eval: {exc}", file=sys.stderr)
         return 1

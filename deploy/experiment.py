@@ -53,6 +53,7 @@ from typing import Any, Literal
 import tomli_w
 
 from protocol.config_loading import ConfigError, from_dict, read_toml
+from protocol.progress import Bar
 from protocol.role import interrupt_on_signals
 from protocol.run_dir import earlier_run_files
 
@@ -231,6 +232,7 @@ class Runner:
         self.lock = threading.Lock()
         self.stopping = threading.Event()
         self.failures: list[str] = []
+        self.bar = Bar()  # of the runs and evaluations to do: run_all's (a Bar that does nothing until then)
 
     def say(self, text: str) -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {text}", flush=True)
@@ -274,6 +276,7 @@ class Runner:
                     self.say(self.failures[-1])
                 return
             self.say(f"{run.name}: trained in {seconds:.0f} s")
+            self.bar.advance()
         for out, cmd in eval_plan(self.spec, run):
             if self.stopping.is_set():
                 return
@@ -287,6 +290,7 @@ class Runner:
                 continue
             if code != 0:
                 return
+            self.bar.advance()
             result = json.loads((out / "result.json").read_text())
             self.say(f"{run.name}: eval {out.name}: single pad {result['touched']['rate']:.2f}, both pads "
                      f"{result['success']['rate']:.2f} ({time.monotonic() - started:.0f} s)")
@@ -302,7 +306,20 @@ class Runner:
         content = {**content, "mode": run.mode, "seed": run.seed, "group": run.group, "overrides": run.overrides}
         (run.run_dir / MARK).write_text(json.dumps(content, indent=1))
 
-    def run_all(self, parallel: int) -> int:
+    def work_left(self) -> int:
+        """Trainings and evaluations still to do: what the progress bar counts."""
+        return sum((run_status(run) != "done") + sum(not eval_done(run, out) for out, _ in eval_plan(self.spec, run))
+                   for run in self.spec.runs)
+
+    def run_all(self, parallel: int, bar: bool = False) -> int:
+        """Every run, then its evaluations; ``bar``: a progress bar of them (with the time left
+        at the pace of those done) on the terminal."""
+        from protocol.progress import progress_bar
+
+        with progress_bar(f"experiment {self.spec.name}: runs and evaluations", self.work_left(), bar) as self.bar:
+            return self._run_all(parallel)
+
+    def _run_all(self, parallel: int) -> int:
         snapshot = self.spec.output_dir / SNAPSHOT
         if not snapshot.is_file():
             snapshot.parent.mkdir(parents=True, exist_ok=True)
@@ -390,4 +407,6 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         dry_run(spec)
         return 0
-    return Runner(spec).run_all(args.parallel or spec.parallel)
+    from protocol.progress import bars_wanted
+
+    return Runner(spec).run_all(args.parallel or spec.parallel, bar=bars_wanted())

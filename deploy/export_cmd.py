@@ -136,7 +136,14 @@ def run(args: argparse.Namespace) -> int:
     if "rgb" not in episode.observations:
         print(f"gcrl export: error: episode {args.episode} has no camera images", file=sys.stderr)
         return 2
-    frames = [render_frame(episode, t) for t in range(len(episode.observations["rgb"]))]
+    from protocol.progress import bars_wanted, progress_bar
+
+    steps = len(episode.observations["rgb"])
+    frames = []
+    with progress_bar(f"export: frames of episode {args.episode}", steps, bars_wanted()) as bar:
+        for t in range(steps):
+            frames.append(render_frame(episode, t))
+            bar.advance()
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         write_output(frames, out, args.fps, args.frames)

@@ -20,8 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="write the rebuilt file here (default: replace FILE in place)")
 
 
-def recover_file(src: Path, dst: Path) -> dict[str, object]:
-    """Copy every readable record of ``src`` into a finished MCAP file at ``dst``."""
+def recover_file(src: Path, dst: Path, on_bytes: Any = None) -> dict[str, object]:
+    """Copy every readable record of ``src`` into a finished MCAP file at ``dst``;
+    ``on_bytes(read, messages)``: how far into ``src``, and the messages copied so far (a
+    progress bar: a cut-off file has no summary to say how many messages it holds)."""
     from mcap.exceptions import EndOfFile, McapError
     from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
@@ -65,6 +67,8 @@ def recover_file(src: Path, dst: Path) -> dict[str, object]:
                 writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
                                    record.publish_time, record.sequence)
                 counts["messages"] += 1
+                if on_bytes is not None and counts["messages"] % 64 == 0:
+                    on_bytes(stream.tell(), counts["messages"])
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))
                 counts["metadata"] += 1
@@ -87,9 +91,13 @@ def run(args: argparse.Namespace) -> int:
     if not src.is_file():
         print(f"gcrl recover: error: {src}: no such file", file=sys.stderr)
         return 2
+    from protocol.progress import bars_wanted, progress_bar
+
     dst = Path(args.out) if args.out else src.with_name(src.name + ".recovering")
     try:
-        counts = recover_file(src, dst)
+        with progress_bar(f"recover {src.name}: MB read", round(src.stat().st_size / 1e6, 1), bars_wanted()) as bar:
+            counts = recover_file(src, dst, on_bytes=lambda read, messages: bar.update(
+                round(read / 1e6, 1), note=f"{messages:,} messages"))
     except ArchiveError as exc:
         dst.unlink(missing_ok=True)
         print(f"gcrl recover: error: {exc}", file=sys.stderr)

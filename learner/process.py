@@ -188,7 +188,9 @@ class Learner:
         so once: in the log, and in the stats' notes (the launcher prints them)."""
         from learner.speed_check import estimate_update_s, slow_update_warning
 
-        estimate = estimate_update_s(self.policy, self.cfg, self.obs_shapes, self.action_dim, self.device)
+        with self.role.stats_while_busy(lambda: "timing a few gradient steps (how long will an update take?)",
+                                        self.stats_figures, self.cfg.stats_interval_s):
+            estimate = estimate_update_s(self.policy, self.cfg, self.obs_shapes, self.action_dim, self.device)
         log.info("one update estimated at %.1f s here (a few gradient steps timed at start)", estimate)
         warning = slow_update_warning(estimate, self.cfg, self.config.env.image_size, str(self.device))
         if warning:
@@ -338,7 +340,8 @@ class Learner:
             alive = len(self.actors_alive)
             log.info("waiting for actors: none seen for %.0f s (%d alive%s)", silent_s, alive,
                      ": their stats say why they send nothing" if alive else "")
-            self.status = f"waiting for actors ({silent_s:.0f} s)"
+            # Actors alive and between chunks (a CPU's 224 px chunk takes a while): still collecting.
+            self.status = "" if alive else f"waiting for actors ({silent_s:.0f} s)"
             last_log = now
         self.role.stop.wait(POLL_S)
         return last_log
