@@ -7,7 +7,9 @@
 # The CPU build of torch is installed first and pinned: a bare torch requirement would
 # otherwise pull a multi-GB CUDA build on a machine without a GPU. Where pip's own
 # configuration would give that CUDA build, the CPU build comes from PyTorch's CPU wheel
-# index (deploy/torch_choice.py decides; GCRL_TORCH_CPU_INDEX names a mirror of it).
+# index (deploy/torch_choice.py decides; GCRL_TORCH_CPU_INDEX names a mirror of it; if
+# that index cannot be reached, setup stops rather than pull the CUDA build, unless
+# GCRL_ALLOW_CUDA_TORCH=1).
 # Afterwards deploy/gl_check.py makes a MuJoCo EGL context and names the system packages
 # (apt-get line) if it cannot.
 set -euo pipefail
@@ -48,11 +50,21 @@ elif ! .venv/bin/python -c "import torch" 2>/dev/null; then
         .venv/bin/python -m pip install -q "$requirement"
     elif .venv/bin/python -m pip install -q --index-url "$cpu_index" "$requirement"; then
         echo "torch: installed $requirement from $cpu_index"
-    else
-        echo "deploy/setup.sh: WARNING: PyTorch's CPU wheel index ($cpu_index) could not be used (see pip's" >&2
-        echo "  message above); installing torch from pip's own index instead, a CUDA build of several GB." >&2
-        echo "  To avoid it, set GCRL_TORCH_CPU_INDEX to a reachable mirror of that index and run setup again." >&2
+    elif [ "${GCRL_ALLOW_CUDA_TORCH:-0}" = "1" ]; then
+        echo "deploy/setup.sh: PyTorch's CPU wheel index ($cpu_index) could not be used; GCRL_ALLOW_CUDA_TORCH=1:" >&2
+        echo "  installing the CUDA build from pip's own index (several GB)." >&2
         .venv/bin/python -m pip install -q "$requirement" || .venv/bin/python -m pip install -q "torch>=2.2"
+    elif [ "$choice" = "none" ]; then
+        echo "deploy/setup.sh: no torch could be found: neither pip's configuration nor PyTorch's CPU wheel" >&2
+        echo "  index ($cpu_index) offers one (see pip's messages above; offline, or no wheel for this Python?)." >&2
+        exit 3
+    else
+        # Not silently several GB: the user picks.
+        echo "deploy/setup.sh: PyTorch's CPU wheel index ($cpu_index) could not be used (see pip's message" >&2
+        echo "  above), and pip's own index offers only the CUDA build of torch here (several GB). Either" >&2
+        echo "  set GCRL_TORCH_CPU_INDEX to a reachable mirror of that index, or set GCRL_ALLOW_CUDA_TORCH=1" >&2
+        echo "  to install the CUDA build anyway; then run deploy/setup.sh again." >&2
+        exit 3
     fi
 fi
 if [ "$extra" = "dev" ]; then
