@@ -393,7 +393,7 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=4.0, help="length of the faulted run (default 4)")
-    parser.add_argument("--config", default=str(ROOT / "deploy/configs/local.toml"))
+    parser.add_argument("--config", default=str(ROOT / "deploy/configs/smoke.toml"))
     parser.add_argument("--dir", help="keep the run here (default: a temporary directory)")
     parser.add_argument("--json", metavar="PATH", help="write the report as one flat JSON object")
     args = parser.parse_args(argv)

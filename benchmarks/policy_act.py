@@ -26,7 +26,7 @@ from protocol.config import EnvConfig, LearnerConfig
 from protocol.policy import GoalConditionedPolicy, build_policy
 from protocol.spaces import action_dim, observation_shapes
 
-# (image size, head width): the launched default (deploy/configs/local.toml) and the paper's.
+# (image size, head width): the launched default (deploy/configs/smoke.toml) and the paper's.
 SETTINGS = ((64, 256), (224, 512))
 BATCHES = (1, 2, 4)
 

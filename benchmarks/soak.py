@@ -1,6 +1,6 @@
 """Soak: the fault report's run for as long as you like, watching for slow leaks and decay.
 
-It starts ``gcrl launch --no-live`` on the embedded default (deploy/configs/local.toml)
+It starts ``gcrl launch --no-live`` on the embedded default (deploy/configs/smoke.toml)
 shrunk as benchmarks/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
 raised: every fault costs a restart), and injects a fault every ``--fault-every-s``
 seconds, cycling through faults.py's faults: SIGKILL actor0, SIGKILL the detector,
@@ -34,7 +34,7 @@ does not count toward the verdict: env steps per own CPU-second within 20% of th
 median; and a note for each window unsteady by either, saying whether other processes used
 more than 25% of the machine's busy CPU in it.
 
-    python benchmarks/soak.py --minutes N [--config deploy/configs/local.toml] [--fault-every-s 90]
+    python benchmarks/soak.py --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
         [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
         [--json out.json] [--out-md report.md]
     python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
@@ -701,7 +701,7 @@ def soak(settings: dict[str, Any], workdir: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, required=True, help="length of the soak, from the first update")
-    parser.add_argument("--config", default=str(ROOT / "deploy/configs/local.toml"))
+    parser.add_argument("--config", default=str(ROOT / "deploy/configs/smoke.toml"))
     parser.add_argument("--fault-every-s", type=float, default=90.0, help="a fault every this many seconds (90)")
     parser.add_argument("--report-every-s", type=float, default=300.0, help="a block every this many seconds (300)")
     parser.add_argument("--warmup-s", type=float, default=120.0,

@@ -93,7 +93,7 @@ def for_podman(spec: dict, image: str, router_image: str) -> None:
 
 def kube(out: Path, secrets: Path, config: Path, image: str, router_image: str, actors: int) -> None:
     """The manifests of deploy/k8s as podman kube play takes them, one file per step:
-    00-config (the claims, the ConfigMap and Secret kubectl would make from the files),
+    00-config (the claims; the ConfigMap and Secret kubectl would make from the files apart),
     10-router, 20-learner-detector, 30-actors (the StatefulSet's pods, as it would name them).
     Services are left out: podman has none (the pods get gcrl-router's address by hostAliases)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -103,8 +103,9 @@ def kube(out: Path, secrets: Path, config: Path, image: str, router_image: str, 
               "data": {p.name: base64.b64encode(p.read_bytes()).decode() for p in sorted(secrets.iterdir())
                        if p.is_file()}}
     claims = load_all(K8S / "config.yaml")
-    (out / "secret.yaml").write_text(json.dumps(secret))
-    dump_all([*claims, config_map], out / "00-config.yaml")
+    (out / "secret.yaml").write_text(json.dumps(secret))  # podman secret create: kube play's secret volumes
+    dump_all([config_map], out / "configmap.yaml")  # podman kube play --configmap
+    dump_all(claims, out / "00-config.yaml")
     for name, source in (("10-router", "router.yaml"), ("20-learner-detector", "learner-detector.yaml")):
         docs = [d for d in load_all(K8S / source) if d["kind"] != "Service"]
         for d in docs:

@@ -118,7 +118,7 @@ def load_spec(path: str | Path) -> Spec:
     unknown = set(exp) - {"name", "base_config", "output_dir", "seeds", "set", "parallel"}
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) in [experiment]: {sorted(unknown)}")
-    base = Path(exp.get("base_config", "../configs/local.toml"))
+    base = Path(exp.get("base_config", "../configs/smoke.toml"))
     base = base if base.is_absolute() else Path(os.path.normpath(path.parent / base))
     if not base.is_file():
         raise ConfigError(f"{path}: base_config {str(base)!r} does not exist")

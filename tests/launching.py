@@ -29,7 +29,7 @@ TINY = [
 def launch(tmp_path: Path, run_id: str, extra: list[str], flags: tuple[str, ...] = ()) -> subprocess.Popen:
     """``gcrl launch`` of the tiny config in its own session (so a test can signal the group);
     ``flags``: more arguments, e.g. ``("--resume",)``."""
-    args = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/local.toml"), "--no-live",
+    args = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/smoke.toml"), "--no-live",
             *flags]
     for item in TINY + [f"run.id='{run_id}'", f"run.dir='{tmp_path / run_id}'"] + extra:
         args += ["--set", item]

@@ -16,7 +16,7 @@ from protocol.config_loading import config_from_args, load_config
 from protocol.exit_status import EXIT_CONFIG
 
 ROOT = Path(__file__).resolve().parent.parent
-LOCAL = ROOT / "deploy" / "configs" / "local.toml"
+LOCAL = ROOT / "deploy" / "configs" / "smoke.toml"
 
 
 def test_config_with_set_prints_the_resolved_config(capsys) -> None:

@@ -29,7 +29,7 @@ SETTINGS = ["env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.con
 
 def test_one_actor_where_eight_are_configured_fills_the_learners_batch(tmp_path: Path) -> None:
     port = free_port()
-    args = [str(ROOT / "deploy/configs/local.toml")]
+    args = [str(ROOT / "deploy/configs/smoke.toml")]
     for item in SETTINGS + [f"run.id='fewer{port}'", f"run.dir='{tmp_path}'"]:
         args += ["--set", item]
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
@@ -63,7 +63,7 @@ def test_a_learner_waiting_for_chunks_says_how_many_actors_are_alive(tmp_path: P
     from protocol.session import open_session
 
     port, run_id = free_port(), f"waiting{free_port()}"
-    args = [str(ROOT / "deploy/configs/local.toml")]
+    args = [str(ROOT / "deploy/configs/smoke.toml")]
     for item in SETTINGS + [f"run.id='{run_id}'", f"run.dir='{tmp_path}'", "learner.waiting_log_s=0.5",
                             f"zenoh.listen=['tcp/127.0.0.1:{port}']"]:
         args += ["--set", item]

@@ -43,7 +43,7 @@ def test_an_archive_without_a_grasp_says_so_and_writes_nothing(tmp_path: Path) -
 
 def test_a_launch_with_finish_evaluations_prints_them_and_writes_finish_json(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/local.toml"), "--no-live",
+    cmd = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/smoke.toml"), "--no-live",
            "--set", "run.total_steps=1024", "--set", "learner.steps_per_update=512", "--set", "run.time_budget_s=0",
            "--set", "run.finish_eval_episodes=2", "--set", f"run.dir={json.dumps(str(run_dir))}",
            "--set", "run.id='finish-test'"]

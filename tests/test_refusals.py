@@ -320,7 +320,7 @@ def test_actor_and_learner_run_to_the_budget_without_a_detector_that_answers(tmp
         queryable = hub.declare_queryable(keys.mask_requests(run_id),
                                           lambda q: (q.reply(q.key_expr, b"\x00not a reply"), q.drop()))
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
-    common = [str(ROOT / "deploy/configs/local.toml")] + _by_hand(tmp_path, run_id, endpoint)
+    common = [str(ROOT / "deploy/configs/smoke.toml")] + _by_hand(tmp_path, run_id, endpoint)
     learner = subprocess.Popen([sys.executable, "-m", "deploy.cli", "learner", *common], cwd=ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     actor = subprocess.Popen([sys.executable, "-m", "deploy.cli", "actor", *common, "--id", "0"], cwd=ROOT, env=env,

@@ -90,7 +90,7 @@ def test_an_earlier_run_needs_resume_or_fresh_and_fresh_moves_it_aside_untouched
 def test_a_learner_by_hand_holds_its_directory_too(tmp_path: Path) -> None:
     """Refused before it opens any session: a directory with an earlier run's checkpoints,
     and one held by another process."""
-    config = [str(ROOT / "deploy/configs/local.toml"), "--set", f"run.dir='{tmp_path}'"]
+    config = [str(ROOT / "deploy/configs/smoke.toml"), "--set", f"run.dir='{tmp_path}'"]
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"weights")
     refused = gcrl("learner", *config)
@@ -105,9 +105,9 @@ def test_a_learner_by_hand_holds_its_directory_too(tmp_path: Path) -> None:
 
 
 def test_detector_check_loads_the_backend_or_says_what_is_missing() -> None:
-    ok = gcrl("detector", "--check", str(ROOT / "deploy/configs/local.toml"))
+    ok = gcrl("detector", "--check", str(ROOT / "deploy/configs/smoke.toml"))
     assert ok.returncode == 0 and "'oracle' loads" in ok.stdout, ok.stdout + ok.stderr
-    missing = gcrl("detector", "--check", str(ROOT / "deploy/configs/local.toml"),
+    missing = gcrl("detector", "--check", str(ROOT / "deploy/configs/smoke.toml"),
                    "--set", "detector.backend='grounding_dino'", "--set", "detector.model_dir='/nowhere/gd'")
     assert missing.returncode == EXIT_CONFIG
     assert "detector.model_dir '/nowhere/gd' does not exist" in missing.stderr and "Traceback" not in missing.stderr

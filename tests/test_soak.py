@@ -255,7 +255,7 @@ def test_a_launch_that_refuses_to_start_says_why_not_just_no_training(tmp_path: 
 
     (tmp_path / "soak").mkdir()
     (tmp_path / "soak" / "metrics.csv").write_text("update\n1\n")
-    config = str(Path(__file__).resolve().parents[1] / "deploy/configs/local.toml")
+    config = str(Path(__file__).resolve().parents[1] / "deploy/configs/smoke.toml")
     with pytest.raises(RuntimeError, match=r"(?s)launcher exited with 78.*already holds a run"):
         with watched_launch(config, tmp_path, "soak", 1.0):
             pass

@@ -12,7 +12,7 @@ boxes. ``detector.refuse_kind`` says how a refused batch is answered:
 - ``never_answer``: the batch is held until the service stops, so the actors' requests
   time out ('timeout'): a hung model. The service's batch worker hangs with it.
 
-Try it on a run: ``gcrl launch deploy/configs/local.toml --set detector.backend='refusing'
+Try it on a run: ``gcrl launch deploy/configs/smoke.toml --set detector.backend='refusing'
 --set detector.refuse_kind='deadline' --set detector.refuse_prob=0.5``; the actors count
 ``mask_error/deadline`` (live view: *refused*), archive each refusal and never stop.
 """
