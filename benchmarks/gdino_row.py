@@ -55,7 +55,15 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from time_to_success import (  # noqa: E402
-    LOAD_RECORD, Arm, HarnessRunner, finite, first_crossing, git, plot, value_at)
+    LOAD_RECORD,
+    Arm,
+    HarnessRunner,
+    finite,
+    first_crossing,
+    git,
+    plot,
+    value_at,
+)
 
 from deploy.experiment import EvalSpec, RunSpec, Spec, run_status  # noqa: E402
 from protocol.config_loading import read_toml  # noqa: E402
@@ -243,7 +251,7 @@ def goals(report: dict[str, Any]) -> list[str]:
                 if finite(fused["success_at"][s]["mean"]) and finite(gt["success_at"][s]["mean"])}
         if gaps:
             worst = min(gaps, key=lambda s: gaps[s])
-            out.append(f"- Fused training success minus gt_local's at equal steps: "
+            out.append("- Fused training success minus gt_local's at equal steps: "
                        + ", ".join(f"{int(s) // 1000}k {gap:+.2f}" for s, gap in gaps.items())
                        + f" (goal: within 0.05; worst {gaps[worst]:+.2f} at {int(worst) // 1000}k: "
                        + ("met" if gaps[worst] >= -0.05 else "NOT met") + ").")

@@ -33,8 +33,9 @@ import dataclasses
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -113,9 +114,8 @@ def detector_figures(device: torch.device, tiny: bool, size: int, batches: list[
             ids = torch.randint(1000, 2000, (batch, text_len), device=device)
             inputs = {"pixel_values": pixels, "input_ids": ids, "attention_mask": torch.ones_like(ids)}
             for precision in ("float32", "float16") if device.type == "cuda" else ("float32",):
-                def forward() -> None:
-                    with torch.no_grad(), torch.autocast(device.type, dtype=torch.float16,
-                                                         enabled=precision == "float16"):
+                def forward(model: Any = model, inputs: dict = inputs, half: bool = precision == "float16") -> None:
+                    with torch.no_grad(), torch.autocast(device.type, dtype=torch.float16, enabled=half):
                         model(**inputs)
                 try:
                     seconds = timed(forward, device, repeats)
@@ -169,7 +169,7 @@ def actor_figures(devices: list[torch.device], image_size: int, batches: list[in
         policy = build_policy(shapes, n_actions, LearnerConfig()).to(device).eval()
         for n in batches:
             obs = random_obs(shapes, n, rng)
-            seconds = timed(lambda: policy.act(obs, deterministic=False), device, repeats)
+            seconds = timed(lambda policy=policy, obs=obs: policy.act(obs, deterministic=False), device, repeats)
             out["rows"].append({"device": device.type, "observations": n, "ms_per_call": 1000 * seconds,
                                 "ms_per_observation": 1000 * seconds / n})
             print(f"actor forward {device.type}, {n} obs: {1000 * seconds:.2f} ms", flush=True)

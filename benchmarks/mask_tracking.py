@@ -91,6 +91,15 @@ def detect(backend: NoisyOracleBackend | None, obs: dict, info: dict, config: Sy
     return np.asarray(found.boxes, np.float32).reshape(-1, 4)[list(found.chosen)].reshape(-1, 4)
 
 
+def send(in_flight: list, trackers: dict, state: EnvMasks, boxes: np.ndarray, step: int, obs: dict,
+         info: dict) -> None:
+    """A request goes out with this step's frame; its reply will hold ``boxes``."""
+    in_flight.append((step, boxes))
+    for tracking in trackers.values():
+        tracking.sent(0, step, obs["rgb"], info["camera_pose"])
+    state.pending = PendingRequest(step, 0, step, 0.0, None, [])
+
+
 def play(config: SystemConfig, age: int, episodes: int, seed: int, noise: float,
          errors: NoisyOracleBackend | None = None) -> dict[str, float]:
     """Episodes with a detector ``age`` steps late: mask quality stale vs carried vs fused, their cost.
@@ -113,25 +122,19 @@ def play(config: SystemConfig, age: int, episodes: int, seed: int, noise: float,
             tracking.new_episode(0)
         in_flight: list[tuple[int, np.ndarray]] = []  # (step sent, the boxes its reply will hold)
 
-        def send(step: int) -> None:
-            nonlocal requests
-            requests += 1
-            in_flight.append((step, detect(errors, obs, info, config, requests, episode)))
-            for tracking in trackers.values():
-                tracking.sent(0, step, obs["rgb"], info["camera_pose"])
-            state.pending = PendingRequest(step, episode, step, 0.0, None, [])
-
         for step in range(config.env.max_steps):
             goal, distractors = true_boxes(info, config)
             if not in_flight:  # latest: send the newest frame when nothing is in flight
-                send(step)
+                requests += 1
+                send(in_flight, trackers, state, detect(errors, obs, info, config, requests, episode), step, obs, info)
             if step - in_flight[0][0] >= age:  # its reply arrives: the boxes of the frame it was sent with
                 sent_step, boxes = in_flight.pop(0)
                 state.boxes = boxes
                 state.frame_size, state.mask_step, state.replies = (size, size), sent_step, state.replies + 1
                 state.mask = boxes_to_mask(state.boxes, (size, size))
                 state.pending = None
-                send(step)  # and the newest frame goes out at once
+                requests += 1  # and the newest frame goes out at once
+                send(in_flight, trackers, state, detect(errors, obs, info, config, requests, episode), step, obs, info)
             shown = {"stale": state.mask}
             for name, tracking in trackers.items():
                 cpu = time.thread_time()  # tracking is single-threaded; other threads (the renderer's) are not its cost
