@@ -82,7 +82,11 @@ def pod_spec(doc: dict) -> dict:
 
 def for_podman(spec: dict, image: str, router_image: str) -> None:
     """What podman cannot take from a pod spec: the GPU limits (no device plugin), the image
-    tags of a registry (the locally built ones instead)."""
+    tags of a registry (the locally built ones instead), a secret volume without defaultMode."""
+    for v in spec.get("volumes", []):
+        if "secret" in v:  # podman 4.3 dereferences defaultMode and optional unset (and has no fsGroup)
+            v["secret"].setdefault("defaultMode", 0o444)
+            v["secret"].setdefault("optional", False)
     for c in spec.get("initContainers", []) + spec.get("containers", []):
         c["image"] = router_image if c["image"].startswith("gcrl-router") else image
         limits = c.get("resources", {}).get("limits", {})

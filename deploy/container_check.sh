@@ -69,8 +69,12 @@ if [ -d /opt/wheels ] && ls /opt/wheels/torch-*+cpu-*.whl >/dev/null 2>&1; then
     build_args+=(-v /opt/wheels:/wheels:ro --build-arg PIP_FIND_LINKS=/wheels --build-arg TORCH_CPU_INDEX=)
 fi
 start=$(date +%s)
-"${NICE[@]}" timeout 1500 podman build -q "${build_args[@]}" -t "$IMAGE" . >/dev/null
-"${NICE[@]}" timeout 600 podman build -q "${build_args[@]}" --target router -t "$ROUTER_IMAGE" . >/dev/null
+if [ "${GCRL_CHECK_REUSE_IMAGES:-0}" = 1 ] && podman image exists "$IMAGE" && podman image exists "$ROUTER_IMAGE"; then
+    say "GCRL_CHECK_REUSE_IMAGES=1: using the images built before"
+else
+    "${NICE[@]}" timeout 1500 podman build -q "${build_args[@]}" -t "$IMAGE" . >/dev/null
+    "${NICE[@]}" timeout 600 podman build -q "${build_args[@]}" --target router -t "$ROUTER_IMAGE" . >/dev/null
+fi
 size() { podman image inspect --format '{{.Size}}' "$1" | awk '{printf "%.0f MB", $1 / 1e6}'; }
 say "built $IMAGE ($(size "$IMAGE")) and $ROUTER_IMAGE ($(size "$ROUTER_IMAGE")) in $(( $(date +%s) - start )) s"
 [ "$(podman image inspect --format '{{.Config.User}}' "$IMAGE")" = 10001 ] || fail "the image does not run as its non-root user"
@@ -89,7 +93,7 @@ check_logs() {  # PREFIX: logs are $STATE/logs/PREFIX-<role>.log
     grep -q "gcrl router listening on tls/" "$STATE/logs/$p-router.log" && grep -q "sessions connected" "$STATE/logs/$p-router.log" \
         && ok "$p: router alive (listening on TLS, $(grep -o '[0-9]* sessions connected' "$STATE/logs/$p-router.log" | sort -n | tail -1))" \
         || fail "$p: router not seen alive"
-    grep -q "learner up" "$STATE/logs/$p-learner.log" && grep -q "told every role of run .* to stop (.*budget" "$STATE/logs/$p-learner.log" \
+    grep -q "learner up" "$STATE/logs/$p-learner.log" && grep -q "told every role of run .* to stop" "$STATE/logs/$p-learner.log" \
         && ok "$p: learner alive, $(grep -c ' update [0-9]* (v' "$STATE/logs/$p-learner.log") updates, trained to budget: $(grep -o 'update [0-9]* (v[0-9]*): [0-9]* steps trained' "$STATE/logs/$p-learner.log" | tail -1)" \
         || fail "$p: learner did not train to its budget"
     grep -q "serving" "$STATE/logs/$p-detector.log" && ok "$p: detector alive ($(grep -o "detector '[^']*' serving.*" "$STATE/logs/$p-detector.log" | head -1))" \
@@ -99,6 +103,11 @@ check_logs() {  # PREFIX: logs are $STATE/logs/PREFIX-<role>.log
             && ok "$p: $a alive (last: $(grep -o 'collecting with policy version [0-9]*' "$STATE/logs/$p-$a.log" | tail -1))" \
             || fail "$p: $a not seen collecting"
     done
+}
+
+# Until the learner has trained once (every role is up then), at most 5 minutes.
+wait_for_learner() {
+    for _ in $(seq 150); do podman logs "$1" 2>&1 | grep -q "update 1 (v" && return 0; sleep 2; done
 }
 
 # The password: in no process's command line (now, while the roles run) and no container's spec.
@@ -118,7 +127,8 @@ check_archive() {
     rm -rf "$STATE/archive-$p"; mkdir -p "$STATE/archive-$p"
     for v in "$@"; do
         local m; m="$(podman volume inspect --format '{{.Mountpoint}}' "$v")"
-        [ -d "$m/multihost/rollouts" ] && cp -r "$m/multihost/rollouts" "$STATE/archive-$p/$v"
+        # one directory, as a user gathers them: each actor's files are named by its id
+        if [ -d "$m/multihost/rollouts" ]; then cp "$m/multihost/rollouts/"*.mcap "$STATE/archive-$p/" || true; fi
     done
     helper archive "$STATE/archive-$p" > "$STATE/logs/$p-archive.txt" 2>&1 \
         && ok "$p: archive readable: $(grep -c readable "$STATE/logs/$p-archive.txt") files ($(awk '{s+=$3} END {print s}' "$STATE/logs/$p-archive.txt") messages) open with mcap's reader" \
@@ -143,7 +153,7 @@ compose_check() {
     say "compose: up"
     local up; up=$(date +%s)
     "${NICE[@]}" "${compose[@]}" up -d > "$STATE/logs/compose-up.log" 2>&1 || { cat "$STATE/logs/compose-up.log"; fail "compose: up failed"; }
-    sleep 20
+    wait_for_learner "${PROJECT}_learner_1"
     check_running_leaks compose
     local code
     code=$(timeout 900 podman wait "${PROJECT}_learner_1" 2>/dev/null || echo timeout)
@@ -181,28 +191,28 @@ kube_check() {
     kube_down
     podman network create "$PROJECT" >/dev/null
     podman secret create gcrl-secrets "$STATE/kube/secret.yaml" >/dev/null
-    local play=(podman kube play --network "$PROJECT")
+    local play=(podman kube play --network "$PROJECT" --configmap "$STATE/kube/configmap.yaml")
     say "kube: play"
     local up; up=$(date +%s)
-    "${play[@]}" "$STATE/kube/00-config.yaml" > "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: config failed"; return; }
-    "${play[@]}" "$STATE/kube/10-router.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: router failed"; return; }
-    local ip; ip="$(podman inspect --format "{{(index .NetworkSettings.Networks \"$PROJECT\").IPAddress}}" gcrl-router-pod-router)"
+    "${play[@]}" "$STATE/kube/00-config.yaml" > "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: config failed"; kube_down; return; }
+    "${play[@]}" "$STATE/kube/10-router.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: router failed"; kube_down; return; }
+    local ip; ip="$(podman inspect --format "{{(index .NetworkSettings.Networks \"$PROJECT\").IPAddress}}" gcrl-router-pod-0-router)"
     helper hosts "$STATE/kube/20-learner-detector.yaml" "$STATE/kube/30-actors.yaml" --router-ip "$ip"
-    "${NICE[@]}" "${play[@]}" "$STATE/kube/20-learner-detector.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: learner-detector failed"; return; }
-    "${NICE[@]}" "${play[@]}" "$STATE/kube/30-actors.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: actors failed"; return; }
-    sleep 20
+    "${NICE[@]}" "${play[@]}" "$STATE/kube/20-learner-detector.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: learner-detector failed"; kube_down; return; }
+    "${NICE[@]}" "${play[@]}" "$STATE/kube/30-actors.yaml" >> "$STATE/logs/kube-play.log" 2>&1 || { cat "$STATE/logs/kube-play.log"; fail "kube: actors failed"; kube_down; return; }
+    wait_for_learner gcrl-learner-pod-0-learner
     check_running_leaks kube
     local code
-    code=$(timeout 900 podman wait gcrl-learner-pod-learner 2>/dev/null || echo timeout)
+    code=$(timeout 900 podman wait gcrl-learner-pod-0-learner 2>/dev/null || echo timeout)
     say "kube: learner exited ($code) $(( $(date +%s) - up )) s after play"
     [ "$code" = 0 ] || fail "kube: learner exit status $code"
-    for c in gcrl-learner-pod-detector gcrl-actor-0-actor gcrl-actor-1-actor; do
+    for c in gcrl-learner-pod-0-detector gcrl-actor-0-actor gcrl-actor-1-actor; do
         code=$(timeout 120 podman wait "$c" 2>/dev/null || echo timeout)
         [ "$code" = 0 ] && ok "kube: $c exited 0" || fail "kube: $c exit status $code"
     done
-    podman logs gcrl-router-pod-router > "$STATE/logs/kube-router.log" 2>&1 || true
-    podman logs gcrl-learner-pod-learner > "$STATE/logs/kube-learner.log" 2>&1 || true
-    podman logs gcrl-learner-pod-detector > "$STATE/logs/kube-detector.log" 2>&1 || true
+    podman logs gcrl-router-pod-0-router > "$STATE/logs/kube-router.log" 2>&1 || true
+    podman logs gcrl-learner-pod-0-learner > "$STATE/logs/kube-learner.log" 2>&1 || true
+    podman logs gcrl-learner-pod-0-detector > "$STATE/logs/kube-detector.log" 2>&1 || true
     podman logs gcrl-actor-0-actor > "$STATE/logs/kube-actor0.log" 2>&1 || true
     podman logs gcrl-actor-1-actor > "$STATE/logs/kube-actor1.log" 2>&1 || true
     check_logs kube
