@@ -87,6 +87,9 @@ def for_podman(spec: dict, image: str, router_image: str) -> None:
         if "secret" in v:  # podman 4.3 dereferences defaultMode and optional unset (and has no fsGroup)
             v["secret"].setdefault("defaultMode", 0o444)
             v["secret"].setdefault("optional", False)
+    # podman 4.3 removes a finished init container while it still runs ("failed to remove once
+    # init container"): the config check it does is compose's config-check, already run.
+    spec.pop("initContainers", None)
     for c in spec.get("initContainers", []) + spec.get("containers", []):
         c["image"] = router_image if c["image"].startswith("gcrl-router") else image
         limits = c.get("resources", {}).get("limits", {})
