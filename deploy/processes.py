@@ -69,8 +69,12 @@ def role_entry(role: str, config_data: dict, log_path: str, kwargs: dict, parent
         logging.getLogger(f"gcrl.{role}").debug("configuration error", exc_info=True)
         print(CONFIG_ERROR_MARK + " ".join(str(exc).split()), file=log_file, flush=True)
         code = EXIT_CONFIG
+    logging.shutdown()
     log_file.flush()
-    sys.exit(int(code or 0))
+    # The role has closed its session and written its files. Leave without the interpreter's
+    # finalisation: objects a library left alive (a Zenoh handle dropped during it) can hang it
+    # for good, and a launcher waiting for the exit would read a hung role.
+    os._exit(int(code or 0))
 
 
 @dataclass

@@ -287,7 +287,9 @@ with RoleHarness(config, "actor", "actor0"):
             lines.append(line)
             if "waiting_in_the_main_loop" in line:
                 break
-        assert lines[0].startswith("Current thread") and "waiting_in_the_main_loop" in lines[-1], lines
+        # The kernel hands a process's signal to any thread that does not block it: the dump starts
+        # with whichever thread took it ("Current thread"), the others as "Thread".
+        assert lines[0].startswith(("Current thread", "Thread ")) and "waiting_in_the_main_loop" in lines[-1], lines
         assert proc.poll() is None, "the dump does not stop the role"
     finally:
         proc.kill()
