@@ -186,8 +186,10 @@ class Learner:
     def warn_if_slow(self) -> None:
         """On a CPU, time a few gradient steps; when one update would take over a minute, say
         so once: in the log, and in the stats' notes (the launcher prints them)."""
-        from learner.speed_check import estimate_update_s, slow_update_warning
+        from learner.speed_check import could_be_slow, estimate_update_s, slow_update_warning
 
+        if not could_be_slow(self.cfg, self.config.env.image_size):
+            return
         with self.role.stats_while_busy(lambda: "timing a few gradient steps (how long will an update take?)",
                                         self.stats_figures, self.cfg.stats_interval_s):
             estimate = estimate_update_s(self.policy, self.cfg, self.obs_shapes, self.action_dim, self.device)

@@ -23,6 +23,18 @@ SLOW_UPDATE_S = 60.0
 TIMED_STEPS = 3  # after one untimed step (its first pass allocates and warms the caches)
 
 
+# Pixels an update pushes through the network (epochs x samples x image area) below which it
+# cannot take a minute on any CPU this runs on: a thirtieth of the paper's update (10 x 8192 x
+# 224^2), which takes tens of minutes here. cpu_learn.toml's is a hundredth of it (seconds);
+# below the bound the timing itself (seconds on a loaded machine) is not worth its cost.
+MIN_TIMED_WORK = 10 * 8192 * 224 * 224 / 30
+
+
+def could_be_slow(cfg: Any, image_size: int) -> bool:
+    """Is this update large enough that timing it at start is worth the seconds it costs?"""
+    return cfg.epochs * cfg.steps_per_update * image_size * image_size >= MIN_TIMED_WORK
+
+
 def gradient_steps(cfg: Any) -> int:
     """Gradient steps of one update of ``steps_per_update`` samples (whole minibatches only)."""
     return cfg.epochs * (cfg.steps_per_update // min(cfg.minibatch_size, cfg.steps_per_update))

@@ -227,3 +227,16 @@ def test_stats_keep_coming_during_a_long_update_with_its_progress(tmp_path, monk
         monitor.close()
         actors.close()
     assert not learner.is_alive()
+
+
+def test_only_an_update_that_could_take_a_minute_is_timed_at_start() -> None:
+    from learner.speed_check import could_be_slow
+    from protocol.config import SystemConfig
+    from protocol.config_loading import load_config
+
+    paper = load_config(SystemConfig, "deploy/configs/paper.toml", [])
+    cpu = load_config(SystemConfig, "deploy/configs/cpu_learn.toml", [])
+    smoke = load_config(SystemConfig, "deploy/configs/smoke.toml", [])
+    assert could_be_slow(paper.learner, paper.env.image_size)
+    assert not could_be_slow(cpu.learner, cpu.env.image_size)
+    assert not could_be_slow(smoke.learner, smoke.env.image_size)
