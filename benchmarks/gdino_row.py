@@ -54,19 +54,20 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from detector_error_model import detector_sets  # noqa: E402
 from time_to_success import (  # noqa: E402
     LOAD_RECORD,
     Arm,
     HarnessRunner,
     finite,
-    first_crossing,
     git,
     plot,
+    run_figures,
     value_at,
 )
 
 from deploy.experiment import EvalSpec, RunSpec, Spec, run_status  # noqa: E402
-from protocol.config_loading import read_toml  # noqa: E402
+from deploy.report import mean_se as report_mean_se  # noqa: E402
 from protocol.metrics_csv import read_metrics  # noqa: E402
 
 BASE_CONFIG = ROOT / "deploy/configs/cpu_learn.toml"
@@ -85,8 +86,7 @@ PAPER = {  # the paper's success rates (any pad on the goal), in distribution wi
 
 def error_model() -> list[str]:
     """The calibrated G.DINO error model as overrides: gdino_errors.toml's [detector] values, read there."""
-    detector = read_toml(ERROR_MODEL)["detector"]
-    return [f"detector.{key}={json.dumps(value)}" for key, value in detector.items()]
+    return detector_sets(ERROR_MODEL)
 
 
 def arms() -> dict[str, Arm]:
@@ -158,20 +158,12 @@ def run_entry(run_dir: Path, stack: str, episodes: int) -> dict[str, Any] | None
     if not rows:
         return None
     last = rows[-1]
-    crossing = first_crossing(rows)
     lags = [r["lag_mean"] for r in rows if finite(r.get("lag_mean"))]
-    ages = [r["mask_age_mean"] for r in rows if finite(r.get("mask_age_mean"))]
     entry: dict[str, Any] = {
-        "env_steps": last["env_steps"], "wall_s": last["wall_s"],
-        "steps_per_s": last["env_steps"] / last["wall_s"] if last["wall_s"] > 0 else math.nan,
-        "steps_to_half": crossing["env_steps"] if crossing else None,
-        "minutes_to_half": crossing["wall_s"] / 60 if crossing else None,
+        **run_figures(rows, None),
         "success_at": {str(s): value_at(rows, "env_steps", s) if last["env_steps"] >= s else math.nan
                        for s in CHECKPOINTS},
-        "final_success": value_at(rows, "env_steps", last["env_steps"]),
-        "final_touched": value_at(rows, "env_steps", last["env_steps"], "recent_touched_rate"),
         "policy_lag_mean": float(np.mean(lags)) if lags else math.nan,
-        "mask_age_mean": float(np.mean(ages)) if ages else math.nan,
     }
     if stack == "sb3" and len(rows) >= 2:
         # Start-up (spawning 8 envs, the first rollout's wait for masks) apart from the steady rate after it.
@@ -196,11 +188,8 @@ def run_entry(run_dir: Path, stack: str, episodes: int) -> dict[str, Any] | None
 
 
 def mean_se(values: list[float]) -> dict[str, float]:
-    values = [v for v in values if finite(v)]
-    if not values:
-        return {"mean": math.nan, "se": math.nan, "n": 0}
-    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else math.nan
-    return {"mean": float(np.mean(values)), "se": se, "n": len(values)}
+    mean, se, n = report_mean_se(values)
+    return {"mean": mean, "se": se, "n": n}
 
 
 def summarise(raw: Path, meta: dict[str, Any]) -> dict[str, Any]:
