@@ -108,7 +108,7 @@ def write_output(frames: list[np.ndarray], out: Path, fps: float, sheet_frames: 
 
 def run(args: argparse.Namespace) -> int:
     from deploy.inspect_cmd import numbered_infos
-    from protocol.archive.reader import ArchiveError, iter_episodes
+    from protocol.archive.reader import ArchiveError, load_episode
 
     if args.format != "video":
         return dataset_export.run(args)
@@ -127,9 +127,9 @@ def run(args: argparse.Namespace) -> int:
                   f"(see `gcrl inspect {args.path} --episodes`)", file=sys.stderr)
             return 2
         info = infos[args.episode]
-        key = (info.actor_id, info.env_id, info.episode)
-        episode = next(e for e in iter_episodes(info.path, images=key, include_incomplete=True)
-                       if (e.info.actor_id, e.info.env_id, e.info.episode) == key)
+        episode = load_episode(info, include_incomplete=True)
+        if episode is None:
+            raise ArchiveError(f"episode {args.episode} is no longer in {info.path}")
     except ArchiveError as exc:
         print(f"gcrl export: error: {exc}", file=sys.stderr)
         return 2
@@ -150,6 +150,6 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"gcrl export: error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {out} ({len(frames)} frames of episode {args.episode}: actor {key[0]} env {key[1]} "
-          f"episode {key[2]}, goal {episode.summary.goal if episode.summary else '?'})")
+    print(f"wrote {out} ({len(frames)} frames of episode {args.episode}: actor {info.actor_id} env {info.env_id} "
+          f"episode {info.episode}, goal {episode.summary.goal if episode.summary else '?'})")
     return 0

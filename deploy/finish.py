@@ -41,17 +41,12 @@ def evaluate(config: SystemConfig, objects: str, say: Any) -> dict[str, Any] | N
 
 def last_success(rollouts: Path) -> Any:
     """The last archived episode that ended in a grasp, with its images; None if none did."""
-    from protocol.archive.reader import ArchiveError, iter_episodes, read_infos
+    from protocol.archive.reader import ArchiveError, load_episode, read_infos
 
     try:
         infos = [i for i in read_infos(str(rollouts)) if i.summary is not None and i.summary.success]
-        if not infos:
-            return None
-        info = infos[-1]
-        key = (info.actor_id, info.env_id, info.episode)
-        return next(e for e in iter_episodes(info.path, images=key)
-                    if (e.info.actor_id, e.info.env_id, e.info.episode) == key)
-    except (ArchiveError, StopIteration):
+        return load_episode(infos[-1]) if infos else None
+    except ArchiveError:
         return None
 
 

@@ -99,7 +99,7 @@ class EpisodeVideo:
 
 def newest_episode(rollouts: Path) -> Any | None:
     """The newest finished episode of the newest .mcap file under ``rollouts`` that has one."""
-    from protocol.archive.reader import ArchiveError, iter_episodes, read_infos
+    from protocol.archive.reader import ArchiveError, load_episode, read_infos
 
     files = sorted(rollouts.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True)
     for file in files[:3]:
@@ -107,10 +107,9 @@ def newest_episode(rollouts: Path) -> Any | None:
             done = [i for i in read_infos(file) if i.complete and i.steps > 0]
             if not done:
                 continue
-            key = (done[-1].actor_id, done[-1].env_id, done[-1].episode)
-            for episode in iter_episodes(file, images=key):
-                if (episode.info.actor_id, episode.info.env_id, episode.info.episode) == key:
-                    return episode
+            episode = load_episode(done[-1])
+            if episode is not None:
+                return episode
         except (ArchiveError, OSError) as exc:  # a file being rotated or cut: try the next
             log.debug("no video from %s: %s", file, exc)
     return None

@@ -316,6 +316,14 @@ def iter_episodes(path: str | Path, images: bool | tuple[int, int, int] = True, 
         yield b.episode()
 
 
+def load_episode(info: EpisodeInfo, include_incomplete: bool = False) -> Episode | None:
+    """The episode ``info`` names, its images decoded (from its file, only that episode's); None if
+    the file no longer holds it."""
+    key = (info.actor_id, info.env_id, info.episode)
+    return next((e for e in iter_episodes(info.path, images=key, include_incomplete=include_incomplete)
+                 if (e.info.actor_id, e.info.env_id, e.info.episode) == key), None)
+
+
 def read_infos(path: str | Path, include_incomplete: bool = False,
                reports: list[FileReport] | None = None) -> list[EpisodeInfo]:
     """Every episode's EpisodeInfo, without decoding images."""
