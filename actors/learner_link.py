@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from protocol import keys
+from protocol.ledger import LedgerWriter
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
 from protocol.role import should_log
@@ -74,13 +75,16 @@ class HeldChunk:
 class LearnerLink:
     def __init__(self, session: Any, run_id: str, actor_id: int, name: str, policy: Any,
                  count_bad: Callable[[str], None], check_every_s: float = 5.0, max_held: int = 64,
-                 held_for: Callable[[int], int] | None = None) -> None:
-        """``max_held`` until the actors alive are known; then ``held_for(actors alive)``."""
+                 held_for: Callable[[int], int] | None = None, ledger_dir: str | None = None) -> None:
+        """``max_held`` until the actors alive are known; then ``held_for(actors alive)``.
+        ``ledger_dir``: the run directory whose chunk ledger keeps what became of our chunks."""
         import zenoh
 
         self.session, self.run_id, self.name = session, run_id, name
         self.policy, self.count_bad = policy, count_bad
         self.sender_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"  # sequence numbers start at 0 per process
+        self.ledger = None if ledger_dir is None else LedgerWriter.for_actor(ledger_dir, actor_id, self.sender_id)
+        self.chunks_done = 0  # forgotten: the learner said it trained on them (or judged them stale or duplicate)
         self.configured_max_held, self.held_for = max_held, held_for
         self.actors_alive: Any = ()  # LiveTokens of the run's actors, when held_for is given
         self._bound_logged = self._peak_max_held = max_held
@@ -270,6 +274,7 @@ class LearnerLink:
         chunk.sender_id, chunk.sequence = self.sender_id, self.chunks_sent
         self.chunks_sent += 1
         self._publish(chunk)
+        self._record("sent", [chunk])
         self._forget_done()
         # must_pause stops us at max_held; this is the guard. Against the largest bound so far:
         # more actors coming lower it, and what we held for fewer must not be written off.
@@ -277,6 +282,7 @@ class LearnerLink:
         while len(self._held) > 2 * self._peak_max_held:
             lost = self._held.popleft().chunk
             self.chunks_written_off += 1
+            self._record("given_up", [lost])
             if self.chunks_written_off <= 10 or self.chunks_written_off % 100 == 0:
                 log.warning("%s holds more than %d chunks the learner has not trained on: gave up chunk %d "
                             "(%d so far)", self.name, 2 * self._peak_max_held, lost.sequence,
@@ -303,8 +309,16 @@ class LearnerLink:
 
     def _forget_done(self) -> None:
         through = self._trained_through
+        done = []
         while self._held and self._held[0].chunk.sequence <= through:
-            self._held.popleft()
+            done.append(self._held.popleft().chunk)
+        if done:
+            self.chunks_done += len(done)
+            self._record("done", done)
+
+    def _record(self, event: str, chunks: list[TrajectoryChunk]) -> None:
+        if self.ledger is not None:
+            self.ledger.write(event, chunks)
 
     @property
     def learner_phase(self) -> str:
@@ -358,10 +372,12 @@ class LearnerLink:
             M.CHUNKS_UNACKNOWLEDGED: float(self._sent_to_learner - self._acked),
             M.CHUNKS_HELD: float(len(self._held)), M.CHUNKS_HELD_BOUND: float(self.max_held),
             M.CHUNKS_RESENT: float(self.chunks_resent),
-            M.CHUNKS_WRITTEN_OFF: float(self.chunks_written_off),
+            M.CHUNKS_WRITTEN_OFF: float(self.chunks_written_off), M.CHUNKS_DONE: float(self.chunks_done),
             M.WEIGHTS_CAUGHT_UP: float(self.weights_caught_up),
         }
 
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+        if self.ledger is not None:
+            self.ledger.close()

@@ -81,7 +81,8 @@ class Actor:
 
         self.learner = LearnerLink(self.session, config.run.id, actor_id, self.name, self.policy, self._count_bad,
                                    check_every_s=0.0 if is_eval else config.actors.weights_check_s,
-                                   max_held=held_for(config.actors.count), held_for=None if is_eval else held_for)
+                                   max_held=held_for(config.actors.count), held_for=None if is_eval else held_for,
+                                   ledger_dir=None if is_eval else config.run_dir)
         self.loop_watch = role.watch_loop("collect loop")  # waits for weights and pauses come round too
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="a run directory, its rollouts/ directory, or an .mcap file")
     parser.add_argument("--json", action="store_true", help="print JSON instead of tables")
     parser.add_argument("--episodes", action="store_true", help="list the episodes with their summaries")
+    parser.add_argument("--ledger", action="store_true",
+                        help="reconcile the run's chunk ledger (where every trajectory chunk went) instead")
     parser.add_argument("--goal", default=None, help="only episodes with this goal object (its name or prompt)")
     outcome = parser.add_mutually_exclusive_group()
     outcome.add_argument("--success", action="store_true", help="only successful episodes")
@@ -317,6 +319,8 @@ def print_tables(summary: dict[str, Any], rows: list[dict[str, Any]] | None) -> 
 def run(args: argparse.Namespace) -> int:
     from protocol.archive.reader import ArchiveError
 
+    if args.ledger:
+        return ledger_report(args)
     reports: list = []
     try:
         infos = numbered_infos(args.path, reports)
@@ -348,3 +352,16 @@ def run(args: argparse.Namespace) -> int:
 
         print(open_hint(args.path))
     return 0
+
+
+def ledger_report(args: argparse.Namespace) -> int:
+    """``gcrl inspect RUN_DIR --ledger``: the chunk ledger's equations and checks; exit 1 when it does not reconcile."""
+    from deploy.ledger import describe, reconcile
+
+    try:
+        result = reconcile(args.path)
+    except FileNotFoundError as exc:
+        print(f"gcrl inspect: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result, indent=2) if args.json else describe(result))
+    return 0 if result["holds"] else 1

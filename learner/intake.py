@@ -30,8 +30,11 @@ Mark = tuple[str, int]  # (the actor process's sender_id, a sequence number)
 
 
 class ChunkIntake:
-    def __init__(self, max_policy_lag: int, steps_per_update: int, done: dict[int, Mark] | None = None) -> None:
+    def __init__(self, max_policy_lag: int, steps_per_update: int, done: dict[int, Mark] | None = None,
+                 ledger: Any = None) -> None:
+        """``ledger``: a ``protocol.ledger.LedgerWriter`` that keeps each chunk's fate (or None)."""
         self.max_policy_lag, self.steps_per_update = max_policy_lag, steps_per_update
+        self.ledger = ledger
         self.done: dict[int, Mark] = dict(done or {})
         self.taken: dict[int, Mark] = dict(self.done)  # done, or waiting in the batch
         self.chunks: list[Any] = []
@@ -50,8 +53,10 @@ class ChunkIntake:
             actor = chunk.actor_id
             if self._seen_before(chunk):
                 self.duplicates[actor] += 1
+                self._record("duplicate", [chunk])
                 self._settle(actor)
                 continue
+            self._record("received", [chunk])
             if chunk.sender_id:
                 self.taken[actor] = (chunk.sender_id, chunk.sequence)
             self.received[actor] += 1
@@ -60,6 +65,7 @@ class ChunkIntake:
             self.samples_dropped += int((~fresh).sum())
             if not fresh.any():
                 self.dropped[actor] += 1
+                self._record("stale", [chunk])
                 self.late_episodes.extend(chunk.episodes)
                 self._settle(actor)
                 continue
@@ -78,10 +84,15 @@ class ChunkIntake:
     def trained(self) -> None:
         """The batch went into an update: its chunks are done; gather the next."""
         self.used.update(c.actor_id for c in self.chunks)
+        self._record("used", self.chunks)
         actors = {c.actor_id for c in self.chunks}
         self.chunks, self.keep, self.fresh_steps, self.late_episodes = [], [], 0, []
         for actor in actors:
             self._settle(actor)
+
+    def _record(self, event: str, chunks: list[Any]) -> None:
+        if self.ledger is not None:
+            self.ledger.write(event, chunks)
 
     def waiting(self) -> int:
         return len(self.chunks)

@@ -160,12 +160,14 @@ class Learner:
         """Declare everything on the harness's session; version ``progress.version`` goes out,
         then the learner is alive (its liveliness token: actors resend to a learner back)."""
         from learner.metrics import MetricsLog, preload_plotting
+        from protocol.ledger import LedgerWriter
 
         run_id, session = self.config.run.id, role.session
         self.role = role
         # Each learner process has its own id: actors that outlive it know a restarted
         # learner's versions and ack counts start afresh (and resend what it lacks).
         learner_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.intake.ledger = LedgerWriter.for_learner(self.config.run_dir, learner_id)
         self.weights = WeightsServer(session, run_id, learner_id, congestion=self.cfg.weights_congestion)
         self.inbox = ChunkInbox(session, run_id, self.cfg.steps_per_update, self.obs_shapes,
                                 self.action_dim, learner_id)

@@ -150,6 +150,7 @@ class Actor:
     CHUNKS_HELD_BOUND = "chunks_held_bound"  # it pauses holding this many (its share of two batches)
     CHUNKS_RESENT = "chunks_resent"
     CHUNKS_WRITTEN_OFF = "chunks_written_off"  # given up untrained (more held than the cap): lost
+    CHUNKS_DONE = "chunks_done"  # forgotten: the learner trained on them, or judged them stale or duplicate
     LEARNER_RESTARTS = "learner_restarts"
     WEIGHTS_CAUGHT_UP = "weights_caught_up"
 

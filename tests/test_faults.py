@@ -10,6 +10,7 @@ from pathlib import Path
 from launching import Run, wait_for
 
 from actors.learner_link import held_chunks_bound
+from deploy.ledger import describe, reconcile
 
 FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
                "learner.checkpoint_interval_s=2", "actors.mask_timeout_s=0.5"]
@@ -82,6 +83,11 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
     finally:
         out = run.stop()
     assert "restarting (1/3) learner exited with code -9" in out
+    # Every chunk accounted for by identity, the killed learner's batch included (resent to
+    # its successor): no chunk trained on twice, none taken in and lost.
+    ledger = reconcile(run.run_dir)
+    assert ledger["processes"]["learner"] == 2, describe(ledger)
+    assert ledger["total"]["used"] > 0 and ledger["holds"], describe(ledger)
 
 
 def test_hung_actor_is_noticed_by_name_and_replaced(tmp_path: Path) -> None:
