@@ -5,7 +5,7 @@ forward, the masks (exchange with the detector service, tracking), sending chunk
 (encoding and the Zenoh put) and archiving (what the step costs the main thread; the
 writer's own thread counts with the others). The other threads are Zenoh's, the archive
 writer's and the software renderer's (llvmpipe rasterises on worker threads: about 0.1 ms
-a step at 64 px) together. ``benchmarks/system_throughput.py`` prints the split.
+a step at 64 px) together. ``benchmarks/system/system_throughput.py`` prints the split.
 """
 
 from __future__ import annotations

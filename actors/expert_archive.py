@@ -1,6 +1,6 @@
 """The scripted expert's episodes written as a rollout archive, as an actor writes its own.
 
-``gcrl demo --archive DIR`` and ``benchmarks/bc_from_archive.py`` use it: the archive is
+``gcrl demo --archive DIR`` and ``benchmarks/experiments/bc_from_archive.py`` use it: the archive is
 the same MCAP an actor writes (``DIR/rollouts/actor0-train-0000.mcap``, the run's whole
 config in its metadata), so ``gcrl inspect``, ``gcrl export`` and
 ``protocol.archive.iter_episodes`` read it like a training run's. The expert is not a

@@ -8,7 +8,7 @@ actors' own :class:`~actors.masks.exchange.MaskExchange` and
 :class:`~actors.masks.client.MaskClient`, so requests, replies and their counting are
 gcrl's ``block`` path) and waits for the reply before returning the observation. SB3
 drives ``actors.count x actors.envs_per_actor`` such envs through ``SubprocVecEnv``
-(spawn), so one arm of ``benchmarks/time_to_success.py`` is this stack on the same task,
+(spawn), so one arm of ``benchmarks/experiments/time_to_success.py`` is this stack on the same task,
 the same detector and the same number of envs as gcrl's actors.
 
 What happens when there is no mask:

@@ -42,6 +42,16 @@ def cpu_description() -> dict[str, Any]:
     return {"model": model, "simd": [f for f in SIMD_FLAGS if f in flags]}
 
 
+def command_line(argv: list[str] | None = None, module: str | None = None) -> str:
+    """How this benchmark was started, as typed at the repository root: ``python -m
+    benchmarks.<kind>.<name> ARGS``. ``module`` and ``argv`` default to this process's."""
+    args = sys.argv[1:] if argv is None else argv
+    if module is None:
+        spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        module = spec.name if spec is not None else None
+    return " ".join(["python", *(["-m", module] if module else sys.argv[:1]), *args])
+
+
 def provenance() -> dict[str, Any]:
     cpu = cpu_description()
     return {
@@ -49,7 +59,7 @@ def provenance() -> dict[str, Any]:
         "commit": _git("rev-parse", "HEAD") or "unknown",
         # Changed code, not the results a run writes as it goes (the soak's report, say).
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results")),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "command": command_line(),
         "machine": {"host": platform.node(), "cpu": platform.processor() or platform.machine(),
                     "cpu_count": os.cpu_count(), "python": platform.python_version(),
                     "cpu_model": cpu.get("model", ""), "cpu_simd": cpu.get("simd", [])},

@@ -155,7 +155,7 @@ def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
 
 def make_optimizer(policy: nn.Module, cfg: LearnerConfig) -> torch.optim.Optimizer:
     """Adam as SB3 configures it (eps 1e-5), with the fused kernel: one pass over all
-    parameters per step instead of a dozen, 10-20% of a CPU update (benchmarks/ppo_update.py)."""
+    parameters per step instead of a dozen, 10-20% of a CPU update (benchmarks/parts/ppo_update.py)."""
     return torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
 
 

@@ -95,7 +95,7 @@ class GoalConditionedPolicy(nn.Module):
         with torch.no_grad():
             flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
         # Channels-last conv weights run the CNN about 10-15% faster on CPU (measured in
-        # benchmarks/ppo_update.py); the values, state dict keys and shapes are unchanged.
+        # benchmarks/parts/ppo_update.py); the values, state dict keys and shapes are unchanged.
         self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
@@ -158,7 +158,7 @@ class GoalConditionedPolicy(nn.Module):
 
         The same Gaussian as :meth:`distribution`, written out: building a
         ``torch.distributions.Normal`` and checking its arguments cost an actor at 64 px a
-        seventh of its forward pass on a CPU (``benchmarks/policy_act.py``).
+        seventh of its forward pass on a CPU (``benchmarks/parts/policy_act.py``).
         """
         device = self.log_std.device
         tensors = {k: torch.as_tensor(np.asarray(obs[k])).to(device) for k in self.obs_shapes}

@@ -38,8 +38,8 @@ def run_script(*args: str) -> None:
 
 def harness_args(report: dict) -> list[str]:
     """The committed command's table, budget, seeds and arms (the report says how it was made)."""
-    words = shlex.split(report["command"])[1:]
-    keep, i = [], 0
+    words = shlex.split(report["command"])
+    keep, i = [], next(i for i, word in enumerate(words) if word.startswith("--"))  # past the script's name
     while i < len(words):
         if words[i] in ("--out", "--work-dir"):
             i += 2
@@ -55,7 +55,7 @@ def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: st
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
     shutil.copytree(committed / "runs", tmp_path / "runs")
-    run_script("benchmarks/time_to_success.py", *harness_args(report), "--work-dir", str(tmp_path / "runs"),
+    run_script("-m", "benchmarks.experiments.time_to_success", *harness_args(report), "--work-dir", str(tmp_path / "runs"),
                "--out", str(tmp_path / "out"), "--report-only")
     assert table_rows(tmp_path / "out" / "README.md") == table_rows(committed / "README.md")
 
@@ -65,7 +65,7 @@ def test_detector_error_model_table_rebuilds_from_its_evaluations(tmp_path: Path
     out = tmp_path / "out"
     shutil.copytree(committed, out)
     (out / "README.md").unlink()
-    run_script("benchmarks/detector_error_model.py", "--rebuild", str(out))
+    run_script("-m", "benchmarks.experiments.detector_error_model", "--rebuild", str(out))
     assert table_rows(out / "README.md") == table_rows(committed / "README.md")
 
 
@@ -76,7 +76,7 @@ def test_the_error_models_held_out_check_rebuilds_from_the_gdino_rows_evaluation
     out = tmp_path / "out"
     out.mkdir()
     shutil.copyfile(committed / "report.json", out / "report.json")
-    run_script("benchmarks/detector_error_model.py", "--held-out", "results/gdino_row", "--out", str(out))
+    run_script("-m", "benchmarks.experiments.detector_error_model", "--held-out", "results/gdino_row", "--out", str(out))
     assert table_rows(out / "held_out.md") == table_rows(committed / "held_out.md")
     def fit(path: Path) -> list[str]:
         return [line for line in path.read_text().splitlines() if line.startswith("Fit error")]
@@ -92,7 +92,7 @@ def test_gdino_row_rebuilds_from_its_runs(tmp_path: Path) -> None:
     shutil.copytree(committed, out)
     for made in ("README.md", "success_vs_steps.png", "success_vs_minutes.png"):
         (out / made).unlink()
-    run_script("benchmarks/gdino_row.py", "--rebuild", str(out))
+    run_script("-m", "benchmarks.experiments.gdino_row", "--rebuild", str(out))
     assert table_rows(out / "README.md") == table_rows(committed / "README.md")
     assert (out / "success_vs_steps.png").is_file() and (out / "success_vs_minutes.png").is_file()
 

@@ -1,4 +1,4 @@
-"""Bad input at full speed against a real launched system (benchmarks/fuzz_stress.py).
+"""Bad input at full speed against a real launched system (benchmarks/reliability/fuzz_stress.py).
 
 A separate process floods every key and queryable of a run with malformed payloads while
 the actors, the detector and the learner train; every malformed one must be counted by
@@ -31,7 +31,7 @@ def test_flood_of_bad_messages_is_counted_and_training_goes_on(tmp_path: Path) -
                              for i in (0, 1)), 120, "both actors to act with a trained policy")
         report_path = tmp_path / "fuzz.json"
         fuzzer = subprocess.run(
-            [sys.executable, str(ROOT / "benchmarks/fuzz_stress.py"), "--connect", f"tcp/127.0.0.1:{port}",
+            [sys.executable, "-m", "benchmarks.reliability.fuzz_stress", "--connect", f"tcp/127.0.0.1:{port}",
              "--run-id", "fuzz", "--seconds", "15", "--json", str(report_path)],
             cwd=ROOT, capture_output=True, text=True, timeout=120,
         )

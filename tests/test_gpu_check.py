@@ -1,4 +1,4 @@
-"""benchmarks/gpu_check.py, the script for the first minutes on a CUDA machine, runs here in its tiny mode."""
+"""benchmarks/parts/gpu_check.py, the script for the first minutes on a CUDA machine, runs here in its tiny mode."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_gpu_script_runs_in_tiny_mode_and_writes_its_three_files(tmp_path: Path) -> None:
-    done = subprocess.run([sys.executable, "benchmarks/gpu_check.py", "--tiny", "--out", str(tmp_path)], cwd=ROOT,
+    done = subprocess.run([sys.executable, "-m", "benchmarks.parts.gpu_check", "--tiny", "--out", str(tmp_path)], cwd=ROOT,
                           env={**os.environ, "MUJOCO_GL": "egl"}, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     detectors = json.loads((tmp_path / "gpu_detectors.json").read_text())
@@ -32,6 +32,6 @@ def test_without_a_gpu_the_full_run_says_where_to_run_it() -> None:
 
     if torch.cuda.is_available():
         return
-    done = subprocess.run([sys.executable, "benchmarks/gpu_check.py", "--out", "/nonexistent"], cwd=ROOT,
+    done = subprocess.run([sys.executable, "-m", "benchmarks.parts.gpu_check", "--out", "/nonexistent"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--tiny" in done.stderr

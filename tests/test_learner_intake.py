@@ -1,18 +1,15 @@
-"""benchmarks/learner_intake.py: a real learner fed by one synthetic producer at a low rate
+"""benchmarks/parts/learner_intake.py: a real learner fed by one synthetic producer at a low rate
 takes in, counts and acknowledges every chunk sent (counts, not rates: no clock is raced),
 and the JSON carries the figures and their provenance; the knee is read off rows correctly."""
 
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import learner_intake  # noqa: E402
-from record import write_json  # noqa: E402
+from benchmarks.parts import learner_intake
+from benchmarks.record import write_json
 
 pytestmark = pytest.mark.timeout(120)
 

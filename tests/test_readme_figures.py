@@ -1,4 +1,4 @@
-"""The README's "## Measured here" table is the one benchmarks/readme_table.py renders from the
+"""The README's "## Measured here" table is the one benchmarks/reports/readme_table.py renders from the
 committed benchmark files: a number edited by hand, or a file changed without ``--write``, fails.
 The rendering itself is checked on fake files in a temporary results tree."""
 
@@ -12,8 +12,16 @@ from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from readme_table import BEGIN, END, ROWS, MissingFiles, num, render, replaced, section  # noqa: E402
+from benchmarks.reports.readme_table import (
+    BEGIN,
+    END,
+    ROWS,
+    MissingFiles,
+    num,
+    render,
+    replaced,
+    section,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = sorted({path for _, _, path, _ in ROWS})
@@ -107,13 +115,13 @@ def test_a_file_changed_without_write_is_detected(results):
 
 def test_a_missing_file_is_an_error_naming_it_and_its_command(results):
     (results / "results/benchmarks/archive_overhead.json").unlink()
-    with pytest.raises(MissingFiles, match=r"results/benchmarks/archive_overhead\.json.*archive_overhead\.py --json"):
+    with pytest.raises(MissingFiles, match=r"results/benchmarks/archive_overhead\.json.*archive_overhead --json"):
         render(results)
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks/readme_table.py"), "--results-root", str(results)],
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run([sys.executable, "-m", "benchmarks.reports.readme_table", "--results-root", str(results)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode != 0 and done.stdout == ""
     assert "missing results/benchmarks/archive_overhead.json" in done.stderr
-    assert "python benchmarks/archive_overhead.py --json results/benchmarks/archive_overhead.json" in done.stderr
+    assert "python -m benchmarks.parts.archive_overhead --json results/benchmarks/archive_overhead.json" in done.stderr
 
 
 def test_numbers_are_rounded_without_scientific_notation():
@@ -121,7 +129,7 @@ def test_numbers_are_rounded_without_scientific_notation():
 
 
 README = (ROOT / "results/README.md").read_text()
-NO_MARKERS = ("results/README.md has no measured-here markers yet: run `python benchmarks/readme_table.py --write`"
+NO_MARKERS = ("results/README.md has no measured-here markers yet: run `python -m benchmarks.reports.readme_table --write`"
               " once every file the table names is committed")
 
 
@@ -131,7 +139,7 @@ def test_the_readme_table_is_the_one_the_committed_files_render():
         table = render(ROOT)
     except MissingFiles as e:
         pytest.fail(str(e))
-    assert section(README) == table, "results/README.md's table differs from the files: run python benchmarks/readme_table.py --write"
+    assert section(README) == table, "results/README.md's table differs from the files: run python -m benchmarks.reports.readme_table --write"
 
 
 @pytest.mark.parametrize("path", FILES)

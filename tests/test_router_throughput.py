@@ -1,4 +1,4 @@
-"""benchmarks/router_throughput.py: through a real router (client sessions only), every
+"""benchmarks/parts/router_throughput.py: through a real router (client sessions only), every
 message a publisher puts reaches the subscriber and is counted (counts, not rates: no
 clock is raced), the JSON carries the figures and their provenance, and the payloads are
 the real messages' encodings."""
@@ -6,16 +6,12 @@ the real messages' encodings."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import router_throughput  # noqa: E402
-from record import write_json  # noqa: E402
-
-from protocol.messages import MaskRequest, TrajectoryChunk  # noqa: E402
+from benchmarks.parts import router_throughput
+from benchmarks.record import write_json
+from protocol.messages import MaskRequest, TrajectoryChunk
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,15 +1,13 @@
-"""benchmarks/soak.py's judgement on synthetic samples: growth is each process's own after its
+"""benchmarks/reliability/soak.py's judgement on synthetic samples: growth is each process's own after its
 warm-up (a restart is not growth), a throughput dip is flagged, and every goal says pass or FAIL;
 a dip is told apart as the machine crowded by other jobs or the run slowed by itself."""
 
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from soak import (  # noqa: E402
+from benchmarks.reliability.soak import (
     block,
     combine_bursts,
     cpu_seconds,
@@ -251,7 +249,8 @@ def test_a_launch_that_refuses_to_start_says_why_not_just_no_training(tmp_path: 
     # An earlier soak's run left in --dir: the launcher refuses at once, and the soak must
     # pass its reason on instead of waiting 240 s and blaming the process logs.
     import pytest
-    from faults import watched_launch
+
+    from benchmarks.reliability.faults import watched_launch
 
     (tmp_path / "soak").mkdir()
     (tmp_path / "soak" / "metrics.csv").write_text("update\n1\n")

@@ -1,4 +1,4 @@
-"""benchmarks/time_to_success.py: its arithmetic on rows with known answers, and the harness end to end.
+"""benchmarks/experiments/time_to_success.py: its arithmetic on rows with known answers, and the harness end to end.
 
 The end-to-end tests train real runs (gcrl launch, and the SB3 stack with its detector
 service) on a tiny task whose budget is a number of steps, never a clock, then check that
@@ -17,8 +17,12 @@ from pathlib import Path
 
 import pytest
 
-sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from time_to_success import estimate_minutes, first_crossing, run_figures, value_at  # noqa: E402
+from benchmarks.experiments.time_to_success import (
+    estimate_minutes,
+    first_crossing,
+    run_figures,
+    value_at,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -64,7 +68,7 @@ TINY = ["env.image_size=36", "learner.steps_per_update=256", "learner.minibatch_
 
 def harness(tmp_path: Path, *args: str) -> tuple[Path, Path]:
     work, out = tmp_path / "work", tmp_path / "out"
-    cmd = [sys.executable, str(ROOT / "benchmarks/time_to_success.py"), "--seeds", "0", "--work-dir", str(work),
+    cmd = [sys.executable, "-m", "benchmarks.experiments.time_to_success", "--seeds", "0", "--work-dir", str(work),
            "--out", str(out), *args]
     for override in TINY:
         cmd += ["--set", override]

@@ -10,7 +10,7 @@ four points are projected from the current pose, and the mask is the box around 
 
 Unlike optical flow (:mod:`actors.masks.flow`) it needs no corners in a 48 px image,
 costs about 0.1 ms a step (flow 0.5-0.7), and does not lose the track when the arm moves
-fast. ``benchmarks/mask_tracking.py`` (``results/benchmarks/mask_tracking*.json``): with the
+fast. ``benchmarks/experiments/mask_tracking.py`` (``results/benchmarks/mask_tracking*.json``): with the
 mask 20 steps stale, on the scripted grasp's path with noise 1.0, the mask shown matches
 the current frame's true mask with IoU 0.54, against 0.45 moved by optical flow and 0.13
 as it is (0.59 / 0.51 / 0.26 with noise 0.3). It is exact for a flat object on the table

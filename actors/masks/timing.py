@@ -19,7 +19,7 @@ episode's first frame is sent when it starts, and the env sits out (``acting``) 
 mask is in: the actor's other envs go on, and the actor waits only when none of its envs
 can act. So an episode's first action never sees an empty mask, and the cores do not idle
 while a reset waits for the detector (8.7% of the machine's time, at 2 actors of 4 envs, when
-the whole actor waited: benchmarks/first_frame_idle.py).
+the whole actor waited: benchmarks/system/first_frame_idle.py).
 
 A frame is never sent twice (at an episode's first step its frame was already sent).
 Frames sent are handed to the tracker when there is one: a reply's box belongs to the

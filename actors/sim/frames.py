@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's software renderer (llvmpipe) rasterises on one worker thread per core unless told
 # otherwise; the hand-offs cost more than the threads give at the policy's frame sizes. On
 # the calling thread an env step takes a sixth less CPU at 64 px and about the same at 224 px
-# (medians of interleaved rounds, benchmarks/env_speed.py "render threads"), and a launched
+# (medians of interleaved rounds, benchmarks/parts/env_speed.py "render threads"), and a launched
 # system with every core busy collects 5-9% more steps/s (docs/simulation.md). An 800 px
 # frame renders sooner on threads when cores are idle: whoever wants that sets LP_NUM_THREADS
 # before start. Mesa reads it when a process makes its first GL context; other drivers ignore it.
@@ -120,7 +120,7 @@ def frame_sized_context(model: mujoco.MjModel, width: int, height: int) -> mujoc
     MuJoCo sizes the buffer from the model's ``<global offwidth offheight>``: the largest frame
     any camera of the model renders (the detector's 800 px). The software renderer works over
     the whole buffer each frame: with a 224 px frame in an 800 px buffer, an env step costs about
-    a tenth more CPU (benchmarks/env_speed.py, "buffer size"). The pixels are the same.
+    a tenth more CPU (benchmarks/parts/env_speed.py, "buffer size"). The pixels are the same.
     """
     visual = model.vis.global_
     model_size = visual.offwidth, visual.offheight

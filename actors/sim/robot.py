@@ -187,7 +187,7 @@ def scene_xml(world_bodies: str, offscreen_size: int, timestep: float) -> str:
     <!-- The floor comes last, in a body of its own (fixed, like the world), because MuJoCo draws
          geoms in model order: drawn after the table and the objects that hide most of it, its
          hidden pixels fail the depth test instead of being shaded and then painted over. The
-         wrist frame costs less to render, with the same pixels (benchmarks/env_speed.py,
+         wrist frame costs less to render, with the same pixels (benchmarks/parts/env_speed.py,
          "draw order"). -->
     <body name="ground">
       <geom name="floor" type="plane" size="12 12 3" material="floor" contype="1" conaffinity="3"/>

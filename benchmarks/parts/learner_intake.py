@@ -34,17 +34,17 @@ is the most it accepted at any rate. When the producers sent less than offered w
 being throttled, the machine, not the learner, set the limit: the table says
 ``producers short``. At the end the producers stop and the learner must account for
 every chunk they sent (``drained``; ``lost`` otherwise). ``--mode collect_only`` runs
-the learner with ``learner.epochs=0`` (what ``benchmarks/system_throughput.py`` calls
+the learner with ``learner.epochs=0`` (what ``benchmarks/system/system_throughput.py`` calls
 collect-only: it decodes, acknowledges, assembles batches and publishes versions, no
 gradient steps), which isolates intake from training.
 
 For the capacity plan (docs/scaling.md), on a quiet machine, the learner on the device
 it would have in a run (the learner's ``learner.device`` default picks CUDA when present)::
 
-    .venv/bin/python benchmarks/learner_intake.py --image-size 48 --producers 4 \\
+    .venv/bin/python -m benchmarks.parts.learner_intake --image-size 48 --producers 4 \\
         --rates 500,1000,2000,4000,8000,16000 --warmup 20 --window 60 \\
         --json results/benchmarks/learner_intake_48.json
-    .venv/bin/python benchmarks/learner_intake.py --image-size 224 --producers 4 \\
+    .venv/bin/python -m benchmarks.parts.learner_intake --image-size 224 --producers 4 \\
         --rates 250,500,1000,2000,4000 --warmup 30 --window 90 \\
         --json results/benchmarks/learner_intake_224.json
 
@@ -62,7 +62,6 @@ import collections
 import multiprocessing as mp
 import os
 import queue
-import sys
 import tempfile
 import threading
 import time
@@ -72,15 +71,14 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # the packages before benchmarks/ (its detector_service.py)
-
-from record import write_json  # noqa: E402
-
-from protocol import keys  # noqa: E402
-from protocol.config import SystemConfig  # noqa: E402
-from protocol.config_loading import from_dict, load_config, to_dict  # noqa: E402
-from protocol.messages import (  # noqa: E402
+from benchmarks.record import (
+    ROOT,
+    write_json,
+)
+from protocol import keys
+from protocol.config import SystemConfig
+from protocol.config_loading import from_dict, load_config, to_dict
+from protocol.messages import (
     ChunkAck,
     Control,
     EpisodeSummary,
@@ -88,9 +86,9 @@ from protocol.messages import (  # noqa: E402
     Stats,
     TrajectoryChunk,
 )
-from protocol.metric_names import Learner as M  # noqa: E402
-from protocol.session import free_port, open_session  # noqa: E402
-from protocol.spaces import action_dim, observation_shapes  # noqa: E402
+from protocol.metric_names import Learner as M
+from protocol.session import free_port, open_session
+from protocol.spaces import action_dim, observation_shapes
 
 BASE_CONFIG = ROOT / "deploy" / "configs" / "cpu_learn.toml"
 DEFAULT_RATES = {48: "500,1000,2000,4000,8000,16000", 224: "250,500,1000,2000,4000"}

@@ -11,7 +11,7 @@ both control modes, and the same step without the camera, where the step's own c
 of the cost and a change to it shows above the renderer's noise. The versions take turns every
 20 steps.
 
-    .venv/bin/python benchmarks/env_against_commit.py --commit fba6de6 [--rounds 7] [--tolerance 1e-9] [--json out.json]
+    .venv/bin/python -m benchmarks.experiments.env_against_commit --commit fba6de6 [--rounds 7] [--tolerance 1e-9] [--json out.json]
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from record import ROOT, write_json
 
+from benchmarks.record import ROOT, write_json
 from protocol.config import EnvConfig
 from protocol.spaces import action_dim
 

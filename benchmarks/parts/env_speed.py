@@ -35,7 +35,7 @@ timed in child processes with ``LP_NUM_THREADS`` = the core count (Mesa's defaul
 (on the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved. Everything
 above runs under the setting this process has (printed).
 
-    .venv/bin/python benchmarks/env_speed.py [--steps 300] [--rounds 3] [--json out.json]
+    .venv/bin/python -m benchmarks.parts.env_speed [--steps 300] [--rounds 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -51,12 +51,12 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from record import write_json  # noqa: E402
+import mujoco
+import numpy as np
 
-from actors.sim import ReachGraspEnv, frames  # noqa: E402
-from actors.sim.frames import OffscreenCamera  # noqa: E402
+from actors.sim import ReachGraspEnv, frames
+from actors.sim.frames import OffscreenCamera
+from benchmarks.record import write_json
 
 # Every setting names its control mode: the env's default is joint_velocity, and until
 # 2026-12-16 the unnamed ones measured it under the ee_delta label.
@@ -370,7 +370,7 @@ RENDER_THREAD_SETTINGS = {"64": (64, False), "224": (224, False), "224_det800": 
 
 def render_thread_costs(steps: int, rounds: int) -> dict[str, float]:
     """ms of wall and CPU per env step, each setting with Mesa's threads and on the calling thread."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     threads = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
     samples: dict[tuple[str, str], list[tuple[float, float]]] = {}
     for _ in range(rounds):

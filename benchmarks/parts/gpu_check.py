@@ -3,8 +3,8 @@
 Run it the moment a GPU machine is at hand (no downloads: every model is built from its
 config with random weights, which cost what trained ones cost):
 
-    python benchmarks/gpu_check.py --out results/benchmarks          # on a CUDA machine, under 8 minutes
-    python benchmarks/gpu_check.py --tiny --out /tmp/gpu_check       # anywhere, seconds: tiny models, the CPU
+    python -m benchmarks.parts.gpu_check --out results/benchmarks          # on a CUDA machine, under 8 minutes
+    python -m benchmarks.parts.gpu_check --tiny --out /tmp/gpu_check       # anywhere, seconds: tiny models, the CPU
 
 It writes ``gpu_detectors.json``, ``gpu_ppo_update.json`` and ``gpu_actor_forward.json``
 (``record.write_json``: date, commit, CPU, and here the GPU's name) with:
@@ -40,16 +40,14 @@ from typing import Any
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from ppo_update import fake_chunks, random_obs  # noqa: E402
-from record import write_json  # noqa: E402
-
-from learner.ppo import assemble_batch, make_optimizer, ppo_update  # noqa: E402
-from protocol.config import EnvConfig, LearnerConfig  # noqa: E402
-from protocol.policy import build_policy  # noqa: E402
-from protocol.spaces import action_dim, observation_shapes  # noqa: E402
+from benchmarks.parts.ppo_update import fake_chunks, random_obs
+from benchmarks.record import (
+    write_json,
+)
+from learner.ppo import assemble_batch, make_optimizer, ppo_update
+from protocol.config import EnvConfig, LearnerConfig
+from protocol.policy import build_policy
+from protocol.spaces import action_dim, observation_shapes
 
 
 def sync(device: torch.device) -> None:

@@ -15,7 +15,7 @@ forward pass per env in a batch of 4), and their ratio. ``--noise`` sets how far
 strays from the expert's path: 0.3 a policy that roughly knows where to go, 1.0 or more
 the jerky motion of early training.
 
-    .venv/bin/python benchmarks/mask_tracking.py [--episodes 12] [--ages 5 10 20] [--noise 0.3] [--json out.json]
+    .venv/bin/python -m benchmarks.experiments.mask_tracking [--episodes 12] [--ages 5 10 20] [--noise 0.3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -26,20 +26,20 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
-from record import write_json  # noqa: E402
+import numpy as np
 
-from actors.masks.exchange import EnvMasks, PendingRequest  # noqa: E402
-from actors.masks.flow import MaskTracking  # noqa: E402
-from actors.masks.fusion import MaskFusion  # noqa: E402
-from actors.masks.pose import MaskReprojection  # noqa: E402
-from actors.sim import ReachGraspEnv  # noqa: E402
-from actors.sim.scripted import ScriptedGrasper  # noqa: E402
-from detector_service.backends.noisy_oracle import NoisyOracleBackend  # noqa: E402
-from protocol.config import SystemConfig  # noqa: E402
-from protocol.config_loading import load_config  # noqa: E402
-from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
-from protocol.messages import MaskRequest  # noqa: E402
+from actors.masks.exchange import EnvMasks, PendingRequest
+from actors.masks.flow import MaskTracking
+from actors.masks.fusion import MaskFusion
+from actors.masks.pose import MaskReprojection
+from actors.sim import ReachGraspEnv
+from actors.sim.scripted import ScriptedGrasper
+from benchmarks.record import write_json
+from detector_service.backends.noisy_oracle import NoisyOracleBackend
+from protocol.config import SystemConfig
+from protocol.config_loading import load_config
+from protocol.masks import boxes_to_mask, scale_boxes
+from protocol.messages import MaskRequest
 
 CONFIG = "deploy/configs/cpu_learn.toml"
 ERROR_KEYS = ("miss_prob", "edge_miss_prob", "finger_box_prob", "confusion_prob_per_distractor",

@@ -6,7 +6,7 @@ share of the machine's core time that was idle and stolen (/proc/stat), and ever
 CPU per env step. With 'wait' an env's first step waits for its mask; run at a commit from
 before 2026-12-17 this shows what the whole actor's wait at every reset cost.
 
-    python benchmarks/first_frame_idle.py [--rounds 2] [--seconds 20] [--json PATH]
+    python -m benchmarks.system.first_frame_idle [--rounds 2] [--seconds 20] [--json PATH]
 """
 
 from __future__ import annotations
@@ -14,8 +14,9 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from record import write_json
-from system_throughput import system_overrides, system_rate
+
+from benchmarks.record import write_json
+from benchmarks.system.system_throughput import system_overrides, system_rate
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ Runs ``tests/test_multihost_netns.py`` (four network namespaces, one actor's lin
 ``tests/check.sh``. Each run's outcome, duration and (on failure) the line that says why go
 to ``--json``. Needs root and iproute2, as the test does.
 
-    sudo .venv/bin/python benchmarks/cut_link_under_load.py --runs 8 --json results/benchmarks/cut_link_under_load.json
+    sudo .venv/bin/python -m benchmarks.reliability.cut_link_under_load --runs 8 --json results/benchmarks/cut_link_under_load.json
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.record import ROOT, write_json  # noqa: E402
+from benchmarks.record import ROOT, write_json
 
 
 def pytest(args: list[str], basetemp: Path) -> subprocess.CompletedProcess:

@@ -1,6 +1,6 @@
 """Detector service throughput with and without batching, and what a frame costs on the wire.
 
-    .venv/bin/python benchmarks/detector_batching.py [--seconds 3] [--json PATH]
+    .venv/bin/python -m benchmarks.parts.detector_batching [--seconds 3] [--json PATH]
 
 1. Throughput. The service runs in its own (spawned) process with a backend whose cost
    is fixed - 20 ms a call plus 2 ms an image (``noisy_oracle`` with every error off) -
@@ -52,16 +52,13 @@ import uuid
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from record import write_json  # noqa: E402
-
-from actors.masks.client import MaskClient, wait_for_service  # noqa: E402
-from detector_service import service  # noqa: E402
-from protocol import keys  # noqa: E402
-from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig  # noqa: E402
-from protocol.messages import MaskReply, MaskRequest  # noqa: E402
-from protocol.session import open_session  # noqa: E402
+from actors.masks.client import MaskClient, wait_for_service
+from benchmarks.record import write_json
+from detector_service import service
+from protocol import keys
+from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig
+from protocol.messages import MaskReply, MaskRequest
+from protocol.session import open_session
 
 CALL_MS, IMAGE_MS = 20.0, 2.0
 CLIENTS = (1, 4, 16, 32, 64)

@@ -27,7 +27,7 @@ subscriber share them and the figure is the machine's.
 
 For the capacity plan (docs/scaling.md), on a quiet machine with at least 8 cores::
 
-    .venv/bin/python benchmarks/router_throughput.py --counts 1,2,4 --warmup 3 --window 15 \\
+    .venv/bin/python -m benchmarks.parts.router_throughput --counts 1,2,4 --warmup 3 --window 15 \\
         --json results/benchmarks/router_throughput.json
 
 (``--frame synthetic`` instead of the rendered frame where MuJoCo cannot render; the
@@ -48,15 +48,13 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # the packages before benchmarks/ (its detector_service.py)
-
-from record import write_json  # noqa: E402
-
-from protocol.config import SystemConfig, ZenohConfig  # noqa: E402
-from protocol.config_loading import from_dict, load_config, to_dict  # noqa: E402
-from protocol.messages import MaskRequest  # noqa: E402
-from protocol.session import free_port, open_session  # noqa: E402
+from benchmarks.record import (
+    write_json,
+)
+from protocol.config import SystemConfig, ZenohConfig
+from protocol.config_loading import from_dict, load_config, to_dict
+from protocol.messages import MaskRequest
+from protocol.session import free_port, open_session
 
 PAYLOADS = ("chunk_224", "frame_raw", "frame_jpeg")
 
@@ -86,7 +84,7 @@ def detector_frame(source: str = "render", size: int = 800) -> np.ndarray:
 def make_payloads(names: list[str], frame_source: str = "render") -> dict[str, bytes]:
     payloads: dict[str, bytes] = {}
     if "chunk_224" in names:
-        from learner_intake import example_chunk
+        from benchmarks.parts.learner_intake import example_chunk
 
         config = load_config(SystemConfig, overrides=["env.image_size=224", "env.goal_mode='mask'",
                                                       "actors.chunk_steps=64"])

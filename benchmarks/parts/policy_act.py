@@ -7,7 +7,7 @@ take turns every ``--calls`` calls, for ``--rounds`` turns each, on one torch th
 actor runs; the figure is the median over the turns of the two's CPU per call. Both give the
 same actions' log-probabilities and values (checked here before timing).
 
-    .venv/bin/python benchmarks/policy_act.py [--rounds 30] [--json results/benchmarks/policy_act.json]
+    .venv/bin/python -m benchmarks.parts.policy_act [--rounds 30] [--json results/benchmarks/policy_act.json]
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 import torch
-from ppo_update import random_obs  # noqa: E402
-from record import write_json  # noqa: E402
 
+from benchmarks.parts.ppo_update import random_obs
+from benchmarks.record import write_json
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.policy import GoalConditionedPolicy, build_policy
 from protocol.spaces import action_dim, observation_shapes

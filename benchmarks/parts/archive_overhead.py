@@ -15,7 +15,7 @@ acknowledging without training, one actor archiving every step of every episode 
 masks, sending, Zenoh's threads), with the default settings and with ``archive.chunk_crc=false``.
 ``--system-seconds 0`` skips it.
 
-    .venv/bin/python benchmarks/archive_overhead.py [--steps 300] [--rounds 3] [--json out.json]
+    .venv/bin/python -m benchmarks.parts.archive_overhead [--steps 300] [--rounds 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -29,12 +29,12 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
-from record import write_json  # noqa: E402
+import numpy as np
 
-from protocol.archive import RolloutWriter  # noqa: E402
-from protocol.config import ArchiveConfig, EnvConfig  # noqa: E402
-from protocol.messages import EpisodeSummary, StepRecord  # noqa: E402
+from benchmarks.record import write_json
+from protocol.archive import RolloutWriter
+from protocol.config import ArchiveConfig, EnvConfig
+from protocol.messages import EpisodeSummary, StepRecord
 
 
 def make_env(cfg: EnvConfig):
@@ -108,7 +108,7 @@ def bytes_on_disk(directory: Path) -> int:
 def share_of_actor_step(image_size: int, encoding: str, seconds: float,
                         extra: tuple[str, ...] = ()) -> dict[str, float]:
     """One launched actor archiving every step: its CPU per step by part, and the archive's share."""
-    from system_throughput import CPU_PARTS, system_rate
+    from benchmarks.system.system_throughput import CPU_PARTS, system_rate
 
     parts: dict[str, float] = {}
     system_rate([f"env.image_size={image_size}", "actors.count=1", "learner.epochs=0", "archive.enabled=true",

@@ -13,14 +13,14 @@ malformed; the receivers must reject every one of those with a counted, named er
     control          actors' bad_messages/control, learner bad_messages/control,
                      detector total_errors_bad_control (and nothing stops)
     stats            the launcher's monitor (printed at the end of the run) and this tool's
-    episodes         no role listens while training (``gcrl eval`` and benchmarks/faults.py do)
+    episodes         no role listens while training (``gcrl eval`` and benchmarks/reliability/faults.py do)
 
 Mask requests also get decodable mutants (flipped pixels, odd fields), which must be
 answered, OK or with a named error. Meanwhile the system's own traffic must keep flowing:
 the learner keeps updating and the detector keeps serving actors. It prints what was
 sent, what each receiver counted, and whether each expectation held.
 
-    python benchmarks/fuzz_stress.py --connect tcp/127.0.0.1:7447 --run-id local --seconds 20
+    python -m benchmarks.reliability.fuzz_stress --connect tcp/127.0.0.1:7447 --run-id local --seconds 20
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-from record import write_json  # noqa: E402
 
+from benchmarks.record import write_json
 from protocol import keys
 from protocol.messages import (
     ChunkAck,

@@ -5,7 +5,7 @@ watches every process's Stats, liveliness and EpisodeReports over Zenoh, and inj
 turn: SIGKILL of an actor, of the detector, of the learner; SIGSTOP of an actor (the
 launcher must notice the hang within ``zenoh.lease_s`` and kill and restart it; SIGCONT
 follows in case it did not); and a burst of malformed messages on every key
-(benchmarks/fuzz_stress.py). Each fault counts as survived when the role came back and
+(benchmarks/reliability/fuzz_stress.py). Each fault counts as survived when the role came back and
 the run went on (named below). At the end it stops the run with Ctrl-C and prints:
 
 * faults injected / survived;
@@ -16,7 +16,7 @@ the run went on (named below). At the end it stops the run with Ctrl-C and print
   archive (protocol.archive.reader), and episodes cut off by a kill;
 * bad messages sent vs rejected (counted by name by their receivers).
 
-    python benchmarks/faults.py --minutes 4 --json faults.json
+    python -m benchmarks.reliability.faults --minutes 4 --json faults.json
 """
 
 from __future__ import annotations
@@ -38,13 +38,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from record import write_json  # noqa: E402
-
+from benchmarks.record import (
+    ROOT,
+    write_json,
+)
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
 from protocol.session import free_port
 
-ROOT = Path(__file__).resolve().parent.parent
 SMALL = [
     "env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.control='ee_delta'",
     "actors.envs_per_actor=1", "actors.chunk_steps=32", "actors.mask_sync='latest'", "actors.count=2",
@@ -289,7 +290,7 @@ def stop_actor(run: Launched, name: str = "actor1") -> dict[str, Any]:
 
 def bad_burst(run: Launched, seed: int = 7, seconds: float = 10.0) -> dict[str, Any]:
     """fuzz_stress's burst; what it sent and counted rides along under "fuzz"."""
-    from fuzz_stress import fuzz
+    from benchmarks.reliability.fuzz_stress import fuzz
 
     bad = fuzz(run.session, run.run_id, seconds, seed=seed)
     survived = bad["all_malformed_counted"] and bad["learner_kept_updating"] and bad["detector_kept_serving"]

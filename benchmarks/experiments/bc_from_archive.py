@@ -11,8 +11,8 @@
 4. The fit is saved as a learner checkpoint (``learner.checkpoint.save_checkpoint``) and
    evaluated by ``gcrl eval`` (mean actions), beside the expert on held-out seeds.
 
-    .venv/bin/python benchmarks/bc_from_archive.py                      # about 4 minutes on 2 cores
-    .venv/bin/python benchmarks/bc_from_archive.py --json results/benchmarks/bc_from_archive.json
+    .venv/bin/python -m benchmarks.experiments.bc_from_archive                      # about 4 minutes on 2 cores
+    .venv/bin/python -m benchmarks.experiments.bc_from_archive --json results/benchmarks/bc_from_archive.json
 
 Needs the ``minari`` extra (``.venv/bin/pip install -e '.[minari]'``).
 """
@@ -27,8 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from benchmarks.record import ROOT
 
 
 def task_config(work: Path, run_id: str, max_steps: int):

@@ -1,7 +1,7 @@
 """Soak: the fault report's run for as long as you like, watching for slow leaks and decay.
 
 It starts ``gcrl launch --no-live`` on the embedded default (deploy/configs/smoke.toml)
-shrunk as benchmarks/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
+shrunk as benchmarks/reliability/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
 raised: every fault costs a restart), and injects a fault every ``--fault-every-s``
 seconds, cycling through faults.py's faults: SIGKILL actor0, SIGKILL the detector,
 SIGKILL the learner, SIGSTOP actor0, a 10 s burst of malformed messages (``--faults``
@@ -34,10 +34,10 @@ does not count toward the verdict: env steps per own CPU-second within 20% of th
 median; and a note for each window unsteady by either, saying whether other processes used
 more than 25% of the machine's busy CPU in it.
 
-    python benchmarks/soak.py --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
+    python -m benchmarks.reliability.soak --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
         [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
         [--json out.json] [--out-md report.md]
-    python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
+    python -m benchmarks.reliability.soak --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
 
 ``--json`` writes every sample, window and fault with the summary (benchmarks/record.py's
 layout); ``--out-md`` a markdown report of tables. Exit status 0 when every goal passed.
@@ -57,7 +57,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from faults import (
+from benchmarks.record import provenance, write_json
+from benchmarks.reliability.faults import (
     ROOT,
     SMALL,
     Launched,
@@ -75,8 +76,6 @@ from faults import (
     stop_actor,
     watched_launch,
 )
-from record import provenance, write_json
-
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
 

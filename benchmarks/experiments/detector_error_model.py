@@ -14,7 +14,7 @@ An error model is a set of ``detector.*`` settings of the noisy oracle
 ``deploy/configs/gdino_errors.toml``'s; it is a model of G.DINO's failures fitted to the
 paper's numbers, not a measurement of G.DINO (which cannot run on this machine).
 
-    python benchmarks/detector_error_model.py RUN_DIR --episodes 60 --out results/detector_error_model
+    python -m benchmarks.experiments.detector_error_model RUN_DIR --episodes 60 --out results/detector_error_model
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import tomllib
-from record import write_json
 
-ROOT = Path(__file__).resolve().parent.parent
+from benchmarks.record import ROOT, write_json
+
 PAPER = {"train-n1": 0.90, "ood-n1": 0.82, "ood-n2": 0.79, "ood-n3": 0.67}
 SETTINGS = [("train", 1), ("ood", 1), ("ood", 2), ("ood", 3)]
 CALIBRATED = ROOT / "deploy/configs/gdino_errors.toml"
@@ -137,7 +137,7 @@ def held_out(gdino_row: Path, out: Path) -> int:
         return f"| {name} | " + " | ".join(f"{cells[c]:.2f}" if c in cells else "-" for c in columns) + " |"
 
     lines = ["# The calibrated error model on held-out policies", "",
-             f"Made by `python benchmarks/detector_error_model.py --held-out {gdino_row}`. The model "
+             f"Made by `python -m benchmarks.experiments.detector_error_model --held-out {gdino_row}`. The model "
              "(`deploy/configs/gdino_errors.toml`) was fitted on one ground-truth-trained policy (one object on the "
              "table in training, seed 0: `README.md` here). Held out: the ground-truth-trained policies of "
              f"`{gdino_row}` (three objects in training, seeds {', '.join(r.rsplit('-s', 1)[1] for r in policies)}), "
@@ -174,7 +174,7 @@ def rebuild(out: Path) -> int:
 def readme(figures: dict[str, Any], run: str) -> str:
     policy = figures["policy"]
     lines = ["# A ground-truth-trained policy through the noisy oracle, beside the paper's Table 2", "",
-             f"Made by `python benchmarks/detector_error_model.py RUN --episodes {figures['episodes']}` with RUN "
+             f"Made by `python -m benchmarks.experiments.detector_error_model RUN --episodes {figures['episodes']}` with RUN "
              f"= run `{policy['train_run_id']}` ({policy['env_steps_trained']} env steps, policy version "
              f"{policy['policy_version']}, trained with {policy['trained_mask_source']} masks). Success: one pad "
              "on the goal (the paper's criterion); both pads in brackets; a detector mask every step (block). "

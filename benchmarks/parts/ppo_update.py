@@ -11,7 +11,7 @@ the machine hits every side alike; the table
 shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
 shared machine); medians go in the JSON too.
 
-    .venv/bin/python benchmarks/ppo_update.py [--image-size 84] [--json out.json]
+    .venv/bin/python -m benchmarks.parts.ppo_update [--image-size 84] [--json out.json]
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
-from record import write_json  # noqa: E402
 from torch import nn
 
+from benchmarks.record import write_json
 from learner.ppo import assemble_batch, make_optimizer, ppo_update
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.messages import TrajectoryChunk

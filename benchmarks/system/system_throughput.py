@@ -14,14 +14,14 @@
 2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
    against ``block``, and against stable-baselines3 PPO driving the same env whose every
    step calls the same detector service synchronously.
-3. The learner's PPO update against SB3's (``benchmarks/ppo_update.py``).
+3. The learner's PPO update against SB3's (``benchmarks/parts/ppo_update.py``).
 
 4. ``--render-threads-rounds N`` (alone): the software renderer's thread count, which each
    process takes from ``LP_NUM_THREADS`` when it makes its first GL context. The collect-only
    system at 2 actors, and 2 bare loops, with Mesa's default (one thread per core) against 0
    (the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved.
 
-Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
+Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
        [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
@@ -42,12 +42,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from record import read_figures, write_json  # noqa: E402
 
+from benchmarks.record import ROOT, read_figures, write_json
 from protocol.session import free_port
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 BASE = [
@@ -65,7 +63,7 @@ def role_cpu_seconds(run_dir: str) -> dict[str, float]:
     """CPU seconds so far (all threads) of each process the launcher runs, by role name, and its own."""
     import json
 
-    from soak import read_proc
+    from benchmarks.reliability.soak import read_proc
 
     try:
         table = json.loads((Path(run_dir) / "processes.json").read_text())
@@ -410,7 +408,7 @@ def main() -> None:
         slow_detector_comparison(args.seconds, fig)
     if not args.skip_ppo:
         with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
-            subprocess.run([sys.executable, str(ROOT / "benchmarks/ppo_update.py"), "--json", tmp.name],
+            subprocess.run([sys.executable, "-m", "benchmarks.parts.ppo_update", "--json", tmp.name],
                            check=True, cwd=ROOT)
             fig.update({f"ppo_{k}": v for k, v in read_figures(tmp.name).items()})
     if args.json_path:

@@ -41,9 +41,9 @@ line per arm, its seeds thin), and ``runs/<run>/metrics.csv`` (+ config, evaluat
 behind every number. Run directories stay in ``--work-dir``.
 
 Usage:
-  python benchmarks/time_to_success.py --minutes 15 --seeds 0 1 --out results/time_to_success
-  python benchmarks/time_to_success.py --table staleness --steps 150000 --seeds 0 1 2 --out results/staleness
-  python benchmarks/time_to_success.py ... --report-only     # the report again, from the work dir
+  python -m benchmarks.experiments.time_to_success --minutes 15 --seeds 0 1 --out results/time_to_success
+  python -m benchmarks.experiments.time_to_success --table staleness --steps 150000 --seeds 0 1 2 --out results/staleness
+  python -m benchmarks.experiments.time_to_success ... --report-only     # the report again, from the work dir
 """
 
 from __future__ import annotations
@@ -64,13 +64,13 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from benchmarks.record import ROOT, command_line
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.experiment import EvalSpec, Runner, RunSpec, Spec, run_status  # noqa: E402
-from deploy.report import load_run, mean_se, pick_eval  # noqa: E402
-from protocol.metrics_csv import read_metrics  # noqa: E402
+from deploy.experiment import EvalSpec, Runner, RunSpec, Spec, run_status
+from deploy.report import load_run, mean_se, pick_eval
+from protocol.metrics_csv import read_metrics
 
 THRESHOLD = 0.5
 SUCCESS = "recent_success_rate"  # both pads, last 100 episodes: what the learner logs and the report plots
@@ -340,7 +340,7 @@ def summarise(plan: Plan, out: Path) -> dict[str, Any]:
         "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "load_average_now": list(os.getloadavg())},
-        "command": " ".join(sys.argv), "base_config": str(plan.base_config), "budget": plan.budget,
+        "command": command_line(module=__spec__.name), "base_config": str(plan.base_config), "budget": plan.budget,
         "extra_overrides": plan.extra, "threshold": THRESHOLD, "success_column": SUCCESS,
         "gt_local_steps_to_half": reference_steps,
         "arms": {name: {"what": plan.arms[name].what, "stack": plan.arms[name].stack,

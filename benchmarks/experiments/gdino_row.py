@@ -29,9 +29,9 @@ the paper's), ``success_vs_steps.png`` and ``success_vs_minutes.png``, and
 ``runs/<run>/`` (config, metrics.csv, every evaluation's result.json) behind each number.
 ``tests/test_committed_reports.py`` rebuilds the README from those files.
 
-    python benchmarks/gdino_row.py --steps 250000 --seeds 0 1 2 --out results/gdino_row
-    python benchmarks/gdino_row.py ... --report-only     # the report again, from the work dir
-    python benchmarks/gdino_row.py --rebuild results/gdino_row   # the report from its committed raw files
+    python -m benchmarks.experiments.gdino_row --steps 250000 --seeds 0 1 2 --out results/gdino_row
+    python -m benchmarks.experiments.gdino_row ... --report-only     # the report again, from the work dir
+    python -m benchmarks.experiments.gdino_row --rebuild results/gdino_row   # the report from its committed raw files
 """
 
 from __future__ import annotations
@@ -50,12 +50,12 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from benchmarks.record import ROOT, command_line
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from detector_error_model import detector_sets  # noqa: E402
-from time_to_success import (  # noqa: E402
+from benchmarks.experiments.detector_error_model import detector_sets
+from benchmarks.experiments.time_to_success import (
     LOAD_RECORD,
     Arm,
     HarnessRunner,
@@ -65,10 +65,9 @@ from time_to_success import (  # noqa: E402
     run_figures,
     value_at,
 )
-
-from deploy.experiment import EvalSpec, RunSpec, Spec, run_status  # noqa: E402
-from deploy.report import mean_se as report_mean_se  # noqa: E402
-from protocol.metrics_csv import read_metrics  # noqa: E402
+from deploy.experiment import EvalSpec, RunSpec, Spec, run_status
+from deploy.report import mean_se as report_mean_se
+from protocol.metrics_csv import read_metrics
 
 BASE_CONFIG = ROOT / "deploy/configs/cpu_learn.toml"
 ERROR_MODEL = ROOT / "deploy/configs/gdino_errors.toml"
@@ -281,7 +280,7 @@ def readme(report: dict[str, Any]) -> str:
         f"{' (dirty)' if report.get('git_dirty') else ''}, {report['date']}, on {report['machine']['cpu_count']} "
         f"cores ({report['machine'].get('cpu_model', '?')}). Every arm from that commit, seeds interleaved "
         f"(seed 0 of every arm, then seed 1, ...). Rebuilt from `runs/` by "
-        "`python benchmarks/gdino_row.py --rebuild results/gdino_row` (and by the tests).",
+        "`python -m benchmarks.experiments.gdino_row --rebuild results/gdino_row` (and by the tests).",
         "",
         f"Task: `cpu_learn.toml` with `env.n_objects=3` (five training objects, three on the table; 48 px, "
         f"end-effector control). gcrl arms: {report['steps']} env steps each; the SB3 arm "
@@ -397,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
             "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                         "cpu_model": cpu_info()[0], "load_average_now": list(os.getloadavg())},
-            "command": " ".join(["python", "benchmarks/gdino_row.py", *(argv if argv is not None else sys.argv[1:])]),
+            "command": command_line(argv, __spec__.name),
             "steps": args.steps, "sb3_minutes": args.sb3_minutes, "eval_episodes": args.eval_episodes,
             "seeds": args.seeds}
     write_report(out, meta)
