@@ -2,42 +2,30 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any
 
 from protocol import keys
-from protocol.messages import Stats
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Detector as D
 from protocol.metric_names import Learner as L
-from protocol.session import subscribe
+from protocol.stats_watch import StatsWatch
 
 
-class RunMonitor:
-    """Collects every process's Stats and liveliness over Zenoh (callbacks only store)."""
+class RunMonitor(StatsWatch):
+    """Every process's Stats (``StatsWatch``) and liveliness over Zenoh (callbacks only store)."""
 
     def __init__(self, session: Any, run_id: str) -> None:
-        self.lock = threading.Lock()
-        self.stats: dict[tuple[str, str], Stats] = {}
-        self.received_at: dict[tuple[str, str], float] = {}
+        super().__init__(session, run_id)
+        self.stats = self.latest  # (role, name) -> its latest Stats, read under ``lock``
         self.alive: dict[tuple[str, str], bool | None] = {}
         self.alive_changed: dict[tuple[str, str], float] = {}
-        self.bad_messages = 0
-        self._subs = [
-            subscribe(session, keys.stats(run_id, "*", "*"), self._on_stats),
-            session.liveliness().declare_subscriber(keys.liveliness(run_id, "*", "*"), self._on_alive, history=True),
-        ]
+        self._alive_sub = session.liveliness().declare_subscriber(keys.liveliness(run_id, "*", "*"), self._on_alive,
+                                                                  history=True)
 
-    def _on_stats(self, sample: Any) -> None:
-        try:
-            stats = Stats.decode(sample.payload.to_bytes())
-        except ValueError:
-            self.bad_messages += 1
-            return
-        with self.lock:
-            self.stats[(stats.role, stats.name)] = stats
-            self.received_at[(stats.role, stats.name)] = time.monotonic()
+    @property
+    def bad_messages(self) -> int:
+        return self.undecodable
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -50,19 +38,9 @@ class RunMonitor:
             self.alive[role_name] = sample.kind == zenoh.SampleKind.PUT
             self.alive_changed[role_name] = time.monotonic()
 
-    def figure(self, role: str, name: str, key: str, default: float = 0.0) -> float:
-        with self.lock:
-            stats = self.stats.get((role, name))
-            return stats.figures.get(key, default) if stats else default
-
-    def silent_for(self, role: str, name: str) -> float | None:
-        with self.lock:
-            at = self.received_at.get((role, name))
-        return None if at is None else time.monotonic() - at
-
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
+        super().close()
+        self._alive_sub.undeclare()
 
 
 def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, total_steps: int) -> Any:

@@ -1,25 +1,23 @@
-"""Fixtures shared across the test files (helpers that launch the whole system: ``tests/launching.py``)."""
+"""Fixtures shared across the test files: the kit's pieces (``testkit/``) that a test holds for its duration."""
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from protocol.config import RunConfig, SystemConfig, ZenohConfig
-from protocol.session import free_port, open_session
+from protocol.config import SystemConfig
+from protocol.session import open_session
+from testkit.loopback import peer_of, private_config, threaded_detector
 
 
 @pytest.fixture
 def loopback_config() -> SystemConfig:
     """A config of its own run id, listening on a free loopback port, no gossip: a test's private network."""
-    return SystemConfig(
-        run=RunConfig(id=f"t{uuid.uuid4().hex[:10]}", log_level="WARNING"),
-        zenoh=ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], gossip_scouting=False),
-    )
+    return private_config()
 
 
 @pytest.fixture
@@ -28,13 +26,21 @@ def peer_session() -> Iterator[Callable[[SystemConfig], Any]]:
     opened: list[Any] = []
 
     def connect(config: SystemConfig) -> Any:
-        session = open_session(ZenohConfig(connect=config.zenoh.listen, listen=[], gossip_scouting=False))
+        session = open_session(peer_of(config))
         opened.append(session)
         return session
 
     yield connect
     for session in opened:
         session.close()
+
+
+@pytest.fixture
+def detector_thread() -> Iterator[Callable[..., tuple[SystemConfig, Any]]]:
+    """``detector_thread(config, name=None, own_port=False)``: the detector service of ``config``
+    in a thread (``testkit.loopback.threaded_detector``), stopped after the test; -> its config and stop event."""
+    with ExitStack() as stack:
+        yield lambda config, name=None, own_port=False: stack.enter_context(threaded_detector(config, name, own_port))
 
 
 @pytest.fixture(scope="session")

@@ -9,27 +9,20 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import pytest
-from launching import wait_for
 
 from learner.exchange import ChunkInbox
 from protocol import keys
 from protocol.messages import ChunkAck, TrajectoryChunk
 from protocol.session import open_session
+from testkit.chunks import make_chunk
+from testkit.poll import wait_until
 
 STEPS = 8
 
 
 def chunk(run_id: str, sequence: int, sender: str = "actor-process") -> TrajectoryChunk:
-    zeros = np.zeros(STEPS, np.float32)
-    return TrajectoryChunk(
-        run_id=run_id, actor_id=0, env_id=0, chunk_index=sequence, actions=np.zeros((STEPS, 2), np.float32),
-        log_probs=zeros, values=zeros, rewards=zeros, terminated=np.zeros(STEPS, bool),
-        truncated=np.zeros(STEPS, bool), policy_versions=np.zeros(STEPS, np.int64),
-        mask_age=np.zeros(STEPS, np.int32), truncation_values=zeros,
-        obs={"proprio": np.zeros((STEPS, 4), np.float32)}, sender_id=sender, sequence=sequence, to_learner="L1",
-    )
+    return make_chunk(STEPS, run_id=run_id, chunk_index=sequence, sender_id=sender, sequence=sequence, to_learner="L1")
 
 
 @dataclass
@@ -61,7 +54,7 @@ def wire(loopback_config, peer_session) -> Iterator[Wire]:
     chunks = actor.declare_publisher(keys.trajectories(run, 0))
     wire = Wire(run, inbox, actor, chunks)
     try:
-        wait_for(lambda: chunks.matching_status.matching, 30, "the inbox's subscription to reach the actor")
+        wait_until(lambda: chunks.matching_status.matching, 30, "the inbox's subscription to reach the actor")
         yield wire
     finally:
         for sub in wire.subs:
@@ -72,11 +65,11 @@ def wire(loopback_config, peer_session) -> Iterator[Wire]:
 
 def test_an_actor_that_missed_its_acks_gets_them_again_and_a_held_receipt_stays_held(wire):
     wire.send(0)
-    wait_for(lambda: wire.inbox.acked[0] == 1, 30, "the chunk taken in")
+    wait_until(lambda: wire.inbox.acked[0] == 1, 30, "the chunk taken in")
     wire.inbox.settle({0: ("actor-process", 0)})  # trained on: the inbox acknowledges it...
-    wait_for(lambda: wire.inbox.done_sent.get(0) == ("actor-process", 0), 30, "the done mark sent")
+    wait_until(lambda: wire.inbox.done_sent.get(0) == ("actor-process", 0), 30, "the done mark sent")
     wire.listen()  # ...to nobody: the actor's ack subscription comes only now, as if those acks were lost
-    wait_for(lambda: bool(wire.acks), 30, "the acks it missed, said again")
+    wait_until(lambda: bool(wire.acks), 30, "the acks it missed, said again")
     first = wire.acks[0]
     assert (first.learner_id, first.sender_id, first.trained_through, first.chunks_received) == (
         "L1", "actor-process", 0, 1)
@@ -84,9 +77,9 @@ def test_an_actor_that_missed_its_acks_gets_them_again_and_a_held_receipt_stays_
     # Past the backlog, receipt is held back (the actor must pause): repeats do not give it away.
     wire.inbox.backlog_steps = 0
     wire.send(1)
-    wait_for(lambda: wire.inbox.received[0] == 2, 30, "the second chunk taken in")
+    wait_until(lambda: wire.inbox.received[0] == 2, 30, "the second chunk taken in")
     seen = len(wire.acks)
-    wait_for(lambda: len(wire.acks) >= seen + 2, 30, "two more repeats")
+    wait_until(lambda: len(wire.acks) >= seen + 2, 30, "two more repeats")
     assert all(a.chunks_received == 1 for a in wire.acks), [a.chunks_received for a in wire.acks]
 
 
@@ -94,12 +87,12 @@ def test_a_restarted_actor_is_counted_from_zero_and_told_nothing_of_its_predeces
     wire.listen()
     for sequence in range(3):
         wire.send(sequence, sender="first")
-    wait_for(lambda: wire.inbox.acked[0] == 3, 30, "three chunks taken in")
+    wait_until(lambda: wire.inbox.acked[0] == 3, 30, "three chunks taken in")
     wire.inbox.settle({0: ("first", 2)})
-    wait_for(lambda: any(a.trained_through == 2 for a in wire.acks), 30, "the first process's done mark")
+    wait_until(lambda: any(a.trained_through == 2 for a in wire.acks), 30, "the first process's done mark")
     # The actor process is restarted: its sends count from 0 again, and so must receipt.
     wire.send(0, sender="second")
-    wait_for(lambda: any(a.sender_id == "second" for a in wire.acks), 30, "an ack of the second process")
+    wait_until(lambda: any(a.sender_id == "second" for a in wire.acks), 30, "an ack of the second process")
     theirs = [a for a in wire.acks if a.sender_id == "second"]
     assert all((a.chunks_received, a.trained_through) == (1, -1) for a in theirs), theirs
     assert all(a.chunks_received <= 3 for a in wire.acks if a.sender_id == "first")
@@ -111,7 +104,7 @@ def test_two_live_processes_sharing_an_actor_id_are_named_in_a_warning(wire, cap
     with caplog.at_level(logging.INFO, logger="gcrl.learner"):
         for sequence, sender in enumerate(["host-a", "host-b", "host-a"]):
             wire.send(sequence, sender=sender)
-        wait_for(lambda: wire.inbox.shared_ids == 1, 30, "the id shared by two processes noticed")
+        wait_until(lambda: wire.inbox.shared_ids == 1, 30, "the id shared by two processes noticed")
     assert "actor 0 is a new process (host-b, was host-a)" in caplog.text
     assert "two actor processes send as actor 0 (host-a and host-b): give each `gcrl actor` its own --id" \
         in caplog.text

@@ -12,11 +12,11 @@ from pathlib import Path
 import minari  # the dev extra has it (`bash deploy/setup.sh dev`), so CI runs these
 import numpy as np
 import pytest
-from launching import finish, launch
 
 from deploy.cli import main as gcrl
 from deploy.launch import free_port
 from protocol.archive import iter_episodes, read_infos
+from testkit.launching import finish, launch
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import socket
-import threading
 import uuid
 from pathlib import Path
 
@@ -22,9 +20,10 @@ torch.set_num_threads(1)  # the tiny models gain nothing from threads on a share
 transformers = pytest.importorskip("transformers")
 
 from detector_service.backends import build_backend, select_boxes  # noqa: E402
-from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig  # noqa: E402
+from protocol.config import DetectorConfig, RunConfig, SystemConfig  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 from protocol.messages import MaskReply, MaskRequest  # noqa: E402
+from testkit.loopback import private_config  # noqa: E402
 
 PROMPTS = ["apple", "rubber duck", "alarm clock"]
 
@@ -174,34 +173,18 @@ def test_service_refuses_to_start_without_weights():
         service.main(config)  # a ConfigError: the CLI and the launcher exit EXIT_CONFIG, never retry
 
 
-def test_grounding_dino_serves_over_zenoh(tiny_grounding_dino):
+def test_grounding_dino_serves_over_zenoh(tiny_grounding_dino, detector_thread, peer_session):
     from actors.masks.client import MaskClient, wait_for_service
-    from detector_service import service
-    from protocol.session import open_session
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-    config = SystemConfig(
-        run=RunConfig(id=f"t{uuid.uuid4().hex[:8]}", log_level="WARNING"),
-        zenoh=ZenohConfig(listen=[endpoint], gossip_scouting=False),
-        detector=detector_config("grounding_dino", tiny_grounding_dino, max_wait_ms=50.0),
-    )
-    stop = threading.Event()
-    thread = threading.Thread(target=service.main, args=(config, stop), daemon=True)
-    thread.start()
-    session = open_session(ZenohConfig(connect=[endpoint], listen=[], gossip_scouting=False))
-    try:
-        assert wait_for_service(session, config.run.id, timeout_s=60)
-        client = MaskClient(session, config.run.id, timeout_s=30.0, frame_encoding="png")
-        for request in requests():
-            request.run_id = config.run.id
-            client.request(request.env_id, request)
-        replies: list[MaskReply] = [client.wait(env, 30.0) for env in range(3)]
-        assert all(r is not None and r.ok and r.backend == "grounding_dino" for r in replies), replies
-        assert max(r.batch_size for r in replies) > 1
-        assert replies[1].frame_size == [120, 160] and len(replies[1].chosen) == 1
-    finally:
-        stop.set()
-        thread.join(10)
-        session.close()
+    config, _ = detector_thread(private_config(
+        detector=detector_config("grounding_dino", tiny_grounding_dino, max_wait_ms=50.0)))
+    session = peer_session(config)
+    assert wait_for_service(session, config.run.id, timeout_s=60)
+    client = MaskClient(session, config.run.id, timeout_s=30.0, frame_encoding="png")
+    for request in requests():
+        request.run_id = config.run.id
+        client.request(request.env_id, request)
+    replies: list[MaskReply] = [client.wait(env, 30.0) for env in range(3)]
+    assert all(r is not None and r.ok and r.backend == "grounding_dino" for r in replies), replies
+    assert max(r.batch_size for r in replies) > 1
+    assert replies[1].frame_size == [120, 160] and len(replies[1].chosen) == 1

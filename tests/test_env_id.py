@@ -18,8 +18,6 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from launching import ROOT, finish, launch, log_text  # noqa: E402
-
 from actors.env_factory import (  # noqa: E402
     BUILT_IN_ENV_ID,
     INFO_DETECTOR,
@@ -34,6 +32,7 @@ from actors.env_factory import (  # noqa: E402
 )
 from protocol.config import EnvConfig, SystemConfig  # noqa: E402
 from protocol.config_loading import ConfigError, load_config  # noqa: E402
+from testkit.launching import ROOT, finish, launch, log_text
 
 DARK_TABLE = "tests.envs.scenes:gcrl_test/DarkTable-v0"
 NO_BOXES = "tests.envs.scenes:gcrl_test/NoBoxes-v0"

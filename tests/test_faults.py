@@ -7,9 +7,9 @@ import signal
 import time
 from pathlib import Path
 
-from launching import Run, wait_for
-
 from actors.learner_link import held_chunks_bound
+from testkit.launching import Run
+from testkit.poll import wait_until
 
 FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
                "learner.checkpoint_interval_s=2", "actors.mask_timeout_s=0.5"]
@@ -18,15 +18,15 @@ FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_
 def test_detector_death_actors_continue_then_use_it_again(tmp_path: Path) -> None:
     run = Run(tmp_path, "detdeath", FAST_FAULTS + ["actors.count=1"])
     try:
-        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
+        wait_until(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
         os.kill(run.pid("detector"), signal.SIGKILL)
         steps_at_kill = run.monitor.figure("actor", "actor0", "steps")
         # Timeouts or no_service, as Zenoh learns of the death: mask_errors counts every kind.
-        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_errors") > 0, 30,
+        wait_until(lambda: run.monitor.figure("actor", "actor0", "mask_errors") > 0, 30,
                  "the actor to count masks it did not get")
-        wait_for(lambda: run.restarts("detector") == 1, 30, "the detector restart")
+        wait_until(lambda: run.restarts("detector") == 1, 30, "the detector restart")
         replies_after_restart = run.monitor.figure("actor", "actor0", "mask_replies")
-        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > replies_after_restart + 20, 90,
+        wait_until(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > replies_after_restart + 20, 90,
                  "masks from the restarted detector")
         assert run.monitor.figure("actor", "actor0", "steps") > steps_at_kill, "the actor stopped stepping"
     finally:
@@ -37,10 +37,10 @@ def test_detector_death_actors_continue_then_use_it_again(tmp_path: Path) -> Non
 def test_detector_death_pauses_actors_when_asked(tmp_path: Path) -> None:
     run = Run(tmp_path, "detpause", FAST_FAULTS + ["actors.count=1", "actors.on_detector_loss='pause'"])
     try:
-        wait_for(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
+        wait_until(lambda: run.monitor.figure("actor", "actor0", "mask_replies") > 20, 120, "masks to flow")
         os.kill(run.pid("detector"), signal.SIGKILL)
-        wait_for(lambda: "paused: detector gone" in run.log("actor0"), 30, "the actor to pause")
-        wait_for(lambda: "resumed after" in run.log("actor0").split("paused: detector gone")[-1], 90,
+        wait_until(lambda: "paused: detector gone" in run.log("actor0"), 30, "the actor to pause")
+        wait_until(lambda: "resumed after" in run.log("actor0").split("paused: detector gone")[-1], 90,
                  "the actor to resume once the detector is back")
     finally:
         run.stop()
@@ -49,10 +49,10 @@ def test_detector_death_pauses_actors_when_asked(tmp_path: Path) -> None:
 def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None:
     run = Run(tmp_path, "learnerdeath", FAST_FAULTS + ["actors.count=2", "actors.max_chunks_in_flight=2"])
     try:
-        wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= 3, 150, "a few updates")
+        wait_until(lambda: run.monitor.figure("learner", "learner", "version") >= 3, 150, "a few updates")
         # latest.pt appears by rename once whole; "*" would also match the .tmp being written,
         # and a kill then leaves no checkpoint to resume from.
-        wait_for(lambda: (run.run_dir / "checkpoints" / "latest.pt").is_file(), 30, "a finished checkpoint")
+        wait_until(lambda: (run.run_dir / "checkpoints" / "latest.pt").is_file(), 30, "a finished checkpoint")
         os.kill(run.pid("learner"), signal.SIGKILL)
         def actor0_stats():
             with run.monitor.lock:
@@ -62,7 +62,7 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
         # learner sent just before it died may still free room. So judge what a user relies on,
         # bounded memory: until the new learner's weights are taken, no report shows more chunks
         # unacknowledged than flow control allows, or more held than the actor's bound.
-        wait_for(lambda: actor0_stats().status == "paused: learner behind", 60, "actor0 to pause (bounded buffer)")
+        wait_until(lambda: actor0_stats().status == "paused: learner behind", 60, "actor0 to pause (bounded buffer)")
         max_held = held_chunks_bound(2, steps_per_update=128, chunk_steps=32, actors=2)  # launching.TINY's
         for _ in range(3):
             time.sleep(2.5)
@@ -72,12 +72,12 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
             assert later.figures["chunks_unacknowledged"] <= 2 + 1, later
             assert later.figures["chunks_held"] <= max_held, later
         assert later.figures["chunks_written_off"] == 0, later
-        wait_for(lambda: run.restarts("learner") == 1, 30, "the learner restart")
-        wait_for(lambda: "resumed from" in run.log("learner"), 90, "the learner to resume from its checkpoint")
+        wait_until(lambda: run.restarts("learner") == 1, 30, "the learner restart")
+        wait_until(lambda: "resumed from" in run.log("learner"), 90, "the learner to resume from its checkpoint")
         for actor in ("actor0", "actor1"):
-            wait_for(lambda a=actor: "learner restarted" in run.log(a), 90, f"{actor} to take the new learner's weights")
+            wait_until(lambda a=actor: "learner restarted" in run.log(a), 90, f"{actor} to take the new learner's weights")
         version_after = run.monitor.figure("learner", "learner", "version")
-        wait_for(lambda: run.monitor.figure("learner", "learner", "version") >= version_after + 2, 150,
+        wait_until(lambda: run.monitor.figure("learner", "learner", "version") >= version_after + 2, 150,
                  "training to continue after the restart")
     finally:
         out = run.stop()
@@ -87,14 +87,14 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
 def test_hung_actor_is_noticed_by_name_and_replaced(tmp_path: Path) -> None:
     run = Run(tmp_path, "hang", FAST_FAULTS + ["actors.count=1"])
     try:
-        wait_for(lambda: "collecting with policy version" in run.log("actor0"), 120, "actor0 to collect")
+        wait_until(lambda: "collecting with policy version" in run.log("actor0"), 120, "actor0 to collect")
         victim = run.pid("actor0")
         stopped_at = time.monotonic()
         os.kill(victim, signal.SIGSTOP)
-        wait_for(lambda: run.restarts("actor0") == 1, 40, "the hung actor to be noticed")
+        wait_until(lambda: run.restarts("actor0") == 1, 40, "the hung actor to be noticed")
         noticed_after = time.monotonic() - stopped_at
         assert noticed_after < 3.0 + 3.0 + 15.0, noticed_after  # lease to notice + lease grace + polling
-        wait_for(lambda: run.log("actor0").count("collecting with policy version") >= 2, 90,
+        wait_until(lambda: run.log("actor0").count("collecting with policy version") >= 2, 90,
                  "the replacement actor to collect")
         assert "(incarnation 1)" in run.log("actor0"), "the replacement must play new episodes (new env seeds)"
     finally:

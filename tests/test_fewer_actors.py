@@ -15,9 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from launching import ROOT, finish
-
 from protocol.session import free_port
+from testkit.launching import ROOT, finish
 
 # One actor of 32-step chunks, where 8 are configured and a batch is 1024 steps (32 chunks):
 # the configured share would hold 4 + 8 + 2 = 14.
@@ -56,11 +55,10 @@ def test_one_actor_where_eight_are_configured_fills_the_learners_batch(tmp_path:
 
 def test_a_learner_waiting_for_chunks_says_how_many_actors_are_alive(tmp_path: Path) -> None:
     """Alive but sending nothing (paused: their stats say why) is not the same as none running."""
-    from launching import wait_for
-
     from protocol import keys
     from protocol.config import ZenohConfig
     from protocol.session import open_session
+    from testkit.poll import wait_until
 
     port, run_id = free_port(), f"waiting{free_port()}"
     args = [str(ROOT / "deploy/configs/smoke.toml")]
@@ -73,9 +71,9 @@ def test_a_learner_waiting_for_chunks_says_how_many_actors_are_alive(tmp_path: P
                                stderr=subprocess.STDOUT, start_new_session=True)
     session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"], listen=[], gossip_scouting=False))
     try:
-        wait_for(lambda: "(0 alive)" in log.read_text(), 60, "the learner to wait with no actor alive")
+        wait_until(lambda: "(0 alive)" in log.read_text(), 60, "the learner to wait with no actor alive")
         token = session.liveliness().declare_token(keys.liveliness(run_id, "actor", "actor0"))  # alive, silent
-        wait_for(lambda: "(1 alive: their stats say why they send nothing)" in log.read_text(), 60,
+        wait_until(lambda: "(1 alive: their stats say why they send nothing)" in log.read_text(), 60,
                  "the learner to count the silent actor")
         token.undeclare()
     finally:

@@ -15,9 +15,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from launching import ROOT, finish, launch, log_text, pid_alive, read_processes, wait_for
-
 from protocol.session import free_port
+from testkit.launching import ROOT, finish, launch, log_text, pid_alive, read_processes
+from testkit.poll import wait_until
 
 
 def test_flood_of_bad_messages_is_counted_and_training_goes_on(tmp_path: Path) -> None:
@@ -27,7 +27,7 @@ def test_flood_of_bad_messages_is_counted_and_training_goes_on(tmp_path: Path) -
                                      f"zenoh.hub_port={port}", "learner.stats_interval_s=1",
                                      "detector.stats_interval_s=1", "archive.enabled=false"])
     try:
-        wait_for(lambda: all("now acting with policy version 1" in log_text(run_dir / f"logs/actor{i}.log")
+        wait_until(lambda: all("now acting with policy version 1" in log_text(run_dir / f"logs/actor{i}.log")
                              for i in (0, 1)), 120, "both actors to act with a trained policy")
         report_path = tmp_path / "fuzz.json"
         fuzzer = subprocess.run(

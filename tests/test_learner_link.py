@@ -9,7 +9,6 @@ import threading
 import time
 from types import SimpleNamespace
 
-import numpy as np
 import torch
 import zenoh
 
@@ -17,6 +16,7 @@ from actors.learner_link import LearnerLink
 from protocol import keys
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.policy import state_to_bytes
+from testkit.chunks import make_chunk
 
 RUN = "linktest"
 
@@ -70,11 +70,7 @@ class FakeSession:
 
 
 def chunk() -> TrajectoryChunk:
-    one = np.zeros(1, np.float32)
-    return TrajectoryChunk(run_id=RUN, actor_id=0, env_id=0, chunk_index=0, actions=np.zeros((1, 1), np.float32),
-                           log_probs=one, values=one, rewards=one, terminated=np.zeros(1, bool),
-                           truncated=np.zeros(1, bool), policy_versions=np.zeros(1, np.int64),
-                           mask_age=np.zeros(1, np.int32), truncation_values=one)
+    return make_chunk(1, action_dim=1, run_id=RUN, obs={})
 
 
 def poll(session: FakeSession, link: LearnerLink) -> None:

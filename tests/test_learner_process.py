@@ -37,16 +37,10 @@ from protocol.messages import (
 from protocol.metric_names import PPO
 from protocol.session import free_port, open_session
 from protocol.spaces import action_dim, observation_shapes
+from testkit.chunks import episode_summary, make_chunk
+from testkit.poll import wait_until
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def wait_until(condition, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 class FakeActors:
@@ -99,34 +93,23 @@ class FakeActors:
 
     def make_chunk(self, actor_id: int, version: int, steps: int = 32,
                    image_size: int | None = None) -> TrajectoryChunk:
-        def shape(s):  # image_size: pretend this actor runs another config
-            return (s[0], image_size, image_size) if image_size and len(s) == 3 else s
-
-        obs = {k: (self.rng.integers(0, 256, (steps, *shape(s)), dtype=np.uint8) if len(s) == 3
-                   else self.rng.standard_normal((steps, *s)).astype(np.float32))
-               for k, s in self.shapes.items()}
+        shapes = {k: (s[0], image_size, image_size) if image_size and len(s) == 3 else s  # another config's
+                  for k, s in self.shapes.items()}
         truncated = np.zeros(steps, bool)
         truncated[steps // 2] = True
-        chunk = TrajectoryChunk(
-            run_id=self.run, actor_id=actor_id, env_id=0, chunk_index=self.sent[actor_id],
-            actions=self.rng.uniform(-1, 1, (steps, self.action_dim)).astype(np.float32),
-            log_probs=np.full(steps, -4.0, np.float32), values=np.zeros(steps, np.float32),
-            rewards=self.rng.standard_normal(steps).astype(np.float32), terminated=np.zeros(steps, bool),
-            truncated=truncated, policy_versions=np.full(steps, version, np.int64),
-            mask_age=np.ones(steps, np.int32), truncation_values=truncated.astype(np.float32),
-            obs=obs, next_value=0.5, episodes=[self.episode(actor_id)],
+        return make_chunk(
+            steps, self.action_dim, shapes, self.rng, version, run_id=self.run, actor_id=actor_id,
+            chunk_index=self.sent[actor_id], log_probs=np.full(steps, -4.0, np.float32),
+            rewards=self.rng.standard_normal(steps).astype(np.float32), truncated=truncated,
+            mask_age=np.ones(steps, np.int32), truncation_values=truncated.astype(np.float32), next_value=0.5,
+            episodes=[self.episode(actor_id)],
         )
-        return chunk
 
     def episode(self, actor_id: int) -> EpisodeSummary:
         """Every chunk ends an episode: actor 0 always grasps the apple, actor 1 misses the block."""
         goal, success = ("apple", True) if actor_id == 0 else ("block", False)
-        return EpisodeSummary(
-            actor_id=actor_id, env_id=0, episode=self.sent[actor_id], seed=0, goal=goal, prompt=goal,
-            objects=[goal], n_objects=1, episode_return=10.0 if success else -5.0, length=16,
-            success=success, touched=success, terminated=success, policy_version_first=0,
-            policy_version_last=0,
-        )
+        return episode_summary(actor_id, goal, success, episode=self.sent[actor_id], episode_return=10.0 if success else -5.0,
+                               length=16)
 
     def newest_version(self) -> int:
         with self.lock:

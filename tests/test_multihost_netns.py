@@ -23,7 +23,9 @@ import uuid
 from pathlib import Path
 
 import pytest
-from launching import ROOT, TINY, wait_for
+
+from testkit.launching import ROOT, TINY
+from testkit.poll import wait_until
 
 pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
@@ -186,7 +188,7 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
             return probe.figure("learner", f"chunks_received/actor{i}")
 
         try:
-            wait_for(lambda: received(0) >= 3 and received(1) >= 3 and probe.figure("learner", "version") >= 3,
+            wait_until(lambda: received(0) >= 3 and received(1) >= 3 and probe.figure("learner", "version") >= 3,
                      90, "both actors' chunks to reach the learner and two updates")
         except AssertionError:
             pytest.fail(f"training did not start across namespaces:\n{dump()}")
@@ -204,13 +206,13 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
         assert during[0] > before_cut[0], f"actor0 stopped while actor1's link was down: {timeline}\n{dump()}"
         restored_from = during[1]
         try:
-            wait_for(lambda: received(1) >= restored_from + 3, 40, "actor1's chunks to flow again after restore")
+            wait_until(lambda: received(1) >= restored_from + 3, 40, "actor1's chunks to flow again after restore")
         except AssertionError:
             pytest.fail(f"actor1 did not come back (received {received(1)}, was {restored_from}):\n{dump()}")
         # actor0 goes on too; on a loaded machine it may be paused at its in-flight bound while the
         # learner trains on actor1's resent chunks, so wait for it rather than look once.
         try:
-            wait_for(lambda: received(0) > during[0], 40, "actor0's chunks to go on after the restore")
+            wait_until(lambda: received(0) > during[0], 40, "actor0's chunks to go on after the restore")
         except AssertionError:
             pytest.fail(f"actor0 stopped after the restore (received {received(0)}, was {during[0]}):\n{dump()}")
         # What actor1 sent into the cut link is held until the learner has trained on it and
@@ -224,7 +226,7 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
             assert proc.poll() is None, f"{name} died:\n{dump()}"
         # Responsive: fresh stats from learner and both actors after the restore.
         version = probe.figure("learner", "version")
-        wait_for(lambda: probe.figure("learner", "version") > version, 30, "another learner update")
+        wait_until(lambda: probe.figure("learner", "version") > version, 30, "another learner update")
         for name in ("actor0", "actor1", "detector"):
             assert probe.seen(name), f"no stats from {name}"
 

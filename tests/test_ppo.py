@@ -14,6 +14,8 @@ from protocol.messages import TrajectoryChunk
 from protocol.metric_names import PPO
 from protocol.policy import build_policy
 from protocol.spaces import action_dim, observation_shapes
+from testkit.chunks import make_chunk as kit_make_chunk
+from testkit.chunks import random_obs as kit_random_obs
 
 # One thread: these nets are tiny, and on a shared, loaded machine torch's thread pool spins
 # against other processes and makes the tests many times slower.
@@ -24,29 +26,16 @@ ACTION_DIM = action_dim(ENV)
 
 
 def random_obs(steps: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    obs = {}
-    for key, shape in SHAPES.items():
-        if len(shape) == 3:
-            obs[key] = rng.integers(0, 256, (steps, *shape), dtype=np.uint8)
-        else:
-            obs[key] = rng.standard_normal((steps, *shape)).astype(np.float32)
-    return obs
+    return kit_random_obs(SHAPES, steps, rng)
 
 
 def make_chunk(steps: int, versions: list[int] | int = 0, seed: int = 0, **fields) -> TrajectoryChunk:
     rng = np.random.default_rng(seed)
     versions = np.full(steps, versions) if isinstance(versions, int) else np.asarray(versions)
-    base = dict(
-        run_id="t", actor_id=0, env_id=0, chunk_index=0,
-        actions=rng.standard_normal((steps, ACTION_DIM)).astype(np.float32),
-        log_probs=np.full(steps, -3.0, np.float32), values=np.zeros(steps, np.float32),
-        rewards=np.ones(steps, np.float32), terminated=np.zeros(steps, bool),
-        truncated=np.zeros(steps, bool), policy_versions=versions.astype(np.int64),
-        mask_age=np.zeros(steps, np.int32), truncation_values=np.zeros(steps, np.float32),
-        obs=random_obs(steps, rng), next_value=0.0,
-    )
-    base.update(fields)
-    return TrajectoryChunk(**base)
+    actions = rng.standard_normal((steps, ACTION_DIM)).astype(np.float32)
+    base = dict(actions=actions, obs=random_obs(steps, rng), rewards=np.ones(steps, np.float32),
+                policy_versions=versions.astype(np.int64))
+    return kit_make_chunk(steps, ACTION_DIM, **{**base, **fields})
 
 
 def test_gae_matches_a_hand_computed_chunk_with_a_truncation_and_a_chunk_end():

@@ -13,16 +13,7 @@ import pytest
 from protocol import keys
 from protocol.messages import Control, Stats
 from protocol.role import RoleHarness, interrupt_on_signals, should_log
-
-
-def eventually(condition, timeout_s: float = 10.0) -> bool:
-    """Poll ``condition`` until true; the timeout only bounds a failure, never a pass."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+from testkit.poll import eventually
 
 
 def test_a_control_stop_stops_it_and_malformed_ones_are_counted_not_obeyed(loopback_config, peer_session, caplog):

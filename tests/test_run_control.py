@@ -11,10 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
-from launching import ROOT, finish, launch, log_text, pid_alive, read_processes, wait_for
 
 from protocol.exit_status import EXIT_CONFIG
 from protocol.run_dir import LOCK_NAME, RunDirHoldsRun, RunDirInUse, RunDirLock, claim_run_dir
+from testkit.launching import ROOT, finish, launch, log_text, pid_alive, read_processes
+from testkit.poll import wait_until
 
 ENV = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
 
@@ -135,7 +136,7 @@ def test_launching_twice_at_once_and_twice_in_a_row_refuses_and_changes_nothing(
     budget = ["actors.count=1", "run.total_steps=256", "run.time_budget_s=150"]
     first = launch(tmp_path, "twice", budget)
     try:
-        wait_for(lambda: (run_dir / LOCK_NAME).is_file() and (run_dir / "processes.json").is_file(), 60,
+        wait_until(lambda: (run_dir / LOCK_NAME).is_file() and (run_dir / "processes.json").is_file(), 60,
                  "the first launch to hold its directory")
         started = time.monotonic()
         second = launch(tmp_path, "twice", budget)
@@ -167,7 +168,7 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
     run_dir = tmp_path / "orphans"
     proc = launch(tmp_path, "orphans", ["actors.count=2", "run.total_steps=100000000", "run.time_budget_s=600"])
     try:
-        wait_for(lambda: (run_dir / "checkpoints" / "latest.pt").is_file()
+        wait_until(lambda: (run_dir / "checkpoints" / "latest.pt").is_file()
                  and all("collecting with policy version" in log_text(run_dir / "logs" / f"actor{i}.log")
                          for i in (0, 1)), 180, "a checkpoint and both actors collecting")
         children = [p["pid"] for p in read_processes(run_dir)["processes"] if p["pid"]]
@@ -183,7 +184,7 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
                     last_exit[pid] = time.monotonic() - killed
             return len(last_exit) == len(children)
 
-        wait_for(all_gone, lease_s + 60, "the launcher's processes to exit")
+        wait_until(all_gone, lease_s + 60, "the launcher's processes to exit")
         gone_after = max(last_exit.values())
     finally:
         if proc.poll() is None:

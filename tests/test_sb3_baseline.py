@@ -9,7 +9,6 @@ when the service says no, and say clearly when no service is up at all.
 from __future__ import annotations
 
 import os
-import socket
 import uuid
 
 import numpy as np
@@ -19,6 +18,7 @@ from actors.sim import ReachGraspEnv
 from baselines.sb3_ppo import SynchronousDetectorMask, start_detector, stop_detector
 from protocol.config import SystemConfig
 from protocol.config_loading import load_config
+from protocol.session import free_port
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -63,9 +63,7 @@ def test_wrapper_masks_are_the_oracles_ground_truth_masks_every_step():
 
 
 def test_no_detector_service_is_a_clear_error():
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        nowhere = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    nowhere = f"tcp/127.0.0.1:{free_port()}"  # a port nobody listens on
     cfg = config("actors.mask_sync='block'")
     env = ReachGraspEnv(cfg.env)
     try:

@@ -8,7 +8,8 @@ import re
 import signal
 from pathlib import Path
 
-from launching import Run, finish, launch, log_text, pid_alive, read_processes, wait_for
+from testkit.launching import Run, finish, launch, log_text, pid_alive, read_processes
+from testkit.poll import wait_until
 
 
 def test_launch_two_actors_trains_and_switches_policies(tmp_path: Path) -> None:
@@ -67,15 +68,15 @@ def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
         table = read_processes(run_dir)
         actors = [p for p in table["processes"] if p["role"] == "actor"]
         assert len(actors) == 3
-        wait_for(lambda: "now acting with policy version" in log_text(run_dir / "logs/actor1.log"),
+        wait_until(lambda: "now acting with policy version" in log_text(run_dir / "logs/actor1.log"),
                  90, "actor1 to collect")
         # Read again: the first table may be written while only the detector has started.
         victim = [p for p in read_processes(run_dir)["processes"] if p["role"] == "actor"][1]["pid"]
         os.kill(victim, signal.SIGKILL)
-        wait_for(lambda: read_processes(run_dir)["processes"][3]["restarts"] == 1, 30, "actor1 restart")
+        wait_until(lambda: read_processes(run_dir)["processes"][3]["restarts"] == 1, 30, "actor1 restart")
         restarted = read_processes(run_dir)["processes"][3]
         assert restarted["pid"] != victim and pid_alive(restarted["pid"])
-        wait_for(lambda: log_text(run_dir / "logs/actor1.log").count("collecting with policy version") >= 2,
+        wait_until(lambda: log_text(run_dir / "logs/actor1.log").count("collecting with policy version") >= 2,
                  90, "restarted actor1 to collect again")
         assert "(incarnation 1)" in log_text(run_dir / "logs/actor1.log"), "a restart must play new episodes"
     finally:
@@ -84,7 +85,7 @@ def test_count_override_restart_and_ctrl_c(tmp_path: Path) -> None:
     assert "restarting (1/3) actor1 exited with code -9" in out, out[-3000:]
     table = read_processes(run_dir)
     pids = [p["pid"] for p in table["processes"] if p["pid"]] + [table["launcher_pid"]]
-    wait_for(lambda: not any(pid_alive(pid) for pid in pids), 10, "every process to exit")
+    wait_until(lambda: not any(pid_alive(pid) for pid in pids), 10, "every process to exit")
 
 
 def test_archive_of_a_real_launch_matches_what_actors_sent(tmp_path: Path) -> None:

@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import socket
 import sys
 import threading
 import time
@@ -58,16 +57,14 @@ from detector_service import service
 from protocol import keys
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig
 from protocol.messages import MaskReply, MaskRequest
-from protocol.session import open_session
+from protocol.session import free_port, open_session
 
 CALL_MS, IMAGE_MS = 20.0, 2.0
 CLIENTS = (1, 4, 16, 32, 64)
 
 
 def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def start_service(run_id: str = "", name: str = "detector", **detector) -> tuple[SystemConfig, mp.Process]:

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.parts.ppo_update import fake_chunks, random_obs
+from benchmarks.parts.ppo_update import fake_chunks
 from benchmarks.record import (
     write_json,
 )
@@ -48,6 +48,7 @@ from learner.ppo import assemble_batch, make_optimizer, ppo_update
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.policy import build_policy
 from protocol.spaces import action_dim, observation_shapes
+from testkit.chunks import random_obs
 
 
 def sync(device: torch.device) -> None:

@@ -81,14 +81,15 @@ from protocol.config_loading import from_dict, load_config, to_dict
 from protocol.messages import (
     ChunkAck,
     Control,
-    EpisodeSummary,
     PolicyWeights,
-    Stats,
     TrajectoryChunk,
 )
 from protocol.metric_names import Learner as M
 from protocol.session import free_port, open_session
 from protocol.spaces import action_dim, observation_shapes
+from protocol.stats_watch import StatsWatch
+from testkit.chunks import episode_summary, make_chunk, random_obs
+from testkit.poll import wait_until
 
 BASE_CONFIG = ROOT / "deploy" / "configs" / "cpu_learn.toml"
 DEFAULT_RATES = {48: "500,1000,2000,4000,8000,16000", 224: "250,500,1000,2000,4000"}
@@ -250,23 +251,17 @@ class Producer:
         end = self.config.env.max_steps - self.episode_steps[env] - 1
         while end < steps:
             truncated[end] = True
-            episodes.append(EpisodeSummary(
-                actor_id=self.actor_id, env_id=env, episode=self.episodes, seed=self.episodes, goal="apple",
-                prompt="apple", objects=["apple"], n_objects=1, episode_return=-1.0,
-                length=self.config.env.max_steps, success=False, touched=False, terminated=False,
-                policy_version_first=version, policy_version_last=version))
+            episodes.append(episode_summary(
+                self.actor_id, env_id=env, episode=self.episodes, seed=self.episodes,
+                length=self.config.env.max_steps, policy_version_first=version, policy_version_last=version))
             self.episodes += 1
             end += self.config.env.max_steps
         self.episode_steps[env] = (self.episode_steps[env] + steps) % self.config.env.max_steps
-        chunk = TrajectoryChunk(
-            run_id=self.run, actor_id=self.actor_id, env_id=env, chunk_index=self.chunk_index[env],
-            actions=self.rng.uniform(-1, 1, (steps, self.action_dim)).astype(np.float32),
-            log_probs=np.full(steps, -3.0, np.float32), values=np.zeros(steps, np.float32),
-            rewards=self.rng.standard_normal(steps).astype(np.float32) * 0.1,
-            terminated=np.zeros(steps, bool), truncated=truncated,
-            policy_versions=np.full(steps, version, np.int64), mask_age=np.zeros(steps, np.int32),
-            truncation_values=np.zeros(steps, np.float32), obs=obs, next_value=0.0, episodes=episodes,
-            collect_s=0.0, sender_id=self.sender_id, sequence=self.sequence, to_learner=learner,
+        chunk = make_chunk(
+            steps, self.action_dim, rng=self.rng, version=version, run_id=self.run, actor_id=self.actor_id,
+            env_id=env, chunk_index=self.chunk_index[env], rewards=self.rng.standard_normal(steps).astype(np.float32) * 0.1,
+            truncated=truncated, obs=obs, episodes=episodes, collect_s=0.0, sender_id=self.sender_id,
+            sequence=self.sequence, to_learner=learner,
         )
         self.chunk_index[env] += 1
         return chunk
@@ -344,32 +339,10 @@ def producer_main(config_data: dict, actor_id: int, commands: Any, results: Any,
 
 
 # --- the learner's stats ---------------------------------------------------------------------
-class LearnerStats:
-    """Every Stats the learner publishes, as (its unix time, figures)."""
-
-    def __init__(self, session: Any, run_id: str) -> None:
-        self.lock = threading.Lock()
-        self.samples: list[tuple[float, dict[str, float]]] = []
-        self.sub = session.declare_subscriber(keys.stats(run_id, "learner", "learner"), self._on_stats)
-
-    def _on_stats(self, sample: Any) -> None:
-        try:
-            stats = Stats.decode(sample.payload.to_bytes())
-        except ValueError:
-            return
-        with self.lock:
-            self.samples.append((stats.unix_time, dict(stats.figures)))
-
-    def latest(self) -> dict[str, float]:
-        with self.lock:
-            return dict(self.samples[-1][1]) if self.samples else {}
-
-    def snapshot(self) -> list[tuple[float, dict[str, float]]]:
-        with self.lock:
-            return list(self.samples)
-
-    def close(self) -> None:
-        self.sub.undeclare()
+def learner_samples(stats: StatsWatch) -> list[tuple[float, dict[str, float]]]:
+    """Every Stats the learner published so far, as (its unix time, figures)."""
+    with stats.lock:
+        return [(s.unix_time, dict(s.figures)) for s in stats.history or []]
 
 
 # --- one window's figures (pure: the test and the table read the same) -----------------------
@@ -470,16 +443,6 @@ def knee(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
 
 
 # --- the measurement -------------------------------------------------------------------------
-def _wait(condition: Any, timeout_s: float, what: str, check: Any = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if check is not None:
-            check()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(0.05)
-
-
 def measure(image_size: int, producers: int, rates: list[float], window_s: float, warmup_s: float,
             mode: str = "train", overrides: list[str] = (), tolerance: float = 0.05,
             drain_s: float = 120.0, run_dir: str | None = None, say: Any = print) -> dict[str, Any]:
@@ -491,7 +454,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
     config = build_config(image_size, producers, mode, run_dir, hub, overrides)
     spawn = mp.get_context("spawn")
     hub_session = open_session(config.zenoh, listen=[hub], connect=[])
-    stats = LearnerStats(hub_session, config.run.id)
+    stats = StatsWatch(hub_session, config.run.id, "learner", "learner", keep_history=True)
     log_path = os.path.join(run_dir, "learner.log")
     os.makedirs(run_dir, exist_ok=True)
     learner = spawn.Process(target=role_entry, args=("learner", to_dict(config), log_path, {}, os.getpid()),
@@ -535,7 +498,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
                  for i in range(producers)]
         for p in procs:
             p.start()
-        _wait(weights_served, 180, "the learner's first weights", learner_alive)
+        wait_until(weights_served, 180, "the learner's first weights", learner_alive)
         ready: set[int] = set()
         while len(ready) < producers:
             ready.add(result("ready", 180, set(range(producers)) - ready)[0])
@@ -550,13 +513,13 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
             t1 = time.time()
             learner_alive()
             windows.append((rate, t0, t1))
-            seen = window_figures(rate, t0, t1, [], stats.snapshot(), config.actors.chunk_steps)
+            seen = window_figures(rate, t0, t1, [], learner_samples(stats), config.actors.chunk_steps)
             if seen["accepted_steps_per_s"] is None:
                 say(f"  offered {rate:.0f} steps/s: no learner stats in the window")
             else:  # the learner's side now; the producers' (sent, acks, throttling) after the drain
                 say(f"  offered {rate:.0f} steps/s: accepted {seen['accepted_steps_per_s']:.0f}, trained "
                     f"{seen['trained_steps_per_s']:.0f} steps/s, {seen['updates']:.0f} updates "
-                    f"(learner at version {stats.latest().get(M.VERSION, 0):.0f})")
+                    f"(learner at version {stats.figure('learner', 'learner', M.VERSION):.0f})")
         for q in commands:
             q.put(("rate", 0))
         # Drain: every chunk sent must be taken in. A put may still be blocked: wait until the
@@ -570,10 +533,10 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         sent_steps = sum(c[1] for c in counters)
         drained = True
         try:
-            _wait(lambda: stats.latest().get(M.CHUNKS_RECEIVED, 0) >= sent_chunks
+            wait_until(lambda: stats.figures("learner", "learner").get(M.CHUNKS_RECEIVED, 0) >= sent_chunks
                   and sum(c[2] for c in counters) >= sent_chunks, drain_s,
                   f"the learner to take in and acknowledge all {sent_chunks} chunks", learner_alive)
-        except RuntimeError as exc:
+        except (AssertionError, RuntimeError) as exc:  # not drained in time; the learner exited
             say(f"  {exc}")
             drained = False
         say(f"  drained after {time.monotonic() - started:.1f} s")
@@ -582,7 +545,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         while len(events) < producers:
             i, detail = result("events", 60, set(range(producers)) - set(events))
             events[i] = detail
-        final = stats.latest()
+        final = stats.figures("learner", "learner")
     finally:
         for q in commands:
             q.put(("stop", None))
@@ -601,7 +564,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         hub_session.close()
         say(f"  learner stopped after {time.monotonic() - started:.1f} s")
 
-    samples = stats.snapshot()
+    samples = learner_samples(stats)
     settings = {
         "image_size": image_size, "producers": producers, "mode": mode,
         "chunk_steps": config.actors.chunk_steps, "envs_per_actor": config.actors.envs_per_actor,
@@ -660,22 +623,10 @@ def _resolved_device(name: str) -> str:
 def example_chunk(config: SystemConfig, rng: np.random.Generator | None = None) -> TrajectoryChunk:
     """One chunk of this config's shapes: random observations with ``rng``, zeros without
     (its arrays travel raw, so the encoded size is the same either way)."""
-    steps, shapes = config.actors.chunk_steps, observation_shapes(config.env)
-
-    def array(shape: tuple[int, ...]) -> np.ndarray:
-        image = len(shape) == 4  # (steps, channels, height, width): uint8
-        if rng is None:
-            return np.zeros(shape, np.uint8 if image else np.float32)
-        return rng.integers(0, 256, shape, dtype=np.uint8) if image else rng.standard_normal(shape).astype(np.float32)
-
-    obs = {k: array((steps, *s)) for k, s in shapes.items()}
-    zeros = np.zeros(steps, np.float32)
-    return TrajectoryChunk(
-        run_id=config.run.id, actor_id=0, env_id=0, chunk_index=0,
-        actions=np.zeros((steps, action_dim(config.env)), np.float32), log_probs=zeros, values=zeros,
-        rewards=zeros, terminated=np.zeros(steps, bool), truncated=np.zeros(steps, bool),
-        policy_versions=np.zeros(steps, np.int64), mask_age=np.zeros(steps, np.int32), truncation_values=zeros,
-        obs=obs, sender_id="0-00000000", sequence=0, to_learner="0-00000000")
+    steps = config.actors.chunk_steps
+    return make_chunk(steps, action_dim(config.env), run_id=config.run.id, log_probs=np.zeros(steps, np.float32),
+                      obs=random_obs(observation_shapes(config.env), steps, rng), sender_id="0-00000000", sequence=0,
+                      to_learner="0-00000000")
 
 
 def chunk_bytes(config: SystemConfig) -> int:

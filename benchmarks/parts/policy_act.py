@@ -20,11 +20,11 @@ import time
 import numpy as np
 import torch
 
-from benchmarks.parts.ppo_update import random_obs
 from benchmarks.record import write_json
 from protocol.config import EnvConfig, LearnerConfig
 from protocol.policy import GoalConditionedPolicy, build_policy
 from protocol.spaces import action_dim, observation_shapes
+from testkit.chunks import random_obs
 
 # (image size, head width): the launched default (deploy/configs/smoke.toml) and the paper's.
 SETTINGS = ((64, 256), (224, 512))

@@ -32,29 +32,23 @@ from protocol.config import EnvConfig, LearnerConfig
 from protocol.messages import TrajectoryChunk
 from protocol.policy import IMAGE_KEYS, build_policy
 from protocol.spaces import action_dim, observation_shapes
+from testkit.chunks import make_chunk, random_obs
 
 CHUNK_STEPS = 128
 
 
-def random_obs(shapes: dict, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """``batch`` random observations: uint8 images, float32 vectors."""
-    return {k: rng.integers(0, 256, (batch, *s), dtype=np.uint8) if len(s) == 3
-            else rng.standard_normal((batch, *s)).astype(np.float32) for k, s in shapes.items()}
-
-
 def fake_chunks(shapes: dict, n_actions: int, steps: int, rng: np.random.Generator) -> list[TrajectoryChunk]:
+    """``steps`` random samples as chunks of CHUNK_STEPS from four actors, as the learner takes them in."""
     chunks = []
     for index in range(steps // CHUNK_STEPS):
         obs = random_obs(shapes, CHUNK_STEPS, rng)
-        chunks.append(TrajectoryChunk(
-            run_id="bench", actor_id=index % 4, env_id=0, chunk_index=index,
+        chunks.append(make_chunk(
+            CHUNK_STEPS, n_actions, run_id="bench", actor_id=index % 4, chunk_index=index, obs=obs,
             actions=rng.standard_normal((CHUNK_STEPS, n_actions)).astype(np.float32),
             log_probs=rng.normal(-5, 1, CHUNK_STEPS).astype(np.float32),
             values=rng.standard_normal(CHUNK_STEPS).astype(np.float32),
             rewards=rng.standard_normal(CHUNK_STEPS).astype(np.float32),
-            terminated=rng.random(CHUNK_STEPS) < 0.01, truncated=np.zeros(CHUNK_STEPS, bool),
-            policy_versions=np.zeros(CHUNK_STEPS, np.int64), mask_age=np.zeros(CHUNK_STEPS, np.int32),
-            truncation_values=np.zeros(CHUNK_STEPS, np.float32), obs=obs, next_value=0.0,
+            terminated=rng.random(CHUNK_STEPS) < 0.01,
         ))
     return chunks
 

@@ -22,14 +22,12 @@ the run went on (named below). At the end it stops the run with Ctrl-C and print
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -45,6 +43,10 @@ from benchmarks.record import (
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
 from protocol.session import free_port
+from protocol.stats_watch import StatsWatch
+from testkit.launching import launch_command as kit_launch_command
+from testkit.launching import process_table
+from testkit.poll import eventually
 
 SMALL = [
     "env.image_size=36", "env.max_steps=40", "env.n_objects=2", "env.control='ee_delta'",
@@ -61,33 +63,17 @@ def episode_key(summary: Any) -> tuple[int, int, int, int]:
     return (summary.actor_id, summary.env_id, summary.episode, summary.seed)
 
 
-class Observer:
-    """Stats of every process incarnation (keyed by pid), liveliness, EpisodeReports."""
+class Observer(StatsWatch):
+    """Stats of every process incarnation (``StatsWatch``: keyed by pid too), and EpisodeReports."""
 
     def __init__(self, session: Any, run_id: str) -> None:
         from protocol import keys
 
-        self.lock = threading.Lock()
-        self.stats: dict[tuple[str, str, int], dict[str, float]] = {}
-        self.first: dict[tuple[str, str, int], dict[str, float]] = {}  # each incarnation's first Stats
+        super().__init__(session, run_id)
         self.episodes: Counter[int] = Counter()
         self.finished: set[tuple[int, int, int, int]] = set()  # episode_key of every EpisodeReport
         self.bad_episode_reports = 0
-        self.subs = [
-            session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats),
-            session.declare_subscriber(keys.episodes(run_id, "*"), self._on_episode),
-        ]
-
-    def _on_stats(self, sample: Any) -> None:
-        from protocol.messages import Stats
-
-        try:
-            s = Stats.decode(sample.payload.to_bytes())
-        except ValueError:
-            return  # the fuzz burst's garbage (only malformed ones are sent); fuzz_stress counts it
-        with self.lock:
-            self.stats[(s.role, s.name, s.pid)] = dict(s.figures)
-            self.first.setdefault((s.role, s.name, s.pid), dict(s.figures))
+        self._episodes_sub = session.declare_subscriber(keys.episodes(run_id, "*"), self._on_episode)
 
     def _on_episode(self, sample: Any) -> None:
         from protocol.messages import EpisodeReport
@@ -102,56 +88,13 @@ class Observer:
             self.episodes[report.summary.actor_id] += 1
             self.finished.add(episode_key(report.summary))
 
-    def figure(self, role: str, name: str, key: str, pid: int | None = None) -> float:
-        """The figure of the given incarnation (default: the one reporting most recently)."""
-        with self.lock:
-            items = [(p, f) for (r, n, p), f in self.stats.items() if r == role and n == name]
-        if pid is not None:
-            items = [(p, f) for p, f in items if p == pid]
-        return float(items[-1][1].get(key, 0.0)) if items else 0.0
-
-    def summed(self, role: str, name: str, key: str) -> float:
-        with self.lock:
-            return sum(f.get(key, 0.0) for (r, n, _), f in self.stats.items() if r == role and n == name)
-
-    def progress(self, role: str, name: str, key: str) -> float:
-        """How far ``key`` moved, summed over incarnations, each from its first Stats: the
-        work done here even by a counter a restarted learner resumes from its checkpoint."""
-        with self.lock:
-            return sum(f.get(key, 0.0) - self.first[k].get(key, 0.0)
-                       for k, f in self.stats.items() if k[0] == role and k[1] == name)
-
-    def largest(self, role: str, name: str, key: str) -> float:
-        with self.lock:
-            return max((f.get(key, 0.0) for (r, n, _), f in self.stats.items() if r == role and n == name),
-                       default=0.0)
-
     def close(self) -> None:
-        for sub in self.subs:
-            sub.undeclare()
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.25)
-    return False
-
-
-def processes(run_dir: Path) -> dict[str, dict]:
-    for _ in range(50):
-        try:
-            table = json.loads((run_dir / "processes.json").read_text())
-            return {p["name"]: p for p in table["processes"]}
-        except (OSError, ValueError):
-            time.sleep(0.1)
-    raise RuntimeError(f"{run_dir}/processes.json never appeared: did gcrl launch start?")
+        super().close()
+        self._episodes_sub.undeclare()
 
 
 def restarted(run_dir: Path, name: str, before: int) -> Callable[[], bool]:
-    return lambda: processes(run_dir)[name]["restarts"] > before
+    return lambda: process_table(run_dir)[name]["restarts"] > before
 
 
 # Progress that proves a role is back: beyond what an actor may send unacknowledged
@@ -163,19 +106,19 @@ def kill_and_recover(run_dir: Path, obs: Observer, name: str, role: str, progres
                      sig: int = signal.SIGKILL, recover_s: float = 120.0) -> dict[str, Any]:
     """Send ``sig`` to ``name``; survived when the launcher restarted it and its new
     incarnation reports progress (``progress_key`` at least ENOUGH)."""
-    table = processes(run_dir)[name]
+    table = process_table(run_dir)[name]
     pid, restarts = table["pid"], table["restarts"]
     injected = time.monotonic()
     os.kill(pid, sig)
-    noticed = wait_until(restarted(run_dir, name, restarts), 60.0)
+    noticed = eventually(restarted(run_dir, name, restarts), 60.0)
     noticed_s = time.monotonic() - injected
     if sig == signal.SIGSTOP:
         try:
             os.kill(pid, signal.SIGCONT)  # in case the launcher never noticed: let it go on
         except ProcessLookupError:
             pass
-    new_pid = processes(run_dir)[name]["pid"]
-    recovered = noticed and wait_until(lambda: obs.figure(role, name, progress_key, pid=new_pid) >= ENOUGH,
+    new_pid = process_table(run_dir)[name]["pid"]
+    recovered = noticed and eventually(lambda: obs.figure(role, name, progress_key, pid=new_pid) >= ENOUGH,
                                           recover_s)
     return {"noticed_s": round(noticed_s, 1), "survived": bool(recovered), "new_pid": new_pid}
 
@@ -212,11 +155,8 @@ class Launched:
 def launch_command(config: str, run_id: str, run_dir: Path, port: int, budget_s: float,
                    extra: Sequence[str] = ()) -> list[str]:
     """SMALL, then ``extra`` (later settings win), then this run's own id, directory, port and budget."""
-    args = [sys.executable, "-m", "deploy.cli", "launch", config, "--no-live"]
-    for item in [*SMALL, *extra, f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
-                 f"run.time_budget_s={budget_s:.0f}"]:
-        args += ["--set", item]
-    return args
+    return kit_launch_command(config, [*SMALL, *extra, f"run.id='{run_id}'", f"run.dir='{run_dir}'",
+                                       f"zenoh.hub_port={port}", f"run.time_budget_s={budget_s:.0f}"])
 
 
 @contextmanager
@@ -237,7 +177,7 @@ def watched_launch(config: str, workdir: Path, run_id: str, minutes: float,
     session = open_session(ZenohConfig(), listen=[], connect=[f"tcp/127.0.0.1:{port}"])
     run = Launched(run_id, run_dir, workdir, launcher, session, Observer(session, run_id))
     try:
-        trained = wait_until(lambda: run.obs.figure("learner", "learner", "version") >= 1
+        trained = eventually(lambda: run.obs.figure("learner", "learner", "version") >= 1
                              or launcher.poll() is not None, 240)
         if not trained or launcher.poll() is not None:
             # A launcher that refused to start (a run already in --dir, a bad setting) says why on its output.
@@ -277,7 +217,7 @@ def kill_learner(run: Launched) -> dict[str, Any]:
     new_pid = fault["new_pid"]
     # The new learner resumed from its checkpoint and both actors' chunks flow to it
     # again, past the flow-control window (their acks from it count).
-    fault["survived"] &= wait_until(
+    fault["survived"] &= eventually(
         lambda: all(obs.figure("learner", "learner", f"chunks_received/actor{a}", pid=new_pid) >= ENOUGH
                     for a in (0, 1)), 90)
     fault["version_before"] = version_before
@@ -375,7 +315,7 @@ def run_report(minutes: float, config: str, workdir: Path) -> dict[str, Any]:
         time.sleep(max(0.0, start + duration - time.monotonic()))
         end_flow = learner_flow(run.obs)
     flow = final_flow(run.obs, end_flow)
-    table = processes(run.run_dir)
+    table = process_table(run.run_dir)
     report: dict[str, Any] = {
         "minutes": minutes,
         "faults_injected": len(faults),

@@ -41,31 +41,23 @@ from protocol.messages import (
     ChunkAck,
     Control,
     EpisodeReport,
-    EpisodeSummary,
     MaskReply,
     MaskRequest,
     PolicyWeights,
     Stats,
     TrajectoryChunk,
 )
+from protocol.stats_watch import StatsWatch
+from testkit.chunks import episode_summary, make_chunk
 
 
 def templates(run_id: str) -> dict[str, tuple[type, bytes]]:
     """A valid message of each kind a key carries: the seeds of the mutations."""
     steps = 4
-    summary = EpisodeSummary(actor_id=0, env_id=0, episode=1, seed=3, goal="apple", prompt="apple",
-                             objects=["apple", "block"], n_objects=2, episode_return=1.5, length=40,
-                             success=False, touched=True, terminated=False, policy_version_first=0,
-                             policy_version_last=1)
-    chunk = TrajectoryChunk(
-        run_id=run_id, actor_id=0, env_id=0, chunk_index=7,
-        actions=np.zeros((steps, 4), np.float32), log_probs=np.zeros(steps, np.float32),
-        values=np.zeros(steps, np.float32), rewards=np.zeros(steps, np.float32),
-        terminated=np.zeros(steps, bool), truncated=np.zeros(steps, bool),
-        policy_versions=np.zeros(steps, np.int64), mask_age=np.zeros(steps, np.int32),
-        truncation_values=np.zeros(steps, np.float32), obs={"proprio": np.zeros((steps, 10), np.float32)},
-        episodes=[summary],
-    )
+    summary = episode_summary(episode=1, seed=3, objects=["apple", "block"], n_objects=2, episode_return=1.5,
+                              touched=True, policy_version_last=1)
+    chunk = make_chunk(steps, 4, {"proprio": (10,)}, run_id=run_id, chunk_index=7, log_probs=np.zeros(steps, np.float32),
+                       episodes=[summary])
     frame = np.random.default_rng(0).integers(0, 255, (36, 36, 3), dtype=np.uint8)
     request = MaskRequest(run_id=run_id, actor_id=0, env_id=0, request_id=1, prompt="apple", frame=frame,
                           policy_size=36, n_objects=1, gt_boxes=np.array([[2, 2, 20, 20]], np.float32),
@@ -126,37 +118,6 @@ def malformed_payload(rng: np.random.Generator, cls: type, valid: bytes, others:
     return b""  # always malformed: no magic
 
 
-class Watcher:
-    """Latest Stats per (role, name), and how many malformed stats it saw itself."""
-
-    def __init__(self, session: Any, run_id: str) -> None:
-        self.lock = threading.Lock()
-        self.latest: dict[tuple[str, str], dict[str, float]] = {}
-        self.bad_stats = 0
-        self.sub = session.declare_subscriber(keys.stats(run_id, "*", "*"), self._on_stats)
-
-    def _on_stats(self, sample: Any) -> None:
-        try:
-            stats = Stats.decode(sample.payload.to_bytes())
-        except ValueError:
-            with self.lock:
-                self.bad_stats += 1
-            return
-        with self.lock:
-            self.latest[(stats.role, stats.name)] = dict(stats.figures)
-
-    def figure(self, role: str, name: str, key: str) -> float:
-        with self.lock:
-            return float(self.latest.get((role, name), {}).get(key, 0.0))
-
-    def names(self, role: str) -> list[str]:
-        with self.lock:
-            return sorted(n for r, n in self.latest if r == role)
-
-    def close(self) -> None:
-        self.sub.undeclare()
-
-
 def actor_ids(session: Any, run_id: str, settle_s: float = 1.5, give_up_s: float = 10.0) -> list[int]:
     """The actors alive now: asked until no new one has answered for ``settle_s`` (a fresh
     session reaches the peers gossip tells it of one by one, so a single ask may see only some)."""
@@ -173,9 +134,9 @@ def actor_ids(session: Any, run_id: str, settle_s: float = 1.5, give_up_s: float
     return sorted(ids)
 
 
-def receiver_counts(w: Watcher, actors: list[int]) -> dict[str, float]:
+def receiver_counts(w: StatsWatch, actors: list[int]) -> dict[str, float]:
     """Every counter of rejected input the roles publish, by receiver and kind."""
-    learner = w.latest.get(("learner", "learner"), {})
+    learner = w.figures("learner", "learner")
     counts = {
         "detector_bad_request": w.figure("detector", "detector", "total_errors_bad_request"),
         "detector_bad_control": w.figure("detector", "detector", "total_errors_bad_control"),
@@ -199,7 +160,7 @@ def fuzz(session: Any, run_id: str, seconds: float, seed: int = 0, query_threads
     rng = np.random.default_rng(seed)
     tmpl = templates(run_id)
     all_valid = [payload for _, payload in tmpl.values()]
-    watcher = Watcher(session, run_id)
+    watcher = StatsWatch(session, run_id)
     actors = actor_ids(session, run_id)
     time.sleep(3.0)  # a first Stats from every role
     before = receiver_counts(watcher, actors)
@@ -289,7 +250,7 @@ def fuzz(session: Any, run_id: str, seconds: float, seed: int = 0, query_threads
     report.update({f"reply_{k.replace('->', '_to_')}": int(v) for k, v in replies.items()})
     report.update({f"counted_{k}": int(v) for k, v in got.items()})
     report.update({f"expected_{k}": int(v) for k, v in expected.items()})
-    report["fuzzer_saw_bad_stats"] = watcher.bad_stats
+    report["fuzzer_saw_bad_stats"] = watcher.undecodable
     mask_malformed_named = replies["mask_malformed->bad_request"]
     report["all_malformed_counted"] = all(got[k] == v for k, v in expected.items())
     report["malformed_mask_requests_refused_by_name"] = mask_malformed_named == sent["mask_malformed"]

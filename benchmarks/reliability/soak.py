@@ -72,12 +72,12 @@ from benchmarks.reliability.faults import (
     kill_detector,
     kill_learner,
     learner_flow,
-    processes,
     stop_actor,
     watched_launch,
 )
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
+from testkit.launching import process_table, read_processes
 
 RSS_GROWTH_LIMIT_MB = 50.0  # a goal: growth after warm-up under this, per role
 FD_GROWTH_LIMIT = 10  # "flat": a Zenoh link or a log file more is not a leak, one per fault would be
@@ -152,12 +152,10 @@ def run_cpu_s(rows: list[dict[str, Any]]) -> float | None:
 
 def sample_processes(run: Launched, t_s: float) -> list[dict[str, Any]]:
     """One sample of every process the launcher runs, and of the launcher."""
-    import json
-
     try:
-        table = json.loads((run.run_dir / "processes.json").read_text())
-    except (OSError, ValueError):
-        return []  # the launcher is writing it (it replaces it whole, so only at the very start)
+        table = read_processes(run.run_dir, timeout_s=0)
+    except AssertionError:
+        return []  # not written yet (the launcher replaces it whole, so only at the very start)
     pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
     samples = []
     for name, pid in pids.items():
@@ -665,7 +663,7 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
         "faults_survived": sum(bool(f["survived"]) for f in state.faults),
         **{f"{name}_survived": f"{sum(bool(f['survived']) for f in state.faults if f['name'] == name)} of "
                                f"{sum(f['name'] == name for f in state.faults)}" for name, _, _ in state.cycle},
-        "restarts_total": sum(p["restarts"] for p in processes(run.run_dir).values()),
+        "restarts_total": sum(p["restarts"] for p in process_table(run.run_dir).values()),
         **chunk_counts(flow), **episodes, **episodes_lost(finished, state.archive.keys()),
         **bad_message_counts(bursts, (run.workdir / "launcher.out").read_text(), run.obs),
         "launcher_exit_code": run.launcher.returncode,

@@ -45,6 +45,8 @@ import numpy as np
 
 from benchmarks.record import ROOT, read_figures, write_json
 from protocol.session import free_port
+from testkit.launching import launch_command
+from testkit.poll import eventually
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -61,13 +63,12 @@ CPU_PARTS = ("env", "policy", "masks", "send", "archive", "main_rest", "other_th
 
 def role_cpu_seconds(run_dir: str) -> dict[str, float]:
     """CPU seconds so far (all threads) of each process the launcher runs, by role name, and its own."""
-    import json
-
     from benchmarks.reliability.soak import read_proc
+    from testkit.launching import read_processes
 
     try:
-        table = json.loads((Path(run_dir) / "processes.json").read_text())
-    except (OSError, ValueError):
+        table = read_processes(Path(run_dir), timeout_s=0)
+    except AssertionError:
         return {}
     pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
     measured = {name: read_proc(pid) for name, pid in pids.items() if pid}
@@ -98,10 +99,8 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
     port = free_port()
     run_id = f"bench{port}"
     run_dir = tempfile.mkdtemp(prefix="gcrl-bench-")
-    args = [sys.executable, "-m", "deploy.cli", "launch", "--no-live"]
-    for item in BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
-                                     f"run.time_budget_s={warmup_s + seconds + 90}"]:
-        args += ["--set", item]
+    args = launch_command(None, BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'",
+                                                   f"zenoh.hub_port={port}", f"run.time_budget_s={warmup_s + seconds + 90}"])
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                             start_new_session=True)
     count = int(next(o for o in overrides if o.startswith("actors.count=")).split("=")[1])
@@ -110,9 +109,7 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
     session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{port}"])
     monitor = RunMonitor(session, run_id)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not all(monitor.figure("actor", n, "steps") > 0 for n in names):
-            time.sleep(0.5)
+        eventually(lambda: all(monitor.figure("actor", n, "steps") > 0 for n in names), 120, 0.5)
         time.sleep(max(0.0, warmup_s - 20))
         def totals() -> dict[str, float]:
             keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
