@@ -214,11 +214,8 @@ def test_kube_play_transform_names_pods_as_the_statefulset_would(tmp_path: Path)
     secrets = tmp_path / "s"
     secrets.mkdir()
     (secrets / "zenoh_password").write_text("x\n")
-    sys.path.insert(0, str(DEPLOY))
-    try:
-        import container_check
-    finally:
-        sys.path.pop(0)
+    from deploy import container_check
+
     container_check.write_config(tmp_path / "config", 1024)
     container_check.kube(tmp_path / "kube", secrets, tmp_path / "config", "gcrl:t", "gcrl-router:t", 2)
     pods = documents(tmp_path / "kube/30-actors.yaml")

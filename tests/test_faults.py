@@ -63,7 +63,7 @@ def test_learner_death_pauses_actors_and_restart_resumes(tmp_path: Path) -> None
         # bounded memory: until the new learner's weights are taken, no report shows more chunks
         # unacknowledged than flow control allows, or more held than the actor's bound.
         wait_until(lambda: actor0_stats().status == "paused: learner behind", 60, "actor0 to pause (bounded buffer)")
-        max_held = held_chunks_bound(2, steps_per_update=128, chunk_steps=32, actors=2)  # launching.TINY's
+        max_held = held_chunks_bound(2, steps_per_update=128, chunk_steps=32, actors=2)  # testkit.launching.TINY's
         for _ in range(3):
             time.sleep(2.5)
             later = actor0_stats()

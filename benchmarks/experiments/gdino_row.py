@@ -230,7 +230,7 @@ def fmt(stat: dict[str, float], digits: int = 2) -> str:
 
 
 def goals(report: dict[str, Any]) -> list[str]:
-    """The issue's goals, each checked against the figures: what was met and what was not."""
+    """The experiment's goals, each checked against the figures: what was met and what was not."""
     arms_ = report["arms"]
     gt, fused, sb3 = arms_.get("gt_local"), arms_.get("fused"), arms_.get("sb3_sync")
     out = ["### Against the goals", ""]

@@ -189,7 +189,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=12, help="episodes per age (default 12)")
     parser.add_argument("--ages", type=int, nargs="+", default=[5, 10, 20],
-                        help="detector delays in env steps (default 5 10 20; 120 ms at the issue's rates is ~20)")
+                        help="detector delays in env steps (default 5 10 20; a 120 ms detector at an actor's step rate here is ~20)")
     parser.add_argument("--noise", type=float, default=0.3, help="std of the noise added to the expert's actions")
     parser.add_argument("--n-objects", type=int, default=1, help="objects on the table (default 1)")
     parser.add_argument("--errors", metavar="TOML", default=None,

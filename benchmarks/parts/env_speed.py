@@ -22,12 +22,11 @@ both orders (each env's ``mj_step`` then its render; all the ``mj_step`` then al
 renders); the floor is the cheaper of the two. The four take turns every 5 steps of all the envs.
 
 "Draw order": the wrist frame's render cost (MuJoCo's own work) with the scene as built,
-the floor last, against the same scene with the floor first, as it was before 2026-12-17;
-and whether their pixels differ.
+the floor last, against the same scene with the floor first; and whether their pixels differ.
 
 "Buffer size": one env step (224 camera + GT mask) with the camera's offscreen buffer the
-frame's size (as built) against the model's (800 px, the detector's; MuJoCo's default), as
-every camera had before 2026-12-17; and whether their pixels differ.
+frame's size (as built) against the model's (800 px, the detector's; MuJoCo's default); and
+whether their pixels differ.
 
 "Render threads": Mesa's software renderer picks its thread count once per process, so
 the same env step (GT mask, 64 px, 224 px, and 224 px plus an 800 px detector frame) is
@@ -242,7 +241,7 @@ def multi_bare_loop(envs: list, states: list, in_runs: bool) -> None:
 
 
 def floor_first_xml(xml: str) -> str:
-    """The scene as it was built before 2026-12-17: the floor the first geom of the world body."""
+    """The same scene with the floor the first geom of the world body (drawn first)."""
     start, end = xml.index('<body name="ground">'), xml.index("</body>", xml.index('<body name="ground">'))
     floor = xml[xml.index("<geom", start):end].strip()
     xml = xml[:start] + xml[end + len("</body>"):]
@@ -306,8 +305,7 @@ def draw_order_costs(steps: int, rounds: int, image_size: int) -> dict[str, floa
 
 
 def model_buffer_camera(model: mujoco.MjModel, size: int) -> OffscreenCamera:
-    """A camera with the buffer MuJoCo gives by default (the model's offwidth x offheight), as
-    every camera had before 2026-12-17."""
+    """A camera with the buffer MuJoCo gives by default (the model's offwidth x offheight)."""
     sized = frames.frame_sized_context
     frames.frame_sized_context = lambda m, w, h: mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
     try:

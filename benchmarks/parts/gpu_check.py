@@ -22,8 +22,7 @@ It writes ``gpu_detectors.json``, ``gpu_ppo_update.json`` and ``gpu_actor_forwar
 
 ``--tiny`` shrinks every model and image so that the whole script runs in seconds on a
 CPU: ``tests/test_gpu_check.py`` runs it that way, so that it works the first time a GPU is
-there. The shared inference role (``actors.inference = "service"``, issue 34 item 3) is not
-built yet; its line will join this script when it is.
+there.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 The collect-only system (``system_throughput.py``'s item-1 system, ``learner.epochs=0``) at 2
 actors of 4 envs, in rounds that alternate the two settings. Printed per run: steps/s, the
 share of the machine's core time that was idle and stolen (/proc/stat), and every process's
-CPU per env step. With 'wait' an env's first step waits for its mask; run at a commit from
-before 2026-12-17 this shows what the whole actor's wait at every reset cost.
+CPU per env step. With 'wait' an env's first step waits for its mask, with 'empty' it acts on
+an empty mask: the idle time between them is what waiting for first masks costs the cores.
 
     python -m benchmarks.system.first_frame_idle [--rounds 2] [--seconds 20] [--json PATH]
 """
