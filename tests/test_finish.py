@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import av
@@ -15,6 +14,7 @@ from actors.expert_archive import archive_expert_episodes
 from deploy.finish import show_a_grasp
 from protocol.config import SystemConfig
 from protocol.config_loading import load_config
+from testkit.launching import SMOKE, launch_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,10 +43,8 @@ def test_an_archive_without_a_grasp_says_so_and_writes_nothing(tmp_path: Path) -
 
 def test_a_launch_with_finish_evaluations_prints_them_and_writes_finish_json(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "deploy.cli", "launch", str(ROOT / "deploy/configs/smoke.toml"), "--no-live",
-           "--set", "run.total_steps=1024", "--set", "learner.steps_per_update=512", "--set", "run.time_budget_s=0",
-           "--set", "run.finish_eval_episodes=2", "--set", f"run.dir={json.dumps(str(run_dir))}",
-           "--set", "run.id='finish-test'"]
+    cmd = launch_command(SMOKE, ["run.total_steps=1024", "learner.steps_per_update=512", "run.time_budget_s=0",
+                                 "run.finish_eval_episodes=2", f"run.dir={json.dumps(str(run_dir))}", "run.id='finish-test'"])
     done = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"}, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,7 @@ import pytest
 from deploy.experiment import load_spec
 from protocol.config import SystemConfig
 from protocol.config_loading import ConfigError, load_config
+from testkit.launching import launch_command
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "deploy/configs/paper.toml"
@@ -83,9 +83,7 @@ def test_every_paper_grid_arm_trains_one_tiny_update(tmp_path, tiny_grounding_di
         run_dir = tmp_path / run.name
         overrides = [o for o in run.overrides if not o.startswith(("run.dir=", "run.id="))]
         overrides += TINY_PAPER + [f"run.id='paper-{run.name}'", f"run.dir='{run_dir}'"]
-        args = [sys.executable, "-m", "deploy.cli", "launch", str(spec.base_config), "--no-live"]
-        for item in overrides:
-            args += ["--set", item]
+        args = launch_command(spec.base_config, overrides)
         log = open(tmp_path / f"{run.mode}.out", "w")
         launches[run.mode] = (subprocess.Popen(args, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT),
                               run_dir, log)
