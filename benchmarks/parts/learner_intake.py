@@ -498,7 +498,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
                  for i in range(producers)]
         for p in procs:
             p.start()
-        wait_until(weights_served, 180, "the learner's first weights", learner_alive)
+        wait_until(weights_served, 180, "the learner's first weights", check=learner_alive)
         ready: set[int] = set()
         while len(ready) < producers:
             ready.add(result("ready", 180, set(range(producers)) - ready)[0])
@@ -535,7 +535,7 @@ def measure(image_size: int, producers: int, rates: list[float], window_s: float
         try:
             wait_until(lambda: stats.figures("learner", "learner").get(M.CHUNKS_RECEIVED, 0) >= sent_chunks
                   and sum(c[2] for c in counters) >= sent_chunks, drain_s,
-                  f"the learner to take in and acknowledge all {sent_chunks} chunks", learner_alive)
+                  f"the learner to take in and acknowledge all {sent_chunks} chunks", check=learner_alive)
         except (AssertionError, RuntimeError) as exc:  # not drained in time; the learner exited
             say(f"  {exc}")
             drained = False
