@@ -34,7 +34,7 @@ from protocol.config import SystemConfig, ZenohConfig
 from protocol.config_loading import load_config
 from protocol.messages import REFUSAL_KINDS, Control, EpisodeSummary, StepRecord
 from protocol.session import free_port, open_session
-from tests.launching import ROOT, TINY, Run, finish, launch, read_processes
+from testkit.launching import ROOT, TINY, Run, finish, launch, read_processes
 
 # --- one request per kind, through the real client and the real service -------------------
 
@@ -230,7 +230,7 @@ def test_box_scale_treats_empty_sizes_as_the_camera_pixels() -> None:
 
 # --- whole runs ------------------------------------------------------------------------------
 
-ENVS_PER_ACTOR = 1  # as launching.TINY: one request in flight when the run stops
+ENVS_PER_ACTOR = 1  # as testkit.launching.TINY: one request in flight when the run stops
 RUN = [f"actors.envs_per_actor={ENVS_PER_ACTOR}", "actors.count=1", "env.max_steps=30", "run.total_steps=64",
        "learner.steps_per_update=64", "learner.minibatch_size=64", "actors.chunk_steps=32",
        "actors.mask_timeout_s=0.5", "run.time_budget_s=0"]
