@@ -14,14 +14,14 @@
 2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
    against ``block``, and against stable-baselines3 PPO driving the same env whose every
    step calls the same detector service synchronously.
-3. The learner's PPO update against SB3's (``benchmarks/ppo_update.py``).
+3. The learner's PPO update against SB3's (``benchmarks/parts/ppo_update.py``).
 
 4. ``--render-threads-rounds N`` (alone): the software renderer's thread count, which each
    process takes from ``LP_NUM_THREADS`` when it makes its first GL context. The collect-only
    system at 2 actors, and 2 bare loops, with Mesa's default (one thread per core) against 0
    (the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved.
 
-Usage: python benchmarks/system_throughput.py [--seconds 25] [--json PATH]
+Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
        [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
@@ -42,12 +42,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from record import read_figures, write_json  # noqa: E402
 
+from benchmarks.record import ROOT, read_figures, write_json
 from protocol.session import free_port
+from testkit.launching import launch_command
+from testkit.poll import eventually
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 BASE = [
@@ -63,13 +63,12 @@ CPU_PARTS = ("env", "policy", "masks", "send", "archive", "main_rest", "other_th
 
 def role_cpu_seconds(run_dir: str) -> dict[str, float]:
     """CPU seconds so far (all threads) of each process the launcher runs, by role name, and its own."""
-    import json
-
-    from soak import read_proc
+    from benchmarks.reliability.soak import read_proc
+    from testkit.launching import read_processes
 
     try:
-        table = json.loads((Path(run_dir) / "processes.json").read_text())
-    except (OSError, ValueError):
+        table = read_processes(Path(run_dir), timeout_s=0)
+    except AssertionError:
         return {}
     pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
     measured = {name: read_proc(pid) for name, pid in pids.items() if pid}
@@ -100,10 +99,8 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
     port = free_port()
     run_id = f"bench{port}"
     run_dir = tempfile.mkdtemp(prefix="gcrl-bench-")
-    args = [sys.executable, "-m", "deploy.cli", "launch", "--no-live"]
-    for item in BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
-                                     f"run.time_budget_s={warmup_s + seconds + 90}"]:
-        args += ["--set", item]
+    args = launch_command(None, BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'",
+                                                   f"zenoh.hub_port={port}", f"run.time_budget_s={warmup_s + seconds + 90}"])
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                             start_new_session=True)
     count = int(next(o for o in overrides if o.startswith("actors.count=")).split("=")[1])
@@ -112,9 +109,7 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
     session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{port}"])
     monitor = RunMonitor(session, run_id)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not all(monitor.figure("actor", n, "steps") > 0 for n in names):
-            time.sleep(0.5)
+        eventually(lambda: all(monitor.figure("actor", n, "steps") > 0 for n in names), 120, 0.5)
         time.sleep(max(0.0, warmup_s - 20))
         def totals() -> dict[str, float]:
             keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
@@ -410,7 +405,7 @@ def main() -> None:
         slow_detector_comparison(args.seconds, fig)
     if not args.skip_ppo:
         with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
-            subprocess.run([sys.executable, str(ROOT / "benchmarks/ppo_update.py"), "--json", tmp.name],
+            subprocess.run([sys.executable, "-m", "benchmarks.parts.ppo_update", "--json", tmp.name],
                            check=True, cwd=ROOT)
             fig.update({f"ppo_{k}": v for k, v in read_figures(tmp.name).items()})
     if args.json_path:

@@ -1,7 +1,7 @@
 """Soak: the fault report's run for as long as you like, watching for slow leaks and decay.
 
 It starts ``gcrl launch --no-live`` on the embedded default (deploy/configs/smoke.toml)
-shrunk as benchmarks/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
+shrunk as benchmarks/reliability/faults.py shrinks it (faults.SMALL, with ``actors.restart_limit``
 raised: every fault costs a restart), and injects a fault every ``--fault-every-s``
 seconds, cycling through faults.py's faults: SIGKILL actor0, SIGKILL the detector,
 SIGKILL the learner, SIGSTOP actor0, a 10 s burst of malformed messages (``--faults``
@@ -34,10 +34,10 @@ does not count toward the verdict: env steps per own CPU-second within 20% of th
 median; and a note for each window unsteady by either, saying whether other processes used
 more than 25% of the machine's busy CPU in it.
 
-    python benchmarks/soak.py --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
+    python -m benchmarks.reliability.soak --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
         [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
         [--json out.json] [--out-md report.md]
-    python benchmarks/soak.py --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
+    python -m benchmarks.reliability.soak --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
 
 ``--json`` writes every sample, window and fault with the summary (benchmarks/record.py's
 layout); ``--out-md`` a markdown report of tables. Exit status 0 when every goal passed.
@@ -57,7 +57,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from faults import (
+from benchmarks.record import provenance, write_json
+from benchmarks.reliability.faults import (
     ROOT,
     SMALL,
     Launched,
@@ -71,14 +72,12 @@ from faults import (
     kill_detector,
     kill_learner,
     learner_flow,
-    processes,
     stop_actor,
     watched_launch,
 )
-from record import provenance, write_json
-
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
+from testkit.launching import process_table, read_processes
 
 RSS_GROWTH_LIMIT_MB = 50.0  # a goal: growth after warm-up under this, per role
 FD_GROWTH_LIMIT = 10  # "flat": a Zenoh link or a log file more is not a leak, one per fault would be
@@ -153,12 +152,10 @@ def run_cpu_s(rows: list[dict[str, Any]]) -> float | None:
 
 def sample_processes(run: Launched, t_s: float) -> list[dict[str, Any]]:
     """One sample of every process the launcher runs, and of the launcher."""
-    import json
-
     try:
-        table = json.loads((run.run_dir / "processes.json").read_text())
-    except (OSError, ValueError):
-        return []  # the launcher is writing it (it replaces it whole, so only at the very start)
+        table = read_processes(run.run_dir, timeout_s=0)
+    except AssertionError:
+        return []  # not written yet (the launcher replaces it whole, so only at the very start)
     pids = {"launcher": table["launcher_pid"], **{p["name"]: p["pid"] for p in table["processes"]}}
     samples = []
     for name, pid in pids.items():
@@ -666,7 +663,7 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
         "faults_survived": sum(bool(f["survived"]) for f in state.faults),
         **{f"{name}_survived": f"{sum(bool(f['survived']) for f in state.faults if f['name'] == name)} of "
                                f"{sum(f['name'] == name for f in state.faults)}" for name, _, _ in state.cycle},
-        "restarts_total": sum(p["restarts"] for p in processes(run.run_dir).values()),
+        "restarts_total": sum(p["restarts"] for p in process_table(run.run_dir).values()),
         **chunk_counts(flow), **episodes, **episodes_lost(finished, state.archive.keys()),
         **bad_message_counts(bursts, (run.workdir / "launcher.out").read_text(), run.obs),
         "launcher_exit_code": run.launcher.returncode,
