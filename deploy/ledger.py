@@ -92,7 +92,7 @@ def reconcile(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     }
     actors = {actor: _balanced(counts) for actor, counts in sorted(per_actor.items())}
     total = _balanced(sum((collections.Counter(c) for c in per_actor.values()), collections.Counter()))
-    return {"actors": actors, "total": total, "checks": checks,
+    return {"actors": actors, "total": total, "checks": checks, "taken_in": len(received),
             "processes": {"actor": len(actor_incarnations), "learner": len(learner_incarnations)},
             "holds": all(a["actor_side_holds"] and a["learner_side_holds"] for a in [*actors.values(), total])
             and not any(checks.values())}

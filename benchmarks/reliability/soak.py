@@ -75,6 +75,7 @@ from benchmarks.reliability.faults import (
     stop_actor,
     watched_launch,
 )
+from deploy.ledger import ACTOR_TERMS, CHECKS, LEARNER_TERMS, reconcile
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Learner as L
 from testkit.launching import process_table, read_processes
@@ -408,9 +409,30 @@ def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict
     goals.append(goal("every fault survived", f"{survived} of {injected}", injected > 0 and survived == injected))
     goals.append(goal("0 accepted chunks lost", f"{totals['chunks_lost']:.0f} lost of "
                       f"{totals['chunks_accepted']:.0f} accepted", totals["chunks_lost"] == 0))
+    if "ledger_holds" in totals:
+        goals.append(goal("the chunk ledger reconciles, per actor and in total",
+                          "; ".join(f"{k.removeprefix('ledger_').replace('_', ' ')} {totals[k]}"
+                                    for k in LEDGER_CHECKS), bool(totals["ledger_holds"])))
     goals.append(goal("0 finished episodes lost", f"{totals['episodes_lost']} lost of "
                       f"{totals['episodes_finished']} finished", totals["episodes_lost"] == 0))
     return goals
+
+
+LEDGER_CHECKS = tuple(f"ledger_{name}" for name in CHECKS)
+
+
+def ledger_counts(ledger: dict[str, Any]) -> dict[str, Any]:
+    """The summary's chunk counts from the reconciled ledger (deploy/ledger.py), by identity:
+    accepted is every chunk some learner took in, lost those taken in that no learner settled
+    and no actor still held or gave up; the Stats-based counts beside them are a second view."""
+    total = ledger["total"]
+    return {
+        "chunks_accepted": ledger["taken_in"],
+        "chunks_lost": ledger["checks"]["lost"],
+        **{f"ledger_{term}": total[term] for term in (*ACTOR_TERMS, *LEARNER_TERMS)},
+        **{f"ledger_{name}": n for name, n in ledger["checks"].items()},
+        "ledger_holds": ledger["holds"],
+    }
 
 
 def overall(goals: list[dict[str, Any]]) -> str:
@@ -556,14 +578,23 @@ def markdown(result: dict[str, Any]) -> str:
     lines += md_table(["#", "fault", "at s", "noticed after s", "judged at s", "survived"],
                       [[f["n"], f["name"], f["t_s"], f.get("noticed_s", "-"), f.get("judged_t_s", "-"),
                         f["survived"]] for f in result["faults"]])
+    if "ledger" in result:
+        lines += ["## Chunk ledger", "", "Every chunk by identity (actor, actor process, sequence), from the "
+                  "processes' ledger files (`gcrl inspect RUN_DIR --ledger`): sent = acknowledged + in flight at "
+                  "stop + given up; received (every arrival) = used + dropped stale + duplicates + unsettled at a "
+                  "learner's end (waiting in a killed learner's batch: resent to its successor).", ""]
+        rows = [*((f"actor{a}", r) for a, r in result["ledger"]["actors"].items()), ("total", result["ledger"]["total"])]
+        lines += md_table(["", *ACTOR_TERMS, "holds", *LEARNER_TERMS, "holds "],
+                          [[name, *(r[t] for t in ACTOR_TERMS), r["actor_side_holds"], *(r[t] for t in LEARNER_TERMS),
+                            r["learner_side_holds"]] for name, r in rows])
+        lines += ["", "Checks by identity (0 is right): " + ", ".join(
+            f"{k.replace('_', ' ')} {v}" for k, v in result["ledger"]["checks"].items()), ""]
     lines += ["## Counts", ""]
     lines += md_table(["count", "value"], [[k, v] for k, v in s.items()])
     if s.get("chunks_waiting_at_stop", 0) < 0:
-        lines += ["", "`chunks_waiting_at_stop` is accepted minus used and dropped, with `chunks_accepted` from each "
-                  "learner's last Stats (every second): a SIGKILLed learner's last second is missing from it, while "
-                  "the chunks it took in then are resent to its successor and counted as used there. So the count "
-                  "goes below zero by about a second of chunks per learner kill; `chunks_lost` (the actors' side) "
-                  "is exact (docs/faults.md)."]
+        lines += ["", "`chunks_waiting_at_stop` is a Stats-based count: accepted minus used and dropped, from each "
+                  "learner's last Stats (every second), so a SIGKILLed learner's last second is missing from it. "
+                  "The chunk ledger above counts by identity and does not have that gap."]
     return "\n".join(lines)
 
 
@@ -668,10 +699,12 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
         **bad_message_counts(bursts, (run.workdir / "launcher.out").read_text(), run.obs),
         "launcher_exit_code": run.launcher.returncode,
     }
+    ledger = reconcile(run.run_dir)
+    summary.update(ledger_counts(ledger))
     roles = growth_by_role(state.samples, warmup_s)
     goals = judge(roles, steady, summary, warmup_s, cpu_steady)
     summary["verdict"] = overall(goals)
-    return {"settings": settings, "summary": summary, "goals": goals, "notes": unsteady_notes(wins),
+    return {"settings": settings, "summary": summary, "goals": goals, "notes": unsteady_notes(wins), "ledger": ledger,
             "roles": roles, "steadiness": steady, "cpu_steadiness": cpu_steady, "windows": wins,
             "faults": state.faults, "samples": state.samples, "ticks": state.ticks}
 
