@@ -33,7 +33,9 @@ def pytest(args: list[str], basetemp: Path) -> subprocess.CompletedProcess:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=8)
-    parser.add_argument("--no-load", action="store_true", help="run the test with nothing beside it")
+    parser.add_argument("--no-load", action="store_true", help="no launched-system tests beside it")
+    parser.add_argument("--busy-loops", type=int, default=0,
+                        help="this many processes spinning on a CPU beside it as well (or alone, with --no-load)")
     parser.add_argument("--json", default="")
     args = parser.parse_args()
 
@@ -48,6 +50,7 @@ def main() -> int:
     loader = None if args.no_load else threading.Thread(target=load, daemon=True)
     if loader is not None:
         loader.start()
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy_loops)]
     runs = []
     try:
         for i in range(args.runs):
@@ -61,14 +64,19 @@ def main() -> int:
                   f"in {runs[-1]['seconds']:.0f} s {runs[-1]['why']}", flush=True)
     finally:
         stop.set()
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
         if loader is not None:
             loader.join()
     passed = sum(r["passed"] for r in runs)
     print(f"{passed} of {len(runs)} passed" + ("" if loader is None else
-                                              f", beside {len(load_rounds)} rounds of tests/test_system.py"))
+                                              f", beside {len(load_rounds)} rounds of tests/test_system.py")
+          + (f" and {args.busy_loops} busy loops" if args.busy_loops else ""))
     if args.json:
         write_json(args.json, "cut_link_under_load", {
-            "runs": runs, "passed": passed, "of": len(runs), "load": None if loader is None else {
+            "runs": runs, "passed": passed, "of": len(runs), "busy_loops": args.busy_loops,
+            "load": None if loader is None else {
                 "tests": "tests/test_system.py", "rounds": len(load_rounds),
                 "rounds_failed": sum(code != 0 for code in load_rounds)}})
     return 0
