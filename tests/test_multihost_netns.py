@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from deploy.ledger import describe, reconcile
 from testkit.launching import ROOT, TINY
 from testkit.poll import wait_until
 
@@ -239,6 +240,9 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
                 pytest.fail(f"{name} did not stop within 30 s of SIGTERM (deadlocked?):\n{dump()}")
             assert code == 0, f"{name} exited with {code}:\n{dump()}"
         assert (tmp_path / "run" / "checkpoints").exists()
+        # What actor1 sent into the cut link and resent after it: each chunk counted once.
+        ledger = reconcile(tmp_path / "run")
+        assert ledger["processes"] == {"actor": 2, "learner": 1} and ledger["holds"], describe(ledger)
     finally:
         for proc in procs.values():
             if proc.poll() is None:
