@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from protocol.config import SystemConfig
+from protocol.config import SystemConfig, backends_reading
 from protocol.config_loading import add_config_arguments, config_from_args, describe, to_dict
 
 
@@ -28,5 +28,9 @@ def run(args: argparse.Namespace) -> int:
         print(tomli_w.dumps(to_dict(config_from_args(SystemConfig, args))), end="")
         return 0
     for key, type_name, default, help_text in describe(SystemConfig):
+        section, _, name = key.partition(".")
+        readers = backends_reading(name) if section == "detector" else []
+        if readers:  # from the backend table: the one place a backend says what it reads
+            help_text += f" Read by detector.backend {' / '.join(map(repr, readers))}."
         print(f"{key} ({type_name}) = {default!r}\n    {help_text}")
     return 0

@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocol.config import DETECTOR_BACKENDS
-from protocol.config_loading import ConfigError
+from protocol.config import DETECTOR_BACKENDS, trained_masks
+from protocol.config_loading import ConfigError, with_settings
 from protocol.role import handle_signals
 
 log = logging.getLogger("gcrl.eval")
@@ -46,7 +46,7 @@ REAL_DETECTORS = tuple(name for name, spec in DETECTOR_BACKENDS.items() if spec.
 # --- the evaluation's config -------------------------------------------------------------
 def trained_mask_source(config: Any) -> str:
     """'gt', 'detector' or 'none' (one-hot / goal image): what masks the run trained on."""
-    return {"gt_mask": "gt", "detector_mask": "detector"}.get(config.goal_condition, "none")
+    return trained_masks(config.goal_condition)
 
 
 def run_dir_of(checkpoint_file: Path) -> Path:
@@ -243,16 +243,9 @@ def run_episodes(config: Any, state: bytes, version: int, architecture: dict, ep
 
 def _shards(config: Any, hub: str) -> list[Any]:
     """One config per actor: its own run id (its own keys), detector seed, all on the hub."""
-    import copy
-
-    shards = []
-    for k in range(config.actors.count):
-        shard = copy.deepcopy(config)
-        shard.run.id = f"{config.run.id}-a{k}"
-        shard.detector.seed = config.detector.seed + k
-        shard.zenoh.connect = [hub]
-        shards.append(shard)
-    return shards
+    return [with_settings(config, {"run.id": f"{config.run.id}-a{k}", "detector.seed": config.detector.seed + k,
+                                   "zenoh.connect": [hub]})
+            for k in range(config.actors.count)]
 
 
 def _serve_weights(session: Any, ids: list[str], state: bytes, version: int, architecture: dict) -> Any:
@@ -396,7 +389,7 @@ def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = No
     eval_dir = out_dir or str(run_dir_of(file) / "eval" / tag)
     config, notes, source, trained_source = eval_config(train, objects, n_objects, mask_source, deterministic, actors,
                                         list(overrides or []), eval_dir, mask_sync, detector_latency_ms)
-    config.run.id = f"{config.run.id}-eval-{uuid.uuid4().hex[:8]}"
+    config = with_settings(config, {"run.id": f"{config.run.id}-eval-{uuid.uuid4().hex[:8]}"})
     from learner.checkpoint import load_policy
 
     policy, _ = load_policy(file)

@@ -27,7 +27,7 @@ from typing import Any
 
 from protocol import keys
 from protocol.config import SystemConfig
-from protocol.config_loading import add_config_arguments, config_from_args, to_dict
+from protocol.config_loading import add_config_arguments, config_from_args, to_dict, with_settings
 from protocol.exit_status import EXIT_CONFIG
 from protocol.messages import Control
 from protocol.role import interrupt_on_signals
@@ -82,7 +82,7 @@ class Launcher:
         if not config.zenoh.connect:
             port = config.zenoh.hub_port or free_port()
             self.hub_endpoint = f"tcp/127.0.0.1:{port}"
-            config.zenoh.connect = [self.hub_endpoint]
+            self.config = config = with_settings(config, {"zenoh.connect": [self.hub_endpoint]})
         else:
             self.hub_endpoint = ""
         self.config_path = write_resolved_config(config, self.run_dir)

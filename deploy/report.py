@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.config import GOAL_CONDITIONS, trained_masks
 from protocol.metrics_csv import read_metrics
 
 # The paper's grasp success (single-pad contact), ../shared/reference/facts.md section 1.
@@ -66,13 +67,16 @@ def find_runs(paths: list[str | Path]) -> list[Path]:
     return runs
 
 
-def goal_kind(config: dict[str, Any]) -> str:
-    """onehot, image, gt_mask or detector_mask, from a run's config."""
-    from protocol.config import goal_condition
+def goal_kind(config: dict[str, Any], where: str = "") -> str:
+    """onehot, image, gt_mask or detector_mask, from a run's saved config (resolved as the run
+    resolved it, so a setting it left out has the default the run had)."""
+    from protocol.config import SystemConfig
+    from protocol.config_loading import ConfigError, resolve_config
 
-    return goal_condition(config.get("env", {}).get("goal_mode", "mask"),
-                          config.get("actors", {}).get("mask_sync", "latest"),
-                          config.get("detector", {}).get("backend", "oracle"))
+    try:
+        return resolve_config(SystemConfig, settings=config).goal_condition
+    except ConfigError as exc:
+        raise ConfigError(f"{where or 'a run'}'s config: {exc}") from None
 
 
 def load_run(path: Path) -> dict[str, Any]:
@@ -80,7 +84,7 @@ def load_run(path: Path) -> dict[str, Any]:
 
     config = read_toml(path / "config.toml") if (path / "config.toml").is_file() else {}
     mark = json.loads((path / "experiment_run.json").read_text()) if (path / "experiment_run.json").is_file() else {}
-    kind = goal_kind(config)
+    kind = goal_kind(config, str(path / "config.toml"))
     evals = []
     for result in sorted(path.glob("eval/*/result.json")):
         evaluation = json.loads(result.read_text())
@@ -238,7 +242,7 @@ def fmt(c: dict[str, Any]) -> str:
 
 # --- tables -----------------------------------------------------------------------------
 def groups_of(runs: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    order = ["onehot", "image", "gt_mask", "detector_mask"]
+    order = list(GOAL_CONDITIONS)
     groups: dict[str, list[dict[str, Any]]] = {}
     for run in sorted(runs, key=lambda r: (order.index(r["kind"]) if r["kind"] in order else 9, r["group"], r["seed"])):
         groups.setdefault(run["group"], []).append(run)
@@ -251,7 +255,7 @@ def table1(groups: dict[str, list[dict[str, Any]]]) -> tuple[str, list[dict[str,
     rows = []
     for group, runs in groups.items():
         kind = runs[0]["kind"]
-        trained = {"gt_mask": "gt", "detector_mask": "detector"}.get(kind, "none")
+        trained = trained_masks(kind)
         cells = [cell(runs, "train", trained, None), cell(runs, "train", trained, None, "success"),
                  cell(runs, "ood", trained, None), cell(runs, "ood", trained, None, "success")]
         paper = PAPER_TABLE1.get(kind, (None, None))

@@ -16,7 +16,7 @@ import threading
 import time
 
 from protocol.config import SystemConfig
-from protocol.config_loading import add_config_arguments, config_from_args
+from protocol.config_loading import add_config_arguments, config_from_args, with_settings
 from protocol.role import RoleHarness, setup_logging
 
 log = logging.getLogger("gcrl.router")
@@ -26,7 +26,7 @@ def main(config: SystemConfig, listen: list[str], stop_event: threading.Event | 
          report_every_s: float = 10.0) -> int:
     """Route until SIGINT / SIGTERM or ``stop_event``. A router serves every run on its network,
     so no run's control stop stops it, and it holds no run's liveliness token."""
-    config.zenoh.mode = "router"
+    config = with_settings(config, {"zenoh.mode": "router"})
     role = RoleHarness(config, "router", "router", stop_event=stop_event, log=log, control=False,
                        listen=listen, connect=list(config.zenoh.connect))
     with role:

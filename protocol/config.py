@@ -8,11 +8,11 @@ detector and the learner always agree. ``gcrl config`` prints every key with its
 from __future__ import annotations
 
 import dataclasses
-import re
 from dataclasses import dataclass, field
 from typing import Literal
 
 from protocol.config_loading import ConfigError, check_settings, setting
+from protocol.messages import SERVICE_REFUSALS
 
 TRAIN_OBJECTS = ("apple", "block", "donut", "flask", "rubber_duck")
 OOD_OBJECTS = ("banana", "alarm_clock", "cup")
@@ -48,32 +48,68 @@ def resolve_objects(objects: str | list[str]) -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class BackendSpec:
-    """A detector backend as the rest of the system sees it: its name and what it needs.
+    """A detector backend, defined in this one place: its name, the ``detector.*`` settings it
+    reads, what it needs and where its factory is.
 
-    ``protocol`` may not import ``detector_service``, so the table of backends lives here and
-    ``detector_service.backends`` implements each row (``module`` holds its factory). A new
-    backend is one row here (or :func:`declare_backend` from a plugin) plus its module."""
+    ``protocol`` may not import ``detector_service``, so the factory is named, not held:
+    ``"module:attribute"``, a callable taking the :class:`DetectorConfig` and returning the
+    backend, imported by ``detector_service.backends.build_backend`` only when the backend is
+    chosen (torch and transformers are heavy). The settings' checks are declared on
+    :class:`DetectorConfig`'s fields; ``detector.backend``'s choices are this table, and
+    ``gcrl config`` names the backends that read each setting. A new backend is one row here
+    (or :func:`declare_backend` from a plugin) plus its module."""
 
     name: str
-    module: str
+    factory: str  # "module:attribute"
+    settings: tuple[str, ...]  # the DetectorConfig fields it reads
     needs_ground_truth: bool  # reads MaskRequest.gt_boxes / gt_labels (the oracles)
     needs_frame: bool  # reads pixels: actors send the detector_size frame, not the small one
     exact: bool = False  # answers ground truth as it is: its masks are GT masks
 
 
+_BOX_CHOICE = ("box_threshold", "box_select", "max_box_area_frac")  # detector_service.backends.select_boxes
+_LOCAL_MODEL = ("model_dir", "device", "half_precision")  # detector_service.backends.transformers_common
+_ERROR_MODEL = ("miss_prob", "confusion_prob_per_distractor", "edge_miss_prob", "similar_confusion_prob",
+                "finger_box_prob", "jitter_frac", "latency_ms", "latency_per_image_ms", "seed")
 DETECTOR_BACKENDS: dict[str, BackendSpec] = {spec.name: spec for spec in (
-    BackendSpec("oracle", "detector_service.backends.oracle", True, False, exact=True),
-    BackendSpec("noisy_oracle", "detector_service.backends.noisy_oracle", True, False),
-    BackendSpec("grounding_dino", "detector_service.backends.grounding_dino", False, True),
-    BackendSpec("owlvit", "detector_service.backends.owlvit", False, True),
-    BackendSpec("refusing", "detector_service.backends.refusing", True, False),  # fault injection
+    BackendSpec("oracle", "detector_service.backends.oracle:build_oracle", (),
+                needs_ground_truth=True, needs_frame=False, exact=True),
+    BackendSpec("noisy_oracle", "detector_service.backends.noisy_oracle:build_noisy_oracle", _ERROR_MODEL + _BOX_CHOICE,
+                needs_ground_truth=True, needs_frame=False),
+    BackendSpec("grounding_dino", "detector_service.backends.grounding_dino:build_grounding_dino",
+                _LOCAL_MODEL + _BOX_CHOICE + ("text_threshold",), needs_ground_truth=False, needs_frame=True),
+    BackendSpec("owlvit", "detector_service.backends.owlvit:build_owlvit", _LOCAL_MODEL + _BOX_CHOICE,
+                needs_ground_truth=False, needs_frame=True),
+    BackendSpec("refusing", "detector_service.backends.refusing:build_refusing",  # fault injection
+                ("refuse_kind", "refuse_prob", "seed"), needs_ground_truth=True, needs_frame=False),
 )}
 GOAL_CONDITIONS = ("onehot", "image", "gt_mask", "detector_mask")
+# What `gcrl eval --mask-source` calls the masks a goal condition trained on ('none': no mask).
+_TRAINED_MASKS = {"gt_mask": "gt", "detector_mask": "detector"}
 
 
 def declare_backend(spec: BackendSpec) -> None:
-    """Add a backend (a plugin's) to the table, so configs may name it."""
+    """Add a backend (a plugin's) to the table, so configs may name it; its spec is checked first."""
+    check_backend_spec(spec)
     DETECTOR_BACKENDS[spec.name] = spec
+
+
+def check_backend_spec(spec: BackendSpec) -> None:
+    """Raise ConfigError when a spec names its factory other than 'module:attribute' or reads a
+    setting :class:`DetectorConfig` does not have."""
+    module, _, attribute = spec.factory.partition(":")
+    if not spec.name or not module or not attribute:
+        raise ConfigError(f"backend {spec.name!r}: factory {spec.factory!r} must name 'module:attribute'")
+    known = {f.name for f in dataclasses.fields(DetectorConfig)}
+    unknown = [name for name in spec.settings if name not in known]
+    if unknown:
+        raise ConfigError(f"backend {spec.name!r} reads settings detector.{{{', '.join(unknown)}}} that "
+                          "DetectorConfig does not have; declare them there (with their checks) first")
+
+
+def backends_reading(setting_name: str) -> list[str]:
+    """The backends whose spec says they read ``detector.<setting_name>``."""
+    return [name for name, spec in DETECTOR_BACKENDS.items() if setting_name in spec.settings]
 
 
 def goal_condition(goal_mode: str, mask_sync: str, backend: str) -> str:
@@ -87,14 +123,29 @@ def goal_condition(goal_mode: str, mask_sync: str, backend: str) -> str:
     return "gt_mask" if mask_sync == "gt_local" or (spec is not None and spec.exact) else "detector_mask"
 
 
+def trained_masks(condition: str) -> str:
+    """'gt', 'detector' or 'none' (one-hot / goal image): the masks a policy of this goal
+    condition trained on, as ``gcrl eval --mask-source`` and the report name them."""
+    return _TRAINED_MASKS.get(condition, "none")
+
+
+def device_setting(default: str, help: str) -> str:
+    """A setting naming where a role computes: 'auto', 'cpu', 'cuda' or 'cuda:N'."""
+    return setting(default, help, pattern=r"auto|cpu|cuda(:\d+)?", pattern_means="a device",  # type: ignore[no-any-return]
+                   fix="use 'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+
 class Section:
-    """A config section: its values are checked on every construction (``dataclasses.replace`` too)."""
+    """A config section: its values are checked on every construction (``dataclasses.replace`` too).
+
+    Sections are frozen: a config once built is not changed in place, where no check would
+    see the change; ``protocol.config_loading.with_settings`` derives a changed one."""
 
     def __post_init__(self) -> None:
         check_settings(self)
 
 
-@dataclass
+@dataclass(frozen=True)
 class EnvConfig(Section):
     """The env (``id``) and its settings: the built-in reach-and-grasp task's (``actors.sim``),
     which an env of one's own reads as far as it has them."""
@@ -166,7 +217,7 @@ class EnvConfig(Section):
         return self.prompts.get(name, DEFAULT_PROMPTS[name])
 
 
-@dataclass
+@dataclass(frozen=True)
 class ZenohConfig(Section):
     """How a process joins the Zenoh network."""
 
@@ -208,11 +259,15 @@ class ZenohConfig(Section):
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunConfig(Section):
     """Run identity, budget and where its files go."""
 
-    id: str = setting("local", "Run id: prefixes every Zenoh key, so two runs on one network never hear each other.")
+    id: str = setting(
+        "local", "Run id: prefixes every Zenoh key, so two runs on one network never hear each other.",
+        pattern=r"[^/*$?#@ ]+", pattern_means="a run id", fix="it must be non-empty and free of '/', '*', '$', '?', "
+        "'#', '@' and spaces (it is part of every Zenoh key)",
+    )
     dir: str = setting("", "Run directory; empty means runs/<id>.")
     seed: int = setting(0, "Base seed; each env's seed derives from it, its actor id and env index.", ge=0)
     total_steps: int = setting(200_000, "Stop after this many environment steps have been trained on.", ge=1)
@@ -232,13 +287,13 @@ class RunConfig(Section):
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class ActorsConfig(Section):
     """Simulation actors."""
 
     count: int = setting(2, "Actor processes to launch.", ge=1)
     envs_per_actor: int = setting(1, "Environments each actor process steps in turn.", ge=1)
-    device: str = setting(
+    device: str = device_setting(
         "cpu", "Where each actor runs its policy's forward: 'cpu' (one torch thread), 'cuda' / 'cuda:N', or "
         "'auto' (CUDA when present). At 224 px the paper's network is most of an actor's CPU (docs/scaling.md); "
         "on a GPU every actor holds a CUDA context of its own.",
@@ -288,13 +343,13 @@ class ActorsConfig(Section):
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class DetectorConfig(Section):
     """The batched detector service."""
 
     backend: str = setting(
-        "oracle", "Which detector answers mask requests: a name in protocol.config.DETECTOR_BACKENDS "
-        "('oracle', 'noisy_oracle', 'grounding_dino', 'owlvit'; 'refusing': fault injection, see refuse_kind)."
+        "oracle", "Which detector answers mask requests ('refusing': fault injection, see refuse_kind).",
+        choices=DETECTOR_BACKENDS, fix="a new backend: one row in protocol.config.DETECTOR_BACKENDS",
     )
     replicas: int = setting(
         1, "Detector services gcrl launch starts for the run, each its own process (one per GPU, say; a "
@@ -329,43 +384,43 @@ class DetectorConfig(Section):
         0.8, "Reject boxes covering more than this fraction of the frame (often the gripper's own fingers). "
         "From the paper's follow-up work, not the paper: 1.0 turns it off (paper.toml); 0 rejects every box.", ge=0, le=1
     )
-    device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
+    device: str = device_setting("auto", "'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:N'.")
     half_precision: bool = setting(True, "Use float16 on CUDA.")
-    miss_prob: float = setting(0.05, "noisy_oracle: chance a visible goal is not detected.", ge=0, le=1)
+    miss_prob: float = setting(0.05, "Chance a visible goal is not detected.", ge=0, le=1)
     confusion_prob_per_distractor: float = setting(
-        0.05, "noisy_oracle: chance, per visible distractor, that a distractor's box is returned instead.", ge=0, le=1
+        0.05, "Chance, per visible distractor, that a distractor's box is returned instead.", ge=0, le=1
     )
     edge_miss_prob: float = setting(
-        0.0, "noisy_oracle: chance a goal whose box touches the frame's edge (a partial view) is not detected; "
+        0.0, "Chance a goal whose box touches the frame's edge (a partial view) is not detected; "
         "replaces miss_prob where larger. G.DINO finds cut-off objects less often.", ge=0, le=1
     )
     similar_confusion_prob: float = setting(
-        0.0, "noisy_oracle: extra confusion chance per visible distractor of a size similar to the goal's "
+        0.0, "Extra confusion chance per visible distractor of a size similar to the goal's "
         "(box areas within a factor 2), added to confusion_prob_per_distractor's.", ge=0, le=1
     )
     finger_box_prob: float = setting(
-        0.0, "noisy_oracle: chance the box lands on the gripper's own fingers (the lower 90% of the frame, "
+        0.0, "Chance the box lands on the gripper's own fingers (the lower 90% of the frame, "
         "as in a wrist camera that sees them); max_box_area_frac drops it when below 0.9.", ge=0, le=1
     )
-    jitter_frac: float = setting(0.05, "noisy_oracle: box corner noise, as a fraction of the box size (std).", ge=0)
-    latency_ms: float = setting(0.0, "noisy_oracle: added latency per backend call (ms).", ge=0)
-    latency_per_image_ms: float = setting(0.0, "noisy_oracle: added latency per image in a call (ms).", ge=0)
-    seed: int = setting(0, "noisy_oracle: seed of its error model.", ge=0)
-    refuse_kind: Literal["bad_request", "deadline", "overloaded", "backend", "shutdown", "never_answer"] = setting(
-        "backend", "refusing: how a refused batch is answered: with that service error kind, or 'never_answer' "
-        "(the batch is held until the service stops; actors see timeouts).",
+    jitter_frac: float = setting(0.05, "Box corner noise, as a fraction of the box size (std).", ge=0)
+    latency_ms: float = setting(0.0, "Added latency per backend call (ms).", ge=0)
+    latency_per_image_ms: float = setting(0.0, "Added latency per image in a call (ms).", ge=0)
+    seed: int = setting(0, "Seed of the backend's randomness (the noisy oracle's errors, which batches are refused).", ge=0)
+    refuse_kind: str = setting(
+        "backend", "How a refused batch is answered: with that service error kind, or 'never_answer' "
+        "(the batch is held until the service stops; actors see timeouts).", choices=SERVICE_REFUSALS + ("never_answer",),
     )
     refuse_prob: float = setting(
-        1.0, "refusing: chance that a batch is refused (seeded by detector.seed); the others get the oracle's boxes.", ge=0, le=1,
+        1.0, "Chance that a batch is refused (seeded by detector.seed); the others get the oracle's boxes.", ge=0, le=1,
     )
     stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
 
 
-@dataclass
+@dataclass(frozen=True)
 class LearnerConfig(Section):
     """The PPO learner."""
 
-    device: str = setting("auto", "'auto' (CUDA when present), 'cpu' or 'cuda'.")
+    device: str = device_setting("auto", "'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:N'.")
     steps_per_update: int = setting(2048, "Environment steps gathered per PPO update (all actors together).", ge=1)
     minibatch_size: int = setting(64, "Samples per gradient step.", ge=1)
     epochs: int = setting(10, "Passes over each batch (0: no gradient step, as benchmarks measure the rest).", ge=0)
@@ -418,7 +473,7 @@ class LearnerConfig(Section):
     waiting_log_s: float = setting(10.0, "Log 'waiting for actors' (and say so in stats) after this long without a chunk.", gt=0)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ArchiveConfig(Section):
     """The MCAP rollout archive."""
 
@@ -443,7 +498,7 @@ class ArchiveConfig(Section):
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class LoggingConfig(Section):
     """Experiment tracking: the learner's TensorBoard files and, as an option, Weights & Biases."""
 
@@ -467,7 +522,7 @@ class LoggingConfig(Section):
     )
 
 
-@dataclass
+@dataclass(frozen=True)
 class SystemConfig(Section):
     """A whole run: every process loads this from the same TOML file."""
 
@@ -481,11 +536,7 @@ class SystemConfig(Section):
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 
     def __post_init__(self) -> None:
-        super().__post_init__()  # each section checked its own values and ranges; what follows spans keys
-        for key, device in (("actors.device", self.actors.device), ("learner.device", self.learner.device),
-                            ("detector.device", self.detector.device)):
-            if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", device):
-                raise ConfigError(f"{key} = {device!r} is not a device; use 'auto', 'cpu', 'cuda' or 'cuda:N'")
+        super().__post_init__()  # each section checked what its fields declare; what follows spans keys
         if self.learner.minibatch_size > self.learner.steps_per_update:
             raise ConfigError(
                 f"learner.minibatch_size = {self.learner.minibatch_size} is larger than "
@@ -497,18 +548,9 @@ class SystemConfig(Section):
                 "actors.mask_sync = 'gt_local' computes ground truth every step; set mask_tracking = 'off' "
                 "or take masks from the detector service (mask_sync = 'latest' or 'bounded')"
             )
-        if self.detector.backend not in DETECTOR_BACKENDS:
-            raise ConfigError(
-                f"'detector.backend' = {self.detector.backend!r} is not allowed; choose one of "
-                f"{', '.join(map(repr, DETECTOR_BACKENDS))} (a new backend: a row in protocol.config.DETECTOR_BACKENDS)"
-            )
-        if self.env.mask_source != self.derived_mask_source:
+        if self.env.mask_source != self.derived_mask_source:  # a derived value, set as the config is built
             # A new section, not an edit of the caller's (an EnvConfig may serve elsewhere too).
-            self.env = dataclasses.replace(self.env, mask_source=self.derived_mask_source)
-        if not self.run.id or any(c in self.run.id for c in "/*$?#@ "):
-            raise ConfigError(
-                f"run.id = {self.run.id!r} must be non-empty and free of '/', '*', '$', '?', '#', '@', spaces"
-            )
+            object.__setattr__(self, "env", dataclasses.replace(self.env, mask_source=self.derived_mask_source))
 
     @property
     def derived_mask_source(self) -> MaskSource:
@@ -538,3 +580,7 @@ class SystemConfig(Section):
     @property
     def uses_detector_service(self) -> bool:
         return self.env.goal_mode == "mask" and self.actors.mask_sync != "gt_local"
+
+
+for _spec in DETECTOR_BACKENDS.values():
+    check_backend_spec(_spec)  # the built-in rows, as declare_backend checks a plugin's

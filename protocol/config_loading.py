@@ -2,20 +2,26 @@
 
 Every section of the system's config is a dataclass whose fields are declared with
 :func:`setting`, so each one carries its own documentation (``gcrl config --help``
-prints it). :func:`load_config` reads a TOML file, applies ``--set key=value``
-overrides, and validates as it builds: an unknown key (with the closest valid name), a
-wrong type, a value outside its choices or outside the range its field declares
+prints it) and what it may hold (a range, choices, a pattern). :func:`resolve_config`
+is the one way a config is built: it reads a TOML file (or a dict of settings), applies
+``--set key=value`` overrides, and validates as it builds: an unknown key (with the
+closest valid name), a wrong type, a value outside its choices, pattern or range
 (``setting(..., ge=0)``) raises :class:`ConfigError` naming the key and what is allowed.
 Values are taken by meaning where that is unambiguous: a float that is a whole number
 fills an int field (``1e6``), one string fills a list of strings (one Zenoh locator).
+Configs are frozen once built; :func:`with_settings` derives a changed one through the
+same path.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
+import re
 import types
 import typing
+from collections.abc import Collection, Iterable
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
@@ -32,13 +38,24 @@ BOUNDS = ("ge", "gt", "le", "lt")  # >=, >, <=, < : the range a numeric setting 
 
 
 def setting(default: Any, help: str, *, ge: float | None = None, gt: float | None = None,
-            le: float | None = None, lt: float | None = None, **kwargs: Any) -> Any:
-    """Declare a config field with its help text and, for numbers, the range it may take
-    (``ge``/``gt``: at least / more than, ``le``/``lt``: at most / less than). Every way of
-    building a section checks the range (:func:`check_settings`), and ``gcrl config`` shows
-    it. Mutable defaults are copied per instance."""
+            le: float | None = None, lt: float | None = None, choices: Collection[Any] | None = None,
+            pattern: str | None = None, pattern_means: str = "", fix: str = "", **kwargs: Any) -> Any:
+    """Declare a config field with its help text and what values it may take: for numbers a
+    range (``ge``/``gt``: at least / more than, ``le``/``lt``: at most / less than); for any
+    value ``choices`` (a collection, read when checked, so a table that grows, such as the
+    detector backends, is always current); for strings a ``pattern`` the whole value must
+    match, ``pattern_means`` saying in words what it matches. ``fix`` tells a user what to do
+    when a choice or pattern is missed. Every way of building a section checks them
+    (:func:`check_settings`), and ``gcrl config`` shows them. Mutable defaults are copied per
+    instance."""
     metadata: dict[str, Any] = {"help": help}
     metadata.update({name: bound for name, bound in zip(BOUNDS, (ge, gt, le, lt)) if bound is not None})
+    if choices is not None:
+        metadata["choices"] = choices
+    if pattern is not None:
+        metadata["pattern"], metadata["pattern_means"] = pattern, pattern_means or f"a match of {pattern!r}"
+    if fix:
+        metadata["fix"] = fix
     if isinstance(default, (list, dict)):
         return dataclasses.field(
             default_factory=lambda: type(default)(default), metadata=metadata, **kwargs
@@ -78,8 +95,26 @@ def range_text(metadata: Any) -> str:
     return ""
 
 
-def check_range(value: Any, metadata: Any, key: str) -> None:
-    """Raise ConfigError when a number lies outside the range its field declares."""
+def allowed_text(metadata: Any) -> str:
+    """What a field declares it may hold, in words ("" when it declares nothing): its range,
+    its choices or what its pattern means."""
+    if "choices" in metadata:
+        return "one of " + ", ".join(map(repr, metadata["choices"]))
+    if "pattern" in metadata:
+        return str(metadata["pattern_means"])
+    return range_text(metadata)
+
+
+def check_declared(value: Any, metadata: Any, key: str) -> None:
+    """Raise ConfigError when a value lies outside what its field declares: its range (numbers),
+    its choices, its pattern (strings). The message names the key, the value and what is allowed."""
+    fix = f"; {metadata['fix']}" if "fix" in metadata else ""
+    if "choices" in metadata and value not in metadata["choices"]:
+        raise ConfigError(
+            f"'{key}' = {value!r} is not allowed; choose one of {', '.join(map(repr, metadata['choices']))}{fix}"
+        )
+    if "pattern" in metadata and isinstance(value, str) and not re.fullmatch(metadata["pattern"], value):
+        raise ConfigError(f"{key} = {value!r} is not {metadata['pattern_means']}{fix}")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return
     inside = (("ge" not in metadata or value >= metadata["ge"]) and ("gt" not in metadata or value > metadata["gt"])
@@ -158,7 +193,7 @@ def check_settings(instance: Any) -> None:
     for f in dataclasses.fields(instance):
         value = getattr(instance, f.name)
         checked = _coerce(value, hints[f.name], f.name)
-        check_range(checked, f.metadata, f.name)
+        check_declared(checked, f.metadata, f.name)
         if checked is not value and not dataclasses.is_dataclass(checked):
             object.__setattr__(instance, f.name, checked)  # ints widen to float, as the loader does
 
@@ -174,7 +209,7 @@ def _build(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
             hint = f"did you mean '{prefix + '.' if prefix else ''}{close[0]}'? " if close else ""
             raise ConfigError(f"unknown key '{full}'; {hint}valid keys here: {', '.join(sorted(fields))}")
         kwargs[key] = _coerce(value, hints[key], full)
-        check_range(kwargs[key], fields[key].metadata, full)
+        check_declared(kwargs[key], fields[key].metadata, full)
     try:
         return cls(**kwargs)
     except ConfigError as exc:
@@ -198,14 +233,21 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return path, value
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    for text in overrides:
-        path, value = parse_override(text)
+Override = Union[str, tuple[str, Any]]  # "section.key=value" as --set takes it, or ("section.key", value)
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[Override]) -> dict[str, Any]:
+    """``data`` with each override written in, as ``--set`` writes it (nested tables made as needed)."""
+    for override in overrides:
+        if isinstance(override, str):
+            path, value = parse_override(override)
+        else:
+            path, value = [p for p in override[0].split(".") if p], override[1]
         node = data
         for part in path[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"override {text!r}: '{part}' is a value, not a section")
+                raise ConfigError(f"override {override!r}: '{part}' is a value, not a section")
             node = child
         node[path[-1]] = value
     return data
@@ -243,15 +285,36 @@ def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
+def resolve_config(cls: type[T], path: str | Path | None = None, overrides: Iterable[Override] = (), *,
+                   settings: dict[str, Any] | None = None, where: str = "") -> T:
+    """Build a config the one way every config is built (a role's command line, the launcher,
+    eval, the report, the tests): the defaults, under the settings of a TOML file (``path``,
+    with its ``extends`` chain) or of a dict (``settings``, e.g. a run's saved config; not
+    changed), under ``overrides`` (``--set`` strings or ``(key, value)`` pairs). Every value is
+    checked as its field declares; the sections' cross-field rules and derived values (e.g.
+    ``SystemConfig.__post_init__``) apply on construction. ``where`` prefixes every key named."""
+    if settings is not None:
+        data = copy.deepcopy(settings)
+    else:
+        data = read_toml(path) if path is not None else {}
+    return _build(cls, apply_overrides(data, overrides), where)
+
+
+def with_settings(config: T, changes: dict[str, Any]) -> T:
+    """A new config: ``config`` with ``changes`` (``{"zenoh.connect": [hub]}``) applied as
+    ``--set`` applies them, then checked and derived again by :func:`resolve_config`. Configs
+    are frozen once built, so this is how a role or a tool derives one from another."""
+    return resolve_config(type(config), settings=to_dict(config), overrides=list(changes.items()))
+
+
 def load_config(cls: type[T], path: str | Path | None = None, overrides: list[str] | None = None) -> T:
-    """Build ``cls`` from a TOML file (or defaults) plus ``key=value`` overrides."""
-    data = read_toml(path) if path is not None else {}
-    return _build(cls, apply_overrides(data, list(overrides or [])))
+    """:func:`resolve_config` of a TOML file (or the defaults) plus ``key=value`` overrides."""
+    return resolve_config(cls, path, list(overrides or []))
 
 
 def from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
-    """Build ``cls`` from a dict with the loader's checks; ``where`` prefixes every key named."""
-    return _build(cls, data, where)
+    """:func:`resolve_config` of a dict of settings; ``where`` prefixes every key named."""
+    return resolve_config(cls, settings=data, where=where)
 
 
 def to_dict(config: Any) -> dict[str, Any]:
@@ -270,7 +333,7 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
             rows.extend(describe(tp, key + "."))  # type: ignore[arg-type]
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
-        allowed = range_text(f.metadata)
+        allowed = allowed_text(f.metadata)
         type_name = f"{_type_name(tp)}, {allowed}" if allowed else _type_name(tp)
         rows.append((key, type_name, default, str(f.metadata.get("help", ""))))
     return rows
@@ -296,13 +359,9 @@ def add_config_arguments(parser: Any, default_config: str | None = None, connect
 
 
 def config_from_args(cls: type[T], args: Any) -> T:
-    """The config a command's arguments name: file, then ``--set``, then ``--connect``."""
-    data = read_toml(args.config) if args.config is not None else {}
-    data = apply_overrides(data, list(args.overrides or []))
+    """The config a command's arguments name (:func:`resolve_config`): file, then ``--set``, then ``--connect``."""
+    overrides: list[Override] = list(args.overrides or [])
     endpoints = list(getattr(args, "connect", None) or [])
     if endpoints:
-        zenoh = data.setdefault("zenoh", {})
-        if not isinstance(zenoh, dict):
-            raise ConfigError("--connect: 'zenoh' is a value, not a section")
-        zenoh["connect"] = endpoints
-    return _build(cls, data)
+        overrides.append(("zenoh.connect", endpoints))
+    return resolve_config(cls, args.config, overrides)

@@ -11,6 +11,8 @@ a run writes, so readers of older runs must be changed with it.
 
 from __future__ import annotations
 
+from protocol.messages import SERVICE_REFUSALS
+
 
 class Role:
     """Figures every role's Stats carry (``protocol.role.RoleHarness``)."""
@@ -116,7 +118,7 @@ class Detector:
     BATCH_MEAN = "batch_mean"
     QUEUE_DEPTH = "queue_depth"
     LATENCY_P50_MS, LATENCY_P95_MS, LATENCY_P99_MS = "latency_p50_ms", "latency_p95_ms", "latency_p99_ms"
-    ERROR_KINDS = ("bad_request", "deadline", "overloaded", "backend", "shutdown")
+    ERROR_KINDS = SERVICE_REFUSALS  # the service's refusal kinds (protocol.messages), one figure each
     ERRORS = "errors"  # the sum over ERROR_KINDS in the interval
 
     @staticmethod

@@ -71,8 +71,8 @@ def test_values_are_checked_on_replace_and_by_hand_not_only_by_the_loader() -> N
 
     with pytest.raises(ConfigError, match="'goal_mode' = 'mask_rgb' is not allowed"):
         dataclasses.replace(EnvConfig(), goal_mode="mask_rgb")
-    with pytest.raises(ConfigError, match="'detector.backend' = 'dino' is not allowed"):
-        dataclasses.replace(SystemConfig(), detector=DetectorConfig(backend="dino"))
+    with pytest.raises(ConfigError, match="'backend' = 'dino' is not allowed; choose one of 'oracle'.*DETECTOR_BACKENDS"):
+        dataclasses.replace(DetectorConfig(), backend="dino")
     with pytest.raises(ConfigError, match="'max_steps' must be an integer"):
         EnvConfig(max_steps=2.5)
 
@@ -192,3 +192,53 @@ def test_cross_field_checks_still_hold() -> None:
         load_config(SystemConfig, None, ["learner.minibatch_size=4096", "learner.steps_per_update=2048"])
     with pytest.raises(ConfigError, match="object set has only 3 objects"):
         load_config(SystemConfig, None, ["env.objects='ood'", "env.n_objects=4"])
+
+
+# --- one way to build a config, frozen after (issue 33) --------------------------------------
+
+
+def test_a_built_config_is_not_changed_in_place_but_replaced_through_the_checks() -> None:
+    import dataclasses
+
+    from protocol.config_loading import with_settings
+
+    config = load_config(SystemConfig)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.zenoh.mode = "router"  # type: ignore[misc]
+    routed = with_settings(config, {"zenoh.mode": "router", "actors.mask_sync": "gt_local"})
+    assert (routed.zenoh.mode, config.zenoh.mode) == ("router", "peer")
+    assert routed.env.mask_source == "gt", "derived values are derived again"
+    with pytest.raises(ConfigError, match="'zenoh.mode' = 'hub' is not allowed"):
+        with_settings(config, {"zenoh.mode": "hub"})
+    with pytest.raises(ConfigError, match="larger than"):
+        with_settings(config, {"learner.minibatch_size": 4096})
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("detector.device='tpu'", "detector.device = 'tpu' is not a device; use 'auto', 'cpu', 'cuda' or 'cuda:N'"),
+        ("run.id=''", "run.id = '' is not a run id; it must be non-empty and free of '/'"),
+        ("detector.refuse_kind='timeout'", "'detector.refuse_kind' = 'timeout' is not allowed; choose one of "
+                                           "'bad_request', 'deadline', 'overloaded', 'backend', 'shutdown', 'never_answer'"),
+    ],
+)
+def test_choices_and_patterns_declared_on_the_field_name_the_key_value_and_what_is_allowed(override, message) -> None:
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
+        load_config(SystemConfig, None, [override])
+    assert load_config(SystemConfig, None, ["detector.device='cuda:1'"]).detector.device == "cuda:1"
+    rows = {key: type_name for key, type_name, _, _ in describe(SystemConfig)}
+    assert rows["detector.device"] == "str, a device"
+    assert rows["detector.backend"].startswith("str, one of 'oracle', 'noisy_oracle'")
+
+
+def test_a_backend_is_one_row_its_settings_and_factory_checked_as_it_is_declared() -> None:
+    from protocol.config import DETECTOR_BACKENDS, BackendSpec, backends_reading, declare_backend
+
+    with pytest.raises(ConfigError, match=r"reads settings detector.\{miss_rate\} that DetectorConfig does not have"):
+        declare_backend(BackendSpec("typo", "x.y:build", ("miss_rate",), needs_ground_truth=True, needs_frame=False))
+    with pytest.raises(ConfigError, match="must name 'module:attribute'"):
+        declare_backend(BackendSpec("typo", "x.y.build", (), needs_ground_truth=True, needs_frame=False))
+    assert "typo" not in DETECTOR_BACKENDS
+    assert backends_reading("refuse_prob") == ["refusing"]
+    assert set(backends_reading("seed")) == {"noisy_oracle", "refusing"}

@@ -185,13 +185,16 @@ class GatedOracle:
         self.gate.set()
 
 
+def build_gated_oracle(config) -> GatedOracle:
+    return GatedOracle()
+
+
 def _register_gated_oracle() -> None:
-    from detector_service.backends import register_backend
     from protocol.config import DETECTOR_BACKENDS, BackendSpec, declare_backend
 
     if "gated_oracle" not in DETECTOR_BACKENDS:
-        declare_backend(BackendSpec("gated_oracle", __name__, needs_ground_truth=True, needs_frame=False))
-        register_backend("gated_oracle")(lambda config: GatedOracle())
+        declare_backend(BackendSpec("gated_oracle", f"{__name__}:build_gated_oracle", (),
+                                    needs_ground_truth=True, needs_frame=False))
 
 
 def test_an_env_awaiting_its_first_mask_sits_out_while_the_others_act():

@@ -3,6 +3,8 @@ and that updates improve a small problem."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -156,9 +158,8 @@ def test_the_ratio_clamp_cuts_the_gradient_of_samples_far_off_policy():
         with torch.no_grad():  # the behaviour policy found these actions e^4 (about 55) times less likely
             batch.log_probs[:] = policy.evaluate(*policy.model_inputs(batch.obs), batch.actions)[0] - 4.0
         batch.advantages[:] = -1.0
-        cfg.ratio_clamp = ratio_clamp
         optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
-        metrics = ppo_update(policy, optimizer, batch, cfg, 1e-3, 0.1)
+        metrics = ppo_update(policy, optimizer, batch, dataclasses.replace(cfg, ratio_clamp=ratio_clamp), 1e-3, 0.1)
         moved = sum(float((p.detach() - b).abs().sum()) for p, b in zip(policy.policy_head.parameters(), before))
         return moved, metrics[PPO.RATIO_CLAMPED_FRACTION]
 

@@ -11,6 +11,7 @@ import time
 import pytest
 
 from protocol import keys
+from protocol.config_loading import with_settings
 from protocol.messages import Control, Stats
 from protocol.role import RoleHarness, interrupt_on_signals, should_log
 
@@ -236,7 +237,7 @@ def test_a_slow_turn_raises_the_limit_to_three_times_it_and_zero_stays_off():
 
 
 def test_a_stalled_loop_is_published_as_stalled_with_where_it_waits(loopback_config, peer_session):
-    loopback_config.run.stall_warn_s = 0.2
+    loopback_config = with_settings(loopback_config, {"run.stall_warn_s": 0.2})
     peer = peer_session(loopback_config)
     received: list[Stats] = []
     sub = peer.declare_subscriber(keys.stats(loopback_config.run.id, "detector", "det0"),

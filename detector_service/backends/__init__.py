@@ -10,23 +10,22 @@ A backend is any object with
   block forever;
 * ``close() -> None`` - release models / devices.
 
-Plug in your own detector by registering a factory that takes the
-:class:`protocol.config.DetectorConfig`::
-
-    from detector_service.backends import register_backend
-
-    @register_backend("my_yolo")
-    def build_my_yolo(config):
-        return MyYolo(config.model_dir)
-
-and declare what it needs, so configs may name it (the config checks the name against
-``protocol.config.DETECTOR_BACKENDS``, the one list of backends)::
+Plug in your own detector with one row of the backend table,
+``protocol.config.DETECTOR_BACKENDS`` (its name, the settings it reads, what it needs and
+its factory: a callable that takes the :class:`protocol.config.DetectorConfig`), or from a
+plugin::
 
     from protocol.config import BackendSpec, declare_backend
 
-    declare_backend(BackendSpec("my_yolo", __name__, needs_ground_truth=False, needs_frame=True))
+    declare_backend(BackendSpec("my_yolo", "my_package.yolo:build_my_yolo", ("model_dir", "box_threshold"),
+                                needs_ground_truth=False, needs_frame=True))
 
-then start the service with ``--set detector.backend=my_yolo``.
+    # my_package/yolo.py
+    def build_my_yolo(config):
+        return MyYolo(config.model_dir)
+
+then start the service with ``--set detector.backend=my_yolo``. The factory's module is
+imported only when the backend is chosen.
 """
 
 from __future__ import annotations
@@ -34,11 +33,11 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
-from protocol.config import DETECTOR_BACKENDS, DetectorConfig
+from protocol.config import DETECTOR_BACKENDS, BackendSpec, DetectorConfig
 from protocol.config_loading import ConfigError
 from protocol.messages import MaskRequest
 
@@ -76,27 +75,28 @@ class Backend(Protocol):
 
 
 BackendFactory = Callable[[DetectorConfig], Backend]
-_FACTORIES: dict[str, BackendFactory] = {}
-# Each backend lives in its own module (DETECTOR_BACKENDS[name].module), imported only when
-# chosen (torch, transformers are heavy).
 
 
-def register_backend(name: str) -> Callable[[BackendFactory], BackendFactory]:
-    def decorate(factory: BackendFactory) -> BackendFactory:
-        _FACTORIES[name] = factory
-        return factory
+def backend_factory(spec: BackendSpec) -> BackendFactory:
+    """The factory a backend's spec names (``"module:attribute"``), its module imported now.
 
-    return decorate
+    An ImportError (a library the backend needs is not installed) passes through, for the
+    service to name what to install."""
+    module_name, _, attribute = spec.factory.partition(":")
+    module = importlib.import_module(module_name)
+    factory = getattr(module, attribute, None)
+    if not callable(factory):
+        raise ConfigError(f"detector.backend = {spec.name!r}: its factory {spec.factory!r} names nothing callable "
+                          f"in {module_name}; fix its row in protocol.config.DETECTOR_BACKENDS")
+    return cast(BackendFactory, factory)
 
 
 def build_backend(config: DetectorConfig) -> Backend:
-    name = config.backend
-    if name not in _FACTORIES and name in DETECTOR_BACKENDS:
-        importlib.import_module(DETECTOR_BACKENDS[name].module)
-    if name not in _FACTORIES:
-        known = sorted(set(_FACTORIES) | set(DETECTOR_BACKENDS))
-        raise ConfigError(f"detector.backend = {name!r} is not a registered backend; known: {', '.join(known)}")
-    return _FACTORIES[name](config)
+    spec = DETECTOR_BACKENDS.get(config.backend)
+    if spec is None:  # a DetectorConfig checks its backend on construction; a plugin may have left the table since
+        raise ConfigError(f"detector.backend = {config.backend!r} is not in protocol.config.DETECTOR_BACKENDS; "
+                          f"known: {', '.join(DETECTOR_BACKENDS)}")
+    return backend_factory(spec)(config)
 
 
 def select_boxes(

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from detector_service.backends import Detection, register_backend
+from detector_service.backends import Detection
 from detector_service.backends.transformers_common import (
     TransformersBackend,
     load_local_model,
@@ -63,6 +63,5 @@ class GroundingDinoBackend(TransformersBackend):
         return [to_detection(res, size, r.prompt, self.config) for res, size, r in zip(results, sizes, batch)]
 
 
-@register_backend("grounding_dino")
 def build_grounding_dino(config: DetectorConfig) -> GroundingDinoBackend:
     return GroundingDinoBackend(config)

@@ -41,7 +41,7 @@ import time
 
 import numpy as np
 
-from detector_service.backends import Detection, goal_box, register_backend, select_boxes
+from detector_service.backends import Detection, goal_box, select_boxes
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
@@ -131,6 +131,5 @@ class NoisyOracleBackend:
         pass
 
 
-@register_backend("noisy_oracle")
 def build_noisy_oracle(config: DetectorConfig) -> NoisyOracleBackend:
     return NoisyOracleBackend(config)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from detector_service.backends import Detection, goal_box, register_backend
+from detector_service.backends import Detection, goal_box
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
 
@@ -35,6 +35,5 @@ def oracle_detection(request: MaskRequest) -> Detection:
     )
 
 
-@register_backend("oracle")
 def build_oracle(config: DetectorConfig) -> OracleBackend:
     return OracleBackend()

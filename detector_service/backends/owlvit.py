@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from detector_service.backends import Detection, register_backend
+from detector_service.backends import Detection
 from detector_service.backends.transformers_common import (
     TransformersBackend,
     load_local_model,
@@ -61,6 +61,5 @@ class OwlVitBackend(TransformersBackend):
         return [to_detection(res, size, r.prompt, self.config) for res, size, r in zip(results, sizes, batch)]
 
 
-@register_backend("owlvit")
 def build_owlvit(config: DetectorConfig) -> OwlVitBackend:
     return OwlVitBackend(config)

@@ -23,7 +23,7 @@ import threading
 
 import numpy as np
 
-from detector_service.backends import Detection, Refusal, register_backend
+from detector_service.backends import Detection, Refusal
 from detector_service.backends.oracle import oracle_detection
 from protocol.config import DetectorConfig
 from protocol.messages import MaskRequest
@@ -55,6 +55,5 @@ class RefusingBackend:
         self.closed.set()
 
 
-@register_backend("refusing")
 def build_refusing(config: DetectorConfig) -> RefusingBackend:
     return RefusingBackend(config)
