@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from protocol.config_loading import ConfigError, check_settings, setting
 from protocol.messages import SERVICE_REFUSALS
@@ -129,9 +129,9 @@ def trained_masks(condition: str) -> str:
     return _TRAINED_MASKS.get(condition, "none")
 
 
-def device_setting(default: str, help: str) -> str:
+def device_setting(default: str, help: str) -> Any:
     """A setting naming where a role computes: 'auto', 'cpu', 'cuda' or 'cuda:N'."""
-    return setting(default, help, pattern=r"auto|cpu|cuda(:\d+)?", pattern_means="a device",  # type: ignore[no-any-return]
+    return setting(default, help, pattern=r"auto|cpu|cuda(:\d+)?", pattern_means="a device",
                    fix="use 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 

@@ -165,6 +165,19 @@ def test_missing_or_invalid_model_dir_says_how_to_get_weights(backend, tmp_path)
         build_backend(DetectorConfig(backend=backend, model_dir=str(tmp_path)))
 
 
+def test_a_backend_is_built_from_the_factory_its_row_names_and_a_wrong_name_says_so():
+    from protocol.config import DETECTOR_BACKENDS, BackendSpec, declare_backend
+
+    assert build_backend(DetectorConfig(backend="oracle")).name == "oracle"
+    declare_backend(BackendSpec("misnamed", "detector_service.backends.oracle:build_orakel", (),
+                                needs_ground_truth=True, needs_frame=False))
+    try:
+        with pytest.raises(ConfigError, match="'misnamed': its factory .*build_orakel' names nothing callable"):
+            build_backend(DetectorConfig(backend="misnamed"))
+    finally:
+        del DETECTOR_BACKENDS["misnamed"]
+
+
 def test_service_refuses_to_start_without_weights():
     from detector_service import service
 
