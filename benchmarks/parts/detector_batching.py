@@ -56,6 +56,7 @@ from benchmarks.record import write_json
 from detector_service import service
 from protocol import keys
 from protocol.config import DetectorConfig, RunConfig, SystemConfig, ZenohConfig
+from protocol.config_loading import with_settings
 from protocol.messages import MaskReply, MaskRequest
 from protocol.session import free_port, open_session
 
@@ -222,8 +223,7 @@ def replica_throughput(seconds: float, n_clients: int, max_replicas: int = 2) ->
         for n in range(1, max_replicas + 1):
             run_id = f"bench{uuid.uuid4().hex[:8]}"
             started = [start_service(run_id, f"detector{k}", **backend) for k in range(n)]
-            config = started[0][0]
-            config.zenoh.connect = [c.zenoh.listen[0] for c, _ in started]
+            config = with_settings(started[0][0], {"zenoh.connect": [c.zenoh.listen[0] for c, _ in started]})
             sets[n] = (config, [p for _, p in started])
         for n, (config, _) in sets.items():
             probe = open_session(ZenohConfig(connect=config.zenoh.connect, listen=[], gossip_scouting=False))
