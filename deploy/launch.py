@@ -109,6 +109,13 @@ class Launcher:
         self.config_error = ""  # a process's own message when it could not start (printed last)
         self.events: list[str] = []
         self.notes_said: set[tuple[str, str, str]] = set()  # the roles' notes, printed once each
+        from deploy.watchdog import StallWatchdog
+
+        # Silent for longer than a role's own stall report takes and than Zenoh's lease: a role
+        # that froze whole (its token then lasts) rather than one that went (_kill_hung's case).
+        self.watchdog = StallWatchdog(config.run.restart_stalled_after_s,
+                                      max(config.run.stall_warn_s or 30.0, 2 * config.zenoh.lease_s, 15.0),
+                                      say=self._event)
 
     def _incarnation(self, restarts: int) -> int:
         return self.launch_number * ACTOR_RESTARTS_PER_LAUNCH + restarts
@@ -226,6 +233,7 @@ class Launcher:
                     self.stop_reason = f"time budget of {self.config.run.time_budget_s:.0f} s"
                     return 0
                 self._kill_hung(monitor)
+                self.watchdog.check(self.processes, monitor)
                 for note in new_notes(monitor, self.notes_said):
                     self._event(note)
                 failure = self._restart_crashed(monitor)
@@ -336,10 +344,21 @@ class Launcher:
             log.warning("could not publish stop: %s", exc)
         # Actors first so no chunk is sent to a learner that has gone; the learner writes its
         # final checkpoint; the detector last, since actors may still be waiting on it.
-        for role in ("actor", "learner", "detector"):
-            for proc in self.processes:
-                if proc.role == role:
-                    proc.stop(timeout_s=20.0 if role == "learner" else 10.0)
+        pending = [proc for role in ("actor", "learner", "detector") for proc in self.processes if proc.role == role]
+        hurry = False
+        while pending:
+            proc = pending[0]
+            try:
+                proc.stop(timeout_s=0.0 if hurry else 20.0 if proc.role == "learner" else 10.0)
+            except KeyboardInterrupt:
+                # Asked again (a second Ctrl-C; `timeout` passing on a SIGTERM the shell also
+                # sent): stop sooner, never leave a process behind.
+                if not hurry:
+                    hurry = True
+                    self._event("asked again to stop: not waiting for clean exits any more "
+                                "(SIGTERM now, SIGKILL 5 s later)")
+                continue
+            pending.pop(0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

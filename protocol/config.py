@@ -233,7 +233,7 @@ class ZenohConfig(Section):
     shared_memory: bool = setting(
         False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
         "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "
-        "that read from it (Zenoh 1.10; benchmarks/soak.py saw actors grow 18 MB at every learner restart).",
+        "that read from it (Zenoh 1.10; benchmarks/reliability/soak.py saw actors grow 18 MB at every learner restart).",
     )
     shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).", ge=0)
     user: str = setting("", "User name for Zenoh user/password authentication (empty: no auth).")
@@ -284,6 +284,10 @@ class RunConfig(Section):
     stall_warn_s: float = setting(
         30.0, "A role's loop that has not come round for this long logs its stack and reports "
         "'stalled' in its stats (again every as long while it lasts); 0: never.", ge=0
+    )
+    restart_stalled_after_s: float = setting(
+        300.0, "The launcher kills, to restart, a live process held this long in one call: its own stall report "
+        "(run.stall_warn_s) or no stats at all (then SIGUSR1 dumps its stacks to its log); 0: only say so.", ge=0
     )
 
 
@@ -359,7 +363,7 @@ class DetectorConfig(Section):
     max_batch: int = setting(16, "Most requests run in one backend call.", ge=1)
     max_wait_ms: float = setting(
         20.0, "Longest wait for a batch to fill, counted from its first queued request (with gather, a batch "
-        "goes sooner, once every client env expected is in: benchmarks/detector_batching.py).", ge=0
+        "goes sooner, once every client env expected is in: benchmarks/parts/detector_batching.py).", ge=0
     )
     gather: bool = setting(
         True, "Release a batch as soon as every client env expected (one seen in either of the last two "
@@ -454,7 +458,7 @@ class LearnerConfig(Section):
     precision: Literal["float32", "bfloat16"] = setting(
         "float32", "Arithmetic of the update's forward and backward passes. 'bfloat16' runs them under "
         "torch.autocast (convolutions and matrix products in bfloat16; weights, optimizer, losses and acting "
-        "stay float32): about 1.4x faster on CPUs with AMX or AVX512-BF16 and on CUDA (benchmarks/ppo_update.py), "
+        "stay float32): about 1.4x faster on CPUs with AMX or AVX512-BF16 and on CUDA (benchmarks/parts/ppo_update.py), "
         "about 8x slower on CPUs without them (results/benchmarks/ppo_update_avx2.json: keep float32 there). "
         "Not yet shown to learn as well as float32 here."
     )

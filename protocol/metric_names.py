@@ -53,7 +53,7 @@ class Learner:
     LAG_MIN, LAG_MEAN, LAG_MAX = "lag_min", "lag_mean", "lag_max"
     SAMPLES_DROPPED_STALE = "samples_dropped_stale"
     CHUNKS_IN_BATCH = "chunks_in_batch"
-    # chunk accounting (summed over learner processes by benchmarks/faults.py)
+    # chunk accounting (summed over learner processes by benchmarks/reliability/faults.py)
     CHUNKS_RECEIVED = "chunks_received"  # taken in, duplicates excluded
     CHUNKS_RESENT = "chunks_resent"  # of those, resent by an actor after an earlier learner had taken them in
     CHUNKS_DUPLICATE = "chunks_duplicate"  # already trained on (or taken in) once: dropped, acknowledged as done
