@@ -28,6 +28,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from protocol.stall_watch import where_in
+
 FAULTHANDLER_THREAD = re.compile(r"^(?:Current thread|Thread) 0x[0-9a-f]+ \(most recent call first\):$")
 FAULTHANDLER_FRAME = re.compile(r'^\s+File "(?P<file>[^"]+)", line (?P<line>\d+) in (?P<name>\S+)')
 
@@ -41,18 +43,18 @@ class Held:
 
 
 def blocked_call(log_text: str) -> str:
-    """The innermost frame of the last thread in the last faulthandler dump of ``log_text``
-    ('file.py:123 in function'), or '' when there is no dump. faulthandler lists the main
-    thread last."""
-    blocks: list[list[str]] = []
+    """Where the last thread of the last faulthandler dump in ``log_text`` is held
+    (``protocol.stall_watch.where_in``), or '' when there is no dump. faulthandler lists the
+    main thread last."""
+    blocks: list[list[tuple[str, int, str]]] = []
     for line in log_text.splitlines():
         if FAULTHANDLER_THREAD.match(line):
             blocks.append([])
         elif blocks and (frame := FAULTHANDLER_FRAME.match(line)):
-            blocks[-1].append(f"{os.path.basename(frame['file'])}:{frame['line']} in {frame['name']}")
+            blocks[-1].append((frame["file"], int(frame["line"]), frame["name"]))
     for frames in reversed(blocks):
         if frames:
-            return frames[0]
+            return where_in(frames)
     return ""
 
 
@@ -68,6 +70,7 @@ class StallWatchdog:
         self.say, self.clock = say, clock
         self.held: dict[str, Held] = {}
         self.restarted = 0
+        self.killed: set[int] = set()  # pids killed here: going, whatever their last stats say
 
     def check(self, processes: list[Any], monitor: Any) -> None:
         """One look at every process (the launcher's loop calls it a few times a second)."""
@@ -78,7 +81,8 @@ class StallWatchdog:
                 stats = monitor.stats.get(key)
                 heard_at = monitor.received_at.get(key)
                 token = monitor.alive.get(key)
-            if not proc.alive or token is not True or heard_at is None or heard_at < proc.started:
+            if (not proc.alive or token is not True or heard_at is None or heard_at < proc.started
+                    or proc.process.pid in self.killed):
                 self.held.pop(proc.name, None)  # not up yet, gone, or its token went: _kill_hung's case
                 continue
             where = stall_where(stats.status) if stats is not None else ""
@@ -109,6 +113,7 @@ class StallWatchdog:
                          f"after {now - held.since:.0f} s: killing it to restart")
                 self.held.pop(proc.name, None)
                 self.restarted += 1
+                self.killed.add(proc.process.pid)
                 proc.process.kill()
                 proc.process.join(5.0)
 

@@ -20,6 +20,7 @@ slow (a detector's batch on a CPU) raises the limit to three times the longest t
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -81,5 +82,23 @@ class StallWatch:
         if frame is None:
             return "a thread that has ended", ""
         frames = traceback.extract_stack(frame)
-        last = frames[-1]
-        return f"{last.filename.rsplit('/', 1)[-1]}:{last.lineno} in {last.name}", "".join(frames.format())
+        return where_in([(f.filename, f.lineno or 0, f.name) for f in reversed(frames)]), "".join(frames.format())
+
+
+PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def where_in(frames: list[tuple[str, int, str]]) -> str:
+    """'exchange.py:180 in wait, in threading.py:331 in wait' of a stack given innermost first:
+    the innermost frame of this project's code (the call a reader can look up), then the
+    library frame it waits in, when that is another."""
+    if not frames:
+        return "an empty stack"
+
+    def said(frame: tuple[str, int, str]) -> str:
+        return f"{os.path.basename(frame[0])}:{frame[1]} in {frame[2]}"
+
+    ours = next((f for f in frames if f[0].startswith(PROJECT_ROOT + os.sep) and "site-packages" not in f[0]), None)
+    if ours is None or ours == frames[0]:
+        return said(frames[0])
+    return f"{said(ours)}, in {said(frames[0])}"

@@ -10,7 +10,7 @@ from pathlib import Path
 from actors.learner_link import held_chunks_bound
 from deploy.ledger import describe, reconcile
 from testkit.launching import Run
-from testkit.poll import wait_until
+from testkit.poll import eventually, wait_until
 
 FAST_FAULTS = ["zenoh.lease_s=3.0", "run.total_steps=1000000", "run.time_budget_s=240",
                "learner.checkpoint_interval_s=2", "actors.mask_timeout_s=0.5"]
@@ -106,3 +106,25 @@ def test_hung_actor_is_noticed_by_name_and_replaced(tmp_path: Path) -> None:
     finally:
         out = run.stop()
     assert "actor0 (pid" in out and "hung or stopped" in out, out[-3000:]
+
+
+def test_an_actor_blocked_in_its_mask_wait_is_named_with_the_call_and_restarted(tmp_path: Path) -> None:
+    # A detector that holds every batch (a hung model) and an actor that waits for each mask
+    # for ten minutes: alive, its token present, and going nowhere. The detector's own batch
+    # loop is held too, and is named and restarted the same way.
+    run = Run(tmp_path, "blocked", FAST_FAULTS + [
+        "actors.count=1", "detector.backend='refusing'", "detector.refuse_kind='never_answer'",
+        "detector.refuse_prob=1.0", "actors.mask_sync='block'", "actors.mask_timeout_s=600",
+        "run.stall_warn_s=3", "run.restart_stalled_after_s=12"])
+    try:
+        wait_until(lambda: run.restarts("actor0") >= 1, 180, "the blocked actor to be restarted")
+        assert "(incarnation 1)" in run.log("actor0") or eventually(
+            lambda: "(incarnation 1)" in run.log("actor0"), 60), "the replacement actor did not start"
+    finally:
+        out = run.stop()
+    named = [line for line in out.splitlines() if line.startswith("actor0 (pid") and "blocked in" in line]
+    assert named, out[-3000:]
+    assert "in wait" in named[0] and "restarted if still held after 12 s" in named[0], named[0]
+    kills = [line for line in out.splitlines() if "killing it to restart" in line]
+    assert any(line.startswith("actor0") for line in kills), out[-3000:]
+    print("\n".join(named + kills))  # what the user reads (pytest -rP shows it)

@@ -240,7 +240,9 @@ def test_a_stalled_loop_is_published_as_stalled_with_where_it_waits(loopback_con
             # The thread never comes round until released: the stall only grows, whatever the load.
             assert eventually(lambda: any(s.status.startswith("stalled") for s in received), 30.0), received
             stalled = next(s for s in received if s.status.startswith("stalled"))
-            assert "det0's batch loop: threading.py" in stalled.status and "in wait" in stalled.status
+            # the project's call it is held in (the backend), then the library's wait inside it
+            assert "det0's batch loop: test_role.py:" in stalled.status, stalled.status
+            assert "in _a_backend_that_never_answers, in threading.py:" in stalled.status, stalled.status
             assert stalled.figures["loop_stalls"] == 1.0
             release.set()
             watch.came_round()

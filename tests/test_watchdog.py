@@ -146,5 +146,5 @@ def test_reading_the_blocked_call() -> None:
     dump = ('Thread 0x00007f1 (most recent call first):\n  File "/x/threading.py", line 331 in wait\n\n'
             'Current thread 0x00007f2 (most recent call first):\n  File "/r/actors/process.py", line 12 in step\n'
             '  File "/r/protocol/role.py", line 40 in run\n')
-    assert blocked_call(dump) == "process.py:12 in step"
+    assert blocked_call(dump) == "process.py:12 in step"  # its own frame: nothing inside it
     assert blocked_call("no dump here") == ""
