@@ -244,6 +244,7 @@ class ActorsConfig(Section):
         "on a GPU every actor holds a CUDA context of its own.",
     )
     chunk_steps: int = setting(128, "Steps per env in each trajectory chunk sent to the learner.", ge=1)
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
     mask_sync: Literal["latest", "block", "bounded", "gt_local"] = setting(
         "latest",
         "'latest': act on the newest mask (async); 'block': wait for this frame's mask (all of an actor's "

@@ -16,6 +16,13 @@ class Role:
     """Figures every role's Stats carry (``protocol.role.RoleHarness``)."""
 
     LOOP_STALLS = "loop_stalls"  # times one of its loops went quiet for run.stall_warn_s
+    BAD_MESSAGES = "bad_messages"  # malformed messages it ignored, every kind (per kind: bad_messages(kind))
+
+    @staticmethod
+    def bad_messages(kind: str) -> str:
+        """Malformed ``kind`` messages ignored since start (``control``, ``weights``, ``ack``, ...):
+        the one name of a bad-message count, whichever role counted it."""
+        return f"{Role.BAD_MESSAGES}/{kind}"
 
 
 class PPO:
@@ -84,10 +91,6 @@ class Learner:
     def rejected(reason: str) -> str:
         return f"chunks_rejected/{reason}"
 
-    @staticmethod
-    def bad_messages(kind: str) -> str:
-        return f"bad_messages/{kind}"
-
 
 class Episodes:
     """Episode figures (``learner.metrics.episode_figures``); ``RECENT`` prefixes the last 100."""
@@ -118,6 +121,11 @@ class Detector:
     LATENCY_P50_MS, LATENCY_P95_MS, LATENCY_P99_MS = "latency_p50_ms", "latency_p95_ms", "latency_p99_ms"
     ERROR_KINDS = ("bad_request", "deadline", "overloaded", "backend", "shutdown")
     ERRORS = "errors"  # the sum over ERROR_KINDS in the interval
+
+    @staticmethod
+    def batch_hist(label: str) -> str:
+        """Batches in the interval whose size falls in the bucket ``label`` ('1', '2_3', '64_up')."""
+        return f"batch_hist_{label}"
 
     @staticmethod
     def latency(q: int) -> str:
@@ -152,7 +160,26 @@ class Actor:
     CHUNKS_WRITTEN_OFF = "chunks_written_off"  # given up untrained (more held than the cap): lost
     LEARNER_RESTARTS = "learner_restarts"
     WEIGHTS_CAUGHT_UP = "weights_caught_up"
+    DETECTORS_ALIVE = "detectors_alive"
+    # masks (actors.masks): replies, and every request that brought none, counted once by kind
+    MASK_REPLIES = "mask_replies"
+    MASK_TIMEOUTS = "mask_timeouts"  # the 'timeout' kind alone
+    MASK_WAITS = "mask_waits"  # steps that waited for a mask (actors.mask_sync)
+    DETECTOR_LATENCY_MS = "detector_latency_ms"  # mean over its replies
+    MASK_ERROR_PREFIX = "mask_error/"
+    CPU_MAIN_REST_S = "cpu/main_rest_s"  # the loop's own bookkeeping
+    CPU_OTHER_THREADS_S = "cpu/other_threads_s"
 
     @staticmethod
     def mask_error(kind: str) -> str:
-        return f"mask_error/{kind}"
+        return f"{Actor.MASK_ERROR_PREFIX}{kind}"
+
+    @staticmethod
+    def mask_fusion(outcome: str) -> str:
+        """How often the fused tracker took each source (``actors.masks.fusion``)."""
+        return f"mask_fusion_{outcome}"
+
+    @staticmethod
+    def cpu(part: str) -> str:
+        """CPU seconds since start spent in one part of the loop (env, policy, masks, ...)."""
+        return f"cpu/{part}_s"

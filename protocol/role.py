@@ -1,21 +1,27 @@
-"""The life cycle every role shares: one harness instead of one copy per process.
+"""The life cycle every role shares: one harness, and one shape of a role.
 
-A role (learner, actor, detector, router) runs inside ``with RoleHarness(...) as role:``.
-The harness
+A role (learner, actor, detector, router) is an object of the shape :class:`Role`: it
+supplies ``setup`` (wire itself to the session, say it is alive), ``step`` (one turn of its
+work), ``status`` and ``figures`` (what its Stats say), and ``close``. The harness does the
+rest, the same way for every role (:meth:`RoleHarness.run`):
 
 * opens the Zenoh session (or takes one it is given, and then leaves it open);
 * turns every way a role is asked to stop into one :class:`threading.Event`,
   ``role.stop``: a ``Control(command="stop")`` on the run's control key, SIGINT, SIGTERM
   (the launcher's ``PR_SET_PDEATHSIG`` sends SIGTERM, see ``deploy/processes.py``), or
   the caller's own ``stop_event``; ``role.stop_reason`` says which came first;
+* turns the role's loop: ``step`` until the stop, with :class:`Stats` on
+  ``keys.stats(run, role, name)`` every ``stats_interval_s`` (:meth:`publish_stats`), and
+  once more after ``close`` with the role's last counts;
 * declares the liveliness token ``keys.liveliness(run, role, name)`` when the role says
-  it is ready (:meth:`RoleHarness.declare_alive`), so nobody counts on a half-built role;
-* publishes :class:`Stats` on ``keys.stats(run, role, name)`` (:meth:`publish_stats`);
-* watches the role's loops (:meth:`watch_loop`): one that stops coming round for
-  ``run.stall_warn_s`` is logged with its stack and published as ``stalled``
-  (``protocol/stall_watch.py``); ``SIGUSR1`` dumps every thread's stack to the log;
-* counts malformed messages by kind and logs them at a bounded rate
-  (:meth:`bad_message`): a flood must not fill the disk;
+  it is ready (:meth:`RoleHarness.declare_alive`), so nobody counts on a half-built role,
+  and gives it up before ``close`` for a role that asks (``withdraw_before_close``);
+* watches the loop, and any other the role names (:meth:`watch_loop`): one that stops
+  coming round for ``run.stall_warn_s`` is logged with its stack and published as
+  ``stalled`` (``protocol/stall_watch.py``); ``SIGUSR1`` dumps every thread's stack to the log;
+* counts malformed messages by kind, logs them at a bounded rate (:meth:`bad_message`)
+  so that a flood cannot fill the disk, and puts the counts in every Stats
+  (``metric_names.Role.bad_messages(kind)``);
 * restores the signal handlers it replaced, undeclares what it declared and closes the
   session on the way out, whatever the way out.
 
@@ -23,6 +29,10 @@ Signal handlers are installed only from the main thread (Python allows no other)
 role started in a thread (the tests, ``deploy``'s in-process runs) stops through its
 ``stop_event``. Configuration errors are not caught here: they propagate, and the CLI or
 the launcher turns them into ``EXIT_CONFIG``.
+
+Every role module's entry point is ``main(config, stop_event=None, **options) -> int``
+(the options are the keyword arguments of its role class), which the CLI and the launcher
+(``deploy/processes.py``) call alike.
 
 :func:`setup_logging` is the one log format, and :func:`interrupt_on_signals` is the
 supervisors' (launcher, evaluation, experiment grid) way to get SIGTERM and SIGINT as a
@@ -41,13 +51,14 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, Protocol
 
 from protocol import keys
 from protocol.codec import ProtocolError
 from protocol.metric_names import Role as M
 from protocol.stall_watch import StallWatch
 
+EXIT_NO_SESSION = 2  # Zenoh could not open a session: a crash, which the launcher restarts
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -121,19 +132,45 @@ def release_freed_memory() -> bool:
     return bool(_LIBC) and bool(_LIBC.malloc_trim(0))
 
 
+class Role(Protocol):
+    """What a role supplies to :meth:`RoleHarness.run`; the harness does everything else.
+
+    ``setup`` wires the role to ``harness.session`` and calls ``harness.declare_alive()``
+    when peers may count on it; it returns None to go on, or an exit status to end at once
+    (``close`` still runs). ``step`` is one turn of the loop, short enough for the loop's
+    stall watch (a longer call wraps itself in :meth:`RoleHarness.stats_while_busy`); None
+    goes on, an exit status ends the loop. ``status`` and ``figures`` are read for each Stats,
+    ``figures`` only then (a role may count its figures by interval). ``close`` winds the
+    role down; what it leaves is what the last Stats say."""
+
+    role: str  # "actor", "learner", "detector", "router": the Stats' and liveliness keys' role
+    name: str  # distinct among the run's processes of that role
+    loop: str  # what the stall watch calls the loop: "collect loop"
+    stats_interval_s: float
+    withdraw_before_close: bool  # peers must stop sending before it winds down (the detector)
+
+    def setup(self, harness: RoleHarness) -> int | None: ...
+    def step(self) -> int | None: ...
+    def status(self) -> str: ...
+    def figures(self) -> dict[str, float]: ...
+    def close(self) -> None: ...
+
+
 class RoleHarness:
-    """Session, stop event, liveliness, stats and bad-message counting for one role process."""
+    """Session, stop event, loop, liveliness, stats and bad-message counting for one role process."""
 
     def __init__(self, config: Any, role: str, name: str, *, stop_event: threading.Event | None = None,
                  session: Any = None, on_bad_message: Callable[[str], None] | None = None,
-                 log: logging.Logger | None = None, control: bool = True, **session_kwargs: Any) -> None:
+                 log: logging.Logger | None = None, control: bool = True,
+                 clock: Callable[[], float] = time.monotonic, **session_kwargs: Any) -> None:
         self.config, self.role, self.name = config, role, name
         self.run_id = config.run.id
         self.stop = stop_event if stop_event is not None else threading.Event()
         self.session = session
         self._owns_session = session is None
         self._session_kwargs = session_kwargs
-        self.on_bad_message = on_bad_message  # also counts a role's own kinds (its stats figures)
+        self.on_bad_message = on_bad_message  # told of every bad message the harness counts
+        self.clock = clock  # the loop's stats timer
         self._control = control  # the router serves every run: no run's stop is its stop
         self._opened = False
         self.log = log or logging.getLogger(f"gcrl.{role}")
@@ -205,6 +242,46 @@ class RoleHarness:
             self._token.undeclare()
             self._token = None
 
+    def run(self, work: Role) -> int:
+        """The one life of every role: open, ``setup``, ``step`` until stopped (stats on their
+        timer), withdraw if the role asks, ``close``, the last Stats; -> the exit status.
+
+        A session Zenoh cannot open is logged and exits ``EXIT_NO_SESSION``; exceptions from
+        the role propagate (``close`` runs if ``setup`` returned), the session closed behind them."""
+        try:
+            self.open()
+        except RuntimeError as exc:
+            self.log.error("%s", exc)
+            return EXIT_NO_SESSION
+        with self:
+            code = work.setup(self)
+            try:
+                if code is None:
+                    code = self._loop(work)
+            finally:
+                if work.withdraw_before_close:
+                    self.withdraw()
+                work.close()
+            try:
+                self.publish_stats(work.status(), work.figures())
+            except Exception as exc:  # the session may be going down with the network
+                self.log.warning("could not publish the final stats: %s", exc)
+        return int(code or 0)
+
+    def _loop(self, work: Role) -> int | None:
+        watch = self.watch_loop(work.loop)
+        published_at: float | None = None
+        while not self.stop.is_set():
+            watch.came_round()
+            now = self.clock()
+            if published_at is None or now - published_at >= work.stats_interval_s:
+                self.publish_stats(work.status(), work.figures())
+                published_at = now
+            code = work.step()
+            if code is not None:
+                return code
+        return None
+
     # --- stopping ---------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
         if not self.stop.is_set():
@@ -250,6 +327,10 @@ class RoleHarness:
 
         if self._watches:
             figures = {**figures, M.LOOP_STALLS: float(sum(w.stalls for w in self._watches))}
+        bad = dict(self.bad_messages)  # a copy: Zenoh's threads count on while we read
+        if bad:
+            figures = {**figures, M.BAD_MESSAGES: float(sum(bad.values())),
+                       **{M.bad_messages(kind): float(n) for kind, n in bad.items()}}
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
                       status=status, figures=figures, notes=list(self.notes))
         with self._stats_lock:
