@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -23,6 +24,7 @@ from protocol import keys
 from protocol.config import SystemConfig
 from protocol.config_loading import add_config_arguments, config_from_args
 from protocol.messages import EpisodeReport, EpisodeSummary
+from protocol.metric_names import Actor as A
 from protocol.role import RoleHarness, setup_logging
 from protocol.session import LiveTokens
 
@@ -41,9 +43,32 @@ def env_seed(run_seed: int, actor_id: int, env_index: int, purpose: str = "train
 
 
 class Actor:
-    def __init__(self, config: SystemConfig, actor_id: int, role: RoleHarness,
-                 is_eval: bool = False, on_episode: Callable[[EpisodeSummary], None] | None = None,
-                 incarnation: int = 0) -> None:
+    """One actor as a role (``protocol.role.Role``): the harness turns :meth:`step`, one batched
+    step of every env, and publishes :meth:`figures` at ``actors.stats_interval_s``."""
+
+    role, loop, withdraw_before_close = "actor", "collect loop", False
+
+    def __init__(self, config: SystemConfig, actor_id: int = 0, is_eval: bool = False, max_episodes: int = 0,
+                 incarnation: int = 0, on_episode: Callable[[EpisodeSummary], None] | None = None) -> None:
+        self.config, self.actor_id, self.incarnation = config, actor_id, incarnation
+        self.name = f"actor{actor_id}"
+        self.stats_interval_s = config.actors.stats_interval_s
+        self.is_eval, self.max_episodes, self.on_episode = is_eval, max_episodes, on_episode
+        self.n_envs = config.actors.envs_per_actor
+        self.steps = 0
+        self.episodes_done = 0
+        self.paused_s = 0.0
+        self.state = "starting"  # what its stats say: collecting, paused: <why>, stopped
+        self._paused_since: float | None = None
+        self._told_at = 0.0  # when it last said what a pause waits on
+        self.recent: list[EpisodeSummary] = []
+        self.detectors_alive: Any = ()  # LiveTokens of the detectors, when the run uses the service
+        self.masks: Any = None
+        self.timing: Any = None
+        self.tracking: Any = None
+
+    def setup(self, harness: RoleHarness) -> int | None:
+        """Envs, policy, Zenoh wiring, then the learner's first weights (3: none came)."""
         import torch
 
         from actors.env_factory import make_envs
@@ -51,41 +76,40 @@ class Actor:
         from protocol.policy import build_policy
         from protocol.spaces import action_dim, observation_shapes
 
+        config, actor_id = self.config, self.actor_id
         torch.set_num_threads(1)  # many actors share the cores; one thread each scales best
         # Sampled actions are reproducible too: evaluation draws from its own stream.
-        purpose = "eval" if is_eval else "train"
-        torch.manual_seed(env_seed(config.run.seed, actor_id, 0, purpose, incarnation) % 2**63)
-        self.config, self.actor_id, self.role, self.session = config, actor_id, role, role.session
-        self.incarnation = incarnation
-        self.name = role.name
-        self.stop_event = role.stop
-        self.is_eval, self.on_episode = is_eval, on_episode
-        self.n_envs = config.actors.envs_per_actor
+        purpose = "eval" if self.is_eval else "train"
+        torch.manual_seed(env_seed(config.run.seed, actor_id, 0, purpose, self.incarnation) % 2**63)
+        self.harness, self.session, self.stop_event = harness, harness.session, harness.stop
         self.envs = make_envs(config, self.n_envs)  # env.id's env, checked against what this run reads
-        log.info("%s: %d x env %s", role.name, self.n_envs, config.env.id)
+        log.info("%s: %d x env %s", self.name, self.n_envs, config.env.id)
         device = pick_device(config.actors.device, "actors.device")
         self.policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner).to(device)
         self.policy.eval()
-        self.detectors_alive: Any = ()  # LiveTokens of the detectors, when the run uses the service
-        self.steps = 0
-        self.episodes_done = 0
-        self.paused_s = 0.0
         self.cpu = CpuBreakdown()
-        self.recent: list[EpisodeSummary] = []
-        self.bad_messages = 0
-        self.bad_by_kind: dict[str, int] = {}  # e.g. "weights", "ack", "control": figures bad_messages/<kind>
         self._declare(self.session)
+
         def held_for(actors: int) -> int:
             return held_chunks_bound(config.actors.max_chunks_in_flight, config.learner.steps_per_update,
                                      config.actors.chunk_steps, actors)
 
-        self.learner = LearnerLink(self.session, config.run.id, actor_id, self.name, self.policy, self._count_bad,
-                                   check_every_s=0.0 if is_eval else config.actors.weights_check_s,
-                                   max_held=held_for(config.actors.count), held_for=None if is_eval else held_for)
-        self.loop_watch = role.watch_loop("collect loop")  # waits for weights and pauses come round too
+        self.learner = LearnerLink(self.session, config.run.id, actor_id, self.name, self.policy, harness.bad_message,
+                                   check_every_s=0.0 if self.is_eval else config.actors.weights_check_s,
+                                   max_held=held_for(config.actors.count),
+                                   held_for=None if self.is_eval else held_for)
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()
         self.writer = self._archive_writer()
+        self.state = "waiting for learner"
+        if not self.fetch_initial_weights():
+            log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
+                      self.name, config.run.id)
+            return 0 if harness.stop.is_set() else 3
+        log.info("%s collecting with policy version %d (incarnation %d)", self.name, self.version, self.incarnation)
+        self._start_episodes()
+        self.state = "collecting"
+        return None
 
     # --- Zenoh wiring -------------------------------------------------------------------
     def _declare(self, session: Any) -> None:
@@ -93,18 +117,13 @@ class Actor:
 
         run = self.config.run.id
         self._subs: list[Any] = []  # the control stop is the harness's: it sets self.stop_event
-        self.role.on_bad_message = self._count_bad  # bad control messages count as bad_messages/control
         self.episode_pub = session.declare_publisher(
             keys.episodes(run, self.actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self.role.declare_alive()
+        self.harness.declare_alive()
         if self.config.uses_detector_service:
             self.detectors_alive = LiveTokens(session, keys.liveliness(run, "detector", "*"))
             self._subs.append(self.detectors_alive)
-
-    def _count_bad(self, kind: str) -> None:
-        self.bad_messages += 1
-        self.bad_by_kind[kind] = self.bad_by_kind.get(kind, 0) + 1
 
     def _mask_exchange(self) -> Any:
         if not self.config.uses_detector_service:
@@ -154,10 +173,9 @@ class Actor:
     def fetch_initial_weights(self, timeout_s: float = 600.0) -> bool:
         def waiting(seconds: float) -> None:
             log.info("%s waiting for the learner's weights (%.0f s)", self.name, seconds)
-            self.loop_watch.came_round()
-            self.publish_stats("waiting for learner")
 
-        return self.learner.fetch_initial_weights(self.stop_event, waiting, timeout_s)
+        with self.harness.stats_while_busy(self.status, self.figures, self.stats_interval_s):
+            return self.learner.fetch_initial_weights(self.stop_event, waiting, timeout_s)
 
     @property
     def version(self) -> int:
@@ -173,41 +191,42 @@ class Actor:
             return "paused: detector gone"
         return ""
 
-    def _pause_while_needed(self) -> None:
-        """Bounded memory: hold still (reporting why every 2 s) until the reason goes away."""
-        reason = self._must_pause()
-        if not reason:
+    def _hold_still(self, reason: str) -> None:
+        """Bounded memory: one turn of a pause (the loop turns it until the reason goes away)."""
+        now = time.monotonic()
+        if self._paused_since is None:
+            self._paused_since = self._told_at = now
+            log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self.learner.unacknowledged())
+        elif self.config.run.stall_warn_s and now - self._told_at >= self.config.run.stall_warn_s:
+            # Meant (a learner's long update holds receipt back), but say what it waits on.
+            self._told_at = now
+            log.info("%s still %s after %.0f s: %s", self.name, reason, now - self._paused_since,
+                     self.learner.describe_flow(self.config.actors.max_chunks_in_flight))
+        self.state = reason
+        self.stop_event.wait(0.01)
+        self.learner.swap_weights()
+
+    def _resume(self) -> None:
+        if self._paused_since is None:
             return
-        start, last_report = time.monotonic(), 0.0
-        last_told = start
-        log.info("%s %s (%d chunks unacknowledged)", self.name, reason, self.learner.unacknowledged())
-        while reason and not self.stop_event.is_set():
-            if time.monotonic() - last_report > 2.0:
-                self.publish_stats(reason)
-                last_report = time.monotonic()
-            if self.config.run.stall_warn_s and time.monotonic() - last_told >= self.config.run.stall_warn_s:
-                # Meant (a learner's long update holds receipt back), but say what it waits on.
-                last_told = time.monotonic()
-                log.info("%s still %s after %.0f s: %s", self.name, reason, last_told - start,
-                         self.learner.describe_flow(self.config.actors.max_chunks_in_flight))
-            time.sleep(0.01)
-            self.loop_watch.came_round()
-            self.learner.swap_weights()
-            reason = self._must_pause()
-        self.paused_s += time.monotonic() - start
-        log.info("%s resumed after %.1f s", self.name, time.monotonic() - start)
+        paused_s = time.monotonic() - self._paused_since
+        self.paused_s += paused_s
+        self._paused_since = None
+        self.state = "collecting"
+        log.info("%s resumed after %.1f s", self.name, paused_s)
 
     # --- stats --------------------------------------------------------------------------
-    def publish_stats(self, status: str) -> None:
+    def status(self) -> str:
+        return self.state
+
+    def figures(self) -> dict[str, float]:
         recent = self.recent[-50:]
         figures = {
-            "steps": float(self.steps), "episodes": float(self.episodes_done),
-            **self.learner.figures(), "paused_s": self.paused_s,
-            "bad_messages": float(self.bad_messages),
-            **{f"bad_messages/{kind}": float(n) for kind, n in self.bad_by_kind.items()},
-            "detectors_alive": float(len(self.detectors_alive)),
-            "success_rate": float(np.mean([e.success for e in recent])) if recent else 0.0,
-            "steps_per_s": self._rate(),
+            A.STEPS: float(self.steps), A.EPISODES: float(self.episodes_done),
+            **self.learner.figures(), A.PAUSED_S: self.paused_s,
+            A.DETECTORS_ALIVE: float(len(self.detectors_alive)),
+            A.SUCCESS_RATE: float(np.mean([e.success for e in recent])) if recent else 0.0,
+            A.STEPS_PER_S: self._rate(),
             **self.cpu.figures(),
         }
         if self.masks is not None:
@@ -215,7 +234,7 @@ class Actor:
             figures.update(self.timing.figures())
         if self.tracking is not None:
             figures.update(self.tracking.figures())
-        self.role.publish_stats(status, figures)
+        return figures
 
     def _rate(self) -> float:
         now = time.monotonic()
@@ -224,6 +243,8 @@ class Actor:
         return (self.steps - last_steps) / (now - last_t) if now > last_t else 0.0
 
     def close(self) -> None:
+        self._resume()  # a pause the stop cut short counts in paused_s
+        self.state = "stopped"
         if self.writer is not None:
             self.writer.close()
         for env in self.envs:
@@ -257,64 +278,65 @@ class Actor:
             i, state, step, obs["rgb"], info.get("camera_pose"))
         return obs, state.age(step)
 
-    def run(self, max_episodes: int = 0) -> None:
-        """Collect until stopped (or ``max_episodes`` finished, for evaluation)."""
+    def _start_episodes(self) -> None:
         from actors.rollout import ChunkBuffer
 
-        cfg = self.config
         self.episode_index = [-1] * self.n_envs
         self.trackers: list[Any] = [None] * self.n_envs
-        buffers = [ChunkBuffer(cfg.run.id, self.actor_id, i) for i in range(self.n_envs)]
-        current = [self._reset(i) for i in range(self.n_envs)]
-        all_envs = list(range(self.n_envs))
-        last_stats = time.monotonic()
-        while not self.stop_event.is_set():
-            if max_episodes and self.episodes_done >= max_episodes:
-                break
-            loop_start = time.monotonic()
-            self.loop_watch.came_round()
-            if cfg.actors.weights_poll:
-                self.learner.swap_weights()
-            self._pause_while_needed()
-            with self.cpu.part("masks"):
-                acting = all_envs
-                if self.timing is not None:
-                    self.timing.exchange(self.envs, current, self.episode_index,
-                                         [t.length for t in self.trackers], self.trackers)
-                    acting = self.timing.acting(self.trackers)  # not those awaiting a first mask
-                seen = [self._observe(i, *current[i]) for i in acting]
-            if self.stop_event.is_set():
-                # The stop may have come while we waited for a mask; what ended the wait (the
-                # detector's own 'shutdown', say) belongs to no step.
-                break
-            with self.cpu.part("policy"):
-                batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
-                actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
-            stepped = []
-            for j, i in enumerate(acting):
-                if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
-                    with self.cpu.part("send"):
-                        self._send(buffers[i], float(values[j]))
-                obs_seen, mask_age = seen[j]
-                buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.version, mask_age)
-                with self.cpu.part("env"):
-                    stepped.append(self.envs[i].step_deferring_frames(np.clip(actions[j], -1.0, 1.0)))
-            # Every env's physics first, then every env's frames: each run keeps its code warm.
+        self.buffers = [ChunkBuffer(self.config.run.id, self.actor_id, i) for i in range(self.n_envs)]
+        self.current = [self._reset(i) for i in range(self.n_envs)]
+
+    def step(self) -> int | None:
+        """One batched step of every env that acts (or a turn of a pause); 0 once evaluation
+        has its ``max_episodes``."""
+        cfg = self.config
+        if self.max_episodes and self.episodes_done >= self.max_episodes:
+            return 0
+        loop_start = time.monotonic()
+        if cfg.actors.weights_poll:
+            self.learner.swap_weights()
+        reason = self._must_pause()
+        if reason:
+            self._hold_still(reason)
+            return None
+        self._resume()
+        buffers, current = self.buffers, self.current
+        with self.cpu.part("masks"):
+            acting = list(range(self.n_envs))
+            if self.timing is not None:
+                self.timing.exchange(self.envs, current, self.episode_index,
+                                     [t.length for t in self.trackers], self.trackers)
+                acting = self.timing.acting(self.trackers)  # not those awaiting a first mask
+            seen = [self._observe(i, *current[i]) for i in acting]
+        if self.stop_event.is_set():
+            # The stop may have come while we waited for a mask; what ended the wait (the
+            # detector's own 'shutdown', say) belongs to no step.
+            return None
+        with self.cpu.part("policy"):
+            batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
+            actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
+        stepped = []
+        for j, i in enumerate(acting):
+            if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
+                with self.cpu.part("send"):
+                    self._send(buffers[i], float(values[j]))
+            obs_seen, mask_age = seen[j]
+            buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.version, mask_age)
             with self.cpu.part("env"):
-                for i, (next_obs, _, _, _, info) in zip(acting, stepped):
-                    self.envs[i].render_frames(next_obs, info)
-            for j, i in enumerate(acting):
-                obs_seen, mask_age = seen[j]
-                current[i] = self._after_step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
-                                              float(values[j]), stepped[j])
-            self.steps += len(acting)
-            spent = time.monotonic() - loop_start
-            for i in acting:
-                buffers[i].collect_s += spent / len(acting)
-            if time.monotonic() - last_stats > 2.0:
-                self.publish_stats("collecting")
-                last_stats = time.monotonic()
-        self.publish_stats("stopped")
+                stepped.append(self.envs[i].step_deferring_frames(np.clip(actions[j], -1.0, 1.0)))
+        # Every env's physics first, then every env's frames: each run keeps its code warm.
+        with self.cpu.part("env"):
+            for i, (next_obs, _, _, _, info) in zip(acting, stepped):
+                self.envs[i].render_frames(next_obs, info)
+        for j, i in enumerate(acting):
+            obs_seen, mask_age = seen[j]
+            current[i] = self._after_step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
+                                          float(values[j]), stepped[j])
+        self.steps += len(acting)
+        spent = time.monotonic() - loop_start
+        for i in acting:
+            buffers[i].collect_s += spent / len(acting)
+        return None
 
     def _after_step(self, i: int, obs_seen: dict, action: np.ndarray, buffer: Any, mask_age: int,
                     log_prob: float, value: float, stepped: tuple) -> tuple[dict, dict]:
@@ -370,30 +392,16 @@ class Actor:
         self.learner.send(buffer.to_chunk(next_value))
 
 
-def main(config: SystemConfig, actor_id: int = 0, stop_event: Any = None, is_eval: bool = False,
-         max_episodes: int = 0, incarnation: int = 0) -> int:
-    """Entry point the launcher spawns: one actor until a stop command or signal.
+def main(config: SystemConfig, stop_event: threading.Event | None = None, **options: Any) -> int:
+    """Entry point the launcher spawns: one actor until a stop command or signal; ``options``
+    are :class:`Actor`'s (``actor_id``, ``is_eval``, ``max_episodes``, ``incarnation``).
 
     With ``is_eval`` it sends no chunks (episodes are reported on ``keys.episodes``), seeds
     its envs from the evaluation stream, and stops after ``max_episodes`` episodes. The
     launcher gives each restart and resumption its own ``incarnation`` (new env seeds).
     """
-    role = RoleHarness(config, "actor", f"actor{actor_id}", stop_event=stop_event, log=log)
-    with role:
-        actor = None
-        try:
-            actor = Actor(config, actor_id, role, is_eval=is_eval, incarnation=incarnation)
-            if not actor.fetch_initial_weights():
-                log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
-                          actor.name, config.run.id)
-                return 0 if role.stop.is_set() else 3
-            log.info("%s collecting with policy version %d (incarnation %d)", actor.name, actor.version,
-                     incarnation)
-            actor.run(max_episodes=max_episodes)
-            return 0
-        finally:
-            if actor is not None:
-                actor.close()
+    actor = Actor(config, **options)
+    return RoleHarness(config, actor.role, actor.name, stop_event=stop_event, log=log).run(actor)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -408,4 +416,4 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(config.run.log_level)
     if args.incarnation < 0:
         raise SystemExit(f"--incarnation {args.incarnation} must be 0 or more")
-    return main(config, args.id, incarnation=args.incarnation)
+    return main(config, actor_id=args.id, incarnation=args.incarnation)

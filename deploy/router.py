@@ -13,35 +13,60 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-import time
+from dataclasses import replace
+from typing import Any
 
 from protocol.config import SystemConfig
 from protocol.config_loading import add_config_arguments, config_from_args
+from protocol.metric_names import Router as R
 from protocol.role import RoleHarness, setup_logging
 
 log = logging.getLogger("gcrl.router")
 
 
-def main(config: SystemConfig, listen: list[str], stop_event: threading.Event | None = None,
-         report_every_s: float = 10.0) -> int:
-    """Route until SIGINT / SIGTERM or ``stop_event``. A router serves every run on its network,
-    so no run's control stop stops it, and it holds no run's liveliness token."""
-    config.zenoh.mode = "router"
-    role = RoleHarness(config, "router", "router", stop_event=stop_event, log=log, control=False,
-                       listen=listen, connect=list(config.zenoh.connect))
-    with role:
-        session = role.session
-        log.info("router %s listening on %s", session.info.zid(), ", ".join(listen))
-        print(f"gcrl router listening on {', '.join(listen)} (Ctrl-C to stop)", flush=True)
-        last = 0.0
-        while not role.stop.is_set():
-            if time.monotonic() - last > report_every_s:
-                last = time.monotonic()
-                connected = len(list(session.info.transports()))
-                routers = len(list(session.info.routers_zid()))
-                print(f"[router] {connected} sessions connected ({routers} other routers)", flush=True)
-            role.stop.wait(0.5)
-    return 0
+class Router:
+    """The router as a role (``protocol.role.Role``): it routes inside Zenoh, so a step only
+    waits; every ``report_every_s`` it says (and publishes) who is connected."""
+
+    role, name, loop, withdraw_before_close = "router", "router", "routing loop", False
+    STEP_S = 0.5
+
+    def __init__(self, listen: list[str], report_every_s: float = 10.0) -> None:
+        self.listen, self.stats_interval_s = listen, report_every_s
+
+    def setup(self, harness: RoleHarness) -> None:
+        self.harness, self.session = harness, harness.session
+        log.info("router %s listening on %s", self.session.info.zid(), ", ".join(self.listen))
+        print(f"gcrl router listening on {', '.join(self.listen)} (Ctrl-C to stop)", flush=True)
+        return None
+
+    def step(self) -> None:
+        self.harness.stop.wait(self.STEP_S)
+        return None
+
+    def status(self) -> str:
+        return "stopped" if self.harness.stop.is_set() else "routing"
+
+    def figures(self) -> dict[str, float]:
+        connected = len(list(self.session.info.transports()))
+        routers = len(list(self.session.info.routers_zid()))
+        if not self.harness.stop.is_set():
+            print(f"[router] {connected} sessions connected ({routers} other routers)", flush=True)
+        return {R.SESSIONS: float(connected), R.ROUTERS: float(routers)}
+
+    def close(self) -> None:
+        pass
+
+
+def main(config: SystemConfig, stop_event: threading.Event | None = None, **options: Any) -> int:
+    """Route until SIGINT / SIGTERM or ``stop_event``; ``options`` are :class:`Router`'s
+    (``listen``, ``report_every_s``). A router serves every run on its network, so no run's
+    control stop stops it, and it holds no run's liveliness token."""
+    router = Router(**options)
+    config = replace(config, zenoh=replace(config.zenoh, mode="router"))
+    harness = RoleHarness(config, router.role, router.name, stop_event=stop_event, log=log, control=False,
+                          listen=router.listen, connect=list(config.zenoh.connect))
+    return harness.run(router)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,4 +78,4 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(SystemConfig, args)
     setup_logging(config.run.log_level)
-    return main(config, args.listen or ["tcp/0.0.0.0:7447"])
+    return main(config, listen=args.listen or ["tcp/0.0.0.0:7447"])

@@ -15,8 +15,10 @@ an actor's requests for all its envs in one query). A batch gets one reply, a ba
 :class:`MaskReply` of each of its requests in order, once every one of them is answered or
 refused (:class:`QueryAnswer`); a batch that does not decode gets a single refusal.
 
-The main thread publishes :class:`Stats` every ``stats_interval_s`` (and logs them) until
-SIGINT / SIGTERM or a ``Control(command="stop")`` on the run's control key.
+The main thread is the role harness's loop (``protocol/role.py``): :class:`DetectorRole`
+publishes :class:`Stats` every ``detector.stats_interval_s`` (and logs them) until SIGINT /
+SIGTERM or a ``Control(command="stop")`` on the run's control key; it withdraws its
+liveliness token before it stops serving, so clients turn to another replica at once.
 """
 
 from __future__ import annotations
@@ -113,13 +115,13 @@ class ServiceStats:
             self.served += size
             self.batches.append(size)
             self.latencies_ms.extend(latencies_ms)
-            self.totals["served"] += size
-            self.totals["batches"] += 1
+            self.totals[D.SERVED] += size
+            self.totals[D.BATCHES] += 1
 
     def error(self, kind: str) -> None:
         with self.lock:
             self.errors[kind] += 1
-            self.totals[f"errors_{kind}"] += 1
+            self.totals[D.errors(kind)] += 1
 
     def snapshot(self, queue_depth: int) -> dict[str, float]:
         """Figures since the last snapshot, then start a new interval."""
@@ -136,7 +138,7 @@ class ServiceStats:
             }
             for lo, hi in zip(BATCH_BUCKETS, BATCH_BUCKETS[1:] + (10**9,)):
                 label = f"{lo}" if hi == lo + 1 else f"{lo}_{hi - 1}" if hi < 10**9 else f"{lo}_up"
-                figures[f"batch_hist_{label}"] = float(sum(lo <= b < hi for b in self.batches))
+                figures[D.batch_hist(label)] = float(sum(lo <= b < hi for b in self.batches))
             for q in (50, 95, 99):
                 value = float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else 0.0
                 figures[D.latency(q)] = value
@@ -149,11 +151,12 @@ class ServiceStats:
 
 
 def describe(figures: dict[str, float]) -> str:
-    errors = {k[7:]: int(v) for k, v in figures.items() if k.startswith("errors_") and v}
+    """The log line of one interval: rate, batch, queue, latency, refusals by kind."""
+    errors = {kind: int(figures[D.errors(kind)]) for kind in D.ERROR_KINDS if figures.get(D.errors(kind))}
     return (
-        f"{figures['requests_per_s']:.1f} req/s, mean batch {figures['batch_mean']:.2f}, "
-        f"queue {int(figures['queue_depth'])}, latency p50 {figures['latency_p50_ms']:.1f} / "
-        f"p95 {figures['latency_p95_ms']:.1f} / p99 {figures['latency_p99_ms']:.1f} ms"
+        f"{figures[D.REQUESTS_PER_S]:.1f} req/s, mean batch {figures[D.BATCH_MEAN]:.2f}, "
+        f"queue {int(figures[D.QUEUE_DEPTH])}, latency p50 {figures[D.LATENCY_P50_MS]:.1f} / "
+        f"p95 {figures[D.LATENCY_P95_MS]:.1f} / p99 {figures[D.LATENCY_P99_MS]:.1f} ms"
         + (f", errors {errors}" if errors else "")
     )
 
@@ -340,10 +343,52 @@ class DetectorService:
             query.drop()  # finalise now, so the querier's get() completes at once
 
 
-def main(config: SystemConfig, stop_event: threading.Event | None = None, name: str = "detector") -> int:
-    """Serve mask requests until SIGINT / SIGTERM, a stop Control, or ``stop_event``.
+class DetectorRole:
+    """The service as a role (``protocol.role.Role``): its work runs in the service's threads,
+    so a step only waits; each stats interval's figures are counted since the last Stats."""
 
-    ConfigError when the backend cannot load (see :func:`load_backend`)."""
+    role, loop, withdraw_before_close = "detector", "stats loop", True
+    STEP_S = 0.25  # how soon the loop sees a stop or its stats time
+
+    def __init__(self, config: SystemConfig, backend: Any, name: str = "detector") -> None:
+        self.config, self.backend, self.name = config, backend, name
+        self.stats_interval_s = config.detector.stats_interval_s
+        self.state = "starting"
+
+    def setup(self, harness: RoleHarness) -> None:
+        self.harness = harness
+        self.service = DetectorService(harness.session, self.config, self.backend, self.name)
+        self.service.batch_watch = harness.watch_loop("batch loop", self.service.threads[1])
+        self.service.start()
+        harness.declare_alive()
+        self.state = "serving"
+        log.info("detector %r serving %s with backend %s", self.name, self.service.key, self.backend.name)
+        return None
+
+    def step(self) -> None:
+        self.harness.stop.wait(self.STEP_S)
+        return None
+
+    def status(self) -> str:
+        return self.state
+
+    def figures(self) -> dict[str, float]:
+        """The interval's figures since the last call (logged too), then a new interval."""
+        figures = self.service.stats.snapshot(len(self.service.batcher))
+        log.info("%s", describe(figures))
+        return figures
+
+    def close(self) -> None:
+        log.info("detector %r stopping", self.name)
+        self.state = "stopped"
+        self.service.stop()
+
+
+def main(config: SystemConfig, stop_event: threading.Event | None = None, **options: Any) -> int:
+    """Serve mask requests until SIGINT / SIGTERM, a stop Control, or ``stop_event``;
+    ``options`` are :class:`DetectorRole`'s (``name``).
+
+    ConfigError when the backend cannot load (see :func:`load_backend`): before any session."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     setup_logging(config.run.log_level)
     try:
@@ -351,34 +396,8 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, name: 
     except ConfigError as exc:  # the caller (CLI or launcher) prints it and exits EXIT_CONFIG, no retry
         log.error("%s", exc)
         raise
-    role = RoleHarness(config, "detector", name, stop_event=stop_event, log=log)
     try:
-        role.open()
-    except RuntimeError as exc:
-        log.error("%s", exc)
-        backend.close()
-        return 2
-    try:
-        with role:
-            _serve(role, DetectorService(role.session, config, backend, name), config.detector.stats_interval_s)
+        work = DetectorRole(config, backend, **options)
+        return RoleHarness(config, work.role, work.name, stop_event=stop_event, log=log).run(work)
     finally:
         backend.close()
-    return 0
-
-
-def _serve(role: RoleHarness, service: DetectorService, stats_interval_s: float) -> None:
-    """Answer until the role is stopped, publishing (and logging) stats every interval."""
-    role.on_bad_message = lambda kind: service.stats.error(f"bad_{kind}")  # as total_errors_bad_control
-    try:
-        service.batch_watch = role.watch_loop("batch loop", service.threads[1])
-        service.start()
-        role.declare_alive()
-        log.info("detector %r serving %s with backend %s", role.name, service.key, service.backend.name)
-        while not role.stop.wait(stats_interval_s):
-            figures = service.stats.snapshot(len(service.batcher))
-            role.publish_stats("serving", figures)
-            log.info("%s", describe(figures))
-        log.info("detector %r stopping", role.name)
-        role.withdraw()
-    finally:
-        service.stop()

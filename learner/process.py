@@ -18,14 +18,15 @@ Parts, in the order of a cycle (the shape of Sample Factory's learner: wiring ap
 learning, one place that decides what a sample is worth):
 
 - :class:`Learner` set-up: the policy, optimizer and progress, resumed from the
-  checkpoint (``learner/checkpoint.py``); :meth:`Learner.connect`: the Zenoh wiring;
+  checkpoint (``learner/checkpoint.py``); :meth:`Learner.setup`: the Zenoh wiring;
 - intake: :meth:`Learner.take_in` hands what the inbox received to
   ``learner/intake.py``, the only place that drops duplicates and stale samples;
 - :meth:`Learner.update`: schedules, batch, ``ppo_update``, the new weights published;
-- :meth:`Learner.save`, and the figures (:meth:`Learner.publish_stats`, the metrics row);
-- :func:`main`: the learner inside the role harness (``protocol/role.py``: session, stop
-  on a Control stop / SIGINT / SIGTERM / ``stop_event``, liveliness, stats); :func:`_loop`:
-  the loop and its timers.
+- :meth:`Learner.save`, and the figures (:meth:`Learner.figures`, the metrics row);
+- :meth:`Learner.step`: one turn of the loop (budgets, checkpoint timer, intake or update);
+- :func:`main`: the learner run by the role harness (``protocol/role.py``: session, stop
+  on a Control stop / SIGINT / SIGTERM / ``stop_event``, liveliness, the loop and its
+  stats timer, the last stats after :meth:`Learner.close`).
 """
 
 from __future__ import annotations
@@ -98,9 +99,13 @@ class Cycle:
 
 
 class Learner:
-    """One learner process: set up (resumed), wired to Zenoh, updating, saving, reporting."""
+    """One learner process as a role (``protocol.role.Role``): set up (resumed), wired to
+    Zenoh (:meth:`setup`), one turn of intake or update per :meth:`step`, saving, reporting."""
 
-    def __init__(self, config: SystemConfig, resume: bool = False, resume_if_present: bool = False) -> None:
+    role, name, loop, withdraw_before_close = "learner", "learner", "training loop", False
+
+    def __init__(self, config: SystemConfig, resume: bool = False, resume_if_present: bool = False,
+                 end_run_at_budget: bool = False) -> None:
         import torch
 
         from learner.ppo import make_optimizer
@@ -108,6 +113,9 @@ class Learner:
         from protocol.spaces import action_dim, observation_shapes
 
         self.config, self.cfg = config, config.learner
+        self.stats_interval_s = self.cfg.stats_interval_s
+        self.end_run_at_budget = end_run_at_budget
+        self.budget = ""  # the budget that ended the run, once one has
         if config.logging.wandb:
             from learner.tracking import import_wandb
 
@@ -127,7 +135,7 @@ class Learner:
         self.progress = Progress()
         chunks_done = self._restore(resume, resume_if_present)
         self.intake = ChunkIntake(self.cfg.max_policy_lag, self.cfg.steps_per_update, chunks_done)
-        self.status = "waiting for actors"  # '': what ``doing`` says (collecting, updating, checkpointing)
+        self.status_text = "waiting for actors"  # '': what ``doing`` says (collecting, updating, checkpointing)
         self.doing = UpdateProgress()
         self.figures: dict[str, float] = {}  # of the last update
         self.launched = time.monotonic()
@@ -156,13 +164,13 @@ class Learner:
         return marks_from_checkpoint(checkpoint)
 
     # --- wiring ---------------------------------------------------------------------------
-    def connect(self, role: RoleHarness) -> None:
+    def setup(self, harness: RoleHarness) -> None:
         """Declare everything on the harness's session; version ``progress.version`` goes out,
         then the learner is alive (its liveliness token: actors resend to a learner back)."""
         from learner.metrics import MetricsLog, preload_plotting
 
-        run_id, session = self.config.run.id, role.session
-        self.role = role
+        run_id, session = self.config.run.id, harness.session
+        self.harness = harness
         # Each learner process has its own id: actors that outlive it know a restarted
         # learner's versions and ack counts start afresh (and resend what it lacks).
         learner_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -176,12 +184,14 @@ class Learner:
         self.metrics = MetricsLog(self.config.run_dir, config=self.config)  # trackers per config.logging
         threading.Thread(target=preload_plotting, name="preload-plotting", daemon=True).start()
         self.weights.publish(self.policy, self.progress.version)
-        role.declare_alive()
+        harness.declare_alive()
         self.steps_at_start = self.inbox.steps_received
         self.cycle = Cycle(steps_at_start=self.inbox.steps_received)
+        self.last_checkpoint = self.last_waiting_log = time.monotonic()
         log.info("learner up: run %s, device %s, version %d published", run_id, self.device, self.progress.version)
         if self.device.type == "cpu":
             self.warn_if_slow()
+        return None
 
     def warn_if_slow(self) -> None:
         """On a CPU, time a few gradient steps; when one update would take over a minute, say
@@ -190,14 +200,14 @@ class Learner:
 
         if not could_be_slow(self.cfg, self.config.env.image_size):
             return
-        with self.role.stats_while_busy(lambda: "timing a few gradient steps (how long will an update take?)",
-                                        self.stats_figures, self.cfg.stats_interval_s):
+        with self.harness.stats_while_busy(lambda: "timing a few gradient steps (how long will an update take?)",
+                                        self.figures, self.cfg.stats_interval_s):
             estimate = estimate_update_s(self.policy, self.cfg, self.obs_shapes, self.action_dim, self.device)
         log.info("one update estimated at %.1f s here (a few gradient steps timed at start)", estimate)
         warning = slow_update_warning(estimate, self.cfg, self.config.env.image_size, str(self.device))
         if warning:
             log.warning(warning)
-            self.role.notes.append(warning)
+            self.harness.notes.append(warning)
 
     # --- intake ---------------------------------------------------------------------------
     def take_in(self) -> bool:
@@ -206,7 +216,7 @@ class Learner:
         if chunks:
             self.intake.take_in(chunks, self.progress.version)
             self.inbox.settle(self.intake.done)
-            self.status = ""
+            self.status_text = ""
             self.doing.collecting(self.intake.fresh_steps, self.cfg.steps_per_update)
         return bool(chunks)
 
@@ -226,14 +236,14 @@ class Learner:
         episodes = self.intake.episodes()
         self.metrics.add_episodes(episodes)
 
-        self.status = ""
+        self.status_text = ""
         update_started = time.monotonic()
         lr = scheduled(cfg.learning_rate, cfg.lr_schedule, progress.env_steps, total_steps)
         clip = scheduled(cfg.clip_range, cfg.clip_schedule, progress.env_steps, total_steps)
         self.doing.start_update(progress.version, cfg.epochs, len(batch) // min(cfg.minibatch_size, len(batch)))
         self.inbox.phase = self.doing.phase  # the acks tell paused actors
         # Stats go out from a side thread at their interval however long the update is.
-        with self.role.stats_while_busy(self.doing.status, self.stats_figures, cfg.stats_interval_s):
+        with self.harness.stats_while_busy(self.doing.status, self.figures, cfg.stats_interval_s):
             losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator,
                                 on_minibatch=self.doing.minibatch_done)
         update_s = time.monotonic() - update_started
@@ -296,7 +306,7 @@ class Learner:
         before = self.doing.checkpointing()
         self.inbox.phase = self.doing.phase
         try:
-            with self.role.stats_while_busy(lambda: self.status or self.doing.status(), self.stats_figures,
+            with self.harness.stats_while_busy(self.status, self.figures,
                                             self.cfg.stats_interval_s):
                 save_checkpoint(self.config.run_dir, self.policy, self.optimizer, progress, to_dict(self.config),
                                 chunks_done=marks_to_checkpoint(self.intake.done))
@@ -304,7 +314,10 @@ class Learner:
             self.doing.resume(before)
             self.inbox.phase = before
 
-    def stats_figures(self) -> dict[str, float]:
+    def status(self) -> str:
+        return self.status_text or self.doing.status()
+
+    def figures(self) -> dict[str, float]:
         intake, inbox = self.intake, self.inbox
         with inbox.lock:
             rejected = dict(inbox.rejected)
@@ -328,12 +341,8 @@ class Learner:
             M.CHUNKS_REJECTED: float(sum(rejected.values())),
             **{M.rejected(reason): float(n) for reason, n in rejected.items()},
             M.SAMPLES_DROPPED_STALE: float(intake.samples_dropped),
-            **{M.bad_messages(kind): float(n) for kind, n in self.role.bad_messages.items()},
             **self.doing.figures(),
         }
-
-    def publish_stats(self) -> None:
-        self.role.publish_stats(self.status or self.doing.status(), self.stats_figures())
 
     def wait_for_actors(self, now: float, last_log: float) -> float:
         """Say so when no chunk came for ``waiting_log_s`` -> when it last said so."""
@@ -343,45 +352,60 @@ class Learner:
             log.info("waiting for actors: none seen for %.0f s (%d alive%s)", silent_s, alive,
                      ": their stats say why they send nothing" if alive else "")
             # Actors alive and between chunks (a CPU's 224 px chunk takes a while): still collecting.
-            self.status = "" if alive else f"waiting for actors ({silent_s:.0f} s)"
+            self.status_text = "" if alive else f"waiting for actors ({silent_s:.0f} s)"
             last_log = now
-        self.role.stop.wait(POLL_S)
+        self.harness.stop.wait(POLL_S)
         return last_log
 
+    def step(self) -> None:
+        """One turn: the budgets, a checkpoint when due, then what came in, or the update a full
+        batch is ready for, or a short wait for actors."""
+        run, cfg = self.config.run, self.cfg
+        budgets = []
+        if self.progress.env_steps >= run.total_steps:
+            budgets.append(f"total_steps {run.total_steps} trained")
+        if run.time_budget_s and time.monotonic() - self.started >= run.time_budget_s:
+            budgets.append(f"time budget {run.time_budget_s:.0f} s spent")
+        for budget in budgets:
+            self.harness.request_stop(budget)
+        if self.harness.stop.is_set():
+            self.budget = self.harness.stop_reason if self.harness.stop_reason in budgets else ""
+            return None
+        now = time.monotonic()
+        if now - self.last_checkpoint >= cfg.checkpoint_interval_s:
+            self.save()
+            self.last_checkpoint = now
+        if not self.take_in():
+            self.last_waiting_log = self.wait_for_actors(now, self.last_waiting_log)
+        elif self.intake.batch_full:
+            self.update()  # comes round to the loop's stall watch through stats_while_busy
+        return None
+
     def close(self) -> None:
-        """Final checkpoint, stats and plot; the harness undeclares the rest and closes the session."""
-        reason = self.role.stop_reason or "?"  # none: an exception, logged by whoever catches it
+        """Final checkpoint and plot (the harness then publishes the last stats); at a budget
+        with ``end_run_at_budget``, the stop for every role of the run."""
+        reason = self.harness.stop_reason or "?"  # none: an exception, logged by whoever catches it
         log.info("stopping (%s): final checkpoint at version %d", reason, self.progress.version)
-        self.status = f"stopped: {reason}"
+        self.status_text = f"stopped: {reason}"
         self.save()
-        try:
-            self.publish_stats()
-        except Exception as exc:  # the session may be going down with the network
-            log.warning("could not publish the final stats: %s", exc)
         log.info("learning curves: %s", self.metrics.close())
         self.actors_alive.undeclare()
         self.inbox.close()
         self.weights.close()
+        if self.budget and self.end_run_at_budget:
+            _end_run(self.harness, self.budget)
 
 
-def main(config: SystemConfig, resume: bool = False, stop_event: threading.Event | None = None,
-         resume_if_present: bool = False, end_run_at_budget: bool = False) -> int:
-    """The learner until its budget, a stop or a signal. ``resume``: continue from the run's
-    checkpoint (an error without one); ``resume_if_present``: the same when there is one (a
-    restart by the launcher, which may come before the first checkpoint). ``end_run_at_budget``
-    (``gcrl learner`` by hand, several hosts): at its budget, tell every role of the run to
-    stop, as ``gcrl launch`` does on one host."""
+def main(config: SystemConfig, stop_event: threading.Event | None = None, **options: Any) -> int:
+    """The learner until its budget, a stop or a signal; ``options`` are :class:`Learner`'s.
+    ``resume``: continue from the run's checkpoint (an error without one);
+    ``resume_if_present``: the same when there is one (a restart by the launcher, which may
+    come before the first checkpoint). ``end_run_at_budget`` (``gcrl learner`` by hand,
+    several hosts): at its budget, tell every role of the run to stop, as ``gcrl launch``
+    does on one host."""
     setup_logging(config.run.log_level)
-    learner = Learner(config, resume=resume, resume_if_present=resume_if_present)  # ConfigError: EXIT_CONFIG
-    with RoleHarness(config, "learner", "learner", stop_event=stop_event, log=log) as role:
-        learner.connect(role)
-        try:
-            budget = _loop(learner, role)
-        finally:
-            learner.close()
-        if budget and end_run_at_budget:
-            _end_run(role, budget)
-    return 0
+    learner = Learner(config, **options)  # ConfigError: EXIT_CONFIG, before any session
+    return RoleHarness(config, learner.role, learner.name, stop_event=stop_event, log=log).run(learner)
 
 
 def _end_run(role: RoleHarness, budget: str) -> None:
@@ -402,33 +426,3 @@ def _end_run(role: RoleHarness, budget: str) -> None:
     finally:
         publisher.undeclare()
     log.info("told every role of run %r to stop (%s)", role.run_id, budget)
-
-
-def _loop(learner: Learner, role: RoleHarness) -> str:
-    """Take chunks in, update when a batch is full, stats and checkpoints on their timers;
-    -> the budget that ended it, or "" when something else stopped it."""
-    run, cfg = learner.config.run, learner.cfg
-    last_checkpoint = last_stats = last_waiting_log = time.monotonic()
-    watch = role.watch_loop("training loop")  # an update comes round through stats_while_busy
-    while True:
-        watch.came_round()
-        budgets = []
-        if learner.progress.env_steps >= run.total_steps:
-            budgets.append(f"total_steps {run.total_steps} trained")
-        if run.time_budget_s and time.monotonic() - learner.started >= run.time_budget_s:
-            budgets.append(f"time budget {run.time_budget_s:.0f} s spent")
-        for budget in budgets:
-            role.request_stop(budget)
-        if role.stop.is_set():
-            return role.stop_reason if role.stop_reason in budgets else ""
-        now = time.monotonic()
-        if now - last_stats >= cfg.stats_interval_s:
-            learner.publish_stats()
-            last_stats = now
-        if now - last_checkpoint >= cfg.checkpoint_interval_s:
-            learner.save()
-            last_checkpoint = now
-        if not learner.take_in():
-            last_waiting_log = learner.wait_for_actors(now, last_waiting_log)
-        elif learner.intake.batch_full:
-            learner.update()

@@ -141,6 +141,13 @@ class Detector:
         return f"total_{name}"
 
 
+class Router:
+    """The router's Stats figures (``deploy.router.Router``)."""
+
+    SESSIONS = "sessions_connected"
+    ROUTERS = "routers_connected"  # other routers among them
+
+
 class Actor:
     """An actor's Stats figures (``actors.process`` and ``actors.learner_link``)."""
 

@@ -23,7 +23,7 @@ def replica(config, name: str):
     own = dataclasses.replace(config, zenoh=ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"],
                                                         gossip_scouting=False))
     stop = threading.Event()
-    thread = threading.Thread(target=service.main, args=(own, stop, name), daemon=True)
+    thread = threading.Thread(target=service.main, args=(own, stop), kwargs={"name": name}, daemon=True)
     thread.start()
     try:
         yield own.zenoh.listen[0], stop
