@@ -14,6 +14,8 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from protocol.metric_names import Actor as A
+
 PARTS = ("env", "policy", "masks", "send", "archive")
 
 
@@ -36,7 +38,7 @@ class CpuBreakdown:
         ``cpu/other_threads_s``: CPU seconds since the actor started."""
         main = time.thread_time() - self._thread_start
         process = time.process_time() - self._process_start
-        figures = {f"cpu/{name}_s": seconds for name, seconds in self.seconds.items()}
-        figures["cpu/main_rest_s"] = max(main - sum(self.seconds.values()), 0.0)
-        figures["cpu/other_threads_s"] = max(process - main, 0.0)
+        figures = {A.cpu(name): seconds for name, seconds in self.seconds.items()}
+        figures[A.CPU_MAIN_REST_S] = max(main - sum(self.seconds.values()), 0.0)
+        figures[A.CPU_OTHER_THREADS_S] = max(process - main, 0.0)
         return figures

@@ -240,14 +240,14 @@ class Launcher:
                 time.sleep(0.25)
 
     def _print_status(self, monitor: Any, elapsed: float) -> None:
-        fig = monitor.figure
-        actors = [p for p in self.processes if p.role == "actor"]
-        rate = sum(fig("actor", p.name, "steps_per_s") for p in actors)
-        print(f"[{elapsed:5.0f} s] trained {fig('learner', 'learner', 'env_steps'):.0f}/{self.config.run.total_steps} "
-              f"collect {rate:.0f} steps/s  v{fig('learner', 'learner', 'version'):.0f}  "
-              f"lag {fig('learner', 'learner', 'lag_mean'):.1f}  success {fig('learner', 'learner', 'recent_success_rate'):.2f}  "
-              f"alive {sum(p.alive for p in self.processes)}/{len(self.processes)}"
-              f"{self._mask_refusals(monitor, actors)}{self._stalled(monitor)}{self._learner_doing(monitor)}",
+        from deploy.live_view import latest_figures
+        from deploy.status_line import all_mask_refusals, run_status
+
+        latest = latest_figures(monitor)
+        refusals = all_mask_refusals(latest)
+        print(run_status(latest, elapsed, self.config.run.total_steps, sum(p.alive for p in self.processes),
+                         len(self.processes))
+              + (f"  {refusals}" if refusals else "") + self._stalled(monitor) + self._learner_doing(monitor),
               flush=True)
 
     @staticmethod
@@ -265,20 +265,6 @@ class Launcher:
             held = [(p.name, stats.status) for p in self.processes
                     if (stats := monitor.stats.get((p.role, p.name))) and stats.status.startswith("stalled")]
         return "".join(f"  STALLED {name} ({status})" for name, status in held)
-
-    @staticmethod
-    def _mask_refusals(monitor: Any, actors: list[Any]) -> str:
-        """'  masks refused 12 (deadline 12)' over all actors, or '' when none was refused."""
-        from deploy.live_view import mask_refusals
-
-        totals: dict[str, float] = {}
-        with monitor.lock:
-            for p in actors:
-                stats = monitor.stats.get(("actor", p.name))
-                for key, value in (stats.figures if stats else {}).items():
-                    if key.startswith("mask_error/"):
-                        totals[key] = totals.get(key, 0.0) + value
-        return f"  masks {mask_refusals(totals).strip()}" if any(totals.values()) else ""
 
     def _kill_hung(self, monitor: Any) -> None:
         """A process whose liveliness token dropped while its pid lives is hung (or stopped):

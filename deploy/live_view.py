@@ -13,6 +13,9 @@ from protocol.metric_names import Detector as D
 from protocol.metric_names import Learner as L
 from protocol.session import subscribe
 
+RATE = {"actor": A.STEPS_PER_S, "learner": L.COLLECT_STEPS_PER_S_OVERALL,  # the table's steps/s column
+        "detector": D.REQUESTS_PER_S}
+
 
 class RunMonitor:
     """Collects every process's Stats and liveliness over Zenoh (callbacks only store)."""
@@ -68,14 +71,10 @@ class RunMonitor:
 def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, total_steps: int) -> Any:
     from rich.table import Table
 
-    learner = ("learner", "learner")
-    trained = monitor.figure(*learner, "env_steps")
-    title = (
-        f"gcrl run: {elapsed_s:6.0f} s   trained {trained:,.0f} / {total_steps:,} steps   "
-        f"policy v{monitor.figure(*learner, 'version'):.0f}   "
-        f"lag mean {monitor.figure(*learner, 'lag_mean'):.1f} max {monitor.figure(*learner, 'lag_max'):.0f}   "
-        f"success {monitor.figure(*learner, 'recent_success_rate'):.2f}"
-    )
+    from deploy.status_line import run_status
+
+    alive = sum(p.alive for p in processes)
+    title = "gcrl run " + run_status(latest_figures(monitor), elapsed_s, total_steps, alive, len(processes))
     table = Table(title=title, expand=True)
     for column in ("process", "pid", "alive", "status", "steps/s", "key figures", "restarts"):
         table.add_column(column)
@@ -94,10 +93,16 @@ def render_table(monitor: RunMonitor, processes: list[Any], elapsed_s: float, to
         table.add_row(
             name, str(proc.process.pid if proc.process else "-"),
             {True: "yes", False: "no", None: "?"}[alive], status,
-            f"{figures.get('steps_per_s', figures.get('requests_per_s', 0.0)):.0f}",
+            f"{figures.get(RATE[role], 0.0):.0f}" if role in RATE else "-",
             _key_figures(role, figures), str(proc.restarts),
         )
     return table
+
+
+def latest_figures(monitor: RunMonitor) -> dict[tuple[str, str], dict[str, float]]:
+    """Every role's latest Stats figures by (role, name): what ``deploy.status_line`` reads."""
+    with monitor.lock:
+        return {key: dict(stats.figures) for key, stats in monitor.stats.items()}
 
 
 def learner_doing(monitor: RunMonitor) -> str:
@@ -117,16 +122,9 @@ def new_notes(monitor: RunMonitor, said: set[tuple[str, str, str]]) -> list[str]
     return [f"{name}: {note}" for _, name, note in fresh]
 
 
-def mask_refusals(figures: dict[str, float]) -> str:
-    """'refused 12 (deadline 10, timeout 2) ': an actor's mask requests that brought no mask, by kind."""
-    kinds = {k.split("/", 1)[1]: int(v) for k, v in figures.items() if k.startswith("mask_error/") and v}
-    if not kinds:
-        return "refused 0 "
-    detail = ", ".join(f"{kind} {n}" for kind, n in sorted(kinds.items(), key=lambda kv: -kv[1]))
-    return f"refused {sum(kinds.values())} ({detail}) "
-
-
 def _key_figures(role: str, f: dict[str, float]) -> str:
+    from deploy.status_line import mask_refusals
+
     if role == "actor":
         return (f"v{f.get(A.POLICY_VERSION, -1):.0f} eps {f.get(A.EPISODES, 0):.0f} "
                 f"succ {f.get(A.SUCCESS_RATE, 0):.2f} {mask_refusals(f)}"

@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from protocol.metric_names import Episodes
+from protocol.metric_names import Learner as L
 from protocol.metrics_csv import read_metrics
 
 # The paper's grasp success (single-pad contact), ../shared/reference/facts.md section 1.
@@ -41,9 +43,9 @@ PAPER_TABLE1 = {"onehot": (0.13, 0.20), "image": (0.62, 0.28), "gt_mask": (0.89,
 PAPER_TABLE2 = {"gt_mask": (0.90, 0.82, 0.79, 0.67), "detector_mask": (0.21, 0.28, 0.22, 0.24)}
 ROW_NAMES = {"onehot": "one-hot vector", "image": "goal image", "gt_mask": "GT mask",
              "detector_mask": "detector mask"}
-CURVES = [("return", "episode return", ["recent_episode_return", "episode_return"]),
-          ("length", "episode length (steps)", ["recent_episode_length", "episode_length"]),
-          ("success", "success rate, single pad (both pads dashed)", ["recent_touched_rate", "touched_rate"])]
+CURVES = [("return", "episode return", [Episodes.RECENT_RETURN, Episodes.RETURN]),
+          ("length", "episode length (steps)", [Episodes.RECENT_LENGTH, Episodes.LENGTH]),
+          ("success", "success rate, single pad (both pads dashed)", [Episodes.RECENT_TOUCHED_RATE, Episodes.TOUCHED_RATE])]
 
 
 # What a run directory holds that the report is made from (small text files).
@@ -181,8 +183,8 @@ def mean_se(values: list[float]) -> tuple[float, float, int]:
 def series(rows: list[dict[str, float]], keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(env_steps, value) of the first key the rows carry, NaN rows dropped."""
     for key in keys:
-        points = [(r["env_steps"], r[key]) for r in rows
-                  if math.isfinite(r.get(key, math.nan)) and math.isfinite(r.get("env_steps", math.nan))]
+        points = [(r[L.ENV_STEPS], r[key]) for r in rows
+                  if math.isfinite(r.get(key, math.nan)) and math.isfinite(r.get(L.ENV_STEPS, math.nan))]
         if points:
             return np.array([p[0] for p in points]), np.array([p[1] for p in points])
     return np.zeros(0), np.zeros(0)

@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.metric_names import PPO
+from protocol.metric_names import PPO, Episodes
+from protocol.metric_names import Learner as L
 from protocol.metrics_csv import CSV_NAME, read_metrics
 
 PLOT_NAME = "learning_curves.png"
@@ -33,15 +34,15 @@ def chunk_figures(chunks: Sequence[Any]) -> dict[str, float]:
     ages = [c.mask_age for c in chunks if len(c.mask_age)]
     if ages:
         all_ages = np.concatenate(ages)
-        figures["mask_age_mean"] = float(all_ages.mean())
-        figures["mask_age_max"] = float(all_ages.max())
+        figures[L.MASK_AGE_MEAN] = float(all_ages.mean())
+        figures[L.MASK_AGE_MAX] = float(all_ages.max())
     latencies = [getattr(c, "detector_latency_ms", None) for c in chunks]
     latencies = [np.asarray(x, dtype=float) for x in latencies if x is not None and np.size(x)]
     if latencies:
-        figures["detector_latency_ms"] = float(np.concatenate([x.ravel() for x in latencies]).mean())
+        figures[L.DETECTOR_LATENCY_MS] = float(np.concatenate([x.ravel() for x in latencies]).mean())
     collect_s = sum(float(c.collect_s) for c in chunks)
     if collect_s > 0:
-        figures["actor_steps_per_s"] = sum(c.steps for c in chunks) / collect_s
+        figures[L.ACTOR_STEPS_PER_S] = sum(c.steps for c in chunks) / collect_s
     return figures
 
 
@@ -51,15 +52,15 @@ def episode_figures(episodes: Iterable[Any], prefix: str = "") -> dict[str, floa
     if not episodes:
         return {}
     figures = {
-        f"{prefix}episodes": float(len(episodes)),
-        f"{prefix}episode_return": float(np.mean([e.episode_return for e in episodes])),
-        f"{prefix}episode_length": float(np.mean([e.length for e in episodes])),
-        f"{prefix}success_rate": float(np.mean([e.success for e in episodes])),
-        f"{prefix}touched_rate": float(np.mean([e.touched for e in episodes])),
+        prefix + Episodes.EPISODES: float(len(episodes)),
+        prefix + Episodes.RETURN: float(np.mean([e.episode_return for e in episodes])),
+        prefix + Episodes.LENGTH: float(np.mean([e.length for e in episodes])),
+        prefix + Episodes.SUCCESS_RATE: float(np.mean([e.success for e in episodes])),
+        prefix + Episodes.TOUCHED_RATE: float(np.mean([e.touched for e in episodes])),
     }
     for goal in sorted({e.goal for e in episodes}):
         mine = [e.success for e in episodes if e.goal == goal]
-        figures[f"{prefix}success_rate/{goal}"] = float(np.mean(mine))
+        figures[Episodes.success_by_goal(goal, prefix)] = float(np.mean(mine))
     return figures
 
 
@@ -105,24 +106,24 @@ class MetricsLog:
 
     def recent(self) -> dict[str, float]:
         """Figures over the last 100 episodes (what stats and the live view show)."""
-        return episode_figures(self.recent_episodes, prefix="recent_")
+        return episode_figures(self.recent_episodes, prefix=Episodes.RECENT)
 
     def log(self, row: dict[str, float]) -> None:
         row = {k: float(v) for k, v in row.items()}
         self.rows.append(row)
         video = self.videos.take() if self.videos is not None else None  # made since the last update
         if self.writer is not None:
-            step = int(row.get("env_steps", len(self.rows)))
+            step = int(row.get(L.ENV_STEPS, len(self.rows)))
             for key, value in row.items():
-                if key != "env_steps" and math.isfinite(value):
+                if key != L.ENV_STEPS and math.isfinite(value):
                     self.writer.add_scalar(key, value, step)
             if video is not None:
                 self._tensorboard_video(video)
             self.writer.flush()
         if self.wandb is not None:
             self.wandb.log(row, video)
-        if self.videos is not None and self.videos.due(int(row.get("update", len(self.rows)))):
-            self.videos.start(int(row.get("update", len(self.rows))), int(row.get("env_steps", 0)))
+        if self.videos is not None and self.videos.due(int(row.get(L.UPDATE, len(self.rows)))):
+            self.videos.start(int(row.get(L.UPDATE, len(self.rows))), int(row.get(L.ENV_STEPS, 0)))
         new_columns = [k for k in row if k not in self.columns]
         if new_columns or not self.csv_path.is_file():
             self.columns.extend(new_columns)
@@ -185,6 +186,16 @@ def preload_plotting() -> None:
     import matplotlib.pyplot  # noqa: F401
 
 
+PLOT_PANELS = [  # (title, the metrics.csv columns it draws); the success panel adds one per goal
+    ("success rate (last 100 episodes)", [Episodes.RECENT_SUCCESS_RATE, Episodes.RECENT_TOUCHED_RATE]),
+    ("episode return (last 100)", [Episodes.RECENT_RETURN]),
+    ("losses", [PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.ENTROPY]),
+    ("approx KL / clip fraction", [PPO.APPROX_KL, PPO.CLIP_FRACTION]),
+    ("policy lag (versions)", [L.LAG_MIN, L.LAG_MEAN, L.LAG_MAX]),
+    ("steps/s", [L.COLLECT_STEPS_PER_S, L.LEARN_STEPS_PER_S]),
+]
+
+
 def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> Path:
     import matplotlib
 
@@ -193,19 +204,13 @@ def plot_learning_curves(rows: Sequence[dict[str, float]], path: str | Path) -> 
     from matplotlib.ticker import EngFormatter
 
     def series(key: str) -> tuple[np.ndarray, np.ndarray]:
-        points = [(r["env_steps"], r[key]) for r in rows if key in r and math.isfinite(r.get(key, math.nan))]
+        points = [(r[L.ENV_STEPS], r[key]) for r in rows if key in r and math.isfinite(r.get(key, math.nan))]
         return (np.array([p[0] for p in points]), np.array([p[1] for p in points])) if points else (
             np.zeros(0), np.zeros(0))
 
-    by_goal = sorted({k for r in rows for k in r if k.startswith("recent_success_rate/")})
-    panels = [
-        ("success rate (last 100 episodes)", ["recent_success_rate", "recent_touched_rate", *by_goal]),
-        ("episode return (last 100)", ["recent_episode_return"]),
-        ("losses", [PPO.POLICY_LOSS, PPO.VALUE_LOSS, PPO.ENTROPY]),
-        ("approx KL / clip fraction", [PPO.APPROX_KL, PPO.CLIP_FRACTION]),
-        ("policy lag (versions)", ["lag_min", "lag_mean", "lag_max"]),
-        ("steps/s", ["collect_steps_per_s", "learn_steps_per_s"]),
-    ]
+    by_goal = sorted({k for r in rows for k in r if k.startswith(Episodes.success_by_goal("", Episodes.RECENT))})
+    panels = [(title, keys + by_goal if keys[0] == Episodes.RECENT_SUCCESS_RATE else keys)
+              for title, keys in PLOT_PANELS]
     figure, axes = plt.subplots(2, 3, figsize=(15, 8))
     for ax, (title, keys) in zip(axes.ravel(), panels):
         for key in keys:

@@ -137,7 +137,7 @@ class Learner:
         self.intake = ChunkIntake(self.cfg.max_policy_lag, self.cfg.steps_per_update, chunks_done)
         self.status_text = "waiting for actors"  # '': what ``doing`` says (collecting, updating, checkpointing)
         self.doing = UpdateProgress()
-        self.figures: dict[str, float] = {}  # of the last update
+        self.last_update: dict[str, float] = {}  # of the last update
         self.launched = time.monotonic()
         self.started = self.launched - self.progress.seconds_before
 
@@ -254,11 +254,11 @@ class Learner:
         progress.env_steps += len(batch)
         self.inbox.version = progress.version
         self.weights.publish(self.policy, progress.version)
-        self.figures = self._update_figures(batch, losses, episodes, arrived / max(cycle_s, 1e-9), update_s)
+        self.last_update = self._update_figures(batch, losses, episodes, arrived / max(cycle_s, 1e-9), update_s)
         self.intake.trained()
         # Acknowledged as done only now, after the update that used them.
         self.inbox.settle(self.intake.done)
-        self.metrics.log(self.figures)
+        self.metrics.log(self.last_update)
         self._log_update()
         if update_s >= 10.0 and estimates:  # how good the time left it said was
             log.info("update %d %s", progress.updates, estimates)
@@ -287,7 +287,7 @@ class Learner:
         }
 
     def _log_update(self) -> None:
-        f, progress = self.figures, self.progress
+        f, progress = self.last_update, self.progress
         success = f.get(Episodes.RECENT_SUCCESS_RATE)
         log.info(
             "update %d (v%d): %d steps trained, lag %.1f (max %d), %d stale samples dropped so far, "
@@ -328,7 +328,7 @@ class Learner:
                     M.CHUNKS_DUPLICATE: intake.duplicates}
         elapsed = max(time.monotonic() - self.launched, 1e-9)
         return {
-            **self.figures, **self.metrics.recent(),
+            **self.last_update, **self.metrics.recent(),
             M.UPDATE: float(self.progress.updates), M.VERSION: float(self.progress.version),
             M.ENV_STEPS: float(self.progress.env_steps),
             M.COLLECT_STEPS_PER_S_OVERALL: (steps_received - self.steps_at_start) / elapsed,

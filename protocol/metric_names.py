@@ -104,6 +104,7 @@ class Episodes:
     RECENT_SUCCESS_RATE = "recent_success_rate"
     RECENT_TOUCHED_RATE = "recent_touched_rate"
     RECENT_RETURN = "recent_episode_return"
+    RECENT_LENGTH = "recent_episode_length"
 
     @staticmethod
     def success_by_goal(goal: str, prefix: str = "") -> str:

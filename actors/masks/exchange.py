@@ -22,6 +22,7 @@ import numpy as np
 from actors.rollout import judge_detection, mask_from_reply
 from protocol.masks import scale_boxes
 from protocol.messages import MaskReply, MaskRequest
+from protocol.metric_names import Actor as A
 
 
 @dataclass
@@ -185,11 +186,11 @@ class MaskExchange:
     def figures(self) -> dict[str, float]:
         replies = sum(s.replies for s in self.envs)
         return {
-            "mask_replies": float(replies),
+            A.MASK_REPLIES: float(replies),
             # Every request that brought no mask is counted once, under its kind;
             # mask_errors is their sum and mask_timeouts the 'timeout' kind alone.
-            "mask_timeouts": float(self.errors.get("timeout", 0)),
-            "mask_errors": float(sum(self.errors.values())),
-            "detector_latency_ms": sum(s.latency_ms_sum for s in self.envs) / max(1, replies),
-            **{f"mask_error/{kind}": float(n) for kind, n in self.errors.items()},
+            A.MASK_TIMEOUTS: float(self.errors.get("timeout", 0)),
+            A.MASK_ERRORS: float(sum(self.errors.values())),
+            A.DETECTOR_LATENCY_MS: sum(s.latency_ms_sum for s in self.envs) / max(1, replies),
+            **{A.mask_error(kind): float(n) for kind, n in self.errors.items()},
         }

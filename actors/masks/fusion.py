@@ -62,6 +62,7 @@ from actors.masks.pose import MaskReprojection, lift_to_table, project_to_box
 from actors.sim.camera import project_points
 from actors.sim.robot import CAMERA_FOVY
 from protocol.masks import boxes_to_mask, scale_boxes
+from protocol.metric_names import Actor as A
 
 GATE_M = 0.06  # a reply's centre this near a hypothesis's (on the table plane) belongs to it; objects stand 0.15 m apart
 DECAY = 0.8  # every reply multiplies every score by this: old evidence weighs less
@@ -213,4 +214,4 @@ class MaskFusion(MaskReprojection):
         return boxes_to_mask(boxes, (self.size, self.size))
 
     def figures(self) -> dict[str, float]:
-        return {**super().figures(), **{f"mask_fusion_{k}": float(v) for k, v in self.outcomes.items()}}
+        return {**super().figures(), **{A.mask_fusion(k): float(v) for k, v in self.outcomes.items()}}

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from protocol.metric_names import Actor as A
+
 
 class MaskTiming:
     def __init__(self, masks: Any, sync: str, max_age: int, tracking: Any = None,
@@ -128,4 +130,4 @@ class MaskTiming:
         return waited
 
     def figures(self) -> dict[str, float]:
-        return {"mask_waits": float(self.waits)}
+        return {A.MASK_WAITS: float(self.waits)}
