@@ -14,9 +14,9 @@ from deploy.live_view import RATE, _key_figures
 from deploy.status_line import all_mask_refusals, run_status
 from protocol import keys
 from protocol.messages import Stats
+from protocol.metric_names import PPO, Episodes, Router
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Detector as D
-from protocol.metric_names import Episodes, Router
 from protocol.metric_names import Learner as L
 from protocol.metric_names import Role as M
 from protocol.role import RoleHarness
@@ -123,9 +123,9 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     from deploy.report import CURVES
     from deploy.router import main as router_main
     from learner.metrics import PLOT_PANELS
-    from protocol.config import SystemConfig
+    from protocol.config import SystemConfig, ZenohConfig
     from protocol.config_loading import load_config
-    from protocol.session import free_port
+    from protocol.session import free_port, open_session
 
     run_id = "figure-names"
     run = Run(tmp_path, run_id, ["actors.count=1", "run.total_steps=100000", "run.time_budget_s=200",
@@ -143,9 +143,19 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     router_config = load_config(SystemConfig, overrides=[f"run.id='{run_id}'", "run.log_level='WARNING'",
                                                          f"zenoh.connect=['tcp/127.0.0.1:{run.port}']"])
     router_stop = threading.Event()
+    router_endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = threading.Thread(target=router_main, args=(router_config, router_stop),
-                              kwargs={"listen": [f"tcp/127.0.0.1:{free_port()}"], "report_every_s": 0.5}, daemon=True)
+                              kwargs={"listen": [router_endpoint], "report_every_s": 0.5}, daemon=True)
     router.start()
+    router_peer = None  # the router's own Stats, heard on a session of its own
+    for _ in range(50):
+        try:
+            router_peer = open_session(ZenohConfig(), listen=[], connect=[router_endpoint])
+            break
+        except RuntimeError:
+            time.sleep(0.2)
+    assert router_peer is not None, "could not connect to the router"
+    router_sub = router_peer.declare_subscriber(keys.stats(run_id, "router", "*"), on_stats)
 
     def seen(role: str, *names: str) -> bool:
         with lock:
@@ -154,8 +164,10 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     try:
         assert eventually(lambda: seen("learner", L.UPDATE_S, Episodes.RECENT_RETURN, Episodes.RETURN)
                           and seen("actor", A.MASK_REPLIES) and seen("detector", D.SERVED)
-                          and seen("router", Router.SESSIONS), 180), (written, run.log("learner")[-3000:])
+                          and seen("router", Router.SESSIONS), 180), {r: sorted(n)[:8] for r, n in written.items()}
     finally:
+        router_sub.undeclare()
+        router_peer.close()
         router_stop.set()
         router.join(30)
         sub.undeclare()
@@ -175,6 +187,8 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     # The report's curves and the learner's plot read metrics.csv: the learner's update figures.
     asked["learner"] |= {name for _, _, names in CURVES for name in names} | {L.ENV_STEPS}
     asked["learner"] |= {name for _, names in PLOT_PANELS for name in names}
+    assert {L.LAG_MEAN, Episodes.RECENT_SUCCESS_RATE, PPO.POLICY_LOSS} <= asked["learner"], asked
+    assert A.STEPS_PER_S in asked["actor"] and D.BATCH_MEAN in asked["detector"], asked
     missing = {role: sorted(names - written[role]) for role, names in asked.items() if names - written[role]}
     assert not missing, f"read but written by no role: {missing}"
     csv_columns = (tmp_path / run_id / "metrics.csv").read_text().splitlines()[0].split(",")
