@@ -46,6 +46,7 @@ ROW_NAMES = {"onehot": "one-hot vector", "image": "goal image", "gt_mask": "GT m
 CURVES = [("return", "episode return", [Episodes.RECENT_RETURN, Episodes.RETURN]),
           ("length", "episode length (steps)", [Episodes.RECENT_LENGTH, Episodes.LENGTH]),
           ("success", "success rate, single pad (both pads dashed)", [Episodes.RECENT_TOUCHED_RATE, Episodes.TOUCHED_RATE])]
+BOTH_PADS = [Episodes.RECENT_SUCCESS_RATE, Episodes.SUCCESS_RATE]  # the success panel's dashed line
 
 
 # What a run directory holds that the report is made from (small text files).
@@ -338,7 +339,7 @@ def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str,
                     target.fill_between(agg["steps"], agg["mean"] - agg["se"], agg["mean"] + agg["se"],
                                         color=line.get_color(), alpha=0.25)
                 if name == "success":
-                    both = aggregate_curves([series(r["metrics"], ["recent_success_rate", "success_rate"])
+                    both = aggregate_curves([series(r["metrics"], BOTH_PADS)
                                              for r in runs])
                     target.plot(both["steps"], both["mean"], color=line.get_color(), linestyle="--")
         for target in (ax, ax_all):

@@ -166,7 +166,7 @@ class MetricsLog:
             if video is not None and self.writer is not None:
                 self._tensorboard_video(video)
             if video is not None and self.wandb is not None:
-                self.wandb.log({"env_steps": float(video.env_steps)}, video)
+                self.wandb.log({L.ENV_STEPS: float(video.env_steps)}, video)
             self.videos = None
         if self.writer is not None:
             self.writer.close()
