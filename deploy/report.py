@@ -446,8 +446,8 @@ def run_listing(runs: list[dict[str, Any]]) -> list[str]:
         eval_s = sum(float(e.get("seconds", math.nan)) for e in r["evals"])
         train_total += train_s if math.isfinite(train_s) else 0.0
         eval_total += eval_s if math.isfinite(eval_s) else 0.0
-        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {last.get('env_steps', 0):.0f} | "
-                       f"{last.get('recent_success_rate', math.nan):.2f} | {train_s:.0f} | {len(r['evals'])} | "
+        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {last.get(L.ENV_STEPS, 0):.0f} | "
+                       f"{last.get(Episodes.RECENT_SUCCESS_RATE, math.nan):.2f} | {train_s:.0f} | {len(r['evals'])} | "
                        f"{eval_s:.0f} |")
     listing += ["", f"In all: {train_total / 60:.1f} minutes of training and {eval_total / 60:.1f} minutes of "
                 "evaluation (the runner's own start-up and waits come on top)."]

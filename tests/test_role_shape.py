@@ -185,7 +185,7 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     for (role, _), recorder in latest.items():
         asked[role] = set(recorder.asked)
     # The report's curves and the learner's plot read metrics.csv: the learner's update figures.
-    asked["learner"] |= {name for _, _, names in CURVES for name in names} | set(BOTH_PADS) | {L.ENV_STEPS}
+    asked["learner"] |= {name for _, _, names in CURVES for name in names} | set(BOTH_PADS) | {L.ENV_STEPS, Episodes.RECENT_SUCCESS_RATE}
     asked["learner"] |= {name for _, names in PLOT_PANELS for name in names}
     assert {L.LAG_MEAN, Episodes.RECENT_SUCCESS_RATE, PPO.POLICY_LOSS} <= asked["learner"], asked
     assert A.STEPS_PER_S in asked["actor"] and D.BATCH_MEAN in asked["detector"], asked
