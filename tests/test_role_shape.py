@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 from launching import Run
+from test_metric_names import ReadRecorder
+from test_role import eventually
 
 from deploy.live_view import RATE, _key_figures
 from deploy.status_line import all_mask_refusals, run_status
@@ -20,31 +22,6 @@ from protocol.metric_names import Detector as D
 from protocol.metric_names import Learner as L
 from protocol.metric_names import Role as M
 from protocol.role import RoleHarness
-
-
-class ReadRecorder(dict):
-    """A role's figures that record every name a reader asks for."""
-
-    def __init__(self, figures: dict[str, float]) -> None:
-        super().__init__(figures)
-        self.asked: set[str] = set()
-
-    def get(self, key, default=None):
-        self.asked.add(key)
-        return super().get(key, default)
-
-    def __getitem__(self, key):
-        self.asked.add(key)
-        return super().__getitem__(key)
-
-
-def eventually(condition, timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 class Counting:
