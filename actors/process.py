@@ -97,7 +97,8 @@ class Actor:
         self.learner = LearnerLink(self.session, config.run.id, actor_id, self.name, self.policy, harness.bad_message,
                                    check_every_s=0.0 if self.is_eval else config.actors.weights_check_s,
                                    max_held=held_for(config.actors.count),
-                                   held_for=None if self.is_eval else held_for)
+                                   held_for=None if self.is_eval else held_for,
+                                   ledger_dir=None if self.is_eval else config.run_dir)
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()
         self.writer = self._archive_writer()

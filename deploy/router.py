@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-from dataclasses import replace
 from typing import Any
 
 from protocol.config import SystemConfig
-from protocol.config_loading import add_config_arguments, config_from_args
+from protocol.config_loading import add_config_arguments, config_from_args, with_settings
 from protocol.metric_names import Router as R
 from protocol.role import RoleHarness, setup_logging
 
@@ -63,7 +62,7 @@ def main(config: SystemConfig, stop_event: threading.Event | None = None, **opti
     (``listen``, ``report_every_s``). A router serves every run on its network, so no run's
     control stop stops it, and it holds no run's liveliness token."""
     router = Router(**options)
-    config = replace(config, zenoh=replace(config.zenoh, mode="router"))
+    config = with_settings(config, {"zenoh.mode": "router"})
     harness = RoleHarness(config, router.role, router.name, stop_event=stop_event, log=log, control=False,
                           listen=router.listen, connect=list(config.zenoh.connect))
     return harness.run(router)

@@ -11,18 +11,10 @@ import time
 import pytest
 
 from protocol import keys
+from protocol.config_loading import with_settings
 from protocol.messages import Control, Stats
 from protocol.role import RoleHarness, interrupt_on_signals, should_log
-
-
-def eventually(condition, timeout_s: float = 10.0) -> bool:
-    """Poll ``condition`` until true; the timeout only bounds a failure, never a pass."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+from testkit.poll import eventually
 
 
 def test_a_control_stop_stops_it_and_malformed_ones_are_counted_not_obeyed(loopback_config, peer_session, caplog):
@@ -236,7 +228,7 @@ def test_a_slow_turn_raises_the_limit_to_three_times_it_and_zero_stays_off():
 
 
 def test_a_stalled_loop_is_published_as_stalled_with_where_it_waits(loopback_config, peer_session):
-    loopback_config.run.stall_warn_s = 0.2
+    loopback_config = with_settings(loopback_config, {"run.stall_warn_s": 0.2})
     peer = peer_session(loopback_config)
     received: list[Stats] = []
     sub = peer.declare_subscriber(keys.stats(loopback_config.run.id, "detector", "det0"),
