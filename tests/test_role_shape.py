@@ -5,12 +5,9 @@ and a real launch shows every figure a reader reads carried by some role's Stats
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
-from launching import Run
 from test_metric_names import ReadRecorder
-from test_role import eventually
 
 from deploy.live_view import RATE, _key_figures
 from deploy.status_line import all_mask_refusals, run_status
@@ -22,6 +19,8 @@ from protocol.metric_names import Detector as D
 from protocol.metric_names import Learner as L
 from protocol.metric_names import Role as M
 from protocol.role import RoleHarness
+from testkit.launching import Run
+from testkit.poll import eventually
 
 
 class Counting:
@@ -124,15 +123,17 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     router = threading.Thread(target=router_main, args=(router_config, router_stop),
                               kwargs={"listen": [router_endpoint], "report_every_s": 0.5}, daemon=True)
     router.start()
-    router_peer = None  # the router's own Stats, heard on a session of its own
-    for _ in range(50):
+    router_peer: list = []  # the router's own Stats, heard on a session of its own
+
+    def connected() -> bool:
         try:
-            router_peer = open_session(ZenohConfig(), listen=[], connect=[router_endpoint])
-            break
+            router_peer.append(open_session(ZenohConfig(), listen=[], connect=[router_endpoint]))
         except RuntimeError:
-            time.sleep(0.2)
-    assert router_peer is not None, "could not connect to the router"
-    router_sub = router_peer.declare_subscriber(keys.stats(run_id, "router", "*"), on_stats)
+            return False
+        return True
+
+    assert eventually(connected, 10.0, 0.2), "could not connect to the router"
+    router_sub = router_peer[0].declare_subscriber(keys.stats(run_id, "router", "*"), on_stats)
 
     def seen(role: str, *names: str) -> bool:
         with lock:
@@ -144,7 +145,7 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
                           and seen("router", Router.SESSIONS), 180), {r: sorted(n)[:8] for r, n in written.items()}
     finally:
         router_sub.undeclare()
-        router_peer.close()
+        router_peer[0].close()
         router_stop.set()
         router.join(30)
         sub.undeclare()
