@@ -35,6 +35,8 @@ from typing import Any
 import numpy as np
 
 from protocol.config import GOAL_CONDITIONS, trained_masks
+from protocol.metric_names import Episodes
+from protocol.metric_names import Learner as L
 from protocol.metrics_csv import read_metrics
 
 # The paper's grasp success (single-pad contact), ../shared/reference/facts.md section 1.
@@ -42,9 +44,10 @@ PAPER_TABLE1 = {"onehot": (0.13, 0.20), "image": (0.62, 0.28), "gt_mask": (0.89,
 PAPER_TABLE2 = {"gt_mask": (0.90, 0.82, 0.79, 0.67), "detector_mask": (0.21, 0.28, 0.22, 0.24)}
 ROW_NAMES = {"onehot": "one-hot vector", "image": "goal image", "gt_mask": "GT mask",
              "detector_mask": "detector mask"}
-CURVES = [("return", "episode return", ["recent_episode_return", "episode_return"]),
-          ("length", "episode length (steps)", ["recent_episode_length", "episode_length"]),
-          ("success", "success rate, single pad (both pads dashed)", ["recent_touched_rate", "touched_rate"])]
+CURVES = [("return", "episode return", [Episodes.RECENT_RETURN, Episodes.RETURN]),
+          ("length", "episode length (steps)", [Episodes.RECENT_LENGTH, Episodes.LENGTH]),
+          ("success", "success rate, single pad (both pads dashed)", [Episodes.RECENT_TOUCHED_RATE, Episodes.TOUCHED_RATE])]
+BOTH_PADS = [Episodes.RECENT_SUCCESS_RATE, Episodes.SUCCESS_RATE]  # the success panel's dashed line
 
 
 # What a run directory holds that the report is made from (small text files).
@@ -185,8 +188,8 @@ def mean_se(values: list[float]) -> tuple[float, float, int]:
 def series(rows: list[dict[str, float]], keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(env_steps, value) of the first key the rows carry, NaN rows dropped."""
     for key in keys:
-        points = [(r["env_steps"], r[key]) for r in rows
-                  if math.isfinite(r.get(key, math.nan)) and math.isfinite(r.get("env_steps", math.nan))]
+        points = [(r[L.ENV_STEPS], r[key]) for r in rows
+                  if math.isfinite(r.get(key, math.nan)) and math.isfinite(r.get(L.ENV_STEPS, math.nan))]
         if points:
             return np.array([p[0] for p in points]), np.array([p[1] for p in points])
     return np.zeros(0), np.zeros(0)
@@ -340,7 +343,7 @@ def plot_curves(groups: dict[str, list[dict[str, Any]]], out: Path) -> dict[str,
                     target.fill_between(agg["steps"], agg["mean"] - agg["se"], agg["mean"] + agg["se"],
                                         color=line.get_color(), alpha=0.25)
                 if name == "success":
-                    both = aggregate_curves([series(r["metrics"], ["recent_success_rate", "success_rate"])
+                    both = aggregate_curves([series(r["metrics"], BOTH_PADS)
                                              for r in runs])
                     target.plot(both["steps"], both["mean"], color=line.get_color(), linestyle="--")
         for target in (ax, ax_all):
@@ -447,8 +450,8 @@ def run_listing(runs: list[dict[str, Any]]) -> list[str]:
         eval_s = sum(float(e.get("seconds", math.nan)) for e in r["evals"])
         train_total += train_s if math.isfinite(train_s) else 0.0
         eval_total += eval_s if math.isfinite(eval_s) else 0.0
-        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {last.get('env_steps', 0):.0f} | "
-                       f"{last.get('recent_success_rate', math.nan):.2f} | {train_s:.0f} | {len(r['evals'])} | "
+        listing.append(f"| {r['path']} | {r['group']} | {r['seed']} | {last.get(L.ENV_STEPS, 0):.0f} | "
+                       f"{last.get(Episodes.RECENT_SUCCESS_RATE, math.nan):.2f} | {train_s:.0f} | {len(r['evals'])} | "
                        f"{eval_s:.0f} |")
     listing += ["", f"In all: {train_total / 60:.1f} minutes of training and {eval_total / 60:.1f} minutes of "
                 "evaluation (the runner's own start-up and waits come on top)."]

@@ -40,8 +40,8 @@ def threaded_detector(config: SystemConfig, name: str | None = None, own_port: b
     if own_port:
         config = dataclasses.replace(config, zenoh=private_zenoh())
     stop = threading.Event()
-    args: tuple[Any, ...] = (config, stop) if name is None else (config, stop, name)
-    thread = threading.Thread(target=service.main, args=args, daemon=True)
+    options = {} if name is None else {"name": name}
+    thread = threading.Thread(target=service.main, args=(config, stop), kwargs=options, daemon=True)
     thread.start()
     try:
         yield config, stop
