@@ -21,6 +21,7 @@ import argparse
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from typing import Any
@@ -30,7 +31,7 @@ from protocol.config import SystemConfig
 from protocol.config_loading import add_config_arguments, config_from_args, to_dict, with_settings
 from protocol.exit_status import EXIT_CONFIG
 from protocol.messages import Control
-from protocol.role import interrupt_on_signals
+from protocol.role import handle_signals, interrupt_on_signals
 from protocol.session import free_port
 
 log = logging.getLogger("gcrl.launch")
@@ -105,6 +106,7 @@ class Launcher:
                                                  os.path.join(logs, f"actor{i}.log")))
         self.live = sys.stdout.isatty() if live is None else live
         self.stopping = False
+        self.hurry = False  # a second stop signal came while stopping
         self.stop_reason = ""
         self.config_error = ""  # a process's own message when it could not start (printed last)
         self.events: list[str] = []
@@ -330,21 +332,19 @@ class Launcher:
             log.warning("could not publish stop: %s", exc)
         # Actors first so no chunk is sent to a learner that has gone; the learner writes its
         # final checkpoint; the detector last, since actors may still be waiting on it.
-        pending = [proc for role in ("actor", "learner", "detector") for proc in self.processes if proc.role == role]
-        hurry = False
-        while pending:
-            proc = pending[0]
-            try:
-                proc.stop(timeout_s=0.0 if hurry else 20.0 if proc.role == "learner" else 10.0)
-            except KeyboardInterrupt:
-                # Asked again (a second Ctrl-C; `timeout` passing on a SIGTERM the shell also
-                # sent): stop sooner, never leave a process behind.
-                if not hurry:
-                    hurry = True
-                    self._event("asked again to stop: not waiting for clean exits any more "
-                                "(SIGTERM now, SIGKILL 5 s later)")
-                continue
-            pending.pop(0)
+        # Asked again meanwhile (a second Ctrl-C; `timeout` passing on a SIGTERM the shell sent
+        # too): stop sooner, but never leave the sequence and a process behind.
+        with handle_signals(self._hurry):
+            for role in ("actor", "learner", "detector"):
+                for proc in self.processes:
+                    if proc.role == role:
+                        proc.stop(timeout_s=20.0 if role == "learner" else 10.0, hurry=lambda: self.hurry)
+
+    def _hurry(self, signum: int, _frame: Any) -> None:
+        if not self.hurry:
+            self.hurry = True
+            self._event(f"{signal.Signals(signum).name} again while stopping: not waiting for clean exits any more "
+                        "(SIGTERM now, SIGKILL 5 s later)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,11 +126,14 @@ class ManagedProcess:
         except OSError:
             return "(no log)"
 
-    def stop(self, timeout_s: float) -> None:
-        """Wait for a clean exit, then SIGTERM, then SIGKILL: nothing is left behind."""
+    def stop(self, timeout_s: float, hurry: Callable[[], bool] = lambda: False) -> None:
+        """Wait up to ``timeout_s`` for a clean exit (less once ``hurry()`` says so), then
+        SIGTERM, then SIGKILL 5 s later: nothing is left behind."""
         if self.process is None:
             return
-        self.process.join(timeout_s)
+        waited_until = time.monotonic() + timeout_s
+        while self.process.is_alive() and not hurry() and time.monotonic() < waited_until:
+            self.process.join(min(0.2, max(0.0, waited_until - time.monotonic())))
         if self.process.is_alive():
             self.process.terminate()
             self.process.join(5.0)

@@ -98,6 +98,10 @@ class Cycle:
     steps_at_start: int = 0
 
 
+class UpdateStopped(Exception):
+    """The run was asked to stop while an update ran: it ends at the next minibatch."""
+
+
 class Learner:
     """One learner process as a role (``protocol.role.Role``): set up (resumed), wired to
     Zenoh (:meth:`setup`), one turn of intake or update per :meth:`step`, saving, reporting."""
@@ -245,9 +249,22 @@ class Learner:
         self.doing.start_update(progress.version, cfg.epochs, len(batch) // min(cfg.minibatch_size, len(batch)))
         self.inbox.phase = self.doing.phase  # the acks tell paused actors
         # Stats go out from a side thread at their interval however long the update is.
-        with self.harness.stats_while_busy(self.doing.status, self.figures, cfg.stats_interval_s):
-            losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator,
-                                on_minibatch=self.doing.minibatch_done)
+        def minibatch_done(epoch: int, epochs: int, minibatch: int, minibatches: int) -> None:
+            self.doing.minibatch_done(epoch, epochs, minibatch, minibatches)
+            if self.harness.stop.is_set():  # an update of minutes (224 px on a CPU) must not hold a stop
+                raise UpdateStopped(f"epoch {epoch}/{epochs}, minibatch {minibatch}/{minibatches}")
+
+        try:
+            with self.harness.stats_while_busy(self.doing.status, self.figures, cfg.stats_interval_s):
+                losses = ppo_update(self.policy, self.optimizer, batch, cfg, lr, max(clip, 1e-3), self.generator,
+                                    on_minibatch=minibatch_done)
+        except UpdateStopped as where:
+            log.info("stopping during update v%d -> v%d, at %s: it is left unfinished (the final checkpoint keeps "
+                     "the weights as they are, as version %d); its chunks stay unacknowledged, so the actors "
+                     "resend them to the next learner", progress.version, progress.version + 1, where,
+                     progress.version)
+            self.doing.collecting(self.intake.fresh_steps, cfg.steps_per_update)
+            return
         update_s = time.monotonic() - update_started
         estimates = self.doing.end_update()
 

@@ -183,6 +183,7 @@ class RoleHarness:
         self._last_figures: dict[str, float] = {}
         self.notes: list[str] = []  # said once by the role (a warning at start): in every Stats after
         self._watches: list[StallWatch] = []
+        self._stalled_status = ""  # while a watched loop is held: what every Stats says
         self._watcher: threading.Thread | None = None
         self._closing = threading.Event()
         self._trimmed_at = time.monotonic()
@@ -331,6 +332,9 @@ class RoleHarness:
         if bad:
             figures = {**figures, M.BAD_MESSAGES: float(sum(bad.values())),
                        **{M.bad_messages(kind): float(n) for kind, n in bad.items()}}
+        # While a loop is held, the role's other threads (a detector's request side) still
+        # publish: their stats say the stall too, or a reader would see it come and go.
+        status = self._stalled_status or status
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
                       status=status, figures=figures, notes=list(self.notes))
         with self._stats_lock:
@@ -354,17 +358,20 @@ class RoleHarness:
     def _watch_stalls(self) -> None:
         period = min(1.0, self.config.run.stall_warn_s / 4)
         while not self._closing.wait(period):
+            stalled = ""
             for watch in list(self._watches):
                 if self.stop.is_set():  # winding down: the launcher's stop timeouts watch that
                     break
                 stall = watch.check()
                 if stall is None:
                     continue
+                stalled = f"stalled {stall.quiet_s:.0f} s in {watch.loop}: {stall.where}"
+                self._stalled_status = stalled
                 try:
-                    self.publish_stats(f"stalled {stall.quiet_s:.0f} s in {watch.loop}: {stall.where}",
-                                       self._last_figures)
+                    self.publish_stats(stalled, self._last_figures)
                 except Exception as exc:  # a closing session: the loop's own path reports it
                     self.log.debug("stall not published: %s", exc)
+            self._stalled_status = stalled
 
     @contextlib.contextmanager
     def stats_while_busy(self, status: Callable[[], str], figures: Callable[[], dict[str, float]],

@@ -14,7 +14,7 @@ import pytest
 
 from protocol.exit_status import EXIT_CONFIG
 from protocol.run_dir import LOCK_NAME, RunDirHoldsRun, RunDirInUse, RunDirLock, claim_run_dir
-from testkit.launching import ROOT, finish, launch, log_text, pid_alive, read_processes
+from testkit.launching import ROOT, Run, finish, launch, log_text, pid_alive, read_processes
 from testkit.poll import wait_until
 
 ENV = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
@@ -212,3 +212,32 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
     assert f"resumed from {run_dir}/checkpoints at version {trained['version']}" in log_text(
         run_dir / "logs" / "learner.log")
     assert load_checkpoint(run_dir)["progress"]["version"] > trained["version"]
+
+
+def test_a_stop_during_a_long_update_ends_it_and_a_second_signal_hurries_but_leaves_nothing(tmp_path: Path) -> None:
+    # An update of many epochs on a tiny network stands in for the paper's 224 px update on a
+    # CPU (minutes): the stop must not wait for it. Then SIGTERM twice, as `timeout` passing on
+    # a SIGTERM the shell sent too does: every process still ends, none is left behind.
+    run = Run(tmp_path, "longupdate", ["actors.count=1", "learner.epochs=100000", "run.total_steps=100000000",
+                                       "run.time_budget_s=600"])
+    try:
+        def learner_status() -> str:
+            with run.monitor.lock:
+                stats = run.monitor.stats.get(("learner", "learner"))
+            return stats.status if stats else ""
+
+        wait_until(lambda: learner_status().startswith("updating"), 180, "the learner inside its first update")
+        children = [p["pid"] for p in read_processes(run.run_dir)["processes"] if p["pid"]]
+        run.monitor.close()
+        run.session.close()
+        os.kill(run.proc.pid, signal.SIGTERM)
+        time.sleep(0.3)
+        os.kill(run.proc.pid, signal.SIGTERM)
+        out = finish(run.proc, 90)
+    finally:
+        if run.proc.poll() is None:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+    assert all(not pid_alive(pid) for pid in children), out[-2000:]
+    learner_log = run.log("learner")
+    assert "stopping during update v0 -> v1" in learner_log, learner_log[-2000:]
+    assert "final checkpoint at version 0" in learner_log, learner_log[-2000:]

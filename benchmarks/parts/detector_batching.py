@@ -74,7 +74,8 @@ def start_service(run_id: str = "", name: str = "detector", **detector) -> tuple
         zenoh=ZenohConfig(listen=[free_endpoint()], gossip_scouting=False),
         detector=DetectorConfig(stats_interval_s=60.0, **detector),
     )
-    process = mp.get_context("spawn").Process(target=service.main, args=(config, None, name), daemon=True)
+    process = mp.get_context("spawn").Process(target=service.main, args=(config, None), kwargs={"name": name},
+                                          daemon=True)
     process.start()
     return config, process
 

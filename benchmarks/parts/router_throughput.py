@@ -106,7 +106,7 @@ def router_main(config_data: dict, listen: str, parent_pid: int) -> None:
 
     die_with_parent(parent_pid)
     sys.stdout = open(os.devnull, "w")  # its "N sessions connected" lines
-    main(from_dict(SystemConfig, config_data), [listen], report_every_s=3600.0)
+    main(from_dict(SystemConfig, config_data), listen=[listen], report_every_s=3600.0)
 
 
 def _client(endpoint: str) -> Any:

@@ -10,8 +10,7 @@ malformed; the receivers must reject every one of those with a counted, named er
     detector/mask    MaskReply(ok=False, error_kind='bad_request'); detector total_errors_bad_request
     trajectory       learner chunks_rejected/<reason>
     weights, ack     each actor's bad_messages/weights, bad_messages/ack
-    control          actors' bad_messages/control, learner bad_messages/control,
-                     detector total_errors_bad_control (and nothing stops)
+    control          bad_messages/control of every role (and nothing stops)
     stats            the launcher's monitor (printed at the end of the run) and this tool's
     episodes         no role listens while training (``gcrl eval`` and benchmarks/reliability/faults.py do)
 
@@ -47,6 +46,7 @@ from protocol.messages import (
     Stats,
     TrajectoryChunk,
 )
+from protocol.metric_names import Role as R
 from protocol.stats_watch import StatsWatch
 from testkit.chunks import episode_summary, make_chunk
 
@@ -139,16 +139,16 @@ def receiver_counts(w: StatsWatch, actors: list[int]) -> dict[str, float]:
     learner = w.figures("learner", "learner")
     counts = {
         "detector_bad_request": w.figure("detector", "detector", "total_errors_bad_request"),
-        "detector_bad_control": w.figure("detector", "detector", "total_errors_bad_control"),
+        "detector_bad_control": w.figure("detector", "detector", R.bad_messages("control")),
         "detector_served": w.figure("detector", "detector", "total_served"),
         "learner_chunks_rejected": sum(v for k, v in learner.items() if k.startswith("chunks_rejected/")),
-        "learner_bad_control": w.figure("learner", "learner", "bad_messages/control"),
+        "learner_bad_control": w.figure("learner", "learner", R.bad_messages("control")),
         "learner_version": w.figure("learner", "learner", "version"),
         "learner_chunks_received": w.figure("learner", "learner", "chunks_received"),
     }
     for a in actors:
         for kind in ("weights", "ack", "control"):
-            counts[f"actor{a}_bad_{kind}"] = w.figure("actor", f"actor{a}", f"bad_messages/{kind}")
+            counts[f"actor{a}_bad_{kind}"] = w.figure("actor", f"actor{a}", R.bad_messages(kind))
     return counts
 
 
