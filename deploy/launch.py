@@ -257,7 +257,8 @@ class Launcher:
         refusals = all_mask_refusals(latest)
         print(run_status(latest, elapsed, self.config.run.total_steps, sum(p.alive for p in self.processes),
                          len(self.processes))
-              + (f"  {refusals}" if refusals else "") + self._stalled(monitor) + self._learner_doing(monitor),
+              + (f"  {refusals}" if refusals else "") + self._stalled(monitor) + self.watchdog.describe()
+              + self._learner_doing(monitor),
               flush=True)
 
     @staticmethod

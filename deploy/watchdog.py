@@ -40,6 +40,7 @@ class Held:
     where: str
     said: bool = False
     dumped_at_size: int = -1  # the log's size when SIGUSR1 went (the dump comes after it)
+    silent: bool = False  # no Stats at all (else the role's own stall report says where)
 
 
 def blocked_call(log_text: str) -> str:
@@ -93,6 +94,7 @@ class StallWatchdog:
                 self.held.pop(proc.name, None)
                 continue
             held = self.held.setdefault(proc.name, Held(since=now, where=where))
+            held.silent = silent and not where
             if where:
                 held.where = where
             elif held.dumped_at_size < 0:
@@ -118,10 +120,11 @@ class StallWatchdog:
                 proc.process.join(5.0)
 
     def describe(self) -> str:
-        """'  BLOCKED actor0 in exchange.py:176 in wait (41 s)' for the status line, or ''."""
+        """'  SILENT actor0 (41 s, blocked in exchange.py:176 in wait)' for the status line, for
+        each process held without a word (a role's own stall report is shown as it says it), or ''."""
         now = self.clock()
-        return "".join(f"  BLOCKED {name} in {held.where or '?'} ({now - held.since:.0f} s)"
-                       for name, held in self.held.items() if held.said)
+        return "".join(f"  SILENT {name} ({now - held.since:.0f} s, blocked in {held.where or '?'})"
+                       for name, held in self.held.items() if held.said and held.silent)
 
     @staticmethod
     def _ask_for_stacks(proc: Any) -> int:

@@ -96,7 +96,7 @@ def test_a_silent_process_is_named_with_its_blocked_call_then_restarted(tmp_path
             dog.check([proc], monitor)
         assert said and "actor0" in said[0] and "published nothing for 11 s" in said[0], said
         assert "in wait" in said[0], said  # threading.Event().wait: the call it is held in
-        assert "BLOCKED actor0" in dog.describe()
+        assert dog.describe().startswith("  SILENT actor0 (")
         clock.now += 60
         dog.check([proc], monitor)
         proc.process.join(30)
