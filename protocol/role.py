@@ -334,7 +334,8 @@ class RoleHarness:
                        **{M.bad_messages(kind): float(n) for kind, n in bad.items()}}
         # While a loop is held, the role's other threads (a detector's request side) still
         # publish: their stats say the stall too, or a reader would see it come and go.
-        status = self._stalled_status or status
+        if self._stalled_status and any(w.held for w in self._watches):
+            status = self._stalled_status
         stats = Stats(role=self.role, name=self.name, pid=os.getpid(), unix_time=time.time(),
                       status=status, figures=figures, notes=list(self.notes))
         with self._stats_lock:

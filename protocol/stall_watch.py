@@ -52,6 +52,11 @@ class StallWatch:
     def came_round(self) -> None:
         self._last = self.clock()
 
+    @property
+    def held(self) -> bool:
+        """Quiet for its limit now (``check`` also reports it; this only looks)."""
+        return bool(self.after_s) and self.clock() - self._last >= self.after_s
+
     def expect(self, turn_s: float) -> None:
         """A turn took ``turn_s`` doing its work (a detector's batch on a CPU): from now on warn
         only past three times that, if that is longer than ``after_s``."""
