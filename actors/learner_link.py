@@ -56,6 +56,7 @@ from protocol.session import get as session_get
 
 log = logging.getLogger("gcrl.actor")
 ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
+ACK_SILENCE_S = 10.0  # the learner repeats its acks every second: ten seconds without one is a dead link
 
 
 def held_chunks_bound(max_chunks_in_flight: int, steps_per_update: int, chunk_steps: int, actors: int) -> int:
@@ -91,6 +92,7 @@ class LearnerLink:
         self._held: collections.deque[HeldChunk] = collections.deque()
         self._trained_through = -1  # set by Zenoh's thread; the held chunks up to it are forgotten
         self._learner_phase = ""  # what the current learner's last ack said it is doing
+        self._last_ack_at: float | None = None  # any ack of the current learner, repeats too
         self.chunks_resent = 0
         self.version = -1
         self.learner_id: str | None = None
@@ -149,6 +151,7 @@ class LearnerLink:
             self.count_bad("ack")
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
+            self._last_ack_at = time.monotonic()
             self._learner_version = max(self._learner_version, ack.policy_version)
             self._learner_phase = ack.learner_phase
             # Counts of this actor id's earlier process (we were restarted) are not ours: taken
@@ -363,7 +366,16 @@ class LearnerLink:
         return (f"{self.unacknowledged()} chunks unacknowledged (flow control allows {max_in_flight}), "
                 f"{len(self._held)} held untrained (bound {self.max_held}"
                 + (f", {alive} actors alive" if alive else "") + f"); the learner's acks name version "
-                f"{self._learner_version}, ours is {self.version}")
+                f"{self._learner_version}, ours is {self.version}" + self._ack_silence())
+
+    def _ack_silence(self) -> str:
+        """'; no ack for 45 s though its token is present: the link to it looks down' when the
+        learner, which repeats its acks every second, has not been heard for a while."""
+        if self._last_ack_at is None or not self._present:
+            return ""
+        quiet = time.monotonic() - self._last_ack_at
+        return (f"; no ack from it for {quiet:.0f} s though its token is present: the link to it looks down"
+                if quiet > ACK_SILENCE_S else "")
 
     def figures(self) -> dict[str, float]:
         return {
