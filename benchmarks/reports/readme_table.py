@@ -102,8 +102,12 @@ def policy_act(f: dict) -> str:
 
 def cut_link(f: dict) -> str:
     load = f["load"]
-    beside = "nothing beside it" if load is None else f"beside {load['rounds']} rounds of `{load['tests']}`"
-    return f"{f['passed']} of {f['of']} runs passed, {beside}"
+    beside = [] if load is None else [f"{load['rounds']} rounds of `{load['tests']}`"]
+    if f.get("busy_loops"):
+        beside.append(f"{f['busy_loops']} busy loops")
+    failed = sorted({r["why"] for r in f["runs"] if not r["passed"] and r["why"]})
+    return (f"{f['passed']} of {f['of']} runs passed, " + (f"beside {' and '.join(beside)}" if beside else
+            "nothing beside it") + (f" (failed: {'; '.join(failed)})" if failed else ""))
 
 
 def slow_detector(f: dict) -> str:
@@ -178,7 +182,7 @@ ROWS = [
      " --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_4envs.json",
      "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
-     "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --json results/benchmarks/cut_link_under_load.json",
+     "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),
     ("the fault report: one of each fault in a short run",
      "python -m benchmarks.reliability.faults --minutes 4 --json results/benchmarks/faults.json",
