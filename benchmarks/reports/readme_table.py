@@ -105,7 +105,8 @@ def cut_link(f: dict) -> str:
     beside = [] if load is None else [f"{load['rounds']} rounds of `{load['tests']}`"]
     if f.get("busy_loops"):
         beside.append(f"{f['busy_loops']} busy loops")
-    failed = sorted({r["why"] for r in f["runs"] if not r["passed"] and r["why"]})
+    runs = f["runs"]
+    failed = sorted({r["why"] for r in runs if not r["passed"] and r["why"]}) if isinstance(runs, list) else []
     return (f"{f['passed']} of {f['of']} runs passed, " + (f"beside {' and '.join(beside)}" if beside else
             "nothing beside it") + (f" (failed: {'; '.join(failed)})" if failed else ""))
 
