@@ -307,7 +307,10 @@ def test_a_background_grid_stops_on_sigint_and_resumes_later(grid, tmp_path):
     assert "onehot-s0: starting training" in first, first
     time.sleep(3)
     runner.send_signal(signal.SIGINT)
-    output = first + runner.communicate(timeout=90)[0]
+    # The launcher's stop may escalate for each role: its wait (actors 10 s, learner 20 s,
+    # detector 10 s), then SIGTERM and SIGKILL 5 s apart: 70 s at worst before a loaded
+    # machine's start-ups are counted, so 90 s was within reach of a correct stop.
+    output = first + runner.communicate(timeout=180)[0]
     assert runner.returncode == 130, output
     assert "interrupted" in output and "gt_mask-s0" not in output
     mark = json.loads((tmp_path / "out" / "onehot-s0" / "experiment_run.json").read_text())
