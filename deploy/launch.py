@@ -272,9 +272,11 @@ class Launcher:
     def _stalled(self, monitor: Any) -> str:
         """'  STALLED actor0 (stalled 31 s in actor0's collect loop: ...)' for each role whose
         last stats say its loop is held (protocol/stall_watch.py), or ''."""
+        from protocol.stall_watch import stalled_where
+
         with monitor.lock:
             held = [(p.name, stats.status) for p in self.processes
-                    if (stats := monitor.stats.get((p.role, p.name))) and stats.status.startswith("stalled")]
+                    if (stats := monitor.stats.get((p.role, p.name))) and stalled_where(stats.status)]
         return "".join(f"  STALLED {name} ({status})" for name, status in held)
 
     def _kill_hung(self, monitor: Any) -> None:

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.stall_watch import where_in
+from protocol.stall_watch import stalled_where, where_in
 
 FAULTHANDLER_THREAD = re.compile(r"^(?:Current thread|Thread) 0x[0-9a-f]+ \(most recent call first\):$")
 FAULTHANDLER_FRAME = re.compile(r'^\s+File "(?P<file>[^"]+)", line (?P<line>\d+) in (?P<name>\S+)')
@@ -59,11 +59,6 @@ def blocked_call(log_text: str) -> str:
     return ""
 
 
-def stall_where(status: str) -> str:
-    """'file.py:12 in f' of a role's own 'stalled N s in <loop>: <where>' status, or ''."""
-    return status.split(": ", 1)[1] if status.startswith("stalled") and ": " in status else ""
-
-
 class StallWatchdog:
     def __init__(self, restart_after_s: float, silent_after_s: float, say: Callable[[str], None],
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -86,7 +81,7 @@ class StallWatchdog:
                     or proc.process.pid in self.killed):
                 self.held.pop(proc.name, None)  # not up yet, gone, or its token went: _kill_hung's case
                 continue
-            where = stall_where(stats.status) if stats is not None else ""
+            where = stalled_where(stats.status) if stats is not None else ""
             silent = now - heard_at > self.silent_after_s
             if not where and not silent:
                 if proc.name in self.held:

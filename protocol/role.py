@@ -366,7 +366,7 @@ class RoleHarness:
                 stall = watch.check()
                 if stall is None:
                     continue
-                stalled = f"stalled {stall.quiet_s:.0f} s in {watch.loop}: {stall.where}"
+                stalled = stall.status(watch.loop)
                 self._stalled_status = stalled
                 try:
                     self.publish_stats(stalled, self._last_figures)

@@ -35,6 +35,19 @@ class Stall:
     where: str  # the innermost frame: "file.py:123 in function"
     stack: str  # the whole stack of the loop's thread, outermost first
 
+    def status(self, loop: str) -> str:
+        """The role's Stats status while it lasts: 'stalled 31 s in <loop>: <where>' (read back by
+        :func:`stalled_where`)."""
+        return f"{STALLED} {self.quiet_s:.0f} s in {loop}: {self.where}"
+
+
+STALLED = "stalled"
+
+
+def stalled_where(status: str) -> str:
+    """The ``where`` of a :meth:`Stall.status` ('file.py:12 in f, in ...'), or '' for any other status."""
+    return status.split(": ", 1)[1] if status.startswith(STALLED) and ": " in status else ""
+
 
 class StallWatch:
     """When one loop (on ``thread``) last came round, and whether that is too long ago."""

@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.watchdog import StallWatchdog, blocked_call, stall_where
+from deploy.watchdog import StallWatchdog, blocked_call
 from protocol.messages import Stats
+from protocol.stall_watch import stalled_where
 
 
 def _block_forever_in_a_wait(log_path: str, ready: Any) -> None:
@@ -141,8 +142,8 @@ def test_a_process_not_yet_heard_from_or_whose_token_went_is_not_this_watch(tmp_
 
 
 def test_reading_the_blocked_call() -> None:
-    assert stall_where("stalled 31 s in actor0's collect loop: exchange.py:180 in wait") == "exchange.py:180 in wait"
-    assert stall_where("collecting") == ""
+    assert stalled_where("stalled 31 s in actor0's collect loop: exchange.py:180 in wait") == "exchange.py:180 in wait"
+    assert stalled_where("collecting") == ""
     dump = ('Thread 0x00007f1 (most recent call first):\n  File "/x/threading.py", line 331 in wait\n\n'
             'Current thread 0x00007f2 (most recent call first):\n  File "/r/actors/process.py", line 12 in step\n'
             '  File "/r/protocol/role.py", line 40 in run\n')
