@@ -1,8 +1,9 @@
 """Whole-system throughput, side by side in one run on this machine.
 
 1. Collection steps/s of the launched system (detector service with the oracle, learner,
-   N actors) with 1, 2, 4 actors, beside N bare env loops (same env, same policy forward,
-   no Zenoh, detector or learner) run at the same time. The system is measured twice:
+   N actors) with 1, 2, 4 actors, beside N bare env loops in the actors' shape (each as many
+   envs as an actor, the same policy forward batched over them, physics then frames; no Zenoh,
+   detector or learner) run at the same time. The system is measured twice:
    with the learner training (what a run does: on a 2-core machine the learner takes CPU
    from the actors) and collect-only (``learner.epochs=0``: every chunk still crosses
    Zenoh, is decoded and acknowledged, only the gradient steps are skipped), which
@@ -10,7 +11,9 @@
    actors' CPU per env step is printed split as their stats report it
    (``actors/cpu_breakdown.py``: env, policy, masks, send, archive, the loop's rest, and
    the other threads: Zenoh's, the archive writer's and the renderer's); and every process's CPU
-   per env step (/proc), beside a bare loop's: where the cores go.
+   per env step (/proc), beside a bare loop's: where the cores go. Their ratio, a bare loop's CPU
+   per env step over the whole system's ("CPU ratio"), is what the plumbing costs where the cores
+   are the limit; unlike the steps/s ratio it hardly moves with other jobs' load on the machine.
 2. With a detector that takes 100 ms a batch (noisy oracle ``latency_ms``): ``latest``
    against ``block``, and against stable-baselines3 PPO driving the same env whose every
    step calls the same detector service synchronously.
@@ -24,6 +27,8 @@
 Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
        [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
+       [--config deploy/configs/cpu_learn.toml --counts 2,4 --collect-only --skip-slow-detector --skip-ppo
+        --rounds 3]   (collect-only in the actor's default mode: cpu_learn.toml's settings on top)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
        [--counts 1 --image-size 224 --hidden 512 --envs-per-actor 2 --skip-slow-detector --skip-ppo]
            (one actor as paper.toml runs it: the capacity plan's 224 px actor)
@@ -32,6 +37,7 @@ Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import os
 import signal
@@ -40,10 +46,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import tomllib
 
 from benchmarks.record import ROOT, read_figures, write_json
+from protocol.config import SystemConfig
+from protocol.config_loading import load_config
 from protocol.session import free_port
 from testkit.launching import launch_command
 from testkit.poll import eventually
@@ -112,7 +122,7 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
         eventually(lambda: all(monitor.figure("actor", n, "steps") > 0 for n in names), 120, 0.5)
         time.sleep(max(0.0, warmup_s - 20))
         def totals() -> dict[str, float]:
-            keys = {"steps": "steps", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
+            keys = {"steps": "steps", "paused_s": "paused_s", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
             return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
 
         before, roles_before, ticks_before = totals(), role_cpu_seconds(run_dir), machine_ticks()
@@ -124,6 +134,8 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
             machine.update({f"{kind}_fraction": (ticks_after[kind] - ticks_before[kind]) / elapsed
                             for kind in ("idle", "steal")})
         steps = after["steps"] - before["steps"]
+        if machine is not None:  # the share of the actors' time they paused for the learner
+            machine["actors_paused_fraction"] = (after["paused_s"] - before["paused_s"]) / (len(names) * seconds)
         if cpu_us_per_step is not None and steps > 0:
             cpu_us_per_step.update({part: (after[part] - before[part]) / steps * 1e6 for part in CPU_PARTS})
         if role_cpu_us_per_step is not None and steps > 0:
@@ -144,6 +156,8 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
 
 
 def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> None:
+    """One bare loop in an actor's shape: ``actors.envs_per_actor`` envs behind one batched forward,
+    every env's physics first and then every env's frames (``actors/process.py``'s step), nothing else."""
     import torch
 
     from actors.sim import ReachGraspEnv
@@ -154,22 +168,25 @@ def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> 
 
     torch.set_num_threads(1)
     cfg = load_config(SystemConfig, None, BASE + extra + ["actors.mask_sync='gt_local'"])
-    env = ReachGraspEnv(cfg.env)
+    n_envs = cfg.actors.envs_per_actor
+    envs = [ReachGraspEnv(cfg.env) for _ in range(n_envs)]
     policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), cfg.learner)
-    obs, _ = env.reset(seed=seed)
+    current = [env.reset(seed=seed * n_envs + i)[0] for i, env in enumerate(envs)]
     steps, start, cpu = 0, time.monotonic(), time.process_time()
     while time.monotonic() - start < seconds:
-        action, _, _ = policy.act({k: v[None] for k, v in obs.items()})
-        obs, _, terminated, truncated, _ = env.step(np.clip(action[0], -1, 1))
-        steps += 1
-        if terminated or truncated:
-            obs, _ = env.reset()
+        actions, _, _ = policy.act({k: np.stack([obs[k] for obs in current]) for k in current[0]})
+        stepped = [env.step_deferring_frames(np.clip(action, -1, 1)) for env, action in zip(envs, actions)]
+        for env, (obs, _, _, _, info) in zip(envs, stepped):
+            env.render_frames(obs, info)
+        for i, (obs, _, terminated, truncated, _) in enumerate(stepped):
+            current[i] = envs[i].reset()[0] if terminated or truncated else obs
+        steps += n_envs
     queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / max(steps, 1)))
 
 
 def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float]:
-    """(steps/s of ``n`` bare loops together, their mean CPU us per step: all threads, the renderer's too);
-    ``extra``: overrides on top of ``BASE`` (the image size, say)."""
+    """(steps/s of ``n`` bare loops together, each of an actor's envs, their mean CPU us per env step:
+    all threads, the renderer's too); ``extra``: overrides on top of ``BASE`` (the image size, say)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
     procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue, extra)) for i in range(n)]
@@ -265,17 +282,27 @@ def slow_detector_comparison(seconds: float, fig: dict[str, float]) -> None:
     print(f"latest / block = {latest / block:.1f}x   latest / SB3 = {latest / sb3:.1f}x")
 
 
-def system_overrides(n: int, envs_per_actor: int) -> list[str]:
-    """The launched system of item 1: ``n`` actors with oracle masks through the detector service."""
-    return [f"actors.count={n}", f"actors.envs_per_actor={envs_per_actor}", "actors.mask_sync='latest'",
-            "detector.backend='oracle'"]
+def system_overrides(n: int, mask_sync: str | None = "latest") -> list[str]:
+    """The launched system of item 1: ``n`` actors with oracle masks through the detector service
+    (``mask_sync`` 'gt_local': ground-truth masks in the actors, no detector; None: the config's)."""
+    return [f"actors.count={n}", "detector.backend='oracle'"] + ([] if mask_sync is None else
+                                                                  [f"actors.mask_sync='{mask_sync}'"])
 
 
-def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, fig: dict[str, float],
-                              extra: list[str]) -> None:
+def file_overrides(path: str) -> list[str]:
+    """A config file's settings as overrides (``section.key=value``), so that the system and the
+    bare loops run with them on top of ``BASE``: the file's actor shape, image size and learner
+    batch. Its run section (id, directory, budget) and actor count are the benchmark's own, and the
+    archive stays off (``benchmarks/parts/archive_overhead.py`` measures it) as in ``BASE``."""
+    data = tomllib.loads(Path(path).read_text())
+    return [f"{section}.{key}={json.dumps(value)}" for section, table in data.items() if section != "run"
+            for key, value in table.items() if f"{section}.{key}" != "actors.count"] + ["archive.enabled=false"]
+
+
+def render_threads_comparison(rounds: int, seconds: float, fig: dict[str, float], extra: list[str]) -> None:
     """Collect-only at 2 actors and 2 bare loops, LP_NUM_THREADS = the core count against 0."""
     settings = {"threads": str(os.cpu_count() or 1), "in_thread": "0"}
-    system = system_overrides(2, envs_per_actor) + extra + ["learner.epochs=0"]
+    system = extra + system_overrides(2) + ["learner.epochs=0"]
     runs: dict[str, list[tuple[float, float, float]]] = {mode: [] for mode in settings}
     before = os.environ.get("LP_NUM_THREADS")
     print(f"render threads: LP_NUM_THREADS {settings['threads']} (Mesa's default) against 0, 2 actors collect-only")
@@ -305,20 +332,27 @@ def render_threads_comparison(rounds: int, seconds: float, envs_per_actor: int, 
         print(f"{name}: in-thread / threads = {ratio:.3f} (medians of {rounds} rounds)")
 
 
-def measure_count(n: int, envs_per_actor: int, seconds: float, extra: list[str]) -> dict[str, float]:
-    """One round at ``n`` actors: n bare loops, the system training, the system collect-only."""
+def measure_count(n: int, seconds: float, extra: list[str], mask_sync: str | None = "latest",
+                  skip_training: bool = False) -> dict[str, float]:
+    """One round at ``n`` actors: n bare loops in the actors' shape, the system training (unless
+    ``skip_training``: nan), the system collect-only."""
     bare, bare_cpu_us = bare_rate(n, seconds, extra)
-    system = system_overrides(n, envs_per_actor) + extra
-    trained = system_rate(system, seconds)
+    system = extra + system_overrides(n, mask_sync)
+    trained = float("nan") if skip_training else system_rate(system, seconds)
     split: dict[str, float] = {}
     roles: dict[str, float] = {}
     machine: dict[str, float] = {}
     collect = system_rate(system + ["learner.epochs=0"], seconds, cpu_us_per_step=split,
                           role_cpu_us_per_step=roles, machine=machine)
+    # On a machine shared with other jobs the wall rates move with their load; CPU per env step
+    # moves much less: a bare loop's against all the system's processes' (collect-only) is what
+    # the plumbing costs where the cores are the limit.
+    system_cpu_us = sum(roles.values()) if roles else float("nan")
     return {
         "bare_steps_per_s": bare, "bare_cpu_us_per_step": bare_cpu_us, "system_steps_per_s": trained,
         "system_over_bare": trained / bare, "collect_only_steps_per_s": collect,
         "collect_only_over_bare": collect / bare,
+        "collect_only_cpu_us_per_step": system_cpu_us, "collect_only_cpu_over_bare": bare_cpu_us / system_cpu_us,
         **{f"collect_only_cpu_us_per_step_{part}": us for part, us in split.items()},
         **{f"collect_only_role_cpu_us_per_step_{role}": us for role, us in roles.items()},
         **{f"collect_only_machine_{kind}": value for kind, value in machine.items()},
@@ -327,7 +361,8 @@ def measure_count(n: int, envs_per_actor: int, seconds: float, extra: list[str])
 
 def rate_row(got: dict[str, float]) -> str:
     return (f"{got['bare_steps_per_s']:8.1f} {got['system_steps_per_s']:8.1f} {got['system_over_bare']:6.2f} "
-            f"{got['collect_only_steps_per_s']:13.1f} {got['collect_only_over_bare']:6.2f}")
+            f"{got['collect_only_steps_per_s']:13.1f} {got['collect_only_over_bare']:6.2f}"
+            f" {got['collect_only_cpu_over_bare']:9.2f}")
 
 
 def main() -> None:
@@ -340,28 +375,46 @@ def main() -> None:
     parser.add_argument("--skip-slow-detector", action="store_true", help="skip the 100 ms detector comparison")
     parser.add_argument("--render-threads-rounds", type=int, default=0,
                         help="only compare the renderer's thread settings, in this many rounds")
-    parser.add_argument("--image-size", type=int, default=64, help="the policy's image side (paper: 224)")
-    parser.add_argument("--hidden", type=int, default=256, help="the policy's head width (paper: 512)")
-    parser.add_argument("--envs-per-actor", type=int, default=1,
-                        help="envs each actor steps behind one batched policy forward (the bare loops keep one)")
+    parser.add_argument("--config", help="a config file whose settings (but its run section) go on top of the"
+                                         " benchmark's: deploy/configs/cpu_learn.toml, the actor's default mode")
+    parser.add_argument("--image-size", type=int, help="the policy's image side (64; paper: 224)")
+    parser.add_argument("--hidden", type=int, help="the policy's head width (256; paper: 512)")
+    parser.add_argument("--envs-per-actor", type=int,
+                        help="envs each actor (and each bare loop) steps behind one batched policy forward (1)")
+    parser.add_argument("--mask-sync", choices=("latest", "gt_local"),
+                        help="'latest' (without --config): oracle masks through the detector service; "
+                             "'gt_local': in the actors")
+    parser.add_argument("--collect-only", action="store_true", help="skip the training runs of item 1")
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
-    fig: dict[str, float] = {"envs_per_actor": args.envs_per_actor, "image_size": args.image_size,
-                             "hidden": args.hidden}
-    policy_size = [f"env.image_size={args.image_size}", f"learner.hidden={args.hidden}"]
+    shape = file_overrides(args.config) if args.config else []
+    for value, key in ((args.image_size, "env.image_size"), (args.hidden, "learner.hidden"),
+                       (args.envs_per_actor, "actors.envs_per_actor")):
+        if value is not None:
+            shape.append(f"{key}={value}")
+    mask_sync = args.mask_sync or (None if args.config else "latest")
+    resolved = load_config(SystemConfig, None, BASE + shape + ([] if mask_sync is None else
+                                                               [f"actors.mask_sync='{mask_sync}'"]))
+    fig: dict[str, Any] = {"config": args.config or "", "envs_per_actor": resolved.actors.envs_per_actor,
+                           "bare_envs_per_loop": resolved.actors.envs_per_actor,
+                           "image_size": resolved.env.image_size, "hidden": resolved.learner.hidden,
+                           "n_objects": resolved.env.n_objects, "mask_sync": resolved.actors.mask_sync,
+                           "control": resolved.env.control, "steps_per_update": resolved.learner.steps_per_update}
+    policy_size = shape
     if args.render_threads_rounds:
-        render_threads_comparison(args.render_threads_rounds, args.seconds, args.envs_per_actor, fig, policy_size)
+        render_threads_comparison(args.render_threads_rounds, args.seconds, fig, policy_size)
         if args.json_path:
             write_json(args.json_path, "system_throughput", fig)
         return
     print("collection steps/s (oracle masks through the detector service)")
-    print(f"{'round':>5} {'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}")
+    print(f"{'round':>5} {'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}"
+          f" {'CPU ratio':>9}")
     # Rounds run every count in turn, so a slow spell of the machine hits all of them; each
     # figure is the median over the rounds (one round: the figure itself).
     rounds: dict[int, list[dict[str, float]]] = {n: [] for n in counts}
     for r in range(args.rounds):
         for n in counts:
-            got = measure_count(n, args.envs_per_actor, args.seconds, policy_size)
+            got = measure_count(n, args.seconds, policy_size, mask_sync, args.collect_only)
             rounds[n].append(got)
             print(f"{r:>5} {n:>6} {rate_row(got)}")
     fig["rounds"] = args.rounds
@@ -373,7 +426,7 @@ def main() -> None:
                   for key in rounds[n][0]}
         fig.update({f"{key}_{n}": value for key, value in median.items()})
         if args.rounds > 1:
-            for key in ("collect_only_over_bare", "system_over_bare"):
+            for key in ("collect_only_over_bare", "system_over_bare", "collect_only_cpu_over_bare"):
                 fig.update({f"{key}_{n}_round{r}": got[key] for r, got in enumerate(rounds[n])})
         prefix = "collect_only_cpu_us_per_step_"
         splits[n] = {k[len(prefix):]: v for k, v in median.items() if k.startswith(prefix)}
@@ -393,11 +446,12 @@ def main() -> None:
     print("\nCPU per env step by process, collect-only (us, all threads; a bare loop's beside them)")
     role_names = ["bare loop", "actors", "detector", "learner", "launcher"]
     print(f"{'actors':>6} " + " ".join(f"{role:>10}" for role in role_names) + f" {'system':>10}"
-          f" {'cores idle':>11} {'stolen':>7}")
+          f" {'cores idle':>11} {'stolen':>7} {'paused':>7}")
     for n, roles in role_splits.items():
         total = sum(us for role, us in roles.items() if role != "bare loop")
         print(f"{n:>6} " + " ".join(f"{roles.get(role, float('nan')):10.0f}" for role in role_names) + f" {total:10.0f}"
-              f" {machines[n].get('idle_fraction', float('nan')):11.1%} {machines[n].get('steal_fraction', float('nan')):7.1%}")
+              f" {machines[n].get('idle_fraction', float('nan')):11.1%} {machines[n].get('steal_fraction', float('nan')):7.1%}"
+              f" {machines[n].get('actors_paused_fraction', float('nan')):7.1%}")
 
     if args.skip_slow_detector:
         print("\n(the 100 ms detector comparison skipped)")
