@@ -194,7 +194,8 @@ def ppo_update(
         for minibatch, start in enumerate(range(0, n_minibatches * minibatch_size, minibatch_size)):
             idx = order[start:start + minibatch_size]
             with torch.autocast(device_type, dtype=torch.bfloat16, enabled=low_precision):
-                new_log_prob, entropy, new_value = policy.evaluate(images[idx], vectors[idx], batch.actions[idx])
+                new_log_prob, entropy, new_value = policy.evaluate(policy.image_rows(images, idx), vectors[idx],
+                                                                   batch.actions[idx])
             # The losses in float32 whatever the network ran in: ratios near 1 need its digits.
             new_log_prob, entropy, new_value = new_log_prob.float(), entropy.float(), new_value.float()
 
@@ -216,7 +217,7 @@ def ppo_update(
 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm, foreach=True)
             optimizer.step()
 
             with torch.no_grad():

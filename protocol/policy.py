@@ -120,7 +120,18 @@ class GoalConditionedPolicy(nn.Module):
         return images, vectors
 
     def features_of(self, images: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.image_head(self.cnn(images.float() / 255.0)), self.vector_head(vectors)], dim=1)
+        # Scaled in place in a float copy: one new tensor, not two (the same values as
+        # ``images.float() / 255``; a learner's minibatch of 84 px images: a third of the time).
+        scaled = images.to(torch.float32, copy=True).div_(255.0)
+        return torch.cat([self.image_head(self.cnn(scaled)), self.vector_head(vectors)], dim=1)
+
+    @staticmethod
+    def image_rows(images: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``images[index]`` of :meth:`model_inputs`' channels-last images, the same values and
+        layout: whole rows of their (N, H, W, C) view copied by ``index_select``, viewed back as
+        (N, C, H, W). Indexing the channels-last tensor itself runs element by element, several
+        times slower (a learner's minibatch of 64 images at 84 px: 2 ms against 0.1-0.4 ms)."""
+        return images.permute(0, 2, 3, 1).index_select(0, index).permute(0, 3, 1, 2)
 
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.features_of(*self.model_inputs(obs))
