@@ -47,6 +47,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -162,14 +163,16 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCam
 TURN_ROWS = 5  # steps of all an actor's envs per turn of each loop in "envs per actor"
 
 
-def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int) -> dict[str, float]:
-    """CPU ms per env step of ``n_envs`` envs stepped one by one and in two runs, beside the bare floors."""
+def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int, **table: Any) -> dict[str, float]:
+    """CPU ms per env step of ``n_envs`` envs stepped one by one and in two runs, beside the bare floors
+    (``table``: more env settings, the objects say)."""
     figures: dict[str, float] = {}
-    print(f"\nenvs per actor ({n_envs} envs, {image_size} camera + GT mask), CPU ms per env step:")
+    print(f"\nenvs per actor ({n_envs} envs, {image_size} camera + GT mask{', ' if table else ''}"
+          f"{', '.join(f'{k} {v}' for k, v in table.items())}), CPU ms per env step:")
     print(f"{'control':<16}{'one by one':>12}{'two runs':>10}{'bare by env':>13}{'bare in runs':>14}"
           f"{'two runs/one by one':>21}{'two runs/bare':>15}")
     for control in ("ee_delta", "joint_velocity"):
-        envs = [ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control=control)
+        envs = [ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control=control, **table)
                 for _ in range(n_envs)]
         rng = np.random.default_rng(0)
         samples: dict[str, list[float]] = {"one_by_one": [], "two_runs": [], "bare_by_env": [], "bare_in_runs": []}
@@ -409,7 +412,21 @@ def main() -> int:
     parser.add_argument("--json", metavar="PATH", help="write the figures as one flat JSON object")
     parser.add_argument("--skip-render-threads", action="store_true", help="leave out the render-threads section")
     parser.add_argument("--envs-per-actor", type=int, default=4, help="envs of the 'envs per actor' section")
+    parser.add_argument("--envs-per-actor-only", action="store_true",
+                        help="only the 'envs per actor' section, at --image-size and at cpu_learn.toml's 48 px with"
+                             " one object (the actor's default mode)")
     args = parser.parse_args()
+    if args.envs_per_actor_only:
+        figures: dict[str, float] = {"steps_per_measurement": args.steps, "rounds": args.rounds,
+                                     "image_size": args.image_size, "envs_per_actor": args.envs_per_actor}
+        figures.update(envs_per_actor_costs(args.envs_per_actor, args.steps // args.envs_per_actor, args.rounds,
+                                            args.image_size))
+        figures.update({f"cpu_learn48_{k}": v for k, v in envs_per_actor_costs(
+            args.envs_per_actor, args.steps // args.envs_per_actor, args.rounds, 48, objects="train", n_objects=1).items()})
+        figures["load_average_1min"] = round(os.getloadavg()[0], 2)
+        if args.json:
+            write_json(args.json, "env_speed", figures)
+        return 0
     print(f"this process renders with LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')!r}")
 
     envs = {k: ReachGraspEnv(image_size=args.image_size, detector_size=args.detector_size, **v)
