@@ -160,6 +160,32 @@ def test_goal_image_framing_object_fills_the_picture_with_the_object(framing, re
     env.close()
 
 
+def test_few_boxes_are_projected_in_floats_to_the_bit_of_numpys():
+    """Up to camera.FEW_BOXES boxes take a plain-float path: the same boxes as the vectorised
+    one, to the bit, in view, clipped at the edges, reaching behind the camera and wholly behind it."""
+    from actors.sim import camera
+
+    rng = np.random.default_rng(0)
+    cam_pos = np.array([0.5, 0.0, 1.0])
+    angle = 0.3
+    cam_mat = np.array([[1.0, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+    kinds = {"in view": 0, "clipped": 0, "reaching behind": 0, "none": 0}
+    for _ in range(3000):
+        count = int(rng.integers(1, camera.FEW_BOXES + 1))
+        centres = cam_pos + np.array([0, 0, -0.8]) + rng.normal(0, 0.6, (count, 1, 3))
+        corners = centres + rng.uniform(-1, 1, (count, 8, 3)) * rng.uniform(0.02, 0.2, (count, 1, 1))
+        size = int(rng.choice([48, 224, 800]))
+        floats = camera.project_boxes(corners, cam_pos, cam_mat, robot.CAMERA_FOVY, size)
+        vectorised = camera.project_boxes(np.concatenate([corners] * (camera.FEW_BOXES + 1)), cam_pos, cam_mat,
+                                          robot.CAMERA_FOVY, size)[: len(corners)]
+        assert np.array_equal(floats, vectorised, equal_nan=True)
+        for box in floats:
+            kind = ("none" if np.isnan(box[0]) else "reaching behind" if (box == (0, 0, size, size)).all()
+                    else "clipped" if (box == 0).any() or (box == size).any() else "in view")
+            kinds[kind] += 1
+    assert min(kinds.values()) > 20, kinds  # every case was met
+
+
 def test_forward_kinematics_match_ur10e_dh_parameters():
     env = ReachGraspEnv(camera=False, **SMALL)
     m, d = env.model, env.data
