@@ -184,13 +184,22 @@ def main() -> int:
         time_ours(shapes, n_actions, chunks[:1], dataclasses.replace(warm_cfg, steps_per_update=CHUNK_STEPS,
                                                                      epochs=1), device)
     runs: dict[str, list[float]] = {"ours": [], "ours_bf16": [], "sb3": []}
+    # This process's CPU seconds per run as well: on a machine shared with other jobs the wall
+    # times of alternating runs swing several-fold, their CPU much less.
+    cpu_runs: dict[str, list[float]] = {side: [] for side in runs}
     assembly = []
     for _ in range(args.repeats):  # alternating, so load on the machine hits every side alike
+        cpu = time.process_time()
         update_s, assemble_s = time_ours(shapes, n_actions, chunks, cfg, device)
         runs["ours"].append(update_s)
         assembly.append(assemble_s)
+        cpu_runs["ours"].append(time.process_time() - cpu - assemble_s)
+        cpu = time.process_time()
         runs["ours_bf16"].append(time_ours(shapes, n_actions, chunks, low, device)[0])
+        cpu_runs["ours_bf16"].append(time.process_time() - cpu)
+        cpu = time.process_time()
         runs["sb3"].append(time_sb3(model, chunks))
+        cpu_runs["sb3"].append(time.process_time() - cpu)
 
     samples = args.steps * args.epochs
     figures: dict = {
@@ -198,7 +207,7 @@ def main() -> int:
         "image_size": args.image_size, "steps_per_update": args.steps, "minibatch": args.minibatch,
         "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
         "ours_parameters": ours_params, "sb3_parameters": sb3_params,
-        "ours_assembly_s": min(assembly), "runs_s": runs,
+        "ours_assembly_s": min(assembly), "runs_s": runs, "cpu_runs_s": cpu_runs,
     }
     for side, times in runs.items():
         figures[f"{side}_update_s"] = min(times)
@@ -207,6 +216,7 @@ def main() -> int:
     for side in ("ours", "ours_bf16"):
         figures[f"ratio_{side}_over_sb3"] = figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]
         figures[f"ratio_{side}_over_sb3_median"] = statistics.median(runs["sb3"]) / statistics.median(runs[side])
+    figures["ratio_ours_over_sb3_cpu_median"] = statistics.median(cpu_runs["sb3"]) / statistics.median(cpu_runs["ours"])
     figures["ours_with_assembly_samples_per_s"] = samples / (min(runs["ours"]) + min(assembly))
     figures["ratio_ours_with_assembly_over_sb3"] = (
         figures["ours_with_assembly_samples_per_s"] / figures["sb3_samples_per_s"])
@@ -232,7 +242,8 @@ def main() -> int:
     Console().print(table)
     print("all runs (s):", {side: [round(x, 3) for x in times] for side, times in runs.items()},
           f"| ratios of medians: float32 {figures['ratio_ours_over_sb3_median']:.2f}x, "
-          f"bfloat16 {figures['ratio_ours_bf16_over_sb3_median']:.2f}x")
+          f"bfloat16 {figures['ratio_ours_bf16_over_sb3_median']:.2f}x; of the CPU seconds' medians: float32 "
+          f"{figures['ratio_ours_over_sb3_cpu_median']:.2f}x")
     if args.json:
         write_json(args.json, "ppo_update", figures)
     return 0

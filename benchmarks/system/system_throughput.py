@@ -406,7 +406,8 @@ def main() -> None:
         if args.json_path:
             write_json(args.json_path, "system_throughput", fig)
         return
-    print("collection steps/s (oracle masks through the detector service)")
+    print("collection steps/s (" + ("oracle masks through the detector service)" if resolved.uses_detector_service
+                                    else "GT masks in the actors)"))
     print(f"{'round':>5} {'actors':>6} {'bare':>8} {'system':>8} {'ratio':>6} {'collect-only':>13} {'ratio':>6}"
           f" {'CPU ratio':>9}")
     # Rounds run every count in turn, so a slow spell of the machine hits all of them; each
