@@ -89,8 +89,10 @@ def ppo(f: dict) -> str:
     threads = f"{f['torch_threads']} torch thread" + ("s" if f["torch_threads"] != 1 else "")
     medians = (f"; of the medians {f['ratio_ours_over_sb3_median']:.2f}x and {f['ratio_ours_bf16_over_sb3_median']:.2f}x"
                if "ratio_ours_over_sb3_median" in f else "")
+    cpu = (f"; of the runs' CPU seconds, medians: {f['ratio_ours_over_sb3_cpu_median']:.2f}x in float32"
+           if "ratio_ours_over_sb3_cpu_median" in f else "")
     return (f"{f['ratio_ours_over_sb3']:.2f}x SB3's samples/s in float32, {f['ratio_ours_bf16_over_sb3']:.2f}x"
-            f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}; {f['device']}, {threads})")
+            f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}{cpu}; {f['device']}, {threads})")
 
 
 def policy_act(f: dict) -> str:
@@ -134,6 +136,30 @@ def system_vs_bare(f: dict) -> str:
     return text
 
 
+def collect_vs_shaped_bare(f: dict) -> str:
+    counts = [n for n in (1, 2, 4) if f"collect_only_over_bare_{n}" in f]
+    actors = ", ".join(str(n) for n in counts)
+    wall = ", ".join(f"{f[f'collect_only_over_bare_{n}']:.2f}" for n in counts)
+    cpu = ", ".join(f"{f[f'collect_only_cpu_over_bare_{n}']:.2f}" for n in counts)
+    last = counts[-1]
+    roles = ", ".join(f"{role} {f[f'collect_only_role_cpu_us_per_step_{role}_{last}'] / 1e3:.2f}"
+                      for role in ("actors", "learner", "launcher")
+                      if f"collect_only_role_cpu_us_per_step_{role}_{last}" in f)
+    return (f"collect-only {wall} of bare steps/s at {actors} actors ({f['envs_per_actor']:.0f} envs each,"
+            f" {f['image_size']:.0f} px, bare loops in the same shape); CPU ratio (a bare loop's CPU per env step"
+            f" over the system's) {cpu} (medians of {f['rounds']:.0f} rounds); CPU ms per env step at {last}"
+            f" actors: {roles}, a bare loop {f[f'bare_cpu_us_per_step_{last}'] / 1e3:.2f}")
+
+
+def env_envs4(f: dict) -> str:
+    return (f"env/floor CPU per env step, 4 envs stepped then rendered: {f['envs4_ee_delta_env_cost_over_bare_cpu']:.2f}x"
+            f" `ee_delta`, {f['envs4_joint_velocity_env_cost_over_bare_cpu']:.2f}x `joint_velocity` at"
+            f" {f['image_size']:.0f} px; {f['cpu_learn48_envs4_ee_delta_env_cost_over_bare_cpu']:.2f}x and"
+            f" {f['cpu_learn48_envs4_joint_velocity_env_cost_over_bare_cpu']:.2f}x at 48 px with one object"
+            f" (goal <= 1.15 {met(f['cpu_learn48_envs4_ee_delta_goal_1_15_met'])}; medians of {f['rounds']:.0f}"
+            f" interleaved rounds, load {f['load_average_1min']:.1f})")
+
+
 def soak(f: dict) -> str:
     s = f["summary"]
     return (f"{s['faults_survived']} of {s['faults_injected']} faults survived in {s['minutes_run']:.0f} minutes;"
@@ -169,7 +195,7 @@ ROWS = [
      "python -m benchmarks.parts.ppo_update --repeats 7 --json results/benchmarks/ppo_update.json",
      "results/benchmarks/ppo_update.json", ppo),
     ("the same on a CPU without bfloat16 instructions (AMD EPYC, AVX2 only)",
-     "python -m benchmarks.parts.ppo_update --repeats 7 --json results/benchmarks/ppo_update_avx2.json",
+     "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2.json",
      "results/benchmarks/ppo_update_avx2.json", ppo),
     ("an actor's forward pass: `policy.act` vs the same step through `torch.distributions.Normal`",
      "python -m benchmarks.parts.policy_act --json results/benchmarks/policy_act.json",
@@ -182,6 +208,14 @@ ROWS = [
      "python -m benchmarks.system.system_throughput --envs-per-actor 4 --skip-slow-detector --skip-ppo"
      " --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_4envs.json",
      "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
+    ("collect-only in the actor's default mode (`cpu_learn.toml`), bare loops in the actors' shape",
+     "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2,4"
+     " --collect-only --skip-slow-detector --skip-ppo --rounds 3 --seconds 20"
+     " --json results/benchmarks/system_throughput_cpu_learn.json",
+     "results/benchmarks/system_throughput_cpu_learn.json", collect_vs_shaped_bare),
+    ("env step vs its floor with an actor's 4 envs (224 px, and `cpu_learn.toml`'s 48 px)",
+     "python -m benchmarks.parts.env_speed --envs-per-actor-only --rounds 5 --json results/benchmarks/env_speed_envs4.json",
+     "results/benchmarks/env_speed_envs4.json", env_envs4),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),
