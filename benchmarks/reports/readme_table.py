@@ -137,14 +137,13 @@ def system_vs_bare(f: dict) -> str:
 
 
 def collect_vs_shaped_bare(f: dict) -> str:
-    counts = [n for n in (1, 2, 4) if f"collect_only_over_bare_{n}" in f]
+    counts = (2, 4)  # the issue's goal: 0.9 of bare at both
     actors = ", ".join(str(n) for n in counts)
     wall = ", ".join(f"{f[f'collect_only_over_bare_{n}']:.2f}" for n in counts)
     cpu = ", ".join(f"{f[f'collect_only_cpu_over_bare_{n}']:.2f}" for n in counts)
     last = counts[-1]
     roles = ", ".join(f"{role} {f[f'collect_only_role_cpu_us_per_step_{role}_{last}'] / 1e3:.2f}"
-                      for role in ("actors", "learner", "launcher")
-                      if f"collect_only_role_cpu_us_per_step_{role}_{last}" in f)
+                      for role in ("actors", "learner", "launcher"))
     return (f"collect-only {wall} of bare steps/s at {actors} actors ({f['envs_per_actor']:.0f} envs each,"
             f" {f['image_size']:.0f} px, bare loops in the same shape); CPU ratio (a bare loop's CPU per env step"
             f" over the system's) {cpu} (medians of {f['rounds']:.0f} rounds); CPU ms per env step at {last}"
