@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from learner.augment import random_shift
 from protocol.config import LearnerConfig
 from protocol.metric_names import PPO
 from protocol.policy import GoalConditionedPolicy
@@ -193,8 +194,9 @@ def ppo_update(
         order = torch.randperm(n_samples, generator=generator).to(batch.actions.device)
         for minibatch, start in enumerate(range(0, n_minibatches * minibatch_size, minibatch_size)):
             idx = order[start:start + minibatch_size]
+            minibatch_images = random_shift(images[idx], cfg.random_shift_px, generator)
             with torch.autocast(device_type, dtype=torch.bfloat16, enabled=low_precision):
-                new_log_prob, entropy, new_value = policy.evaluate(images[idx], vectors[idx], batch.actions[idx])
+                new_log_prob, entropy, new_value = policy.evaluate(minibatch_images, vectors[idx], batch.actions[idx])
             # The losses in float32 whatever the network ran in: ratios near 1 need its digits.
             new_log_prob, entropy, new_value = new_log_prob.float(), entropy.float(), new_value.float()
 

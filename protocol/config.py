@@ -464,6 +464,10 @@ class LearnerConfig(Section):
         "Not yet shown to learn as well as float32 here."
     )
     normalize_advantages: bool = setting(True, "Standardise advantages per minibatch.")
+    random_shift_px: int = setting(
+        0, "Image augmentation in the update: each minibatch sample's camera and mask shifted together by up "
+        "to this many pixels (DrQ's random shift; 0: off). About 4 px at 84 px in DrQ.", ge=0,
+    )
     checkpoint_interval_s: float = setting(300.0, "Seconds between checkpoints (one is always written at exit).", gt=0)
     weights_congestion: Literal["block", "drop"] = setting(
         "block", "Zenoh congestion control of published weights. 'block': every version reaches every live "

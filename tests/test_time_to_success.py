@@ -128,3 +128,21 @@ def test_staleness_table_end_to_end_reads_its_evaluations(tmp_path):
         assert (out / "runs/exact_0ms-s0/eval" / results[0].parent.name / "result.json").is_file()
     assert arm["seeds"]["0"]["env_steps"] >= 256
     assert "| exact_0ms (" in (out / "README.md").read_text()
+
+
+def test_a_variant_runs_beside_every_arm_with_its_settings_added(tmp_path):
+    from argparse import Namespace
+
+    from benchmarks.experiments.time_to_success import TIME_ARMS, make_plan
+
+    args = Namespace(table="time", arms=["gt_local", "latest_pose"], variants=["tuned=learner.gamma=0.95 learner.hidden=64"],
+                     minutes=3.0, steps=0, work_dir=str(tmp_path), seeds=[0, 1], base_config="deploy/configs/cpu_learn.toml",
+                     overrides=[], eval_episodes=1)
+    plan = make_plan(args)
+    assert list(plan.arms) == ["gt_local", "latest_pose", "gt_local+tuned", "latest_pose+tuned"]
+    assert plan.arms["latest_pose+tuned"].overrides == [*TIME_ARMS["latest_pose"].overrides,
+                                                        "learner.gamma=0.95", "learner.hidden=64"]
+    # Seeds outermost: every arm of seed 0 before any of seed 1.
+    assert [run.seed for run in plan.spec().runs] == [0] * 4 + [1] * 4
+    with pytest.raises(SystemExit, match="NAME="):
+        make_plan(Namespace(**{**vars(args), "variants": ["tuned"]}))

@@ -44,6 +44,10 @@ Usage:
   python -m benchmarks.experiments.time_to_success --minutes 15 --seeds 0 1 --out results/time_to_success
   python -m benchmarks.experiments.time_to_success --table staleness --steps 150000 --seeds 0 1 2 --out results/staleness
   python -m benchmarks.experiments.time_to_success ... --report-only     # the report again, from the work dir
+  python -m benchmarks.experiments.time_to_success --arms gt_local sweep_shift sweep_gamma_0.95 --minutes 3
+      # the sweep of PPO's levers: gt_local with one setting changed per arm (SWEEP_LEVERS)
+  python -m benchmarks.experiments.time_to_success --arms gt_local latest_pose --variant tuned='learner.gamma=0.95'
+      # each arm beside itself with the variant's settings, seeds interleaved
 """
 
 from __future__ import annotations
@@ -115,6 +119,22 @@ TIME_ARMS = {
                    ["actors.mask_sync='bounded'", "actors.max_mask_age=4", *detector(G_DINO_MS)]),
     "gt_local": Arm("gcrl, ground truth in the actors, no detector (the ceiling)", ["actors.mask_sync='gt_local'"]),
 }
+# The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
+# --arms gt_local sweep_... (not run unless named).
+SWEEP_LEVERS = {
+    "sweep_std_0.6": ("initial action std 0.6 (log_std_init -0.5)", ["learner.log_std_init=-0.5"]),
+    "sweep_std_0.37": ("initial action std 0.37 (log_std_init -1)", ["learner.log_std_init=-1.0"]),
+    "sweep_no_entropy": ("no entropy bonus (entropy_coef 0)", ["learner.entropy_coef=0"]),
+    "sweep_shift": ("random shift of camera and mask together, 3 px (DrQ)", ["learner.random_shift_px=3"]),
+    "sweep_rollout_2048": ("2048 steps an update (half), same minibatch and epochs",
+                           ["learner.steps_per_update=2048"]),
+    "sweep_gamma_0.95": ("gamma 0.95", ["learner.gamma=0.95"]),
+    "sweep_hidden_128": ("heads of 128 units (faster forward and update)", ["learner.hidden=128"]),
+    "sweep_lr_6e-4": ("learning rate 6e-4", ["learner.learning_rate=6e-4"]),
+    "sweep_epochs_8": ("8 epochs an update", ["learner.epochs=8"]),
+}
+TIME_ARMS.update({name: Arm(f"gt_local, {what}", ["actors.mask_sync='gt_local'", *sets])
+                  for name, (what, sets) in SWEEP_LEVERS.items()})
 STALENESS_ARMS = {
     "exact_0ms": Arm("exact masks, 0 ms", ["actors.mask_sync='latest'", *detector(0)]),
     "exact_30ms": Arm("exact masks, 30 ms", ["actors.mask_sync='latest'", *detector(30)]),
@@ -131,7 +151,7 @@ STALENESS_ARMS = {
     "pose_120ms": Arm("exact masks, 120 ms, latest + the box moved by the camera's pose",
                       ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS)]),
 }
-DEFAULT_ARMS = {"time": list(TIME_ARMS),
+DEFAULT_ARMS = {"time": [name for name in TIME_ARMS if name not in SWEEP_LEVERS],
                 "staleness": ["exact_0ms", "exact_30ms", "exact_120ms", "noisy_0ms", "noisy_120ms", "gt_local"]}
 COMMON = ["archive.enabled=false", "learner.checkpoint_interval_s=60"]
 
@@ -559,9 +579,18 @@ def make_plan(args: argparse.Namespace) -> Plan:
     unknown = [n for n in names if n not in registry]
     if unknown:
         raise SystemExit(f"unknown arm(s) {unknown} for --table {args.table}; choose from {', '.join(registry)}")
+    arms = {n: registry[n] for n in names}
+    for variant in args.variants:
+        label, _, overrides = variant.partition("=")
+        if not label or not overrides.strip():
+            raise SystemExit(f"--variant {variant!r}: give NAME='KEY=VALUE KEY=VALUE ...'")
+        for name in names:
+            base = registry[name]
+            arms[f"{name}+{label}"] = Arm(f"{base.what}; {label}: {overrides.strip()}",
+                                          [*base.overrides, *overrides.split()], base.stack)
     budget = {"minutes": args.minutes} if args.table == "time" else {"steps": args.steps}
     work_dir = Path(args.work_dir or f"experiments/{'time_to_success' if args.table == 'time' else 'staleness'}")
-    return Plan(args.table, {n: registry[n] for n in names}, list(args.seeds), work_dir, Path(args.base_config),
+    return Plan(args.table, arms, list(args.seeds), work_dir, Path(args.base_config),
                 budget, list(args.overrides), args.eval_episodes)
 
 
@@ -581,6 +610,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=30, help="episodes per evaluation (--table staleness)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="one more override for every arm, applied last (e.g. env.image_size=40)")
+    parser.add_argument("--variant", dest="variants", action="append", default=[], metavar="NAME='KEY=VALUE ...'",
+                        help="beside every arm, the same arm with these overrides too, named <arm>+NAME (a setting "
+                        "run beside the default, seeds interleaved); repeatable")
     parser.add_argument("--report-only", action="store_true", help="train nothing; report what the work dir holds")
     parser.add_argument("--dry-run", action="store_true", help="print the runs and their overrides; run nothing")
     parser.add_argument("--json", dest="json_path", default=None, help="also write report.json here")
