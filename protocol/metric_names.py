@@ -19,6 +19,7 @@ class Role:
 
     LOOP_STALLS = "loop_stalls"  # times one of its loops went quiet for run.stall_warn_s
     BAD_MESSAGES = "bad_messages"  # malformed messages it ignored, every kind (per kind: bad_messages(kind))
+    ZENOH_ROUTERS = "zenoh_routers"  # routers a client-mode session is connected to now (0: cut off)
 
     @staticmethod
     def bad_messages(kind: str) -> str:

@@ -56,6 +56,7 @@ from typing import Any, Protocol
 from protocol import keys
 from protocol.codec import ProtocolError
 from protocol.metric_names import Role as M
+from protocol.session import RouterWatch
 from protocol.stall_watch import StallWatch
 
 EXIT_NO_SESSION = 2  # Zenoh could not open a session: a crash, which the launcher restarts
@@ -168,6 +169,7 @@ class RoleHarness:
         self.stop = stop_event if stop_event is not None else threading.Event()
         self.session = session
         self._owns_session = session is None
+        self._router_watch: RouterWatch | None = None
         self._session_kwargs = session_kwargs
         self.on_bad_message = on_bad_message  # told of every bad message the harness counts
         self.clock = clock  # the loop's stats timer
@@ -198,6 +200,9 @@ class RoleHarness:
             return self
         if self.session is None:
             self.session = open_session(self.config.zenoh, **self._session_kwargs)
+        if self.config.zenoh.mode == "client":
+            endpoints = list(self._session_kwargs.get("connect") or self.config.zenoh.connect)
+            self._router_watch = RouterWatch(self.session, endpoints, self.clock)
         self._opened = True
         self._closing.clear()
         try:
@@ -328,6 +333,12 @@ class RoleHarness:
 
         if self._watches:
             figures = {**figures, M.LOOP_STALLS: float(sum(w.stalls for w in self._watches))}
+        if self._router_watch is not None:
+            with self._stats_lock:
+                routers, line = self._router_watch.check()
+            figures = {**figures, M.ZENOH_ROUTERS: float(routers)}
+            if line:
+                self.log.warning(line)
         bad = dict(self.bad_messages)  # a copy: Zenoh's threads count on while we read
         if bad:
             figures = {**figures, M.BAD_MESSAGES: float(sum(bad.values())),

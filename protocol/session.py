@@ -104,6 +104,8 @@ def open_session(cfg: ZenohConfig, **kwargs: Any) -> Any:
     import zenoh
 
     conf = zenoh_config(cfg, **kwargs)  # a ConfigError here names the setting to fix
+    if os.environ.get("RUST_LOG"):
+        zenoh.try_init_log_from_env()  # Zenoh's own log (RUST_LOG=zenoh=debug, ...) on stderr
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh raises its own ZError
@@ -176,3 +178,38 @@ def declare_queryable(session: Any, key_expr: str, on_query: Any, **options: Any
     import zenoh
 
     return session.declare_queryable(key_expr, zenoh.handlers.Callback(on_query, indirect=False), **options)
+
+
+class RouterWatch:
+    """Whether a client-mode session has its router, said in the role's log.
+
+    A client's Zenoh reconnects to its router by itself once a cut link is back; a log line
+    when the router goes, a reminder every ``remind_s`` while it stays gone, and one when it
+    is back make a reconnect that never comes visible on the host where it happens (stats
+    cannot say it: they travel through the router). ``check`` is called on every stats turn.
+    """
+
+    def __init__(self, session: Any, endpoints: list[str], clock: Any, remind_s: float = 30.0) -> None:
+        self.session, self.endpoints, self.clock, self.remind_s = session, endpoints, clock, remind_s
+        self.lost_at: float | None = None
+        self.reminded_at = 0.0
+
+    def routers(self) -> int:
+        return len(list(self.session.info.routers_zid()))
+
+    def check(self) -> tuple[int, str | None]:
+        """(routers connected now, a line to log or None)."""
+        count, now = self.routers(), self.clock()
+        if count:
+            if self.lost_at is None:
+                return count, None
+            gone, self.lost_at = now - self.lost_at, None
+            return count, f"zenoh: router connected again after {gone:.0f} s"
+        if self.lost_at is None:
+            self.lost_at = self.reminded_at = now
+            return 0, f"zenoh: no router connected (connect: {', '.join(self.endpoints) or 'none'}); Zenoh retries"
+        if now - self.reminded_at >= self.remind_s:
+            self.reminded_at = now
+            return 0, (f"zenoh: still no router after {now - self.lost_at:.0f} s (connect: "
+                       f"{', '.join(self.endpoints) or 'none'}): check that the link and the router are up")
+        return 0, None

@@ -103,7 +103,9 @@ class Hosts:
         sh("ip", "-n", self.ns["router"], "link", "set", self.port(host), "up" if up else "down")
 
     def run(self, host: str, args: list[str], log: Path) -> subprocess.Popen:
-        env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+        # Zenoh's connector at debug: a failure's dump then shows each reconnect attempt and its end.
+        env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1",
+                   RUST_LOG="warn,zenoh::net::runtime::orchestrator=debug")
         return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *args], cwd=ROOT, env=env,
                                 stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
