@@ -33,6 +33,7 @@ COPY protocol /src/protocol
 COPY actors /src/actors
 COPY learner /src/learner
 COPY detector_service /src/detector_service
+COPY inference_service /src/inference_service
 COPY deploy /src/deploy
 RUN if [ "$VARIANT" = gpu ]; then extras="[detector]"; else extras=""; fi \
     && pip install "/src${extras}" \
@@ -50,6 +51,7 @@ COPY protocol /src/protocol
 COPY actors /src/actors
 COPY learner /src/learner
 COPY detector_service /src/detector_service
+COPY inference_service /src/inference_service
 COPY deploy /src/deploy
 RUN pip install "eclipse-zenoh>=1.0,<2" "numpy>=1.24" "protobuf>=4.25" \
     && pip install --no-deps /src \

@@ -66,6 +66,8 @@ class Actor:
         self.masks: Any = None
         self.timing: Any = None
         self.tracking: Any = None
+        self.acting: Any = None  # actors.policy_client: the local forward or the inference service
+        self.acted_version = -1  # the policy version of the last step's actions
 
     def setup(self, harness: RoleHarness) -> int | None:
         """Envs, policy, Zenoh wiring, then the learner's first weights (3: none came)."""
@@ -99,12 +101,17 @@ class Actor:
                                    max_held=held_for(config.actors.count),
                                    held_for=None if self.is_eval else held_for,
                                    ledger_dir=None if self.is_eval else config.run_dir)
+        self.acting = self._policy_client()
         self.masks = self._mask_exchange()
         self.tracking, self.timing = self._mask_timing()
         self.writer = self._archive_writer()
         self.state = "waiting for learner"
         if not self.fetch_initial_weights():
             log.error("%s: no weights from the learner; is `gcrl learner` running for run %r?",
+                      self.name, config.run.id)
+            return 0 if harness.stop.is_set() else 3
+        if config.uses_inference_service and not self.wait_for_inference_service():
+            log.error("%s: no inference service came up; is `gcrl inference` running for run %r?",
                       self.name, config.run.id)
             return 0 if harness.stop.is_set() else 3
         log.info("%s collecting with policy version %d (incarnation %d)", self.name, self.version, self.incarnation)
@@ -125,6 +132,27 @@ class Actor:
         if self.config.uses_detector_service:
             self.detectors_alive = LiveTokens(session, keys.liveliness(run, "detector", "*"))
             self._subs.append(self.detectors_alive)
+
+    def _policy_client(self) -> Any:
+        from actors.policy_client import InferenceClient, LocalPolicy
+
+        if not self.config.uses_inference_service:
+            return LocalPolicy(self.policy, lambda: self.learner.version)
+        return InferenceClient(self.session, self.config.run.id, self.actor_id, self.name,
+                               self.config.actors.inference_timeout_s, self.stop_event,
+                               lambda: self.harness.stats_while_busy(self.status, self.figures, self.stats_interval_s))
+
+    def wait_for_inference_service(self, timeout_s: float = 600.0) -> bool:
+        said = [-10.0]
+
+        def waiting(seconds: float) -> None:
+            if seconds - said[0] >= 10.0:
+                said[0] = seconds
+                log.info("%s waiting for an inference service (%.0f s)", self.name, seconds)
+
+        self.state = "waiting for the inference service"
+        with self.harness.stats_while_busy(self.status, self.figures, self.stats_interval_s):
+            return self.acting.wait_for_service(waiting, timeout_s)
 
     def _mask_exchange(self) -> Any:
         if not self.config.uses_detector_service:
@@ -218,7 +246,7 @@ class Actor:
 
     # --- stats --------------------------------------------------------------------------
     def status(self) -> str:
-        return self.state
+        return (self.acting.waiting if self.acting is not None else "") or self.state
 
     def figures(self) -> dict[str, float]:
         recent = self.recent[-50:]
@@ -229,6 +257,7 @@ class Actor:
             A.SUCCESS_RATE: float(np.mean([e.success for e in recent])) if recent else 0.0,
             A.STEPS_PER_S: self._rate(),
             **self.cpu.figures(),
+            **(self.acting.figures() if self.acting is not None else {}),
         }
         if self.masks is not None:
             figures.update(self.masks.figures())
@@ -251,6 +280,8 @@ class Actor:
         for env in self.envs:
             env.close()
         self.learner.close()
+        if self.acting is not None:
+            self.acting.close()
         for sub in self._subs:
             sub.undeclare()
 
@@ -315,14 +346,17 @@ class Actor:
             return None
         with self.cpu.part("policy"):
             batch = {k: np.stack([o[k] for o, _ in seen]) for k in seen[0][0]}
-            actions, log_probs, values = self.policy.act(batch, deterministic=cfg.actors.deterministic)
+            answer = self.acting.act(batch, deterministic=cfg.actors.deterministic)
+        if answer is None:  # stopped while the inference service did not answer
+            return None
+        actions, log_probs, values, self.acted_version = answer
         stepped = []
         for j, i in enumerate(acting):
             if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
                 with self.cpu.part("send"):
                     self._send(buffers[i], float(values[j]))
             obs_seen, mask_age = seen[j]
-            buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.version, mask_age)
+            buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.acted_version, mask_age)
             with self.cpu.part("env"):
                 stepped.append(self.envs[i].step_deferring_frames(np.clip(actions[j], -1.0, 1.0)))
         # Every env's physics first, then every env's frames: each run keeps its code warm.
@@ -356,7 +390,7 @@ class Actor:
                 actor_id=self.actor_id, env_id=i, episode=self.episode_index[i], step=tracker.length,
                 action=[float(a) for a in action], reward=float(reward), terminated=bool(terminated),
                 truncated=bool(truncated), proprio=[float(p) for p in obs_seen["proprio"]],
-                policy_version=self.version, log_prob=log_prob, value=value, mask_age=mask_age,
+                policy_version=self.acted_version, log_prob=log_prob, value=value, mask_age=mask_age,
                 success=bool(info["success"]), touched=bool(info["touched"]), distance=float(info["distance"]),
             )
             detection: dict[str, Any] = {}

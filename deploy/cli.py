@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "actor": ("actors.process", "run one actor process (for multi-host setups)"),
     "learner": ("learner.process", "run the PPO learner process"),
     "detector": ("detector_service.service", "run the batched detector service"),
+    "inference": ("inference_service.service", "run the policy inference service (actors.inference = 'service')"),
     "router": ("deploy.router", "run a Zenoh router for multi-host runs"),
     "inspect": ("deploy.inspect_cmd", "summarise an MCAP rollout archive"),
     "export": ("deploy.export_cmd", "render an archived episode to mp4 / gif / png sheet"),

@@ -1,4 +1,4 @@
-"""``gcrl launch CONFIG``: start the detector, the learner and N actors; watch; stop cleanly.
+"""``gcrl launch CONFIG``: start the detector, the learner, N actors (and inference services); stop cleanly.
 
 The launcher holds the run's loopback hub (a Zenoh peer the others connect to), gives
 every process its own log file in the run directory, restarts crashed processes (up to
@@ -101,6 +101,12 @@ class Launcher:
         # first checkpoint trains again from version 0 (what a restarted learner does too).
         self.processes.append(ManagedProcess("learner", "learner", {"resume_if_present": resume},
                                              os.path.join(logs, "learner.log")))
+        if config.uses_inference_service:  # they start beside the learner; actors wait for a token
+            replicas = config.inference.replicas
+            names = ["inference"] if replicas == 1 else [f"inference{k}" for k in range(replicas)]
+            for name in names:
+                self.processes.append(ManagedProcess("inference", name, {"name": name},
+                                                     os.path.join(logs, f"{name}.log")))
         for i in range(config.actors.count):
             self.processes.append(ManagedProcess("actor", f"actor{i}", {"actor_id": i, "incarnation": self._incarnation(0)},
                                                  os.path.join(logs, f"actor{i}.log")))
@@ -333,12 +339,13 @@ class Launcher:
             control.put(Control(command="stop", reason=self.stop_reason).encode())
         except Exception as exc:  # the hub may already be closing; processes still get SIGTERM below
             log.warning("could not publish stop: %s", exc)
-        # Actors first so no chunk is sent to a learner that has gone; the learner writes its
-        # final checkpoint; the detector last, since actors may still be waiting on it.
+        # Actors first so no chunk is sent to a learner that has gone (and no actor waits on an
+        # inference service that has); the learner writes its final checkpoint; the detector
+        # last, since actors may still be waiting on it.
         # Asked again meanwhile (a second Ctrl-C; `timeout` passing on a SIGTERM the shell sent
         # too): stop sooner, but never leave the sequence and a process behind.
         with handle_signals(self._hurry):
-            for role in ("actor", "learner", "detector"):
+            for role in ("actor", "inference", "learner", "detector"):
                 for proc in self.processes:
                     if proc.role == role:
                         proc.stop(timeout_s=20.0 if role == "learner" else 10.0, hurry=lambda: self.hurry)

@@ -32,6 +32,7 @@ ROLE_ENTRY = {
     "detector": "detector_service.service",
     "learner": "learner.process",
     "actor": "actors.process",
+    "inference": "inference_service.service",
 }
 
 

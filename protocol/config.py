@@ -342,6 +342,20 @@ class ActorsConfig(Section):
     on_detector_loss: Literal["continue", "pause"] = setting(
         "continue", "When no detector service is alive: go on with the last mask (counted) or pause until one is back."
     )
+    inference: Literal["local", "service"] = setting(
+        "local", "Where an actor's policy forward runs. 'local': in the actor (actors.device). 'service': each step "
+        "the actor sends its envs' observations, in one message, to an inference service (SEED RL's design), "
+        "which batches the requests of every actor into one forward of the current policy and answers actions, "
+        "log-probs, values and the policy version it ran (recorded on each transition). Worth it where one "
+        "forward serves many actors: a GPU box (the service takes the GPU: inference.device; each local actor "
+        "would hold a CUDA context of its own), many actors, a big network (224 px). On a few CPU cores the "
+        "extra process and round trip can cost more than the batching saves "
+        "(results/benchmarks/inference_service.json). gcrl launch starts inference.replicas services.",
+    )
+    inference_timeout_s: float = setting(
+        2.0, "actors.inference='service': seconds an actor waits for an answer before it says so (log and status) "
+        "and asks again; it goes on asking until the service answers.", gt=0,
+    )
     on_mask_error: Literal["last", "empty"] = setting(
         "last", "When a mask request brings no mask (refused by the service, timed out, no detector, a reply that "
         "does not decode; counted as mask_error/<kind>, archived): act on the last mask, or on an empty one.",
@@ -417,6 +431,30 @@ class DetectorConfig(Section):
     )
     refuse_prob: float = setting(
         1.0, "Chance that a batch is refused (seeded by detector.seed); the others get the oracle's boxes.", ge=0, le=1,
+    )
+    stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
+
+
+@dataclass(frozen=True)
+class InferenceConfig(Section):
+    """The policy inference service (``gcrl inference``), used when ``actors.inference = "service"``."""
+
+    replicas: int = setting(
+        1, "Inference services gcrl launch starts when actors.inference = 'service' (each actor asks one of "
+        "the live ones, by its id); a multi-host run may start more by hand, each with its own --name.", ge=0,
+    )
+    device: str = device_setting("auto", "'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:N'.")
+    cpu_threads: int = setting(1, "Torch threads of the forward on a CPU.", ge=1)
+    max_batch: int = setting(
+        256, "Most observations in one forward (a request is never split: one larger than this runs alone).", ge=1
+    )
+    max_wait_ms: float = setting(
+        2.0, "Longest wait for more requests after the first of a batch arrived; a batch goes sooner once every "
+        "actor seen in either of the last two batches has a request in.", ge=0,
+    )
+    weights_check_s: float = setting(
+        5.0, "Seconds between asks for weights newer than its own (recovers a version its subscription "
+        "missed), as actors.weights_check_s. 0: never ask.", ge=0,
     )
     stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
 
@@ -536,6 +574,7 @@ class SystemConfig(Section):
     actors: ActorsConfig = field(default_factory=ActorsConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
     archive: ArchiveConfig = field(default_factory=ArchiveConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -552,6 +591,11 @@ class SystemConfig(Section):
                 f"actors.mask_tracking = {self.actors.mask_tracking!r} tracks detector boxes, but "
                 "actors.mask_sync = 'gt_local' computes ground truth every step; set mask_tracking = 'off' "
                 "or take masks from the detector service (mask_sync = 'latest' or 'bounded')"
+            )
+        if self.actors.inference == "service" and self.inference.replicas == 0:
+            raise ConfigError(
+                "actors.inference = 'service' but inference.replicas = 0: no inference service would answer the "
+                "actors; set inference.replicas to 1 or more, or actors.inference = 'local'"
             )
         if self.env.mask_source != self.derived_mask_source:  # a derived value, set as the config is built
             # A new section, not an edit of the caller's (an EnvConfig may serve elsewhere too).
@@ -581,6 +625,10 @@ class SystemConfig(Section):
     def goal_condition(self) -> str:
         """'onehot', 'image', 'gt_mask' or 'detector_mask': see :func:`goal_condition`."""
         return goal_condition(self.env.goal_mode, self.actors.mask_sync, self.detector.backend)
+
+    @property
+    def uses_inference_service(self) -> bool:
+        return self.actors.inference == "service"
 
     @property
     def uses_detector_service(self) -> bool:

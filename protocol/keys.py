@@ -67,3 +67,8 @@ def parse_liveliness(key: str) -> tuple[str, str]:
 def episodes(run_id: str, actor_id: int | str = "*") -> str:
     """Every finished episode's summary, published by its actor."""
     return f"{_check_id(run_id)}/episodes/{actor_id}"
+
+
+def inference_requests(run_id: str, replica: str = "*") -> str:
+    """Queryable of the inference service named ``replica`` (its liveliness name); ``*``: any of them."""
+    return f"{_check_id(run_id)}/inference/act/{replica}"

@@ -288,3 +288,49 @@ class EpisodeReport(Message):
     VERSION = 1
     run_id: str
     summary: EpisodeSummary
+
+
+@dataclass
+class ActRequest(Message):
+    """An actor asks the inference service to act on one step of its envs (``actors.inference =
+    "service"``): ``obs`` holds one observation per env, stacked, as the policy takes them."""
+
+    KIND = 10
+    VERSION = 1
+    run_id: str
+    actor_id: int
+    request_id: int
+    deterministic: bool = False
+    obs: dict[str, np.ndarray] = arrays_field()
+
+    def validate(self) -> None:
+        if not self.obs:
+            raise ProtocolError("ActRequest.obs is empty; send one observation per env, stacked by key")
+        if _same_length("ActRequest.obs", **self.obs) == 0:
+            raise ProtocolError("ActRequest.obs holds no observation")
+
+
+@dataclass
+class ActReply(Message):
+    """The inference service's answer: an action, its log-probability and the value per
+    observation of the request, from the policy of ``policy_version`` (the learner's version it
+    ran; the actor records it on each transition). ``ok`` false: refused (``error_kind``
+    'bad_request', 'shutdown'; the actor's client adds 'timeout', 'no_service'), no actions."""
+
+    KIND = 11
+    VERSION = 1
+    request_id: int
+    ok: bool
+    actor_id: int = -1
+    policy_version: int = -1
+    actions: np.ndarray = array_field("float32", (-1, -1), default=np.zeros((0, 0)))
+    log_probs: np.ndarray = array_field("float32", (-1,), default=np.zeros((0,)))
+    values: np.ndarray = array_field("float32", (-1,), default=np.zeros((0,)))
+    error_kind: str = ""
+    error: str = ""
+    queue_ms: float = 0.0  # from its arrival to its forward
+    forward_ms: float = 0.0
+    batch_observations: int = 0  # observations in the forward that answered it (every actor's)
+
+    def validate(self) -> None:
+        _same_length("ActReply", actions=self.actions, log_probs=self.log_probs, values=self.values)

@@ -144,6 +144,22 @@ class Detector:
         return f"total_{name}"
 
 
+class Inference:
+    """The inference service's Stats figures (``inference_service.service``), per stats interval
+    except the totals and the version."""
+
+    REQUESTS_PER_S = "requests_per_s"
+    OBSERVATIONS_PER_S = "observations_per_s"
+    FORWARDS = "forwards"
+    BATCH_REQUESTS_MEAN = "batch_requests_mean"  # requests answered by one forward (actors sharing it)
+    BATCH_OBSERVATIONS_MEAN = "batch_observations_mean"
+    FORWARD_MS_MEAN = "forward_ms_mean"
+    LATENCY_P50_MS, LATENCY_P95_MS = "latency_p50_ms", "latency_p95_ms"  # arrival to answer, in the service
+    POLICY_VERSION = "policy_version"
+    ERRORS = "errors"  # refused requests in the interval ('bad_request', 'shutdown')
+    SERVED_TOTAL = "total_served"
+
+
 class Router:
     """The router's Stats figures (``deploy.router.Router``)."""
 
@@ -178,6 +194,11 @@ class Actor:
     MASK_WAITS = "mask_waits"  # steps that waited for a mask (actors.mask_sync)
     DETECTOR_LATENCY_MS = "detector_latency_ms"  # mean over its replies
     MASK_ERROR_PREFIX = "mask_error/"
+    # policy answers from the inference service (actors.inference = "service"; actors.policy_client)
+    INFERENCE_ANSWERS = "inference_answers"
+    INFERENCE_RETRIES = "inference_retries"  # asks that brought no answer (timed out, no service) and were asked again
+    INFERENCE_LATENCY_P50_MS, INFERENCE_LATENCY_P95_MS = "inference_latency_p50_ms", "inference_latency_p95_ms"
+    INFERENCE_SERVICES_ALIVE = "inference_services_alive"
     CPU_MAIN_REST_S = "cpu/main_rest_s"  # the loop's own bookkeeping
     CPU_OTHER_THREADS_S = "cpu/other_threads_s"
 
