@@ -38,20 +38,31 @@ Answer = tuple[np.ndarray, np.ndarray, np.ndarray, int]
 NO_SERVICE_RETRY_S = 0.5  # with no service up a get ends at once: ask again this often
 
 
+def latency_figures(latencies_ms: deque[float]) -> dict[str, float]:
+    """Median and p95 of the latest answers' latencies: a step's wait for its actions."""
+    latencies = list(latencies_ms)
+    return {A.INFERENCE_LATENCY_P50_MS: float(np.percentile(latencies, 50)) if latencies else 0.0,
+            A.INFERENCE_LATENCY_P95_MS: float(np.percentile(latencies, 95)) if latencies else 0.0}
+
+
 class LocalPolicy:
-    """The actor's own forward; ``version()`` is its learner link's."""
+    """The actor's own forward; ``version()`` is its learner link's. Its latency figures are the
+    forward's wall time, to set beside a service's round trip."""
 
     waiting = ""
 
     def __init__(self, policy: Any, version: Callable[[], int]) -> None:
         self.policy, self.version = policy, version
+        self.latencies_ms: deque[float] = deque(maxlen=2000)
 
     def act(self, batch: dict[str, np.ndarray], deterministic: bool) -> Answer | None:
+        started = time.perf_counter()
         actions, log_probs, values = self.policy.act(batch, deterministic=deterministic)
+        self.latencies_ms.append((time.perf_counter() - started) * 1000)
         return actions, log_probs, values, self.version()
 
     def figures(self) -> dict[str, float]:
-        return {}
+        return latency_figures(self.latencies_ms)
 
     def close(self) -> None:
         pass
@@ -138,13 +149,8 @@ class InferenceClient:
         return (reply.actions, reply.log_probs, reply.values, reply.policy_version), ""
 
     def figures(self) -> dict[str, float]:
-        latencies = list(self.latencies_ms)
-        return {
-            A.INFERENCE_ANSWERS: float(self.answers), A.INFERENCE_RETRIES: float(self.retries),
-            A.INFERENCE_SERVICES_ALIVE: float(len(self.services)),
-            A.INFERENCE_LATENCY_P50_MS: float(np.percentile(latencies, 50)) if latencies else 0.0,
-            A.INFERENCE_LATENCY_P95_MS: float(np.percentile(latencies, 95)) if latencies else 0.0,
-        }
+        return {A.INFERENCE_ANSWERS: float(self.answers), A.INFERENCE_RETRIES: float(self.retries),
+                A.INFERENCE_SERVICES_ALIVE: float(len(self.services)), **latency_figures(self.latencies_ms)}
 
     def close(self) -> None:
         self.services.undeclare()

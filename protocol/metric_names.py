@@ -197,6 +197,7 @@ class Actor:
     # policy answers from the inference service (actors.inference = "service"; actors.policy_client)
     INFERENCE_ANSWERS = "inference_answers"
     INFERENCE_RETRIES = "inference_retries"  # asks that brought no answer (timed out, no service) and were asked again
+    # a step's wait for its actions: the local forward's wall time, or the request -> answer round trip
     INFERENCE_LATENCY_P50_MS, INFERENCE_LATENCY_P95_MS = "inference_latency_p50_ms", "inference_latency_p95_ms"
     INFERENCE_SERVICES_ALIVE = "inference_services_alive"
     CPU_MAIN_REST_S = "cpu/main_rest_s"  # the loop's own bookkeeping

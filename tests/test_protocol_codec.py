@@ -14,6 +14,8 @@ from hypothesis import strategies as st
 from protocol import codec, keys
 from protocol.codec import ProtocolError, decode
 from protocol.messages import (
+    ActReply,
+    ActRequest,
     ChunkAck,
     Control,
     EpisodeReport,
@@ -77,6 +79,13 @@ def samples() -> list:
                    mask_age=1, success=True, distance=0.1),
         Control(command="stop", reason="budget"),
         EpisodeReport(run_id="run-a", summary=episode),
+        ActRequest(run_id="run-a", actor_id=1, request_id=7, deterministic=True,
+                   obs={"rgb": RNG.integers(0, 255, (2, 3, 8, 8), dtype=np.uint8),
+                        "proprio": np.zeros((2, 15), np.float32)}),
+        ActReply(request_id=7, ok=True, actor_id=1, policy_version=3, actions=np.zeros((2, 7), np.float32),
+                 log_probs=np.zeros(2, np.float32), values=np.ones(2, np.float32), queue_ms=0.5, forward_ms=2.0,
+                 batch_observations=6),
+        ActReply(request_id=-1, ok=False, error_kind="bad_request", error="malformed"),
     ]
 
 
