@@ -389,7 +389,9 @@ def evaluate(checkpoint: str, objects: str = "train", n_objects: int | None = No
     eval_dir = out_dir or str(run_dir_of(file) / "eval" / tag)
     config, notes, source, trained_source = eval_config(train, objects, n_objects, mask_source, deterministic, actors,
                                         list(overrides or []), eval_dir, mask_sync, detector_latency_ms)
-    config = with_settings(config, {"run.id": f"{config.run.id}-eval-{uuid.uuid4().hex[:8]}"})
+    # Evaluation's actors act on the checkpoint themselves: no inference service runs for it.
+    config = with_settings(config, {"run.id": f"{config.run.id}-eval-{uuid.uuid4().hex[:8]}",
+                                    "actors.inference": "local"})
     from learner.checkpoint import load_policy
 
     policy, _ = load_policy(file)

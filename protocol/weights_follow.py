@@ -91,8 +91,11 @@ class WeightsFollower:
             return
         self._checked_at = now
         session_get(self.session, keys.newer_weights(self.run_id, self.learner_id, self.version),
-                    lambda reply: reply.ok is not None and self._take(reply.ok.payload),
-                    timeout=max(1.0, self.check_every_s))
+                    self._on_newer, timeout=max(1.0, self.check_every_s))
+
+    def _on_newer(self, reply: Any) -> None:
+        if reply.ok is not None:
+            self._take(reply.ok.payload)
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -6,7 +6,8 @@ config with random weights, which cost what trained ones cost):
     python -m benchmarks.parts.gpu_check --out results/benchmarks          # on a CUDA machine, under 8 minutes
     python -m benchmarks.parts.gpu_check --tiny --out /tmp/gpu_check       # anywhere, seconds: tiny models, the CPU
 
-It writes ``gpu_detectors.json``, ``gpu_ppo_update.json`` and ``gpu_actor_forward.json``
+It writes ``gpu_detectors.json``, ``gpu_ppo_update.json``, ``gpu_actor_forward.json`` and
+``gpu_inference_service.json``
 (``record.write_json``: date, commit, CPU, and here the GPU's name) with:
 
 - **detectors**: GroundingDINO with the Swin-T backbone (``GroundingDinoConfig()``'s
@@ -18,7 +19,10 @@ It writes ``gpu_detectors.json``, ``gpu_ppo_update.json`` and ``gpu_actor_forwar
   samples, minibatch 64, 10 epochs; ``--ppo-steps`` to change) on CUDA, and the same on
   the CPU with a tenth of the samples (scaled up), so one file gives the ratio;
 - **actor forward**: ``policy.act`` at 224 px for 1, 4 and 16 observations, CUDA against
-  the CPU.
+  the CPU;
+- **inference service** (``actors.inference = "service"``): the inference role on CUDA and
+  on the CPU at 224 px (hidden 512), 1, 4 and 16 actors of 2 envs asking at once over
+  loopback Zenoh: observations/s and each ask's round trip (``gpu_inference_service.json``).
 
 ``--tiny`` shrinks every model and image so that the whole script runs in seconds on a
 CPU: ``tests/test_gpu_check.py`` runs it that way, so that it works the first time a GPU is
@@ -174,6 +178,75 @@ def actor_figures(devices: list[torch.device], image_size: int, batches: list[in
     return out
 
 
+def inference_figures(devices: list[torch.device], image_size: int, hidden: int, clients: list[int], envs: int,
+                      requests: int) -> dict:
+    """The inference role (``inference_service``) on each device, on a private loopback Zenoh:
+    ``n`` actors' clients at once, each asking ``requests`` times for ``envs`` observations;
+    observations/s, the forward's batch and each ask's round trip (median, p95)."""
+    import contextlib
+    import threading
+
+    from actors.policy_client import InferenceClient
+    from inference_service import service
+    from learner.exchange import WeightsServer
+    from protocol.config import InferenceConfig
+    from protocol.config_loading import with_settings
+    from protocol.session import open_session
+    from testkit.loopback import peer_of, private_config
+
+    env, learner = EnvConfig(image_size=image_size), dataclasses.replace(LearnerConfig(), hidden=hidden)
+    shapes, n_actions = observation_shapes(env), action_dim(env)
+    rng = np.random.default_rng(0)
+    out: dict[str, Any] = {"image_size": image_size, "hidden": hidden, "envs_per_actor": envs, "rows": []}
+    for device in devices:
+        config = with_settings(private_config(env=env, learner=learner, inference=InferenceConfig(device=str(device))),
+                               {"actors.inference": "service", "run.log_level": "WARNING"})
+        hub = open_session(config.zenoh)
+        weights = WeightsServer(hub, config.run.id, learner_id="gpu-check")
+        torch.manual_seed(0)
+        weights.publish(build_policy(shapes, n_actions, learner), 0)
+        stop = threading.Event()
+        serving = threading.Thread(target=service.main, args=(dataclasses.replace(config, zenoh=peer_of(config)), stop),
+                                   daemon=True)
+        serving.start()
+        try:
+            for n in clients:
+                actors = [InferenceClient(hub, config.run.id, i, f"actor{i}", 30.0, threading.Event(),
+                                          contextlib.nullcontext) for i in range(n)]
+                if not actors[0].wait_for_service(lambda _: None, 120):
+                    raise RuntimeError(f"the inference service on {device} never came up")
+                obs = random_obs(shapes, envs, rng)
+                for client in actors:
+                    client.act(obs, False)  # warm-up: the first forward, the first round trip
+
+                def ask(client: InferenceClient, obs: dict) -> None:
+                    for _ in range(requests):
+                        client.act(obs, False)
+
+                threads = [threading.Thread(target=ask, args=(c, obs)) for c in actors]
+                start = time.perf_counter()
+                for thread in threads:
+                    thread.start()
+                for thread in threads:
+                    thread.join()
+                seconds = time.perf_counter() - start
+                waits = [ms for c in actors for ms in list(c.latencies_ms)[1:]]
+                out["rows"].append({"device": device.type, "actors": n, "observations_per_s": n * requests * envs / seconds,
+                                    "round_trip_p50_ms": float(np.percentile(waits, 50)),
+                                    "round_trip_p95_ms": float(np.percentile(waits, 95))})
+                print(f"inference service {device.type}, {n} actors x {envs} envs: "
+                      f"{out['rows'][-1]['observations_per_s']:.0f} obs/s, round trip p50 "
+                      f"{out['rows'][-1]['round_trip_p50_ms']:.1f} ms", flush=True)
+                for client in actors:
+                    client.close()
+        finally:
+            stop.set()
+            serving.join(15)
+            weights.close()
+            hub.close()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/benchmarks", help="directory for the gpu_*.json files")
@@ -202,7 +275,10 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out / "gpu_ppo_update.json", "gpu_ppo_update", {"gpu": gpu, "tiny": tiny, **ppo})
     actor = actor_figures(devices, image, [1, 4] if tiny else [1, 4, 16], 2 if tiny else 50)
     write_json(out / "gpu_actor_forward.json", "gpu_actor_forward", {"gpu": gpu, "tiny": tiny, **actor})
-    print(f"wrote {out}/gpu_detectors.json, gpu_ppo_update.json, gpu_actor_forward.json in "
+    inference = inference_figures(devices, image, 32 if tiny else 512, [1, 4] if tiny else [1, 4, 16], 2,
+                                  3 if tiny else 50)
+    write_json(out / "gpu_inference_service.json", "gpu_inference_service", {"gpu": gpu, "tiny": tiny, **inference})
+    print(f"wrote {out}/gpu_detectors.json, gpu_ppo_update.json, gpu_actor_forward.json, gpu_inference_service.json in "
           f"{time.perf_counter() - started:.0f} s")
     return 0
 

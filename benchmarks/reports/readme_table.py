@@ -100,6 +100,22 @@ def policy_act(f: dict) -> str:
     return "; ".join(parts) + f" (medians of {f['rounds']:.0f} alternating turns, 1 torch thread)"
 
 
+def inference_service(f: dict) -> str:
+    parts = []
+    for n in (2, 4):
+        service, local = f"service_{n}_actors_", f"local_{n}_actors_"
+        parts.append(
+            f"{n} actors: {f[f'{n}_actors_steps_per_s_service_over_local']:.2f}x the env steps/s"
+            f" ({num(f[service + 'env_steps_per_s'])} vs {num(f[local + 'env_steps_per_s'])}),"
+            f" {f[f'{n}_actors_cpu_per_step_service_over_local']:.2f}x the CPU per env step of every process"
+            f" ({num(f[service + 'cpu_ms_per_env_step_all_processes'])} vs"
+            f" {num(f[local + 'cpu_ms_per_env_step_all_processes'])} ms); a step waits"
+            f" {num(f[service + 'step_wait_for_actions_p50_ms'])} ms for its actions (p95"
+            f" {num(f[service + 'step_wait_for_actions_p95_ms'])}) against the local forward's"
+            f" {num(f[local + 'step_wait_for_actions_p50_ms'])} ({num(f[local + 'step_wait_for_actions_p95_ms'])})")
+    return "; ".join(parts) + f" ({f['envs_per_actor']:.0f} envs per actor, collect-only, one service on the CPU)"
+
+
 def cut_link(f: dict) -> str:
     load = f["load"]
     beside = [] if load is None else [f"{load['rounds']} rounds of `{load['tests']}`"]
@@ -182,6 +198,9 @@ ROWS = [
      "python -m benchmarks.system.system_throughput --envs-per-actor 4 --skip-slow-detector --skip-ppo"
      " --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_4envs.json",
      "results/benchmarks/system_throughput_4envs.json", system_vs_bare),
+    ("shared inference (`actors.inference = 'service'`) vs each actor's own forward, 224 px, hidden 512",
+     "python -m benchmarks.system.inference_service --json results/benchmarks/inference_service.json",
+     "results/benchmarks/inference_service.json", inference_service),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),

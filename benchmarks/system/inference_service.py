@@ -31,7 +31,7 @@ from benchmarks.record import ROOT, write_json
 from benchmarks.system.system_throughput import machine_ticks, role_cpu_seconds
 from protocol.metric_names import Actor as A
 from protocol.session import free_port
-from testkit.launching import launch_command
+from testkit.launching import finish, launch_command
 from testkit.poll import eventually
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -55,7 +55,7 @@ def measure(mode: str, count: int, envs: int, seconds: float, settle_s: float) -
     settings = BASE + [f"actors.count={count}", f"actors.envs_per_actor={envs}", f"actors.inference='{mode}'",
                        f"run.id='{run_id}'", f"run.dir='{run_dir}'", f"zenoh.hub_port={port}",
                        f"run.time_budget_s={settle_s + seconds + 240}"]
-    proc = subprocess.Popen(launch_command(None, settings), cwd=ROOT, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(launch_command(None, settings), cwd=ROOT, stdout=subprocess.PIPE, text=True,
                             stderr=subprocess.STDOUT, start_new_session=True)
     names = [f"actor{i}" for i in range(count)]
     time.sleep(1.0)
@@ -93,13 +93,10 @@ def measure(mode: str, count: int, envs: int, seconds: float, settle_s: float) -
             "machine_idle_fraction": (ticks_after["idle"] - ticks_before["idle"]) / ticks,
         }
     finally:
-        monitor.close()
-        session.close()
+        for closing in (monitor, session):
+            closing.close()
         os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        finish(proc, 90)  # past that its group is killed
 
 
 def main() -> None:
