@@ -402,6 +402,9 @@ def aggregate_arm(plan: Plan, name: str, seeds: dict[int, dict[str, Any]]) -> di
     for key in ("env_steps", "wall_s", "steps_per_s", "success_at_budget", "final_success", "final_touched",
                 "mask_age_mean", "mask_age_max"):
         arm[key] = stat(key)
+    steps = [e["steps_to_half"] for e in entries if e.get("steps_to_half") is not None]
+    arm["steps_to_half"] = {"mean": float(np.mean(steps)) if steps else None,
+                            "se": mean_se(steps)[1] if steps else None, "seeds_reached": len(steps)}
     times = [e["time_to_half"] for e in entries]
     known = [t["minutes"] for t in times if t["minutes"] is not None]
     measured = sum(t["how"] == "measured" for t in times)
@@ -468,6 +471,15 @@ def time_cell(arm: dict[str, Any]) -> str:
     return f"**{text} (estimate{'' if t['how'] == 'estimate' else ', ' + t['how']})**"
 
 
+def steps_cell(arm: dict[str, Any]) -> str:
+    reached = arm.get("steps_to_half", {})
+    if not reached.get("seeds_reached"):
+        return "not reached"
+    se = reached["se"]
+    return (f"{reached['mean']:.0f}" + (f" ± {se:.0f}" if finite(se) else "") +
+            f" ({reached['seeds_reached']} of {arm['seeds_run']})")
+
+
 def readme(report: dict[str, Any]) -> str:
     arms = report["arms"]
     lines = [f"# Learning through a slow detector: {'time to success' if report['table'] == 'time' else 'what staleness costs'}",
@@ -479,16 +491,21 @@ def readme(report: dict[str, Any]) -> str:
              "per seed, with each run's load average at its start and end.", ""]
     if report["table"] == "time":
         minutes = report["budget"]["minutes"]
-        lines += [f"Each run: {minutes:g} minutes of wall-clock time. Success: both pads, last 100 training episodes "
+        step_cap = next((int(float(o.split("=", 1)[1])) for o in report["extra_overrides"]
+                         if o.startswith("run.total_steps=")), None)
+        budget_text = f"{minutes:g} minutes of wall-clock time" + (f" or {step_cap} env steps, whichever comes first"
+                                                                   if step_cap else "")
+        at_end = f"{step_cap} steps or {minutes:g} min" if step_cap else f"{minutes:g} min"
+        lines += [f"Each run: {budget_text}. Success: both pads, last 100 training episodes "
                   f"(`{SUCCESS}`). Time to {THRESHOLD}: minutes of the run's clock at the first update whose success "
                   f"reached {THRESHOLD}. The clock is each stack's training clock (gcrl: the learner's, from when it is "
                   "ready to train; SB3: from when its env processes are spawned); the whole run, start-up included, "
                   "is in the per-seed table.", "",
-                  "| arm | minutes to 0.5 | SB3 time / arm's | arm's / gt_local's | success at "
-                  f"{minutes:g} min | env steps | steps/s | mean mask age (steps) | gt_local's success at the arm's steps | seeds |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| arm | minutes to 0.5 | env steps to 0.5 | SB3 time / arm's | arm's / gt_local's | success at "
+                  f"{at_end} | env steps | steps/s | mean mask age (steps) | gt_local's success at the arm's steps | seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, arm in arms.items():
-            lines.append(f"| {name} | {time_cell(arm)} | {fmt(arm.get('sb3_time_over_this'), 1)} | "
+            lines.append(f"| {name} | {time_cell(arm)} | {steps_cell(arm)} | {fmt(arm.get('sb3_time_over_this'), 1)} | "
                          f"{fmt(arm.get('this_time_over_gt_local'), 2)} | {pm(arm['success_at_budget'])} | "
                          f"{pm(arm['env_steps'], 0)} | {pm(arm['steps_per_s'], 1)} | {pm(arm['mask_age_mean'], 1)} | "
                          f"{fmt(arm.get('gt_local_success_at_these_steps'))} | {arm['seeds_run']} of {arm['seeds_planned']} |")
@@ -500,15 +517,18 @@ def readme(report: dict[str, Any]) -> str:
                   "gt_local's at its steps): a seed that had those steps and did not reach 0.5 gets no estimate. The staleness table "
                   "(`--table staleness`) and `success_vs_steps.png` show whether it does. Ratios use the means as shown.",
                   "", "Per seed:", "",
-                  "| arm | seed | minutes to 0.5 | how | success at budget | env steps | steps/s | mask age mean / max | "
-                  "training clock / whole run (min) | load avg start -> end |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| arm | seed | minutes to 0.5 | how | env steps to 0.5 | success at budget | env steps | steps/s | "
+                  "mask age mean / max | training clock / whole run (min) | load avg start -> end |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, arm in arms.items():
             for seed, e in arm["seeds"].items():
                 t = e["time_to_half"]
                 load = e.get("machine", {})
                 load_text = (f"{load['load_start'][0]:.1f} -> {load['load_end'][0]:.1f}"
                              if "load_start" in load and "load_end" in load else "-")
-                lines.append(f"| {name} | {seed} | {fmt(t['minutes'], 1)} | {t['how']} | {fmt(e['success_at_budget'])} | "
+                reached = e.get("steps_to_half")
+                lines.append(f"| {name} | {seed} | {fmt(t['minutes'], 1)} | {t['how']} | "
+                             f"{f'{reached:.0f}' if reached is not None else '-'} | {fmt(e['success_at_budget'])} | "
                              f"{e['env_steps']:.0f} | {fmt(e['steps_per_s'], 1)} | {fmt(e['mask_age_mean'], 1)} / "
                              f"{fmt(e['mask_age_max'], 0)} | {e['wall_s'] / 60:.1f} / "
                              f"{fmt((e.get('run_seconds') or math.nan) / 60, 1)} | {load_text} |")
