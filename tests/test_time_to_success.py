@@ -89,6 +89,7 @@ def test_time_table_end_to_end_reports_what_the_metrics_files_say(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["table"] == "time" and report["machine"]["cpu_count"] == os.cpu_count()
     assert len(report["git_commit"]) == 40 and report["date"]
+    assert report["trained_at_commits"] == [report["git_commit"]]
     for name in ("README.md", "success_vs_minutes.png", "success_vs_steps.png"):
         assert (out / name).stat().st_size > 0
     readme = (out / "README.md").read_text()
@@ -102,6 +103,7 @@ def test_time_table_end_to_end_reports_what_the_metrics_files_say(tmp_path):
         assert seed["steps_per_s"] == pytest.approx(row["env_steps"] / row["wall_s"])
         assert seed["success_at_budget"] == pytest.approx(row["recent_success_rate"], nan_ok=True)
         assert seed["machine"]["load_start"] and seed["machine"]["load_end"]
+        assert seed["machine"]["git_commit"] == report["git_commit"]  # trained at the commit it reports
         assert seed["machine"]["end_unix"] >= seed["machine"]["start_unix"]
         assert report["arms"][arm]["env_steps"]["mean"] == row["env_steps"]
         assert f"| {arm} |" in readme

@@ -214,7 +214,9 @@ class HarnessRunner(Runner):
 
     def _job(self, run: RunSpec) -> None:
         if run_status(run) != "done" and not self.stopping.is_set():
-            record = {"start_unix": time.time(), "load_start": list(os.getloadavg())}
+            record = {"start_unix": time.time(), "load_start": list(os.getloadavg()),
+                      "git_commit": git("rev-parse", "HEAD"),
+                      "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
             (run.run_dir).mkdir(parents=True, exist_ok=True)
             (run.run_dir / LOAD_RECORD).write_text(json.dumps(record))
         if self.arms[run.mode].stack == "sb3":
@@ -355,8 +357,11 @@ def summarise(plan: Plan, out: Path) -> dict[str, Any]:
         ratio_columns(arm, arms, runs)
     curves = {name: {seed: e.pop("_rows") for seed, e in seeds.items()} for name, seeds in runs.items()}
     plot(curves, plan, out)
+    trained_at = sorted({e.get("machine", {}).get("git_commit", "not recorded")
+                         for seeds in runs.values() for e in seeds.values()})
     report = {
         "table": plan.table, "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "trained_at_commits": trained_at,
         "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "load_average_now": list(os.getloadavg())},
@@ -485,6 +490,8 @@ def readme(report: dict[str, Any]) -> str:
     lines = [f"# Learning through a slow detector: {'time to success' if report['table'] == 'time' else 'what staleness costs'}",
              "", f"Made by `{report['command']}` on {report['date']} at commit `{report['git_commit'][:10]}`"
              f"{' (with uncommitted changes)' if report['git_dirty'] else ''}, {report['machine']['cpu_count']} CPUs; "
+             f"runs trained at commit(s) {', '.join(f'`{c[:10]}`' for c in report.get('trained_at_commits', []))} "
+             "(each run's own record, `harness_run.json`; 'not recorded' before the harness kept it); "
              f"base config `{Path(report['base_config']).name}`" +
              (f", extra overrides `{' '.join(report['extra_overrides'])}`" if report["extra_overrides"] else "") + ".",
              "Every number is read from the `metrics.csv` files in `runs/` (one per run); `report.json` has them all, "
