@@ -8,11 +8,12 @@ from typing import Any
 from protocol import keys
 from protocol.metric_names import Actor as A
 from protocol.metric_names import Detector as D
+from protocol.metric_names import Inference as I
 from protocol.metric_names import Learner as L
 from protocol.stats_watch import StatsWatch
 
 RATE = {"actor": A.STEPS_PER_S, "learner": L.COLLECT_STEPS_PER_S_OVERALL,  # the table's steps/s column
-        "detector": D.REQUESTS_PER_S}
+        "detector": D.REQUESTS_PER_S, "inference": I.OBSERVATIONS_PER_S}
 
 
 class RunMonitor(StatsWatch):
@@ -111,6 +112,11 @@ def _key_figures(role: str, f: dict[str, float]) -> str:
     if role == "learner":
         return (f"upd {f.get(L.UPDATE, 0):.0f} learn {f.get(L.LEARN_STEPS_PER_S, 0):.0f}/s "
                 f"dropped {f.get(L.CHUNKS_DROPPED, 0):.0f} rejected {f.get(L.CHUNKS_REJECTED, 0):.0f}")
+    if role == "inference":
+        return (f"v{f.get(I.POLICY_VERSION, -1):.0f} actors a forward {f.get(I.BATCH_REQUESTS_MEAN, 0):.1f} "
+                f"obs {f.get(I.BATCH_OBSERVATIONS_MEAN, 0):.1f} forward {f.get(I.FORWARD_MS_MEAN, 0):.1f} ms "
+                f"p50 {f.get(I.LATENCY_P50_MS, 0):.1f} p95 {f.get(I.LATENCY_P95_MS, 0):.1f} ms "
+                f"errors {f.get(I.ERRORS, 0):.0f}")
     return (f"batch {f.get(D.BATCH_MEAN, 0):.1f} p50 {f.get(D.LATENCY_P50_MS, 0):.1f} ms "
             f"p99 {f.get(D.LATENCY_P99_MS, 0):.1f} ms queue {f.get(D.QUEUE_DEPTH, 0):.0f} "
             f"errors {f.get(D.ERRORS, 0):.0f}")

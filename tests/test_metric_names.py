@@ -42,3 +42,18 @@ def test_the_live_views_detector_row_reads_what_the_service_emits():
     row, asked = read_by_live_view("detector", emitted)
     assert asked <= set(emitted), f"the live view reads {sorted(asked - set(emitted))}, which nobody emits"
     assert "batch 4.0" in row and "errors 2" in row and "queue 2" in row, row
+
+
+def test_the_live_views_inference_row_reads_what_the_service_emits():
+    from deploy.live_view import RATE
+    from inference_service.service import InferenceStats
+
+    stats = InferenceStats()
+    stats.forward(requests=2, observations=8, forward_ms=12.0, latencies_ms=[20.0, 30.0])
+    stats.forward(requests=4, observations=16, forward_ms=14.0, latencies_ms=[25.0] * 4)
+    stats.error("bad_request")
+    emitted = stats.snapshot(version=7)
+    row, asked = read_by_live_view("inference", emitted)
+    asked.add(RATE["inference"])
+    assert asked <= set(emitted), f"the live view reads {sorted(asked - set(emitted))}, which nobody emits"
+    assert "v7" in row and "actors a forward 3.0" in row and "obs 12.0" in row and "errors 1" in row, row
