@@ -157,6 +157,18 @@ def test_dockerfile_builds_small_non_root_images_with_gcrl_as_entry_point() -> N
     assert ignore[ignore.index("*") if "*" in ignore else 0] == "*" and "deploy/secrets/" in ignore
 
 
+def test_the_image_copies_every_package_the_project_installs() -> None:
+    # A package added to pyproject.toml but not to the Dockerfile's COPY lines and the
+    # .dockerignore's allow-list builds here and fails in `podman build` (it did, once).
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    packages = {p.rstrip("*") for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    copied = set(re.findall(r"^COPY (\w+) /src/\1$", dockerfile, re.M))
+    allowed = {line[1:].rstrip("/") for line in (ROOT / ".dockerignore").read_text().splitlines() if line.startswith("!")}
+    assert packages <= copied, f"the Dockerfile copies none of {sorted(packages - copied)}: add COPY lines"
+    assert packages <= allowed, f".dockerignore keeps out {sorted(packages - allowed)}: add '!<package>/' lines"
+
+
 def test_password_from_a_file_or_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     secret = tmp_path / "zenoh_password"
     secret.write_text("from-the-file\n")
