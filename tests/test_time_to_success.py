@@ -89,6 +89,7 @@ def test_time_table_end_to_end_reports_what_the_metrics_files_say(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["table"] == "time" and report["machine"]["cpu_count"] == os.cpu_count()
     assert len(report["git_commit"]) == 40 and report["date"]
+    assert report["trained_at_commits"] == [report["git_commit"]]
     for name in ("README.md", "success_vs_minutes.png", "success_vs_steps.png"):
         assert (out / name).stat().st_size > 0
     readme = (out / "README.md").read_text()
@@ -102,6 +103,7 @@ def test_time_table_end_to_end_reports_what_the_metrics_files_say(tmp_path):
         assert seed["steps_per_s"] == pytest.approx(row["env_steps"] / row["wall_s"])
         assert seed["success_at_budget"] == pytest.approx(row["recent_success_rate"], nan_ok=True)
         assert seed["machine"]["load_start"] and seed["machine"]["load_end"]
+        assert seed["machine"]["git_commit"] == report["git_commit"]  # trained at the commit it reports
         assert seed["machine"]["end_unix"] >= seed["machine"]["start_unix"]
         assert report["arms"][arm]["env_steps"]["mean"] == row["env_steps"]
         assert f"| {arm} |" in readme
@@ -128,3 +130,21 @@ def test_staleness_table_end_to_end_reads_its_evaluations(tmp_path):
         assert (out / "runs/exact_0ms-s0/eval" / results[0].parent.name / "result.json").is_file()
     assert arm["seeds"]["0"]["env_steps"] >= 256
     assert "| exact_0ms (" in (out / "README.md").read_text()
+
+
+def test_a_variant_runs_beside_every_arm_with_its_settings_added(tmp_path):
+    from argparse import Namespace
+
+    from benchmarks.experiments.time_to_success import TIME_ARMS, make_plan
+
+    args = Namespace(table="time", arms=["gt_local", "latest_pose"], variants=["tuned=learner.gamma=0.95 learner.hidden=64"],
+                     minutes=3.0, steps=0, work_dir=str(tmp_path), seeds=[0, 1], base_config="deploy/configs/cpu_learn.toml",
+                     overrides=[], eval_episodes=1)
+    plan = make_plan(args)
+    assert list(plan.arms) == ["gt_local", "latest_pose", "gt_local+tuned", "latest_pose+tuned"]
+    assert plan.arms["latest_pose+tuned"].overrides == [*TIME_ARMS["latest_pose"].overrides,
+                                                        "learner.gamma=0.95", "learner.hidden=64"]
+    # Seeds outermost: every arm of seed 0 before any of seed 1.
+    assert [run.seed for run in plan.spec().runs] == [0] * 4 + [1] * 4
+    with pytest.raises(SystemExit, match="NAME="):
+        make_plan(Namespace(**{**vars(args), "variants": ["tuned"]}))

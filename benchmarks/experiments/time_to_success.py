@@ -44,6 +44,10 @@ Usage:
   python -m benchmarks.experiments.time_to_success --minutes 15 --seeds 0 1 --out results/time_to_success
   python -m benchmarks.experiments.time_to_success --table staleness --steps 150000 --seeds 0 1 2 --out results/staleness
   python -m benchmarks.experiments.time_to_success ... --report-only     # the report again, from the work dir
+  python -m benchmarks.experiments.time_to_success --arms gt_local sweep_shift sweep_gamma_0.95 --minutes 3
+      # the sweep of PPO's levers: gt_local with one setting changed per arm (SWEEP_LEVERS)
+  python -m benchmarks.experiments.time_to_success --arms gt_local latest_pose --variant tuned='learner.gamma=0.95'
+      # each arm beside itself with the variant's settings, seeds interleaved
 """
 
 from __future__ import annotations
@@ -115,6 +119,22 @@ TIME_ARMS = {
                    ["actors.mask_sync='bounded'", "actors.max_mask_age=4", *detector(G_DINO_MS)]),
     "gt_local": Arm("gcrl, ground truth in the actors, no detector (the ceiling)", ["actors.mask_sync='gt_local'"]),
 }
+# The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
+# --arms gt_local sweep_... (not run unless named).
+SWEEP_LEVERS = {
+    "sweep_std_0.6": ("initial action std 0.6 (log_std_init -0.5)", ["learner.log_std_init=-0.5"]),
+    "sweep_std_0.37": ("initial action std 0.37 (log_std_init -1)", ["learner.log_std_init=-1.0"]),
+    "sweep_no_entropy": ("no entropy bonus (entropy_coef 0)", ["learner.entropy_coef=0"]),
+    "sweep_shift": ("random shift of camera and mask together, 3 px (DrQ)", ["learner.random_shift_px=3"]),
+    "sweep_rollout_2048": ("2048 steps an update (half), same minibatch and epochs",
+                           ["learner.steps_per_update=2048"]),
+    "sweep_gamma_0.95": ("gamma 0.95", ["learner.gamma=0.95"]),
+    "sweep_hidden_128": ("heads of 128 units (faster forward and update)", ["learner.hidden=128"]),
+    "sweep_lr_6e-4": ("learning rate 6e-4", ["learner.learning_rate=6e-4"]),
+    "sweep_epochs_8": ("8 epochs an update", ["learner.epochs=8"]),
+}
+TIME_ARMS.update({name: Arm(f"gt_local, {what}", ["actors.mask_sync='gt_local'", *sets])
+                  for name, (what, sets) in SWEEP_LEVERS.items()})
 STALENESS_ARMS = {
     "exact_0ms": Arm("exact masks, 0 ms", ["actors.mask_sync='latest'", *detector(0)]),
     "exact_30ms": Arm("exact masks, 30 ms", ["actors.mask_sync='latest'", *detector(30)]),
@@ -131,7 +151,7 @@ STALENESS_ARMS = {
     "pose_120ms": Arm("exact masks, 120 ms, latest + the box moved by the camera's pose",
                       ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS)]),
 }
-DEFAULT_ARMS = {"time": list(TIME_ARMS),
+DEFAULT_ARMS = {"time": [name for name in TIME_ARMS if name not in SWEEP_LEVERS],
                 "staleness": ["exact_0ms", "exact_30ms", "exact_120ms", "noisy_0ms", "noisy_120ms", "gt_local"]}
 COMMON = ["archive.enabled=false", "learner.checkpoint_interval_s=60"]
 
@@ -194,7 +214,9 @@ class HarnessRunner(Runner):
 
     def _job(self, run: RunSpec) -> None:
         if run_status(run) != "done" and not self.stopping.is_set():
-            record = {"start_unix": time.time(), "load_start": list(os.getloadavg())}
+            record = {"start_unix": time.time(), "load_start": list(os.getloadavg()),
+                      "git_commit": git("rev-parse", "HEAD"),
+                      "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
             (run.run_dir).mkdir(parents=True, exist_ok=True)
             (run.run_dir / LOAD_RECORD).write_text(json.dumps(record))
         if self.arms[run.mode].stack == "sb3":
@@ -335,8 +357,11 @@ def summarise(plan: Plan, out: Path) -> dict[str, Any]:
         ratio_columns(arm, arms, runs)
     curves = {name: {seed: e.pop("_rows") for seed, e in seeds.items()} for name, seeds in runs.items()}
     plot(curves, plan, out)
+    trained_at = sorted({e.get("machine", {}).get("git_commit", "not recorded")
+                         for seeds in runs.values() for e in seeds.values()})
     report = {
         "table": plan.table, "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "trained_at_commits": trained_at,
         "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "load_average_now": list(os.getloadavg())},
@@ -382,6 +407,9 @@ def aggregate_arm(plan: Plan, name: str, seeds: dict[int, dict[str, Any]]) -> di
     for key in ("env_steps", "wall_s", "steps_per_s", "success_at_budget", "final_success", "final_touched",
                 "mask_age_mean", "mask_age_max"):
         arm[key] = stat(key)
+    steps = [e["steps_to_half"] for e in entries if e.get("steps_to_half") is not None]
+    arm["steps_to_half"] = {"mean": float(np.mean(steps)) if steps else None,
+                            "se": mean_se(steps)[1] if steps else None, "seeds_reached": len(steps)}
     times = [e["time_to_half"] for e in entries]
     known = [t["minutes"] for t in times if t["minutes"] is not None]
     measured = sum(t["how"] == "measured" for t in times)
@@ -448,27 +476,43 @@ def time_cell(arm: dict[str, Any]) -> str:
     return f"**{text} (estimate{'' if t['how'] == 'estimate' else ', ' + t['how']})**"
 
 
+def steps_cell(arm: dict[str, Any]) -> str:
+    reached = arm.get("steps_to_half", {})
+    if not reached.get("seeds_reached"):
+        return "not reached"
+    se = reached["se"]
+    return (f"{reached['mean']:.0f}" + (f" ± {se:.0f}" if finite(se) else "") +
+            f" ({reached['seeds_reached']} of {arm['seeds_run']})")
+
+
 def readme(report: dict[str, Any]) -> str:
     arms = report["arms"]
     lines = [f"# Learning through a slow detector: {'time to success' if report['table'] == 'time' else 'what staleness costs'}",
              "", f"Made by `{report['command']}` on {report['date']} at commit `{report['git_commit'][:10]}`"
              f"{' (with uncommitted changes)' if report['git_dirty'] else ''}, {report['machine']['cpu_count']} CPUs; "
+             f"runs trained at commit(s) {', '.join(f'`{c[:10]}`' for c in report.get('trained_at_commits', []))} "
+             "(each run's own record, `harness_run.json`; 'not recorded' before the harness kept it); "
              f"base config `{Path(report['base_config']).name}`" +
              (f", extra overrides `{' '.join(report['extra_overrides'])}`" if report["extra_overrides"] else "") + ".",
              "Every number is read from the `metrics.csv` files in `runs/` (one per run); `report.json` has them all, "
              "per seed, with each run's load average at its start and end.", ""]
     if report["table"] == "time":
         minutes = report["budget"]["minutes"]
-        lines += [f"Each run: {minutes:g} minutes of wall-clock time. Success: both pads, last 100 training episodes "
+        step_cap = next((int(float(o.split("=", 1)[1])) for o in report["extra_overrides"]
+                         if o.startswith("run.total_steps=")), None)
+        budget_text = f"{minutes:g} minutes of wall-clock time" + (f" or {step_cap} env steps, whichever comes first"
+                                                                   if step_cap else "")
+        at_end = f"{step_cap} steps or {minutes:g} min" if step_cap else f"{minutes:g} min"
+        lines += [f"Each run: {budget_text}. Success: both pads, last 100 training episodes "
                   f"(`{SUCCESS}`). Time to {THRESHOLD}: minutes of the run's clock at the first update whose success "
                   f"reached {THRESHOLD}. The clock is each stack's training clock (gcrl: the learner's, from when it is "
                   "ready to train; SB3: from when its env processes are spawned); the whole run, start-up included, "
                   "is in the per-seed table.", "",
-                  "| arm | minutes to 0.5 | SB3 time / arm's | arm's / gt_local's | success at "
-                  f"{minutes:g} min | env steps | steps/s | mean mask age (steps) | gt_local's success at the arm's steps | seeds |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| arm | minutes to 0.5 | env steps to 0.5 | SB3 time / arm's | arm's / gt_local's | success at "
+                  f"{at_end} | env steps | steps/s | mean mask age (steps) | gt_local's success at the arm's steps | seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, arm in arms.items():
-            lines.append(f"| {name} | {time_cell(arm)} | {fmt(arm.get('sb3_time_over_this'), 1)} | "
+            lines.append(f"| {name} | {time_cell(arm)} | {steps_cell(arm)} | {fmt(arm.get('sb3_time_over_this'), 1)} | "
                          f"{fmt(arm.get('this_time_over_gt_local'), 2)} | {pm(arm['success_at_budget'])} | "
                          f"{pm(arm['env_steps'], 0)} | {pm(arm['steps_per_s'], 1)} | {pm(arm['mask_age_mean'], 1)} | "
                          f"{fmt(arm.get('gt_local_success_at_these_steps'))} | {arm['seeds_run']} of {arm['seeds_planned']} |")
@@ -480,15 +524,18 @@ def readme(report: dict[str, Any]) -> str:
                   "gt_local's at its steps): a seed that had those steps and did not reach 0.5 gets no estimate. The staleness table "
                   "(`--table staleness`) and `success_vs_steps.png` show whether it does. Ratios use the means as shown.",
                   "", "Per seed:", "",
-                  "| arm | seed | minutes to 0.5 | how | success at budget | env steps | steps/s | mask age mean / max | "
-                  "training clock / whole run (min) | load avg start -> end |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| arm | seed | minutes to 0.5 | how | env steps to 0.5 | success at budget | env steps | steps/s | "
+                  "mask age mean / max | training clock / whole run (min) | load avg start -> end |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, arm in arms.items():
             for seed, e in arm["seeds"].items():
                 t = e["time_to_half"]
                 load = e.get("machine", {})
                 load_text = (f"{load['load_start'][0]:.1f} -> {load['load_end'][0]:.1f}"
                              if "load_start" in load and "load_end" in load else "-")
-                lines.append(f"| {name} | {seed} | {fmt(t['minutes'], 1)} | {t['how']} | {fmt(e['success_at_budget'])} | "
+                reached = e.get("steps_to_half")
+                lines.append(f"| {name} | {seed} | {fmt(t['minutes'], 1)} | {t['how']} | "
+                             f"{f'{reached:.0f}' if reached is not None else '-'} | {fmt(e['success_at_budget'])} | "
                              f"{e['env_steps']:.0f} | {fmt(e['steps_per_s'], 1)} | {fmt(e['mask_age_mean'], 1)} / "
                              f"{fmt(e['mask_age_max'], 0)} | {e['wall_s'] / 60:.1f} / "
                              f"{fmt((e.get('run_seconds') or math.nan) / 60, 1)} | {load_text} |")
@@ -559,9 +606,18 @@ def make_plan(args: argparse.Namespace) -> Plan:
     unknown = [n for n in names if n not in registry]
     if unknown:
         raise SystemExit(f"unknown arm(s) {unknown} for --table {args.table}; choose from {', '.join(registry)}")
+    arms = {n: registry[n] for n in names}
+    for variant in args.variants:
+        label, _, overrides = variant.partition("=")
+        if not label or not overrides.strip():
+            raise SystemExit(f"--variant {variant!r}: give NAME='KEY=VALUE KEY=VALUE ...'")
+        for name in names:
+            base = registry[name]
+            arms[f"{name}+{label}"] = Arm(f"{base.what}; {label}: {overrides.strip()}",
+                                          [*base.overrides, *overrides.split()], base.stack)
     budget = {"minutes": args.minutes} if args.table == "time" else {"steps": args.steps}
     work_dir = Path(args.work_dir or f"experiments/{'time_to_success' if args.table == 'time' else 'staleness'}")
-    return Plan(args.table, {n: registry[n] for n in names}, list(args.seeds), work_dir, Path(args.base_config),
+    return Plan(args.table, arms, list(args.seeds), work_dir, Path(args.base_config),
                 budget, list(args.overrides), args.eval_episodes)
 
 
@@ -581,6 +637,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=30, help="episodes per evaluation (--table staleness)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="one more override for every arm, applied last (e.g. env.image_size=40)")
+    parser.add_argument("--variant", dest="variants", action="append", default=[], metavar="NAME='KEY=VALUE ...'",
+                        help="beside every arm, the same arm with these overrides too, named <arm>+NAME (a setting "
+                        "run beside the default, seeds interleaved); repeatable")
     parser.add_argument("--report-only", action="store_true", help="train nothing; report what the work dir holds")
     parser.add_argument("--dry-run", action="store_true", help="print the runs and their overrides; run nothing")
     parser.add_argument("--json", dest="json_path", default=None, help="also write report.json here")
