@@ -490,7 +490,7 @@ def readme(report: dict[str, Any]) -> str:
     lines = [f"# Learning through a slow detector: {'time to success' if report['table'] == 'time' else 'what staleness costs'}",
              "", f"Made by `{report['command']}` on {report['date']} at commit `{report['git_commit'][:10]}`"
              f"{' (with uncommitted changes)' if report['git_dirty'] else ''}, {report['machine']['cpu_count']} CPUs; "
-             f"runs trained at commit(s) {', '.join(f'`{c[:10]}`' for c in report.get('trained_at_commits', []))} "
+             f"runs trained at commit(s) {', '.join(f'`{c[:10]}`' if c != 'not recorded' else c for c in report.get('trained_at_commits', []))} "
              "(each run's own record, `harness_run.json`; 'not recorded' before the harness kept it); "
              f"base config `{Path(report['base_config']).name}`" +
              (f", extra overrides `{' '.join(report['extra_overrides'])}`" if report["extra_overrides"] else "") + ".",
