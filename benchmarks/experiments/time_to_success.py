@@ -122,7 +122,7 @@ TIME_ARMS = {
 # The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
 # --arms gt_local sweep_... (not run unless named).
 SWEEP_LEVERS = {
-    "sweep_std_1": ("initial action std 1 (log_std_init 0: cpu_learn.toml's before 2026-12-23)",
+    "sweep_std_1": ("initial action std 1 (log_std_init 0, cpu_learn.toml's own)",
                     ["learner.log_std_init=0"]),
     "sweep_std_0.6": ("initial action std 0.6 (log_std_init -0.5)", ["learner.log_std_init=-0.5"]),
     "sweep_std_0.37": ("initial action std 0.37 (log_std_init -1)", ["learner.log_std_init=-1.0"]),
