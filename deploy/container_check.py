@@ -17,6 +17,7 @@ import base64
 import copy
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -98,7 +99,21 @@ def for_podman(spec: dict, image: str, router_image: str) -> None:
             c.get("resources", {}).pop("limits", None)
 
 
-def kube(out: Path, secrets: Path, config: Path, image: str, router_image: str, actors: int) -> None:
+def podman_decodes_secret_data() -> bool:
+    """Whether this podman base64-decodes a Secret's ``data`` when it mounts it. 4.3 writes the
+    encoded text into the file as it is (podman issue 16625, fixed in 4.4): the router then
+    reads its users file as 'invalid format'."""
+    try:
+        version = subprocess.run(["podman", "version", "--format", "{{.Client.Version}}"], capture_output=True,
+                                 text=True, timeout=30).stdout.strip()
+        major, minor = (int(part) for part in version.split(".")[:2])
+    except (OSError, ValueError, subprocess.SubprocessError):
+        return True  # unknown: what Kubernetes and later podman do
+    return (major, minor) >= (4, 4)
+
+
+def kube(out: Path, secrets: Path, config: Path, image: str, router_image: str, actors: int,
+         decoded_secrets: bool = True) -> None:
     """The manifests of deploy/k8s as podman kube play takes them, one file per step:
     00-config (the claims; the ConfigMap and Secret kubectl would make from the files apart),
     10-router, 20-learner-detector, 30-actors (the StatefulSet's pods, as it would name them).
@@ -106,9 +121,11 @@ def kube(out: Path, secrets: Path, config: Path, image: str, router_image: str, 
     out.mkdir(parents=True, exist_ok=True)
     config_map = {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "gcrl-config"},
                   "data": {p.name: p.read_text() for p in sorted(config.glob("*.toml"))}}
+    def value(path: Path) -> str:  # what `kubectl create secret --from-file` writes, or what podman 4.3 mounts as it is
+        return base64.b64encode(path.read_bytes()).decode() if decoded_secrets else path.read_text()
+
     secret = {"apiVersion": "v1", "kind": "Secret", "metadata": {"name": "gcrl-secrets"}, "type": "Opaque",
-              "data": {p.name: base64.b64encode(p.read_bytes()).decode() for p in sorted(secrets.iterdir())
-                       if p.is_file()}}
+              "data": {p.name: value(p) for p in sorted(secrets.iterdir()) if p.is_file()}}
     claims = load_all(K8S / "config.yaml")
     (out / "secret.yaml").write_text(json.dumps(secret))  # podman secret create: kube play's secret volumes
     dump_all([config_map], out / "configmap.yaml")  # podman kube play --configmap
@@ -205,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "config":
         write_config(a.out, a.steps)
     elif a.cmd == "kube":
-        kube(a.out, a.secrets, a.config, a.image, a.router_image, a.actors)
+        kube(a.out, a.secrets, a.config, a.image, a.router_image, a.actors, podman_decodes_secret_data())
     elif a.cmd == "hosts":
         hosts(a.files, a.router_ip)
     elif a.cmd == "archive":

@@ -8,6 +8,7 @@ deploy/container_check.sh runs all of it with podman (from .ci/run, where podman
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -236,3 +237,9 @@ def test_kube_play_transform_names_pods_as_the_statefulset_would(tmp_path: Path)
     learner = documents(tmp_path / "kube/20-learner-detector.yaml")[0]["spec"]["template"]["spec"]
     assert all("limits" not in c.get("resources", {}) for c in learner["containers"])
     assert {c["image"] for c in learner["containers"]} == {"gcrl:t"}
+    secret = json.loads((tmp_path / "kube/secret.yaml").read_text())
+    assert secret["data"]["zenoh_password"] == "eAo="  # base64, as Kubernetes and podman >= 4.4 decode it
+    # podman 4.3 mounts a Secret's data without decoding it: the values go in as they are.
+    container_check.kube(tmp_path / "kube43", secrets, tmp_path / "config", "gcrl:t", "gcrl-router:t", 2,
+                         decoded_secrets=False)
+    assert json.loads((tmp_path / "kube43/secret.yaml").read_text())["data"]["zenoh_password"] == "x\n"
