@@ -118,8 +118,11 @@ def test_an_actor_blocked_in_its_mask_wait_is_named_with_the_call_and_restarted(
         "run.stall_warn_s=3", "run.restart_stalled_after_s=12"])
     try:
         wait_until(lambda: run.restarts("actor0") >= 1, 180, "the blocked actor to be restarted")
+        # The old process is stuck in a wait that SIGTERM does not end, so the restart goes
+        # through the stop's grace and SIGKILL before the new one spawns; beside another test
+        # worker that took over 60 s once (alone: 18 s).
         assert "(incarnation 1)" in run.log("actor0") or eventually(
-            lambda: "(incarnation 1)" in run.log("actor0"), 60), "the replacement actor did not start"
+            lambda: "(incarnation 1)" in run.log("actor0"), 180), "the replacement actor did not start"
     finally:
         out = run.stop()
     named = [line for line in out.splitlines() if line.startswith("actor0 (pid") and "blocked in" in line]
