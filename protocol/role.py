@@ -56,7 +56,7 @@ from typing import Any, Protocol
 from protocol import keys
 from protocol.codec import ProtocolError
 from protocol.metric_names import Role as M
-from protocol.session import RouterWatch
+from protocol.session import RouterWatch, connect_endpoints
 from protocol.stall_watch import StallWatch
 
 EXIT_NO_SESSION = 2  # Zenoh could not open a session: a crash, which the launcher restarts
@@ -201,7 +201,7 @@ class RoleHarness:
         if self.session is None:
             self.session = open_session(self.config.zenoh, **self._session_kwargs)
         if self.config.zenoh.mode == "client":
-            endpoints = list(self._session_kwargs.get("connect") or self.config.zenoh.connect)
+            endpoints = connect_endpoints(self.config.zenoh, self._session_kwargs.get("connect"))
             self._router_watch = RouterWatch(self.session, endpoints, self.clock)
         self._opened = True
         self._closing.clear()

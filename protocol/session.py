@@ -25,13 +25,20 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def connect_endpoints(cfg: ZenohConfig, connect: list[str] | None = None) -> list[str]:
+    """Where a session connects: ``connect`` when given, else ``zenoh.connect``, else the
+    launcher's hub (``$GCRL_ZENOH_CONNECT``)."""
+    endpoints = list(connect if connect is not None else cfg.connect)
+    if not endpoints and os.environ.get(HUB_ENV):
+        endpoints = os.environ[HUB_ENV].split(",")
+    return endpoints
+
+
 def zenoh_config(cfg: ZenohConfig, *, listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
     import zenoh
 
     conf = zenoh.Config()
-    endpoints = list(connect if connect is not None else cfg.connect)
-    if not endpoints and os.environ.get(HUB_ENV):
-        endpoints = os.environ[HUB_ENV].split(",")
+    endpoints = connect_endpoints(cfg, connect)
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
     listen_on = list(listen if listen is not None else cfg.listen)

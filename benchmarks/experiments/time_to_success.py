@@ -135,7 +135,7 @@ SWEEP_LEVERS = {
     "sweep_lr_6e-4": ("learning rate 6e-4", ["learner.learning_rate=6e-4"]),
     "sweep_epochs_8": ("8 epochs an update", ["learner.epochs=8"]),
 }
-TIME_ARMS.update({name: Arm(f"gt_local, {what}", ["actors.mask_sync='gt_local'", *sets])
+TIME_ARMS.update({name: Arm(f"gt_local, {what}", [*TIME_ARMS["gt_local"].overrides, *sets])
                   for name, (what, sets) in SWEEP_LEVERS.items()})
 STALENESS_ARMS = {
     "exact_0ms": Arm("exact masks, 0 ms", ["actors.mask_sync='latest'", *detector(0)]),
