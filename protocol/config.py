@@ -230,6 +230,11 @@ class ZenohConfig(Section):
     gossip_scouting: bool = setting(True, "Learn about peers from the ones already connected (stays on known links).")
     hub_port: int = setting(0, "Port of the launcher's loopback hub; 0 picks a free one at launch.", ge=0, le=65535)
     lease_s: float = setting(10.0, "Seconds after which a silent peer is declared gone.", gt=0)
+    router_wait_s: float = setting(
+        120.0, "Client mode: how long opening the session keeps trying to reach a router at zenoh.connect "
+        "(one that is still starting, or whose name is not yet resolvable) before the process gives up "
+        "with exit status 2; 0: one try. Zenoh's own default for a client is one try.", ge=0,
+    )
     shared_memory: bool = setting(
         False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
         "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "

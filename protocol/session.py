@@ -8,6 +8,7 @@ peers about each other over those links only. Nothing leaves the machine.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 from typing import Any
@@ -16,6 +17,8 @@ from protocol.config import ZenohConfig
 
 HUB_ENV = "GCRL_ZENOH_CONNECT"
 PASSWORD_ENV = "GCRL_ZENOH_PASSWORD"  # the password, where neither zenoh.password nor zenoh.password_file is set
+
+log = logging.getLogger("gcrl.session")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -107,19 +110,60 @@ def _check_security_files(cfg: ZenohConfig) -> None:
 
 
 def open_session(cfg: ZenohConfig, **kwargs: Any) -> Any:
-    """Open a session; the caller must ``close()`` it (an unclosed one can hang exit)."""
+    """Open a session; the caller must ``close()`` it (an unclosed one can hang exit).
+
+    A client whose router is not there yet (a container started beside it, a name not yet in
+    DNS) keeps trying for ``zenoh.router_wait_s``, and says so once, where Zenoh by itself
+    gives a client one try: under compose or Kubernetes every role starts at once.
+    """
     import zenoh
 
     conf = zenoh_config(cfg, **kwargs)  # a ConfigError here names the setting to fix
     if os.environ.get("RUST_LOG"):
         zenoh.try_init_log_from_env()  # Zenoh's own log (RUST_LOG=zenoh=debug, ...) on stderr
+    waited = ""
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh raises its own ZError
-        raise RuntimeError(
-            f"could not open a Zenoh session (mode={cfg.mode}, connect={cfg.connect}, "
-            f"listen={cfg.listen}): {exc}. Check that the endpoints are free / reachable."
-        ) from exc
+        error = exc
+    endpoints = connect_endpoints(cfg, kwargs.get("connect"))
+    if cfg.mode == "client" and cfg.router_wait_s > 0 and not any(map(accepts_tcp, endpoints)):
+        # Nothing listens there yet. One that listens and still refused us (a wrong password,
+        # an unknown CA) fails at once: waiting would not change its answer.
+        log.warning("no router reachable at %s yet (%s): trying again for up to %.0f s (zenoh.router_wait_s)",
+                    ",".join(endpoints), _first_line(error), cfg.router_wait_s)
+        conf = zenoh_config(cfg, **kwargs)
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(cfg.router_wait_s * 1000)))
+        try:
+            session = zenoh.open(conf)
+        except Exception as exc:
+            error, waited = exc, f" (tried for {cfg.router_wait_s:.0f} s, zenoh.router_wait_s)"
+        else:
+            log.info("connected to a router at %s", ",".join(endpoints))
+            return session
+    raise RuntimeError(
+        f"could not open a Zenoh session (mode={cfg.mode}, connect={endpoints}, "
+        f"listen={cfg.listen}){waited}: {error}. Check that the endpoints are free / reachable."
+    ) from error
+
+
+def accepts_tcp(endpoint: str, timeout_s: float = 2.0) -> bool:
+    """Whether a ``tcp/`` or ``tls/`` endpoint's host:port takes a TCP connection now."""
+    proto, _, address = endpoint.partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    host, _, port = address.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except OSError:  # refused, unreachable, or a name not (yet) resolvable
+        return False
+
+
+def _first_line(exc: BaseException) -> str:
+    """Zenoh's error without the source location it appends (`` at /root/.cargo/...``)."""
+    return str(exc).split(" at /", 1)[0].strip()
 
 
 def subscribe(session: Any, key_expr: str, on_sample: Any) -> Any:
