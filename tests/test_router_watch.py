@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+from pathlib import Path
 
 import pytest
 
 from protocol.config import ZenohConfig
 from protocol.session import RouterWatch, accepts_tcp, free_port, open_session
+from testkit.launching import ROOT
 from testkit.poll import wait_until
 
 
@@ -102,3 +109,54 @@ def test_only_tcp_and_tls_endpoints_that_take_a_connection_count_as_listening():
     assert not accepts_tcp(f"tcp/127.0.0.1:{free_port()}")
     assert not accepts_tcp("tcp/no-such-host.invalid:7447")
     assert not accepts_tcp(f"udp/127.0.0.1:{port}")
+
+
+LATE_CLIENT = """
+import logging, sys
+from protocol.config import ZenohConfig
+from protocol.session import open_session
+logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(message)s")
+session = open_session(ZenohConfig(mode="client", connect=[sys.argv[1]], router_wait_s=120))
+print("session open", flush=True)
+session.close()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
+                    reason="needs root and iproute2 to make a network namespace (ip netns)")
+def test_a_client_waits_for_its_routers_name_to_resolve(tmp_path):
+    # What CI's compose check met: an actor's container up before the router's name was in
+    # its DNS. In a namespace of its own, /etc/netns/<ns>/hosts is the client's /etc/hosts.
+    ns = f"gcrl-late-{uuid.uuid4().hex[:6]}"
+    hosts_file = Path("/etc/netns") / ns / "hosts"
+    port = free_port()
+    subprocess.run(["ip", "netns", "add", ns], check=True)
+    client = None
+    try:
+        subprocess.run(["ip", "-n", ns, "link", "set", "lo", "up"], check=True)
+        hosts_file.parent.mkdir(parents=True)
+        hosts_file.write_text("127.0.0.1 localhost\n")
+        out = tmp_path / "client.log"
+        client = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-c", LATE_CLIENT,
+                                   f"tcp/gcrl-late-router:{port}"], cwd=ROOT, stdout=open(out, "w"),
+                                  stderr=subprocess.STDOUT)
+        wait_until(lambda: "no router reachable" in out.read_text() or client.poll() is not None, 60,
+                   "the client's first try to fail")
+        assert client.poll() is None, out.read_text()
+        router = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.cli", "router",
+                                   "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with open(hosts_file, "a") as f:  # the same file the client's namespace sees
+                f.write("127.0.0.1 gcrl-late-router\n")
+            assert client.wait(120) == 0, out.read_text()
+        finally:
+            router.terminate()
+            router.wait(30)
+        text = out.read_text()
+        assert "no router reachable at tcp/gcrl-late-router" in text and "session open" in text
+    finally:
+        if client is not None and client.poll() is None:
+            client.kill()
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        shutil.rmtree(hosts_file.parent, ignore_errors=True)
