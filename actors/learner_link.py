@@ -26,7 +26,9 @@ sees our chunks in sequence order. Chunks sent while the learner was out of reac
 link) are resent once it is back and serving weights. A restart is one resend: the new
 learner's weights resend everything held, and its token's return (which may reach us before
 or after those weights) resends nothing more; only the same learner back after a cut, with
-no new learner taken on since it went, resends what it did not acknowledge.
+no new learner taken on since it went, resends what it did not acknowledge. A learner
+that got a chunk past a gap (those before it lost on the way, the token never gone) drops
+it and names the gap in its acks (``ChunkAck.missing_from``): we resend from there.
 
 A published version can miss an actor (dropped under ``learner.weights_congestion =
 "drop"``, or sent while its link was down), so the link also asks the learner for weights
@@ -57,6 +59,7 @@ from protocol.session import get as session_get
 log = logging.getLogger("gcrl.actor")
 ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
 ACK_SILENCE_S = 10.0  # the learner repeats its acks every second: ten seconds without one is a dead link
+GAP_RESEND_S = 3.0  # the learner repeats its acks every second: a gap it still names this long after a resend
 
 
 def held_chunks_bound(max_chunks_in_flight: int, steps_per_update: int, chunk_steps: int, actors: int) -> int:
@@ -114,6 +117,8 @@ class LearnerLink:
         self._absences = 0  # times the learner's token went (Zenoh's thread counts them)
         self._absences_covered = 0  # of those, the ones before the last new learner's full resend
         self._checked = 0.0
+        self._missing_from = -1  # set by Zenoh's thread: the learner never got our chunks from this one on
+        self._gap_resent: tuple[int, float] = (-1, 0.0)  # (from which sequence, when) we last resent for a gap
         self.chunk_pub = session.declare_publisher(
             keys.trajectories(run_id, actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -160,6 +165,7 @@ class LearnerLink:
                 self._acked = max(self._acked, ack.chunks_received)
             if ack.sender_id == self.sender_id:
                 self._trained_through = max(self._trained_through, ack.trained_through)
+                self._missing_from = ack.missing_from
 
     def _on_newer(self, reply: Any) -> None:
         weights = None if reply.ok is None else self._decode_weights(reply.ok.payload)
@@ -261,6 +267,7 @@ class LearnerLink:
             self.learner_id = weights.learner_id
             self._acked = self._sent_to_learner = 0
             self._learner_version, self._behind_since = -1, None
+            self._missing_from, self._gap_resent = -1, (-1, 0.0)  # a gap was the old learner's
             self._resend(list(self._held), taken_in_before)
         if caught_up and not new_learner:
             self.weights_caught_up += 1
@@ -334,6 +341,7 @@ class LearnerLink:
 
     def unacknowledged(self) -> int:
         self._resend_lost_chunks()
+        self._resend_from_gap()
         self._forget_done()
         return self._sent_to_learner - self._acked
 
@@ -359,6 +367,24 @@ class LearnerLink:
                         self.name, len(unacknowledged))
             self._sent_to_learner = self._acked  # those sends were lost: their resends count instead
             self._resend(unacknowledged, taken_in_before=0)
+
+    def _resend_from_gap(self) -> None:
+        """The learner says our chunks from ``missing_from`` on never reached it (lost on the way;
+        it dropped the later ones it got): resend those, in order, and again if it still says
+        so ``GAP_RESEND_S`` later. Forgotten, they would be lost: its "done through" mark
+        would have passed them."""
+        start, now = self._missing_from, time.monotonic()
+        if start < 0 or (self._gap_resent[0] == start and now - self._gap_resent[1] < GAP_RESEND_S):
+            return
+        self._forget_done()
+        lost = [h for h in self._held if h.chunk.sequence >= start]
+        if not lost:
+            return
+        self._gap_resent = (start, now)
+        log.warning("%s: the learner never got our chunks from %d on (lost on the way); resending %d chunks",
+                    self.name, start, len(lost))
+        self._sent_to_learner -= len(lost)  # sends the learner never counted: their resends count instead
+        self._resend(lost, taken_in_before=0)
 
     def describe_flow(self, max_in_flight: int) -> str:
         """Why ``must_pause`` holds, in words, for a log line."""

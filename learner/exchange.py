@@ -36,6 +36,13 @@ class ChunkInbox:
     Both counts are of one actor process (``TrajectoryChunk.sender_id``): a restarted actor
     starts from 0, so its predecessor's count cannot hide its own lost sends.
 
+    An actor process's chunks reach one learner process in sequence order (it addresses
+    them, and resends in order), so a sequence number past the next one expected means the
+    ones between were lost on the way (a cut link drops what was in flight). Such a chunk is
+    dropped, as if lost too, and the ack says where the gap starts (``ChunkAck.missing_from``)
+    until the actor has resent from there. Taken in, it would move the "done through" mark
+    past chunks never trained on, and the actor would forget them: lost without a trace.
+
     Acks go out once when they change, and again every ``ACK_REPEAT_S`` for every actor
     (the same counts: a receipt held back for the backlog stays held). They say where things
     stand, not what happened, so a repeat is harmless; and a lost ack would otherwise stay
@@ -63,6 +70,9 @@ class ChunkInbox:
         self.sender: dict[int, str] = {}  # per actor: the process whose chunks came last
         self.senders_seen: dict[int, set[str]] = {}
         self.shared_ids = 0  # chunks from a replaced process of an actor id: two share the id
+        self.expected: dict[tuple[int, str], int] = {}  # per actor process: the next sequence number due
+        self.missing: dict[tuple[int, str], int] = {}  # per actor process: where its gap starts
+        self.out_of_order = 0  # chunks dropped for arriving past a gap
         self.steps_received = 0
         self.last_arrival = time.monotonic()
         self.acks_repeated_at = time.monotonic()
@@ -109,6 +119,8 @@ class ChunkInbox:
             return
         with self.lock:
             self._note_sender(chunk.actor_id, chunk.sender_id)
+            if self._past_a_gap(chunk):
+                return
             self.pending.append(chunk)
             self.pending_steps += chunk.steps
             self.received[chunk.actor_id] += 1
@@ -133,6 +145,27 @@ class ChunkInbox:
         earlier.add(sender)
         self.sender[actor] = sender
         self.received[actor] = self.acked[actor] = 0
+
+    def _past_a_gap(self, chunk: Any) -> bool:
+        """Whether ``chunk`` came past chunks of its process that never arrived (under ``self.lock``).
+        An earlier sequence number (a resend of one that came) passes: the intake drops duplicates."""
+        if not chunk.sender_id:
+            return False
+        process = (chunk.actor_id, chunk.sender_id)
+        due = self.expected.get(process)
+        if due is not None and chunk.sequence > due:
+            self.out_of_order += 1
+            if self.missing.get(process) != due:
+                self.missing[process] = due
+                log.warning("actor %d's chunk %d came before its chunks %d-%d, lost on the way: dropped it, "
+                            "and the acks ask for a resend from %d", chunk.actor_id, chunk.sequence, due,
+                            chunk.sequence - 1, due)
+            return True
+        if due is None or chunk.sequence == due:
+            self.expected[process] = chunk.sequence + 1
+            if self.missing.pop(process, None) is not None:
+                log.info("actor %d resent from its chunk %d: the gap is filled", chunk.actor_id, chunk.sequence)
+        return False
 
     def _check_shapes(self, chunk: Any) -> None:
         from protocol.codec import ProtocolError
@@ -170,7 +203,8 @@ class ChunkInbox:
         sender = self.sender.get(actor, done_by)
         return ChunkAck(actor_id=actor, chunks_received=self.acked[actor], policy_version=self.version,
                         learner_id=self.learner_id, sender_id=sender,
-                        trained_through=through if done_by == sender else -1, learner_phase=self.phase)
+                        trained_through=through if done_by == sender else -1, learner_phase=self.phase,
+                        missing_from=self.missing.get((actor, sender), -1))
 
     def settle(self, done: dict[int, tuple[str, int]]) -> None:
         """The trainer's marks of what is done, acknowledged by the inbox thread within POLL_S."""

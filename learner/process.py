@@ -341,6 +341,7 @@ class Learner:
         with inbox.lock:
             rejected = dict(inbox.rejected)
             steps_received, for_another = inbox.steps_received, inbox.for_another_learner
+            past_a_gap = inbox.out_of_order
             shared_ids = inbox.shared_ids
         counters = {M.CHUNKS_RECEIVED: intake.received, M.CHUNKS_USED: intake.used,
                     M.CHUNKS_DROPPED: intake.dropped, M.CHUNKS_RESENT: intake.resent,
@@ -356,6 +357,7 @@ class Learner:
             **{M.per_actor(name, a): float(n) for name, counts in counters.items() for a, n in counts.items()},
             M.CHUNKS_WAITING: float(intake.waiting()),
             M.CHUNKS_FOR_ANOTHER_LEARNER: float(for_another),
+            M.CHUNKS_PAST_A_GAP: float(past_a_gap),
             M.ACTOR_IDS_SHARED: float(shared_ids),
             M.CHUNKS_REJECTED: float(sum(rejected.values())),
             **{M.rejected(reason): float(n) for reason, n in rejected.items()},

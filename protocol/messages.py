@@ -221,7 +221,7 @@ class ChunkAck(Message):
     the actor may forget those; it keeps the others to resend to a restarted learner."""
 
     KIND = 5
-    VERSION = 4  # 4: learner_phase
+    VERSION = 5  # 4: learner_phase; 5: missing_from
     actor_id: int
     chunks_received: int
     policy_version: int
@@ -229,6 +229,7 @@ class ChunkAck(Message):
     sender_id: str = ""  # the actor process both counts are about (a restarted one starts from 0; "": none yet)
     trained_through: int = -1
     learner_phase: str = ""  # what the learner is doing: one of metric_names.Learner.PHASES ("": not said)
+    missing_from: int = -1  # a gap: this sequence number and the next never came (lost on the way); resend from it
 
 
 @dataclass

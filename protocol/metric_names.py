@@ -66,6 +66,7 @@ class Learner:
     CHUNKS_RESENT = "chunks_resent"  # of those, resent by an actor after an earlier learner had taken them in
     CHUNKS_DUPLICATE = "chunks_duplicate"  # already trained on (or taken in) once: dropped, acknowledged as done
     CHUNKS_FOR_ANOTHER_LEARNER = "chunks_for_another_learner"  # addressed to an earlier learner: the actor resends
+    CHUNKS_PAST_A_GAP = "chunks_past_a_gap"  # came after chunks lost on the way: dropped, the actor resends from the gap
     ACTOR_IDS_SHARED = "actor_ids_shared"  # chunks from a replaced process of an actor id: two run with one --id
     CHUNKS_REJECTED = "chunks_rejected"
     CHUNKS_USED = "chunks_used"

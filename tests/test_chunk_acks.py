@@ -108,3 +108,29 @@ def test_two_live_processes_sharing_an_actor_id_are_named_in_a_warning(wire, cap
     assert "actor 0 is a new process (host-b, was host-a)" in caplog.text
     assert "two actor processes send as actor 0 (host-a and host-b): give each `gcrl actor` its own --id" \
         in caplog.text
+
+
+def test_a_chunk_past_a_gap_is_dropped_and_the_acks_ask_for_a_resend_until_it_comes(wire, caplog):
+    # A cut link drops what was in flight: chunks 2 and 3 never come, 4 does. Taken in, 4
+    # would carry the "done through" mark past 2 and 3 and the actor would forget them.
+    import logging
+
+    wire.listen()
+    with caplog.at_level(logging.INFO, logger="gcrl.learner"):
+        for sequence in (0, 1, 4):
+            wire.send(sequence)
+        wait_until(lambda: any(a.missing_from == 2 for a in wire.acks), 30, "an ack naming the gap")
+        assert wire.inbox.out_of_order == 1 and wire.inbox.received[0] == 2
+        assert [c.sequence for c in wire.inbox.take()] == [0, 1]
+        assert "actor 0's chunk 4 came before its chunks 2-3, lost on the way" in caplog.text
+        seen = len(wire.acks)
+        wait_until(lambda: len(wire.acks) >= seen + 2, 30, "two repeats")
+        assert all(a.missing_from == 2 for a in wire.acks[seen:]), "the gap is named until it is filled"
+
+        for sequence in (1, 2, 3, 4):  # the actor resends from its oldest held; 1 is a duplicate
+            wire.send(sequence)
+        wait_until(lambda: wire.inbox.received[0] == 6, 30, "the resent chunks taken in")
+        assert [c.sequence for c in wire.inbox.take()] == [1, 2, 3, 4]  # the intake drops the second 1
+        filled = len(wire.acks)
+        wait_until(lambda: len(wire.acks) >= filled + 2, 30, "acks after the resend")
+        assert wire.acks[-1].missing_from == -1 and "resent from its chunk 2: the gap is filled" in caplog.text

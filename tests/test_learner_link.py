@@ -220,3 +220,23 @@ def test_a_pause_is_explained_in_words():
     link.send(chunk())
     assert link.describe_flow(4) == ("1 chunks unacknowledged (flow control allows 4), 3 held untrained (bound 64); "
                                      "the learner's acks name version 0, ours is 0")
+
+
+def test_chunks_the_learner_never_got_are_resent_from_the_gap_it_names_and_not_forgotten():
+    session, link = started_link()  # chunks 0 and 1 sent and taken in
+    for _ in range(3):
+        link.send(chunk())  # 2, 3 and 4: 2 and 3 lost on the way, 4 dropped by the learner
+    gap = ChunkAck(actor_id=0, chunks_received=2, policy_version=0, learner_id="L1", sender_id=link.sender_id,
+                   trained_through=1, missing_from=2)
+    session.callbacks[keys.chunk_acks(RUN, 0)](sample(gap.encode()))
+    assert link.unacknowledged() == 3, "the three sends the learner never counted, now resent"
+    assert to(session, "L1") == [0, 1, 2, 3, 4, 2, 3, 4] and link.chunks_resent == 3
+    assert [h.chunk.sequence for h in link._held] == [2, 3, 4]
+    session.callbacks[keys.chunk_acks(RUN, 0)](sample(gap.encode()))  # the learner's repeat, before the resend
+    link.unacknowledged()
+    assert len(session.sent) == 8, "a repeated ack of the same gap resends nothing at once"
+    # Trained on at last: done through 4, nothing missing; the link forgets them.
+    done = ChunkAck(actor_id=0, chunks_received=5, policy_version=0, learner_id="L1", sender_id=link.sender_id,
+                    trained_through=4)
+    session.callbacks[keys.chunk_acks(RUN, 0)](sample(done.encode()))
+    assert link.unacknowledged() == 0 and not link._held
