@@ -124,7 +124,7 @@ def markdown(record: dict[str, Any]) -> str:
         f"turn. Made by `{prov['command']}` on {prov['date']} at commit `{prov['commit'][:10]}` "
         f"({prov['machine']['cpu_model'] or prov['machine']['cpu']}, {prov['machine']['cpu_count']} CPUs; "
         f"load average at the end {prov['load_average'][0]:.2f}). Rebuilt from `cut_link_soak.json` by "
-        "`python -m benchmarks.reliability.cut_link_soak --rebuild`.",
+        "`python -m benchmarks.reliability.cut_link_soak --rebuild cut_link_soak.json --out-md README.md`.",
         "",
         f"**Verdict: {f['verdict']}**",
         "",
