@@ -235,6 +235,12 @@ class ZenohConfig(Section):
         "(one that is still starting, or whose name is not yet resolvable) before the process gives up "
         "with exit status 2; 0: one try. Zenoh's own default for a client is one try.", ge=0,
     )
+    exit_without_router_s: float = setting(
+        0.0, "Client mode: exit with status 2 (for a supervisor - Kubernetes, compose, systemd, the launcher - "
+        "to start it afresh) after this long without a router while the router's endpoint accepts "
+        "connections, i.e. a Zenoh client that did not reconnect by itself; 0: never exit, only say so "
+        "every 30 s.", ge=0,
+    )
     shared_memory: bool = setting(
         False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
         "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "

@@ -178,6 +178,7 @@ class RoleHarness:
         self.log = log or logging.getLogger(f"gcrl.{role}")
         self.bad_messages: collections.Counter[str] = collections.Counter()
         self._reason = ""
+        self._exit_code: int | None = None  # set when the harness itself ends the role (no router)
         self._token: Any = None
         self._declared: list[Any] = []
         self._stats_pub: Any = None
@@ -202,7 +203,8 @@ class RoleHarness:
             self.session = open_session(self.config.zenoh, **self._session_kwargs)
         if self.config.zenoh.mode == "client":
             endpoints = connect_endpoints(self.config.zenoh, self._session_kwargs.get("connect"))
-            self._router_watch = RouterWatch(self.session, endpoints, self.clock)
+            self._router_watch = RouterWatch(self.session, endpoints, self.clock,
+                                             give_up_s=self.config.zenoh.exit_without_router_s)
         self._opened = True
         self._closing.clear()
         try:
@@ -272,7 +274,7 @@ class RoleHarness:
                 self.publish_stats(work.status(), work.figures())
             except Exception as exc:  # the session may be going down with the network
                 self.log.warning("could not publish the final stats: %s", exc)
-        return int(code or 0)
+        return int(self._exit_code or code or 0)
 
     def _loop(self, work: Role) -> int | None:
         watch = self.watch_loop(work.loop)
@@ -339,6 +341,9 @@ class RoleHarness:
             figures = {**figures, M.ZENOH_ROUTERS: float(routers)}
             if line:
                 self.log.warning(line)
+            if self._router_watch.should_exit and self._exit_code is None:
+                self._exit_code = EXIT_NO_SESSION
+                self.request_stop("no router (zenoh.exit_without_router_s)")
         bad = dict(self.bad_messages)  # a copy: Zenoh's threads count on while we read
         if bad:
             figures = {**figures, M.BAD_MESSAGES: float(sum(bad.values())),

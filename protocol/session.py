@@ -238,15 +238,27 @@ class RouterWatch:
     when the router goes, a reminder every ``remind_s`` while it stays gone, and one when it
     is back make a reconnect that never comes visible on the host where it happens (stats
     cannot say it: they travel through the router). ``check`` is called on every stats turn.
+
+    Once, under load, a client never reconnected though its router was up and listening
+    (tests/test_multihost_netns.py; the cause is in Zenoh and not found). The reminder then
+    says the router accepts connections, and past ``give_up_s`` (0: never) ``should_exit``
+    turns true, so the role can exit for its supervisor to start it with a fresh session.
     """
 
-    def __init__(self, session: Any, endpoints: list[str], clock: Any, remind_s: float = 30.0) -> None:
+    def __init__(self, session: Any, endpoints: list[str], clock: Any, remind_s: float = 30.0,
+                 give_up_s: float = 0.0, listening: Any = None) -> None:
         self.session, self.endpoints, self.clock, self.remind_s = session, endpoints, clock, remind_s
+        self.give_up_s = give_up_s
+        self.listening = listening or accepts_tcp  # endpoint -> whether it takes a TCP connection now
         self.lost_at: float | None = None
         self.reminded_at = 0.0
+        self.should_exit = False
 
     def routers(self) -> int:
         return len(list(self.session.info.routers_zid()))
+
+    def _listening(self) -> list[str]:
+        return [e for e in self.endpoints if self.listening(e)]
 
     def check(self) -> tuple[int, str | None]:
         """(routers connected now, a line to log or None)."""
@@ -259,8 +271,21 @@ class RouterWatch:
         if self.lost_at is None:
             self.lost_at = self.reminded_at = now
             return 0, f"zenoh: no router connected (connect: {', '.join(self.endpoints) or 'none'}); Zenoh retries"
+        gone = now - self.lost_at
+        if self.give_up_s and gone >= self.give_up_s and not self.should_exit:
+            up = self._listening()
+            if up:
+                self.should_exit = True
+                return 0, (f"zenoh: no router for {gone:.0f} s though {', '.join(up)} accepts connections: "
+                           f"this client's Zenoh has not reconnected by itself; exiting after "
+                           f"zenoh.exit_without_router_s = {self.give_up_s:.0f} s, for a supervisor to restart it")
         if now - self.reminded_at >= self.remind_s:
             self.reminded_at = now
-            return 0, (f"zenoh: still no router after {now - self.lost_at:.0f} s (connect: "
+            up = self._listening()
+            if up:
+                return 0, (f"zenoh: still no router after {gone:.0f} s, though {', '.join(up)} accepts "
+                           "connections: this client's Zenoh has not reconnected by itself. Restart this "
+                           "process, or set zenoh.exit_without_router_s to have it exit for its supervisor")
+            return 0, (f"zenoh: still no router after {gone:.0f} s (connect: "
                        f"{', '.join(self.endpoints) or 'none'}): check that the link and the router are up")
         return 0, None

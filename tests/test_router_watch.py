@@ -160,3 +160,86 @@ def test_a_client_waits_for_its_routers_name_to_resolve(tmp_path):
             client.kill()
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         shutil.rmtree(hosts_file.parent, ignore_errors=True)
+
+
+def test_a_router_that_listens_but_never_comes_back_is_named_and_past_the_limit_ends_the_role():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = router_on(endpoint)
+    client = open_session(ZenohConfig(mode="client", connect=[endpoint], gossip_scouting=False, lease_s=1.0))
+    clock, up = Clock(), {"listening": True}
+    watch = RouterWatch(client, [endpoint], clock, remind_s=30.0, give_up_s=90.0,
+                        listening=lambda e: up["listening"])
+    try:
+        router.close()
+        wait_until(lambda: watch.check()[0] == 0, 30, "the client to lose its router")
+        clock.now = 31.0
+        line = watch.check()[1]
+        assert f"though {endpoint} accepts connections" in line and "has not reconnected by itself" in line
+        assert "zenoh.exit_without_router_s" in line and not watch.should_exit
+        up["listening"] = False  # the router is down, not our session: wait, never exit for that
+        clock.now = 95.0
+        assert "check that the link and the router are up" in watch.check()[1] and not watch.should_exit
+        up["listening"] = True
+        clock.now = 96.0
+        routers, line = watch.check()
+        assert watch.should_exit and "exiting after zenoh.exit_without_router_s = 90 s" in line
+    finally:
+        client.close()
+
+
+class Idle:
+    """A role that only keeps its loop turning (the harness does the rest)."""
+
+    role, name, loop, stats_interval_s, withdraw_before_close = "actor", "actor0", "collect loop", 0.05, False
+
+    def setup(self, harness):
+        harness.declare_alive()
+
+    def step(self):
+        import time
+
+        time.sleep(0.02)
+
+    def status(self):
+        return "idle"
+
+    def figures(self):
+        return {}
+
+    def close(self):
+        pass
+
+
+def test_a_client_role_whose_zenoh_never_reconnects_exits_for_its_supervisor(loopback_config):
+    # The signature of the stuck client: nothing Zenoh answers at the router's address, yet
+    # the port takes TCP connections. Here a bare socket holds the port once the router is gone.
+    import socket
+    import threading
+
+    from protocol.config_loading import with_settings
+    from protocol.role import EXIT_NO_SESSION, RoleHarness
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = router_on(endpoint)
+    config = with_settings(loopback_config, {"zenoh.mode": "client", "zenoh.connect": [endpoint],
+                                             "zenoh.lease_s": 1.0, "zenoh.exit_without_router_s": 0.5})
+    harness = RoleHarness(config, "actor", "actor0")
+    code: list[int] = []
+    runner = threading.Thread(target=lambda: code.append(harness.run(Idle())))
+    runner.start()
+    holder = None
+    try:
+        wait_until(lambda: harness._router_watch is not None and harness._router_watch.routers() == 1, 30,
+                   "the role's client to reach its router")
+        router.close()
+        wait_until(lambda: harness._router_watch.lost_at is not None, 30, "the role to notice its router gone")
+        holder = socket.create_server(("127.0.0.1", port))
+        runner.join(120)
+        assert not runner.is_alive(), "the role did not end"
+        assert code == [EXIT_NO_SESSION] and harness.stop_reason == "no router (zenoh.exit_without_router_s)"
+    finally:
+        harness.request_stop("test over")
+        runner.join(30)
+        if holder is not None:
+            holder.close()
