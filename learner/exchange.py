@@ -21,6 +21,7 @@ from protocol.session import subscribe
 log = logging.getLogger("gcrl.learner")
 POLL_S = 0.05
 ACK_REPEAT_S = 1.0  # every actor's acks again, unchanged: a lost one must not hold an actor paused
+GAP_GIVE_UP_S = 60.0  # a gap the actor has not filled in this long it cannot fill (it gave those chunks up)
 
 
 class ChunkInbox:
@@ -72,6 +73,8 @@ class ChunkInbox:
         self.shared_ids = 0  # chunks from a replaced process of an actor id: two share the id
         self.expected: dict[tuple[int, str], int] = {}  # per actor process: the next sequence number due
         self.missing: dict[tuple[int, str], int] = {}  # per actor process: where its gap starts
+        self.missing_since: dict[tuple[int, str], float] = {}
+        self.gap_give_up_s = GAP_GIVE_UP_S
         self.out_of_order = 0  # chunks dropped for arriving past a gap
         self.steps_received = 0
         self.last_arrival = time.monotonic()
@@ -153,17 +156,27 @@ class ChunkInbox:
             return False
         process = (chunk.actor_id, chunk.sender_id)
         due = self.expected.get(process)
+        now = time.monotonic()
         if due is not None and chunk.sequence > due:
-            self.out_of_order += 1
             if self.missing.get(process) != due:
-                self.missing[process] = due
+                self.missing[process], self.missing_since[process] = due, now
                 log.warning("actor %d's chunk %d came before its chunks %d-%d, lost on the way: dropped it, "
                             "and the acks ask for a resend from %d", chunk.actor_id, chunk.sequence, due,
                             chunk.sequence - 1, due)
+            elif now - self.missing_since[process] >= self.gap_give_up_s:
+                # An actor resends all it holds; one it gave up (chunks_written_off) never comes.
+                log.error("actor %d's chunks from %d never came in %.0f s of asking (given up by the actor, "
+                          "or lost): taking its chunk %d and going on without them", chunk.actor_id, due,
+                          now - self.missing_since[process], chunk.sequence)
+                del self.missing[process], self.missing_since[process]
+                self.expected[process] = chunk.sequence + 1
+                return False
+            self.out_of_order += 1
             return True
         if due is None or chunk.sequence == due:
             self.expected[process] = chunk.sequence + 1
             if self.missing.pop(process, None) is not None:
+                self.missing_since.pop(process, None)
                 log.info("actor %d resent from its chunk %d: the gap is filled", chunk.actor_id, chunk.sequence)
         return False
 

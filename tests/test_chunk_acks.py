@@ -134,3 +134,22 @@ def test_a_chunk_past_a_gap_is_dropped_and_the_acks_ask_for_a_resend_until_it_co
         filled = len(wire.acks)
         wait_until(lambda: len(wire.acks) >= filled + 2, 30, "acks after the resend")
         assert wire.acks[-1].missing_from == -1 and "resent from its chunk 2: the gap is filled" in caplog.text
+
+
+def test_a_gap_the_actor_cannot_fill_is_given_up_on_and_said(wire, caplog):
+    # An actor that gave a chunk up (chunks_written_off) can never resend it: past
+    # gap_give_up_s the inbox takes the next chunk rather than wait for it forever.
+    import logging
+
+    wire.listen()
+    wire.inbox.gap_give_up_s = 0.0
+    with caplog.at_level(logging.INFO, logger="gcrl.learner"):
+        for sequence in (0, 2):  # 1 was given up
+            wire.send(sequence)
+        wait_until(lambda: wire.inbox.out_of_order == 1, 30, "chunk 2 dropped past the gap")
+        for sequence in (2, 3):  # the actor resends what it holds from the gap on: chunk 1 never
+            wire.send(sequence)
+        wait_until(lambda: wire.inbox.received[0] == 3, 30, "the inbox to go on without chunk 1")
+    assert [c.sequence for c in wire.inbox.take()] == [0, 2, 3]
+    assert "actor 0's chunks from 1 never came" in caplog.text and "going on without them" in caplog.text
+    assert wire.inbox.out_of_order == 1
