@@ -121,3 +121,10 @@ def test_joint_velocity_table_holds_what_its_runs_say() -> None:
 def test_the_cpu_grid_count_of_evaluations_is_what_its_runs_hold() -> None:
     held = len(list((RESULTS / "cpu_grid" / "runs").glob("*/eval/*/result.json")))
     assert f"12 runs, {held} evaluations" in (RESULTS / "README.md").read_text()
+
+
+def test_the_cut_link_soak_report_rebuilds_from_its_json(tmp_path: Path) -> None:
+    committed = RESULTS / "cut_link_soak"
+    run_script("-m", "benchmarks.reliability.cut_link_soak", "--rebuild", str(committed / "cut_link_soak.json"),
+               "--out-md", str(tmp_path / "README.md"))
+    assert (tmp_path / "README.md").read_text() == (committed / "README.md").read_text()

@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out_md).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out_md).write_text(markdown(record) + "\n")
         print(f"wrote {args.out_md}")
-    return 0 if record["figures"]["verdict"] == "PASS" else 1
+    return 0 if args.rebuild or record["figures"]["verdict"] == "PASS" else 1
 
 
 if __name__ == "__main__":
