@@ -38,6 +38,29 @@ def _block_forever_in_a_wait(log_path: str, ready: Any) -> None:
     threading.Event().wait()  # held here, as a role held in a call that never returns
 
 
+def _block_in_a_zenoh_put(log_path: str, endpoint: str, puts: Any) -> None:
+    """Publishes 1 MB samples with BLOCK to a subscriber that never returns: Zenoh's queue to
+    it fills and a put blocks (for good: ``wait_before_close`` 10 minutes, not Zenoh's 5 s)."""
+    import json
+
+    import zenoh
+
+    log = open(log_path, "a", buffering=1)
+    os.dup2(log.fileno(), 2)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    conf = zenoh.Config()
+    for key, value in (("mode", "peer"), ("connect/endpoints", [endpoint]), ("listen/endpoints", []),
+                       ("scouting/multicast/enabled", False),
+                       ("transport/link/tx/queue/congestion_control/block/wait_before_close", 600_000_000)):
+        conf.insert_json5(key, json.dumps(value))
+    session = zenoh.open(conf)  # kept: a session no name holds is closed
+    publisher = session.declare_publisher("watchdog/put", congestion_control=zenoh.CongestionControl.BLOCK)
+    payload = b"x" * 1_000_000
+    while True:
+        publisher.put(payload)  # PUT_LINE: where it blocks
+        puts.value += 1
+
+
 @dataclass
 class Proc:
     name: str
@@ -149,3 +172,57 @@ def test_reading_the_blocked_call() -> None:
             '  File "/r/protocol/role.py", line 40 in run\n')
     assert blocked_call(dump) == "process.py:12 in step"  # its own frame: nothing inside it
     assert blocked_call("no dump here") == ""
+
+
+def test_a_process_blocked_inside_a_zenoh_put_is_named_with_that_call_and_restarted(tmp_path: Path) -> None:
+    import inspect
+
+    import zenoh
+
+    from protocol.session import free_port
+    from testkit.poll import wait_until
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session, hold = zenoh.open(conf), threading.Event()
+    sub = session.declare_subscriber("watchdog/put", zenoh.handlers.Callback(lambda _: hold.wait(), indirect=False))
+    context = multiprocessing.get_context("spawn")
+    puts = context.Value("i", 0)
+    log_path = str(tmp_path / "actor0.log")
+    process = context.Process(target=_block_in_a_zenoh_put, args=(log_path, endpoint, puts), daemon=True)
+    process.start()
+    proc, monitor, clock, said = Proc("actor0", process, log_path), Monitor(), Clock(), []
+    try:
+        history: list[int] = []
+        # Held once its count of puts stops: the same for three looks a second apart.
+        wait_until(lambda: history.append(puts.value) or history[-3:] == [history[-1]] * 3 and history[-1] > 0,
+                   120, "the child's puts to block", interval_s=1.0)
+        key = ("actor", "actor0")
+        monitor.stats[key], monitor.received_at[key], monitor.alive[key] = stats("collecting"), clock.now, True
+        dog = StallWatchdog(restart_after_s=60, silent_after_s=10, say=said.append, clock=clock)
+        clock.now += 11
+        dog.check([proc], monitor)
+        deadline = time.monotonic() + 60  # the dump is the child's to write: wait for it
+        while not said and time.monotonic() < deadline:
+            time.sleep(0.1)
+            dog.check([proc], monitor)
+        source = inspect.getsource(_block_in_a_zenoh_put).splitlines()
+        put_line = inspect.getsourcelines(_block_in_a_zenoh_put)[1] + next(
+            i for i, line in enumerate(source) if "PUT_LINE" in line)
+        assert said and f"test_watchdog.py:{put_line} in _block_in_a_zenoh_put" in said[0], said
+        assert puts.value == history[-1], "it was held in that put, not passing through it"
+        clock.now += 60
+        dog.check([proc], monitor)
+        process.join(30)
+        assert not process.is_alive() and process.exitcode == -signal.SIGKILL
+        assert "killing it to restart" in said[-1]
+    finally:
+        if process.is_alive():
+            process.kill()
+            process.join(10)
+        hold.set()
+        sub.undeclare()
+        session.close()
