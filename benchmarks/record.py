@@ -13,6 +13,7 @@ import datetime
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -49,7 +50,8 @@ def command_line(argv: list[str] | None = None, module: str | None = None) -> st
     if module is None:
         spec = getattr(sys.modules.get("__main__"), "__spec__", None)
         module = spec.name if spec is not None else None
-    return " ".join(["python", *(["-m", module] if module else sys.argv[:1]), *args])
+    # Quoted as a shell needs them: a --variant of two settings is one argument with a space.
+    return shlex.join(["python", *(["-m", module] if module else sys.argv[:1]), *args])
 
 
 def provenance() -> dict[str, Any]:
