@@ -170,4 +170,8 @@ def test_every_figure_a_reader_reads_is_one_a_role_writes(tmp_path: Path) -> Non
     missing = {role: sorted(names - written[role]) for role, names in asked.items() if names - written[role]}
     assert not missing, f"read but written by no role: {missing}"
     csv_columns = (tmp_path / run_id / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert set(csv_columns) <= written["learner"], sorted(set(csv_columns) - written["learner"])
+    # A per-goal figure (success_rate/block) is in an update's row only when an episode of that
+    # goal ended in its batch, so the Stats heard may have missed that member: its family counts.
+    families = {name.split("/")[0] for name in written["learner"]}
+    unwritten = sorted(c for c in csv_columns if c not in written["learner"] and c.split("/")[0] not in families)
+    assert not unwritten, unwritten
