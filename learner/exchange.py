@@ -72,8 +72,7 @@ class ChunkInbox:
         self.senders_seen: dict[int, set[str]] = {}
         self.shared_ids = 0  # chunks from a replaced process of an actor id: two share the id
         self.expected: dict[tuple[int, str], int] = {}  # per actor process: the next sequence number due
-        self.missing: dict[tuple[int, str], int] = {}  # per actor process: where its gap starts
-        self.missing_since: dict[tuple[int, str], float] = {}
+        self.missing: dict[tuple[int, str], tuple[int, float]] = {}  # per actor process: its gap's start, since when
         self.gap_give_up_s = GAP_GIVE_UP_S
         self.out_of_order = 0  # chunks dropped for arriving past a gap
         self.steps_received = 0
@@ -156,19 +155,20 @@ class ChunkInbox:
             return False
         process = (chunk.actor_id, chunk.sender_id)
         due = self.expected.get(process)
-        now = time.monotonic()
         if due is not None and chunk.sequence > due:
-            if self.missing.get(process) != due:
-                self.missing[process], self.missing_since[process] = due, now
+            now = time.monotonic()
+            start, since = self.missing.get(process, (None, now))
+            if start != due:
+                self.missing[process] = (due, now)
                 log.warning("actor %d's chunk %d came before its chunks %d-%d, lost on the way: dropped it, "
                             "and the acks ask for a resend from %d", chunk.actor_id, chunk.sequence, due,
                             chunk.sequence - 1, due)
-            elif now - self.missing_since[process] >= self.gap_give_up_s:
+            elif now - since >= self.gap_give_up_s:
                 # An actor resends all it holds; one it gave up (chunks_written_off) never comes.
                 log.error("actor %d's chunks from %d never came in %.0f s of asking (given up by the actor, "
                           "or lost): taking its chunk %d and going on without them", chunk.actor_id, due,
-                          now - self.missing_since[process], chunk.sequence)
-                del self.missing[process], self.missing_since[process]
+                          now - since, chunk.sequence)
+                del self.missing[process]
                 self.expected[process] = chunk.sequence + 1
                 return False
             self.out_of_order += 1
@@ -176,7 +176,6 @@ class ChunkInbox:
         if due is None or chunk.sequence == due:
             self.expected[process] = chunk.sequence + 1
             if self.missing.pop(process, None) is not None:
-                self.missing_since.pop(process, None)
                 log.info("actor %d resent from its chunk %d: the gap is filled", chunk.actor_id, chunk.sequence)
         return False
 
@@ -217,7 +216,7 @@ class ChunkInbox:
         return ChunkAck(actor_id=actor, chunks_received=self.acked[actor], policy_version=self.version,
                         learner_id=self.learner_id, sender_id=sender,
                         trained_through=through if done_by == sender else -1, learner_phase=self.phase,
-                        missing_from=self.missing.get((actor, sender), -1))
+                        missing_from=self.missing.get((actor, sender), (-1, 0.0))[0])
 
     def settle(self, done: dict[int, tuple[str, int]]) -> None:
         """The trainer's marks of what is done, acknowledged by the inbox thread within POLL_S."""
