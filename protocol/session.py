@@ -231,6 +231,9 @@ def declare_queryable(session: Any, key_expr: str, on_query: Any, **options: Any
     return session.declare_queryable(key_expr, zenoh.handlers.Callback(on_query, indirect=False), **options)
 
 
+GIVE_UP_PROBE_EVERY_S = 5.0  # past zenoh.exit_without_router_s: how often RouterWatch asks whether the router listens
+
+
 class RouterWatch:
     """Whether a client-mode session has its router, said in the role's log.
 
@@ -253,6 +256,7 @@ class RouterWatch:
         self.lost_at: float | None = None
         self.reminded_at = 0.0
         self.should_exit = False
+        self.give_up_probed_at: float | None = None
 
     def routers(self) -> int:
         return len(list(self.session.info.routers_zid()))
@@ -272,7 +276,10 @@ class RouterWatch:
             self.lost_at = self.reminded_at = now
             return 0, f"zenoh: no router connected (connect: {', '.join(self.endpoints) or 'none'}); Zenoh retries"
         gone = now - self.lost_at
-        if self.give_up_s and gone >= self.give_up_s and not self.should_exit:
+        if self.give_up_s and gone >= self.give_up_s and not self.should_exit and (
+                self.give_up_probed_at is None or now - self.give_up_probed_at >= GIVE_UP_PROBE_EVERY_S):
+            # The probe can block for its timeout (a cut link): not on every stats turn.
+            self.give_up_probed_at = now
             up = self._listening()
             if up:
                 self.should_exit = True

@@ -181,6 +181,8 @@ def test_a_router_that_listens_but_never_comes_back_is_named_and_past_the_limit_
         assert "check that the link and the router are up" in watch.check()[1] and not watch.should_exit
         up["listening"] = True
         clock.now = 96.0
+        assert watch.check() == (0, None) and not watch.should_exit  # probed at 95: not again within 5 s
+        clock.now = 100.0
         routers, line = watch.check()
         assert watch.should_exit and "exiting after zenoh.exit_without_router_s = 90 s" in line
     finally:
