@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from benchmarks.record import provenance
 from benchmarks.reliability.soak import (
     block,
     combine_bursts,
@@ -136,7 +137,7 @@ def test_reports_render():
     result = {"summary": summary, "goals": goals, "windows": wins, "roles": roles, "steadiness": steady,
               "faults": faults, "settings": {"minutes": 10}}
     assert "verdict: PASS" in summary_text(result)
-    assert "| launcher |" in markdown(result)
+    assert "| launcher |" in markdown(result, provenance())
 
 
 def proc(name, pid, cpu_s, children_cpu_s=0.0):
@@ -203,27 +204,48 @@ def test_a_window_crowded_by_other_jobs_is_told_from_one_the_run_slowed_itself()
     assert "other processes used only 7% of the CPU" in notes[1]
 
     goals = {g["goal"]: g for g in judge({}, steady, passing_totals(), WARMUP_S, cpu)}
-    assert goals["env steps/s within 20% of the median window"]["verdict"] == "FAIL"
-    (per_cpu,) = [g for g in goals.values() if g["goal"].startswith("steps per own CPU-second steady")]
+    wall = goals["env steps/s within 20% of the median window (not in the verdict)"]
+    assert wall["verdict"] == "FAIL" and wall["counts"] is False
+    per_cpu = goals["env steps per own CPU-second within 20% of the median window"]
     assert per_cpu["verdict"] == "FAIL" and "ratios 0.67-1.00" in per_cpu["measured"]
+    assert "counts" not in per_cpu  # the run that slowed itself fails the soak
 
 
-def test_steps_per_own_cpu_second_is_shown_beside_the_verdict_and_does_not_change_it():
+def test_throughput_is_judged_per_own_cpu_second_and_the_wall_clock_is_shown_beside_it():
     flat = growth_by_role(life("launcher", 1, 0, lambda age: 90), WARMUP_S)
-    # Steady by the wall clock, but window 2 spent half again as many CPU-seconds on it.
+    # Steady by the wall clock, but window 2 spent half again as many CPU-seconds on it: the run slowed itself.
     wins = windows(cpu_snapshots([NORMAL, (300, 600.0, 620.0, 2.0), NORMAL]), [])
     steady, cpu = steadiness(wins, 150), cpu_steadiness(wins, 150)
     goals = judge(flat, steady, passing_totals(), WARMUP_S, cpu)
-    assert [g["verdict"] for g in goals if g["goal"].startswith("steps per own CPU-second")] == ["FAIL"]
-    assert overall(goals) == "PASS"
+    assert [g["verdict"] for g in goals if g["goal"].startswith("env steps per own CPU-second")] == ["FAIL"]
+    assert overall(goals) == "FAIL"
     assert unsteady_notes(wins) == ["window 2 (300-600 s) steady by wall clock, 0.67 of the median env steps per "
                                     "own CPU-second; other processes used only 2% of the CPU (load 2.0 -> 2.0)"]
-    # Without CPU figures (an older soak's snapshots) the line is not judged, and that is no INCOMPLETE.
-    bare = windows(snapshots([90, 91, 89]), [])
+    # Crowded by other jobs: slow by the wall clock, as much done per CPU-second: the soak passes.
+    crowded = windows(cpu_snapshots([NORMAL, NORMAL, CROWDED, NORMAL]), [])
+    goals = judge(flat, steadiness(crowded, 150), passing_totals(), WARMUP_S, cpu_steadiness(crowded, 150))
+    assert [g["verdict"] for g in goals if g["goal"].startswith("env steps/s")] == ["FAIL"]
+    assert overall(goals) == "PASS"
+    # Without CPU figures (an older soak's snapshots) the CPU line is not judged and the wall clock decides.
+    bare = windows(snapshots([90, 91, 60]), [])
     assert bare[0]["own_cpu_s"] is None and bare[0]["env_steps_per_own_cpu_s"] is None
     goals = judge(flat, steadiness(bare, 150), passing_totals(), WARMUP_S, cpu_steadiness(bare, 150))
-    assert [g["verdict"] for g in goals if g["goal"].startswith("steps per own CPU-second")] == ["not judged"]
-    assert overall(goals) == "PASS"
+    assert [g["verdict"] for g in goals if g["goal"].startswith("env steps per own CPU-second")] == ["not judged"]
+    assert overall(goals) == "FAIL"
+
+
+def test_each_window_says_what_its_episodes_were_like():
+    base = {"t_s": 0.0, "env_steps": 0.0, "samples_trained": 0.0, "updates": 0.0, "episodes_finished": 0.0,
+            "episode_steps": 0.0, "episodes_succeeded": 0.0, "episodes_touched": 0.0}
+    later = {**base, "t_s": 300.0, "env_steps": 30000.0, "episodes_finished": 1000.0, "episode_steps": 30000.0,
+             "episodes_succeeded": 250.0, "episodes_touched": 400.0}
+    idle = {**later, "t_s": 600.0}
+    first, second = windows([base, later, idle], [])
+    assert (first["episodes"], first["mean_episode_length"], first["success_rate"], first["touch_rate"]) == \
+        (1000, 30.0, 0.25, 0.4)
+    assert second["episodes"] == 0 and second["mean_episode_length"] is None  # no episode ended: no mean
+    old = windows(snapshots([90, 91]), [])  # an older soak's snapshots lack the figures
+    assert old[0]["episodes"] is None and old[0]["success_rate"] is None
 
 
 def test_cpu_columns_render():
@@ -239,7 +261,7 @@ def test_cpu_columns_render():
               "steadiness": steady, "cpu_steadiness": cpu, "faults": [], "settings": {"minutes": 15}}
     summary = summary_text(result)
     assert "unsteady windows:" in summary and "other processes used 52% of the CPU" in summary
-    md = markdown(result)
+    md = markdown(result, provenance())
     assert "| # | from s | to s | env steps/s | ratio | env steps per own CPU-s |" in md
     assert "| 2 | 300.0 | 600.0 | 200.0 | 0.667 | 224.72 | 0.999 | 267.0 | 580.0 | 52% | 2.00 | 7.50 |" in md
     assert "- window 2 (300-600 s) slow" in md

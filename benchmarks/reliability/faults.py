@@ -73,6 +73,11 @@ class Observer(StatsWatch):
         self.episodes: Counter[int] = Counter()
         self.finished: set[tuple[int, int, int, int]] = set()  # episode_key of every EpisodeReport
         self.bad_episode_reports = 0
+        # What the episodes were like, summed: a policy that changes what its episodes do
+        # changes what an env step costs, so the soak shows these beside its throughput.
+        self.episode_steps = 0
+        self.episodes_succeeded = 0
+        self.episodes_touched = 0
         self._episodes_sub = session.declare_subscriber(keys.episodes(run_id, "*"), self._on_episode)
 
     def _on_episode(self, sample: Any) -> None:
@@ -87,6 +92,9 @@ class Observer(StatsWatch):
         with self.lock:
             self.episodes[report.summary.actor_id] += 1
             self.finished.add(episode_key(report.summary))
+            self.episode_steps += report.summary.length
+            self.episodes_succeeded += bool(report.summary.success)
+            self.episodes_touched += bool(report.summary.touched)
 
     def close(self) -> None:
         super().close()

@@ -23,20 +23,28 @@ run's own processes used (the launcher and its roles: each live one's utime+stim
 children's times of the ones reaped, so a role killed and restarted within the window
 counts to its last tick), the machine's busy CPU seconds (/proc/stat), the share of those
 that other processes used (busy less the run's and this script's), and env steps per CPU
-second of the run's own processes; chunks accepted vs used and lost; episodes finished vs
-archived; faults injected and survived. Then a summary judges the soak's goals, each
-pass or FAIL (or not judged, saying why): RSS growth after warm-up under 50 MB and descriptors flat (at most 10 more)
-per role, every window's env steps/s within 20% of the windows' median (every window at
-least half a report interval long is judged, faults and their recoveries included: every
-window has its share of them, and each window lists its own), every fault survived, no
-accepted chunk lost, no finished episode lost. Beside the wall-clock steadiness, a line that
-does not count toward the verdict: env steps per own CPU-second within 20% of the windows'
-median; and a note for each window unsteady by either, saying whether other processes used
-more than 25% of the machine's busy CPU in it.
+second of the run's own processes; what the window's episodes were like (their mean length,
+the shares that succeeded and touched an object: what an env step costs follows them); chunks
+accepted vs used and lost; episodes finished vs archived; faults injected and survived. Then a
+summary judges the soak's goals, each pass or FAIL (or not judged, saying why): RSS growth
+after warm-up under 50 MB and descriptors flat (at most 10 more) per role, every window's env
+steps per own CPU-second within 20% of the windows' median (every window at least half a
+report interval long is judged, faults and their recoveries included: every window has its
+share of them, and each window lists its own; a run that slowed itself does less with each
+CPU-second, while one that other jobs crowded out gets fewer of them), every fault survived,
+no accepted chunk lost (by the chunk ledger, deploy/ledger.py), no finished episode lost.
+Beside it, not in the verdict, the same on env steps/s by the wall clock; and a note for each
+window unsteady by either, saying whether other processes used more than 25% of the
+machine's busy CPU in it.
+
+The policy is frozen by default (``--policy frozen``: learning rate 1e-12, every update's work
+still done), so that an env step costs the same all run; ``--policy learning`` soaks a run as
+a user's learns, whose throughput follows what its policy does.
 
     python -m benchmarks.reliability.soak --minutes N [--config deploy/configs/smoke.toml] [--fault-every-s 90]
         [--report-every-s 300] [--warmup-s 120] [--faults kill_actor,...] [--dir DIR]
-        [--json out.json] [--out-md report.md]
+        [--policy frozen|learning] [--json out.json] [--out-md report.md]
+    python -m benchmarks.reliability.soak --rebuild soak.json --out-md README.md
     python -m benchmarks.reliability.soak --minutes 60 --json results/soak/soak.json --out-md results/soak/README.md
 
 ``--json`` writes every sample, window and fault with the summary (benchmarks/record.py's
@@ -46,6 +54,7 @@ layout); ``--out-md`` a markdown report of tables. Exit status 0 when every goal
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -87,6 +96,11 @@ OTHERS_LOADED = 0.25  # a window whose other processes used more of the busy CPU
 SAMPLE_EVERY_S = 10.0  # memory, descriptors, CPU; fine enough to catch each process soon after warm-up
 LAST_FAULT_BEFORE_END_S = 30.0  # no fault so late that its recovery would be the run's end
 SOAK_SETTINGS = ["actors.restart_limit=999"]  # the default (3) would give up on a role within a cycle
+# --policy frozen: Adam moves a weight about 1e-12 an update, below float32's resolution at the
+# weights' size, so the actors act by the policy they started with all hour while the learner does
+# every update's work. A policy that learns changes what an env step costs (contacts, episode
+# lengths), and the soak judges the system's throughput, not the policy's.
+FROZEN_POLICY = ["learner.learning_rate=1e-12", "learner.lr_schedule='constant'"]
 ROLES = ("launcher", "detector", "learner", "actor0", "actor1")
 
 # The cycle: (name, what is printed, the fault given the run and the fault's number).
@@ -200,13 +214,15 @@ def counters(run: Launched, archive: ArchivedEpisodes) -> dict[str, float]:
     obs, flow = run.obs, learner_flow(run.obs)
     with obs.lock:  # the Zenoh callback adds to it
         finished = float(sum(obs.episodes.values()))
+        episode_figures = {"episode_steps": float(obs.episode_steps), "episodes_succeeded": float(obs.episodes_succeeded),
+                           "episodes_touched": float(obs.episodes_touched)}
     return {
         "env_steps": sum(obs.summed("actor", f"actor{a}", A.STEPS) for a in (0, 1)),  # actors count from 0
         "samples_trained": obs.progress("learner", "learner", L.ENV_STEPS),  # a learner resumes its count
         "updates": obs.progress("learner", "learner", L.UPDATE),
         "chunks_accepted": flow["chunks_accepted"], "chunks_used": flow[L.CHUNKS_USED],
         "chunks_lost": flow["chunks_lost"],
-        "episodes_finished": finished, "episodes_archived": float(len(archive.keys())),
+        "episodes_finished": finished, "episodes_archived": float(len(archive.keys())), **episode_figures,
     }
 
 
@@ -277,9 +293,21 @@ def window_cpu(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
             "env_steps_per_own_cpu_s": None if own is None else round(steps / own, 2)}
 
 
+def window_episodes(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """What the episodes finished in a window were like: their mean length and the shares that
+    succeeded and touched an object (None without such figures, or without an episode)."""
+    if any(k not in s for s in (before, after) for k in ("episode_steps", "episodes_succeeded", "episodes_touched")):
+        return {"episodes": None, "mean_episode_length": None, "success_rate": None, "touch_rate": None}
+    n = after["episodes_finished"] - before["episodes_finished"]
+    def per_episode(key: str, digits: int) -> float | None:
+        return round((after[key] - before[key]) / n, digits) if n > 0 else None
+    return {"episodes": int(n), "mean_episode_length": per_episode("episode_steps", 1),
+            "success_rate": per_episode("episodes_succeeded", 3), "touch_rate": per_episode("episodes_touched", 3)}
+
+
 def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Throughput between consecutive snapshots, what the machine did meanwhile, and the
-    faults injected in each window."""
+    """Throughput between consecutive snapshots, what the machine did meanwhile, what the
+    episodes were like, and the faults injected in each window."""
     out = []
     for before, after in zip(snapshots, snapshots[1:]):
         span = after["t_s"] - before["t_s"]
@@ -290,6 +318,7 @@ def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> li
                     "env_steps_per_s": round(rate["env_steps"], 2),
                     "samples_trained_per_s": round(rate["samples_trained"], 2),
                     "updates_per_s": round(rate["updates"], 3), **window_cpu(before, after),
+                    **window_episodes(before, after),
                     "faults": [f["name"] for f in faults if before["t_s"] <= f["t_s"] < after["t_s"]]})
     return out
 
@@ -386,25 +415,28 @@ def growth_goals(roles: dict[str, dict[str, Any]], warmup_s: float) -> list[dict
 
 def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict[str, Any],
           warmup_s: float, cpu_steady: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Every goal of the soak, pass / FAIL / not judged; with ``cpu_steady``, beside the
-    wall-clock steadiness, the steadiness per own CPU-second (which does not count)."""
+    """Every goal of the soak, pass / FAIL / not judged. Throughput is judged per own
+    CPU-second (``cpu_steady``): a run that slowed itself does less with each CPU-second, one
+    that other jobs crowded out gets fewer of them. The wall-clock steadiness is shown beside
+    it, not in the verdict; without CPU figures (an older soak's) it is the verdict."""
     goals = growth_goals(roles, warmup_s)
+    by_cpu = cpu_steady is not None and cpu_steady["windows_judged"] >= 2
+    wall = f"env steps/s within {STEADY_WITHIN:.0%} of the median window" + (" (not in the verdict)" if by_cpu else "")
     if steady["windows_judged"] < 2:
-        goals.append(goal("env steps/s within 20% of the median window", "", None, "fewer than 2 full windows"))
+        goals.append(goal(wall, "", None, "fewer than 2 full windows", counts=not by_cpu))
     else:
-        goals.append(goal(f"env steps/s within {STEADY_WITHIN:.0%} of the median window",
-                          f"{steady['windows_judged']} windows, median {steady['median_env_steps_per_s']:.1f}, "
+        goals.append(goal(wall, f"{steady['windows_judged']} windows, median {steady['median_env_steps_per_s']:.1f}, "
                           f"ratios {steady['lowest_ratio']:.2f}-{steady['highest_ratio']:.2f}",
-                          not steady["unsteady_windows"]))
+                          not steady["unsteady_windows"], counts=not by_cpu))
     if cpu_steady is not None:
-        text = f"steps per own CPU-second steady within {STEADY_WITHIN:.0%} (not in the verdict)"
-        if cpu_steady["windows_judged"] < 2:
+        text = f"env steps per own CPU-second within {STEADY_WITHIN:.0%} of the median window"
+        if not by_cpu:
             goals.append(goal(text, "", None, "fewer than 2 full windows with CPU figures", counts=False))
         else:
             goals.append(goal(text, f"{cpu_steady['windows_judged']} windows, median "
                               f"{cpu_steady['median_env_steps_per_own_cpu_s']:.1f}, ratios "
                               f"{cpu_steady['lowest_ratio']:.2f}-{cpu_steady['highest_ratio']:.2f}",
-                              not cpu_steady["unsteady_windows"], counts=False))
+                              not cpu_steady["unsteady_windows"]))
     injected, survived = totals["faults_injected"], totals["faults_survived"]
     goals.append(goal("every fault survived", f"{survived} of {injected}", injected > 0 and survived == injected))
     goals.append(goal("0 accepted chunks lost", f"{totals['chunks_lost']:.0f} lost of "
@@ -490,6 +522,9 @@ def block(t_s: float, roles: dict[str, dict[str, Any]], window: dict[str, Any] |
         lines.append(f"  throughput  {window['env_steps_per_s']:.1f} env steps/s, {window['samples_trained_per_s']:.1f} "
                      f"samples trained/s, {window['updates_per_s']:.2f} updates/s")
         lines.append(f"  cpu         {cpu_line(window)}")
+        if window.get("episodes") is not None:
+            lines.append(f"  its episodes {window['episodes']}, mean length {shown(window['mean_episode_length'])}, "
+                         f"success {shown(window['success_rate'], '.2f')}, touched {shown(window['touch_rate'], '.2f')}")
     lines.append(f"  chunks      accepted {totals['chunks_accepted']:.0f}, used {totals['chunks_used']:.0f}, "
                  f"lost {totals['chunks_lost']:.0f}")
     lines.append(f"  episodes    finished {totals['episodes_finished']:.0f}, archived {totals['episodes_archived']:.0f}")
@@ -533,9 +568,10 @@ def md_table(headers: list[str], rows: list[list[Any]]) -> list[str]:
     return lines + [""]
 
 
-def markdown(result: dict[str, Any]) -> str:
-    """The report for results/soak/: goals, roles, windows, faults, the counts."""
-    s, prov = result["summary"], provenance()
+def markdown(result: dict[str, Any], prov: dict[str, Any]) -> str:
+    """The report for results/soak/ (goals, roles, windows, faults, the counts), from a run's
+    figures and the provenance they were recorded with (``--rebuild`` makes it again)."""
+    s = result["summary"]
     machine = prov["machine"]
     lines = [f"# Soak: {s['minutes_run']:.0f} minutes under faults", "",
              f"{prov['date']}, commit {prov['commit'][:12]}{' (dirty)' if prov['dirty'] else ''}, "
@@ -563,16 +599,19 @@ def markdown(result: dict[str, Any]) -> str:
               "report interval long). Own CPU s: the launcher's and its roles' (each live process's utime+stime "
               "plus its reaped children's, so a role restarted in the window counts whole); busy CPU s: the "
               "machine's (/proc/stat); others: the share of the busy CPU neither the run nor the soak script "
-              "used; load: the 1-minute load average at the window's start and end.", ""]
+              "used; load: the 1-minute load average at the window's start and end; episodes: those finished in "
+              "the window, their mean length and the shares that succeeded and touched an object.", ""]
     lines += md_table(
         ["#", "from s", "to s", "env steps/s", "ratio", "env steps per own CPU-s", "ratio (CPU)", "own CPU s",
-         "busy CPU s", "others", "load start", "load end", "samples trained/s", "updates/s", "faults injected",
-         "judged"],
+         "busy CPU s", "others", "load start", "load end", "samples trained/s", "updates/s", "episodes",
+         "mean length", "success", "touched", "faults injected", "judged"],
         [[w.get("n", ""), w["from_s"], w["to_s"], w["env_steps_per_s"], w["ratio_to_median"],
           shown(w.get("env_steps_per_own_cpu_s"), ".2f"), shown(w.get("cpu_ratio_to_median"), ".3f"),
           shown(w.get("own_cpu_s")), shown(w.get("machine_busy_cpu_s")), shown(w.get("others_cpu_share"), ".0%"),
           shown(w.get("load1_start"), ".2f"), shown(w.get("load1_end"), ".2f"), w["samples_trained_per_s"],
-          w["updates_per_s"], ", ".join(w["faults"]) or "-", "yes" if w["judged"] else "no (short)"]
+          w["updates_per_s"], shown(w.get("episodes"), "d"), shown(w.get("mean_episode_length")),
+          shown(w.get("success_rate"), ".2f"), shown(w.get("touch_rate"), ".2f"), ", ".join(w["faults"]) or "-",
+          "yes" if w["judged"] else "no (short)"]
          for w in result["windows"]])
     lines += ["## Faults", ""]
     lines += md_table(["#", "fault", "at s", "noticed after s", "judged at s", "survived"],
@@ -711,7 +750,8 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
 
 def soak(settings: dict[str, Any], workdir: Path) -> dict[str, Any]:
     stop = threading.Event()
-    with watched_launch(settings["config"], workdir, "soak", settings["minutes"], SOAK_SETTINGS) as run:
+    extra = [*SOAK_SETTINGS, *(FROZEN_POLICY if settings["policy"] == "frozen" else [])]
+    with watched_launch(settings["config"], workdir, "soak", settings["minutes"], extra) as run:
         state = SoakState(run, settings["warmup_s"], settings["faults"])
         state.sample()
         state.report()  # the first window starts here, at the first update
@@ -730,7 +770,7 @@ def soak(settings: dict[str, Any], workdir: Path) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, required=True, help="length of the soak, from the first update")
+    parser.add_argument("--minutes", type=float, help="length of the soak, from the first update (required to run)")
     parser.add_argument("--config", default=str(ROOT / "deploy/configs/smoke.toml"))
     parser.add_argument("--fault-every-s", type=float, default=90.0, help="a fault every this many seconds (90)")
     parser.add_argument("--report-every-s", type=float, default=300.0, help="a block every this many seconds (300)")
@@ -741,13 +781,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dir", help="keep the run here (default: a temporary directory)")
     parser.add_argument("--json", metavar="PATH", help="every sample, window and fault, and the summary")
     parser.add_argument("--out-md", metavar="PATH", help="the report as markdown tables")
+    parser.add_argument("--policy", choices=("frozen", "learning"), default="frozen",
+                        help="frozen (the default): the learner does every update at learning rate 1e-12, so "
+                             "an env step costs the same all run; learning: as a user's run")
+    parser.add_argument("--rebuild", metavar="JSON", help="a JSON this wrote: write --out-md from it, run nothing")
     args = parser.parse_args(argv)
+    if args.rebuild:
+        if not args.out_md:
+            parser.error("--rebuild writes the report again: give --out-md PATH")
+        record = json.loads(Path(args.rebuild).read_text())
+        Path(args.out_md).write_text(markdown(record["figures"], record["provenance"]) + "\n")
+        print(f"wrote {args.out_md}")
+        return 0
+    if args.minutes is None:
+        parser.error("--minutes N: how long to soak (or --rebuild JSON --out-md PATH to write a report again)")
     cycle = args.faults.split(",")
     if not cycle or any(name not in [c[0] for c in CYCLE] for name in cycle):
         parser.error(f"--faults takes names among {', '.join(c[0] for c in CYCLE)}")
     settings = {"minutes": args.minutes, "config": args.config, "fault_every_s": args.fault_every_s,
                 "report_every_s": args.report_every_s, "warmup_s": args.warmup_s,
-                "faults": cycle, "launch_settings": [*SMALL, *SOAK_SETTINGS]}
+                "faults": cycle, "policy": args.policy,
+                "launch_settings": [*SMALL, *SOAK_SETTINGS, *(FROZEN_POLICY if args.policy == "frozen" else [])]}
     if args.dir:
         workdir = Path(args.dir)
         workdir.mkdir(parents=True, exist_ok=True)
@@ -756,11 +810,14 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="gcrl-soak-") as tmp:
             result = soak(settings, Path(tmp))
     print(summary_text(result))
+    shown_result, prov = result, provenance()
     if args.json:
         write_json(args.json, "soak", result)
+        record = json.loads(Path(args.json).read_text())  # the report is what --rebuild makes of the JSON
+        shown_result, prov = record["figures"], record["provenance"]
     if args.out_md:
         Path(args.out_md).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out_md).write_text(markdown(result) + "\n")
+        Path(args.out_md).write_text(markdown(shown_result, prov) + "\n")
         print(f"wrote {args.out_md}")
     return 0 if result["summary"]["verdict"] == "PASS" else 1
 
