@@ -248,9 +248,34 @@ def test_each_window_says_what_its_episodes_were_like():
     assert old[0]["episodes"] is None and old[0]["success_rate"] is None
 
 
+def probe_ticks(per_window_ms, span_s=300.0):
+    """The sampler's ticks, every 10 s, each with the machine probe of its window."""
+    return [{"t_s": i * span_s + t, "probe_ms": ms} for i, ms in enumerate(per_window_ms) for t in range(10, 301, 10)]
+
+
+def test_a_machine_that_ran_slower_is_told_from_a_run_that_slowed_itself():
+    flat = growth_by_role(life("launcher", 1, 0, lambda age: 90), WARMUP_S)
+    # Window 2: the machine ran a quarter slower (the probe took 60 ms, not 48), and the run did
+    # that much less with each CPU-second: no fault of the run's. Window 4: the run slowed itself.
+    slower_machine = (240, 400.0, 420.0, 2.0)
+    wins = windows(cpu_snapshots([NORMAL, slower_machine, NORMAL, SLOWED, NORMAL]), [],
+                   probe_ticks([48.0, 60.0, 48.0, 48.0, 48.0]))
+    cpu = cpu_steadiness(wins, 150)
+    assert cpu["by_machine_speed"] and cpu["median_probe_ms"] == 48.0
+    assert wins[1]["machine_speed"] == 0.8 and wins[1]["env_steps_per_own_cpu_s"] == 180.0
+    assert wins[1]["env_steps_per_own_cpu_s_at_speed"] == 225.0 and wins[1]["cpu_steady"]
+    assert cpu["unsteady_windows"] == [3]
+    goals = judge(flat, steadiness(wins, 150), passing_totals(), WARMUP_S, cpu)
+    (line,) = [g for g in goals if g["goal"].startswith("env steps per own CPU-second at the machine speed")]
+    assert line["verdict"] == "FAIL" and "the machine's speed 0.80-1.00 of its median" in line["measured"]
+    # Without a probe in every judged window the figure is taken as measured.
+    partly = windows(cpu_snapshots([NORMAL, slower_machine, NORMAL]), [], probe_ticks([48.0]))
+    assert not cpu_steadiness(partly, 150)["by_machine_speed"] and partly[1]["probe_ms"] is None
+
+
 def test_cpu_columns_render():
     roles = growth_by_role(life("launcher", 1, 0, lambda age: 90), WARMUP_S)
-    wins = windows(cpu_snapshots([NORMAL, CROWDED, NORMAL]), [])
+    wins = windows(cpu_snapshots([NORMAL, CROWDED, NORMAL]), [], probe_ticks([48.0, 48.0, 48.0]))
     steady, cpu = steadiness(wins, 150), cpu_steadiness(wins, 150)
     totals = {**passing_totals(), "chunks_used": 5990.0, "episodes_archived": 8000}
     text = block(900, roles, wins[1], totals, [])
@@ -263,7 +288,8 @@ def test_cpu_columns_render():
     assert "unsteady windows:" in summary and "other processes used 52% of the CPU" in summary
     md = markdown(result, provenance())
     assert "| # | from s | to s | env steps/s | ratio | env steps per own CPU-s |" in md
-    assert "| 2 | 300.0 | 600.0 | 200.0 | 0.667 | 224.72 | 0.999 | 267.0 | 580.0 | 52% | 2.00 | 7.50 |" in md
+    assert ("| 2 | 300.0 | 600.0 | 200.0 | 0.667 | 224.72 | 0.999 | 267.0 | 48.0 | 1.000 | 224.72 | 0.999 | 580.0 | "
+            "52% | 2.00 | 7.50 |") in md
     assert "- window 2 (300-600 s) slow" in md
 
 

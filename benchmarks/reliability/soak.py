@@ -144,6 +144,29 @@ def read_machine() -> dict[str, float]:
             "harness_cpu_s": round(own.user + own.system + own.children_user + own.children_system, 2)}
 
 
+PROBE_ELEMENTS = 1 << 20  # 8 MB of float64: past the L2 cache, as the roles' images and batches are
+PROBE_REPEATS = 3  # the median of three: one landing on a context switch does not move it
+
+
+def machine_probe_ms() -> float:
+    """CPU milliseconds this thread spends on one fixed piece of work (Python bytecode, numpy
+    arithmetic over 8 MB and a copy back), the median of PROBE_REPEATS. The same work takes
+    more CPU time on a slower machine (a busy SMT sibling, a lower clock, the host's other
+    guests), which neither the load average nor the steal counter shows. About 40 ms a try."""
+    import numpy as np
+
+    a = np.arange(PROBE_ELEMENTS, dtype=np.float64)
+    tries = []
+    for _ in range(PROBE_REPEATS):
+        start, total = time.thread_time(), 0
+        for i in range(200_000):
+            total += i * i % 7
+        for _ in range(4):
+            a[:] = np.sqrt(a * 1.0001 + 1.0)
+        tries.append((time.thread_time() - start) * 1000)
+    return round(statistics.median(tries), 3)
+
+
 def cpu_seconds(proc_stat: str) -> dict[str, float]:
     """/proc/stat's "cpu" line (all CPUs, clock ticks) as seconds: busy (user, nice, system,
     irq, softirq; guest time is inside user), all (idle and iowait too) and stolen by the host."""
@@ -293,6 +316,12 @@ def window_cpu(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
             "env_steps_per_own_cpu_s": None if own is None else round(steps / own, 2)}
 
 
+def window_probe_ms(ticks: list[dict[str, Any]], before: dict[str, Any], after: dict[str, Any]) -> float | None:
+    """The median machine probe (machine_probe_ms) of the ticks in a window, None without any."""
+    probes = [t["probe_ms"] for t in ticks if before["t_s"] < t["t_s"] <= after["t_s"] and t.get("probe_ms")]
+    return round(statistics.median(probes), 3) if probes else None
+
+
 def window_episodes(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     """What the episodes finished in a window were like: their mean length and the shares that
     succeeded and touched an object (None without such figures, or without an episode)."""
@@ -305,9 +334,11 @@ def window_episodes(before: dict[str, Any], after: dict[str, Any]) -> dict[str, 
             "success_rate": per_episode("episodes_succeeded", 3), "touch_rate": per_episode("episodes_touched", 3)}
 
 
-def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Throughput between consecutive snapshots, what the machine did meanwhile, what the
-    episodes were like, and the faults injected in each window."""
+def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]],
+            ticks: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Throughput between consecutive snapshots, what the machine did meanwhile (with
+    ``ticks``: the median machine probe of the window's ticks), what the episodes were like,
+    and the faults injected in each window."""
     out = []
     for before, after in zip(snapshots, snapshots[1:]):
         span = after["t_s"] - before["t_s"]
@@ -318,7 +349,7 @@ def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]]) -> li
                     "env_steps_per_s": round(rate["env_steps"], 2),
                     "samples_trained_per_s": round(rate["samples_trained"], 2),
                     "updates_per_s": round(rate["updates"], 3), **window_cpu(before, after),
-                    **window_episodes(before, after),
+                    **window_episodes(before, after), "probe_ms": window_probe_ms(ticks or [], before, after),
                     "faults": [f["name"] for f in faults if before["t_s"] <= f["t_s"] < after["t_s"]]})
     return out
 
@@ -342,16 +373,30 @@ def steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
 def cpu_steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
     """As steadiness, on env steps per CPU-second of the run's own processes: a run that
     slowed itself does less per CPU-second; one that other jobs crowded out gets fewer
-    CPU-seconds but does as much with each. Windows without CPU figures are not judged."""
+    CPU-seconds but does as much with each. Where every judged window has a machine probe,
+    each window's figure is taken at the machine's median speed (times its probe's CPU time
+    over the median probe's): a CPU-second of a machine running slower does less work, for
+    the run and the probe alike. Windows without CPU figures are not judged."""
     judged = [w for w in wins if w["to_s"] - w["from_s"] >= min_span_s and w.get("env_steps_per_own_cpu_s")]
-    median = statistics.median(w["env_steps_per_own_cpu_s"] for w in judged) if judged else 0.0
+    by_speed = bool(judged) and all(w.get("probe_ms") for w in judged)
+    probe_median = statistics.median(w["probe_ms"] for w in judged) if by_speed else None
     for w in wins:
         per_cpu = w.get("env_steps_per_own_cpu_s")
-        w["cpu_ratio_to_median"] = round(per_cpu / median, 3) if median > 0 and per_cpu else None
+        speed_known = by_speed and per_cpu and w.get("probe_ms")
+        w["machine_speed"] = round(probe_median / w["probe_ms"], 3) if speed_known else None
+        w["env_steps_per_own_cpu_s_at_speed"] = round(per_cpu * w["probe_ms"] / probe_median, 2) if speed_known else None
+    figure = "env_steps_per_own_cpu_s_at_speed" if by_speed else "env_steps_per_own_cpu_s"
+    median = statistics.median(w[figure] for w in judged) if judged else 0.0
+    for w in wins:
+        value = w.get(figure)
+        w["cpu_ratio_to_median"] = round(value / median, 3) if median > 0 and value else None
         w["cpu_judged"] = w in judged
         w["cpu_steady"] = w["cpu_ratio_to_median"] is not None and abs(w["cpu_ratio_to_median"] - 1) <= STEADY_WITHIN
     ratios = [w["cpu_ratio_to_median"] for w in judged]
+    speeds = [w["machine_speed"] for w in judged if w.get("machine_speed")]
     return {"windows_judged": len(judged), "median_env_steps_per_own_cpu_s": round(median, 2),
+            "by_machine_speed": by_speed, "median_probe_ms": probe_median,
+            "slowest_machine": min(speeds, default=None), "fastest_machine": max(speeds, default=None),
             "lowest_ratio": min(ratios, default=None), "highest_ratio": max(ratios, default=None),
             "unsteady_windows": [i for i, w in enumerate(wins) if w["cpu_judged"] and not w["cpu_steady"]]}
 
@@ -429,13 +474,17 @@ def judge(roles: dict[str, dict[str, Any]], steady: dict[str, Any], totals: dict
                           f"ratios {steady['lowest_ratio']:.2f}-{steady['highest_ratio']:.2f}",
                           not steady["unsteady_windows"], counts=not by_cpu))
     if cpu_steady is not None:
-        text = f"env steps per own CPU-second within {STEADY_WITHIN:.0%} of the median window"
+        text = (f"env steps per own CPU-second{' at the machine speed' if cpu_steady.get('by_machine_speed') else ''} "
+                f"within {STEADY_WITHIN:.0%} of the median window")
         if not by_cpu:
             goals.append(goal(text, "", None, "fewer than 2 full windows with CPU figures", counts=False))
         else:
             goals.append(goal(text, f"{cpu_steady['windows_judged']} windows, median "
                               f"{cpu_steady['median_env_steps_per_own_cpu_s']:.1f}, ratios "
-                              f"{cpu_steady['lowest_ratio']:.2f}-{cpu_steady['highest_ratio']:.2f}",
+                              f"{cpu_steady['lowest_ratio']:.2f}-{cpu_steady['highest_ratio']:.2f}"
+                              + (f" (the machine's speed {cpu_steady['slowest_machine']:.2f}-"
+                                 f"{cpu_steady['fastest_machine']:.2f} of its median)"
+                                 if cpu_steady.get("slowest_machine") else ""),
                               not cpu_steady["unsteady_windows"]))
     injected, survived = totals["faults_injected"], totals["faults_survived"]
     goals.append(goal("every fault survived", f"{survived} of {injected}", injected > 0 and survived == injected))
@@ -503,7 +552,8 @@ def cpu_line(w: dict[str, Any]) -> str:
     return (f"load {shown(w.get('load1_start'), '.2f')} -> {shown(w.get('load1_end'), '.2f')}, "
             f"own {shown(w.get('own_cpu_s'))} CPU s of {shown(w.get('machine_busy_cpu_s'))} busy "
             f"(others {shown(w.get('others_cpu_share'), '.0%')}), "
-            f"{shown(w.get('env_steps_per_own_cpu_s'))} env steps per own CPU-s")
+            f"{shown(w.get('env_steps_per_own_cpu_s'))} env steps per own CPU-s, machine probe "
+            f"{shown(w.get('probe_ms'))} CPU ms")
 
 
 def block(t_s: float, roles: dict[str, dict[str, Any]], window: dict[str, Any] | None,
@@ -562,6 +612,17 @@ def summary_text(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def raw_cpu_ratio(w: dict[str, Any], result: dict[str, Any]) -> str:
+    """A window's env steps per own CPU-second over the windows' median, not taken at the
+    machine's speed (what ``cpu_ratio_to_median`` is when no window had a probe)."""
+    steady = result.get("cpu_steadiness", {})
+    if not steady.get("by_machine_speed"):
+        return shown(w.get("cpu_ratio_to_median"), ".3f")
+    judged = [x["env_steps_per_own_cpu_s"] for x in result["windows"] if x.get("cpu_judged")]
+    value = w.get("env_steps_per_own_cpu_s")
+    return shown(value / statistics.median(judged) if judged and value else None, ".3f")
+
+
 def md_table(headers: list[str], rows: list[list[Any]]) -> list[str]:
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -594,20 +655,27 @@ def markdown(result: dict[str, Any], prov: dict[str, Any]) -> str:
           "-" if r["max_rss_growth_over_s"] is None else f"{r['max_rss_growth_over_s'] / 60:.1f}", r["fds"],
           signed(r["fd_growth"]), signed(r["max_fd_growth"])] for name, r in result["roles"].items()])
     cpu_median = result.get("cpu_steadiness", {}).get("median_env_steps_per_own_cpu_s")
+    by_speed = " (at the machine's median speed)" if result.get("cpu_steadiness", {}).get("by_machine_speed") else ""
     lines += ["## Throughput windows", "", f"Median {result['steadiness']['median_env_steps_per_s']} env steps/s "
-              f"and {shown(cpu_median)} env steps per own CPU-second over the judged windows (at least half a "
+              f"and {shown(cpu_median)} env steps per own CPU-second{by_speed} over the judged windows (at least half a "
               "report interval long). Own CPU s: the launcher's and its roles' (each live process's utime+stime "
               "plus its reaped children's, so a role restarted in the window counts whole); busy CPU s: the "
               "machine's (/proc/stat); others: the share of the busy CPU neither the run nor the soak script "
               "used; load: the 1-minute load average at the window's start and end; episodes: those finished in "
-              "the window, their mean length and the shares that succeeded and touched an object.", ""]
+              "the window, their mean length and the shares that succeeded and touched an object; probe ms: the "
+              "median CPU time of the soak's fixed piece of work in the window (`machine_probe_ms`), and the "
+              "machine's speed, the median probe over the window's; at speed: env steps per own CPU-second "
+              "over that speed, what the steadiness per own CPU-second judges when every window has a probe.", ""]
     lines += md_table(
         ["#", "from s", "to s", "env steps/s", "ratio", "env steps per own CPU-s", "ratio (CPU)", "own CPU s",
-         "busy CPU s", "others", "load start", "load end", "samples trained/s", "updates/s", "episodes",
+         "probe ms", "machine speed", "at speed", "ratio (at speed)", "busy CPU s", "others", "load start", "load end", "samples trained/s",
+         "updates/s", "episodes",
          "mean length", "success", "touched", "faults injected", "judged"],
         [[w.get("n", ""), w["from_s"], w["to_s"], w["env_steps_per_s"], w["ratio_to_median"],
-          shown(w.get("env_steps_per_own_cpu_s"), ".2f"), shown(w.get("cpu_ratio_to_median"), ".3f"),
-          shown(w.get("own_cpu_s")), shown(w.get("machine_busy_cpu_s")), shown(w.get("others_cpu_share"), ".0%"),
+          shown(w.get("env_steps_per_own_cpu_s"), ".2f"), raw_cpu_ratio(w, result), shown(w.get("own_cpu_s")),
+          shown(w.get("probe_ms")), shown(w.get("machine_speed"), ".3f"),
+          shown(w.get("env_steps_per_own_cpu_s_at_speed"), ".2f"),
+          shown(w.get("cpu_ratio_to_median"), ".3f") if result.get("cpu_steadiness", {}).get("by_machine_speed") else "-", shown(w.get("machine_busy_cpu_s")), shown(w.get("others_cpu_share"), ".0%"),
           shown(w.get("load1_start"), ".2f"), shown(w.get("load1_end"), ".2f"), w["samples_trained_per_s"],
           w["updates_per_s"], shown(w.get("episodes"), "d"), shown(w.get("mean_episode_length")),
           shown(w.get("success_rate"), ".2f"), shown(w.get("touch_rate"), ".2f"), ", ".join(w["faults"]) or "-",
@@ -658,7 +726,7 @@ class SoakState:
     def sample(self) -> None:
         t_s = self.now_s()
         rows = sample_processes(self.run, t_s)
-        tick = {"t_s": round(t_s, 1), **read_machine(), "run_cpu_s": run_cpu_s(rows)}
+        tick = {"t_s": round(t_s, 1), **read_machine(), "run_cpu_s": run_cpu_s(rows), "probe_ms": machine_probe_ms()}
         with self.lock:
             self.samples += rows
             self.ticks.append(tick)
@@ -670,7 +738,7 @@ class SoakState:
         with self.lock:
             snap.update({k: v for k, v in (self.ticks[-1] if self.ticks else {}).items() if k != "t_s"})
             self.snapshots.append(snap)
-            latest = windows(self.snapshots[-2:], self.faults)
+            latest = windows(self.snapshots[-2:], self.faults, self.ticks)
             for w in latest:
                 w["n"] = len(self.snapshots) - 1  # the window's number in the summary
             text = block(snap["t_s"], growth_by_role(self.samples, self.warmup_s), latest[-1] if latest else None,
@@ -724,7 +792,7 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
     with run.obs.lock:
         finished = set(run.obs.finished)
     bursts = combine_bursts([f["fuzz"] for f in state.faults if "fuzz" in f])
-    wins = windows(state.snapshots, state.faults)
+    wins = windows(state.snapshots, state.faults, state.ticks)
     steady = steadiness(wins, settings["report_every_s"] / 2)
     cpu_steady = cpu_steadiness(wins, settings["report_every_s"] / 2)
     summary: dict[str, Any] = {
