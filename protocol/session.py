@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import socket
+import threading
 from typing import Any
 
 from protocol.config import ZenohConfig
@@ -234,6 +235,41 @@ def declare_queryable(session: Any, key_expr: str, on_query: Any, **options: Any
 GIVE_UP_PROBE_EVERY_S = 5.0  # past zenoh.exit_without_router_s: how often RouterWatch asks whether the router listens
 
 
+class ListeningProbe:
+    """Which of a client's router endpoints take a TCP connection, asked off the caller's
+    thread: on a cut link one probe blocks for its timeout, and a role's loop must not.
+    ``answer_since(t, now)`` is the answer of a probe asked at ``t`` or later, starting one
+    (if ``now`` has reached ``t`` and none is out), None until it has answered. ``run`` runs
+    a probe: a daemon thread by default, the call itself in tests."""
+
+    def __init__(self, endpoints: list[str], listening: Any, run: Any = None) -> None:
+        self.endpoints, self.listening = endpoints, listening
+        self.run = run or (lambda job: threading.Thread(target=job, name="router-probe", daemon=True).start())
+        self.lock = threading.Lock()
+        self.busy = False
+        self.answer: tuple[float, list[str]] | None = None  # (asked at, endpoints that took a connection)
+
+    def _probe(self, asked_at: float) -> None:
+        up: list[str] = []
+        try:
+            up = [e for e in self.endpoints if self.listening(e)]
+        finally:  # a probe that raised answers "none listening", and the next one can start
+            with self.lock:
+                self.answer, self.busy = (asked_at, up), False
+
+    def _answered(self, t: float) -> list[str] | None:
+        return self.answer[1] if self.answer is not None and self.answer[0] >= t else None
+
+    def answer_since(self, t: float, now: float) -> list[str] | None:
+        with self.lock:
+            if (up := self._answered(t)) is not None or self.busy or now < t:
+                return up
+            self.busy = True
+        self.run(lambda: self._probe(now))
+        with self.lock:  # a probe run in place has answered already
+            return self._answered(t)
+
+
 class RouterWatch:
     """Whether a client-mode session has its router, said in the role's log.
 
@@ -246,28 +282,29 @@ class RouterWatch:
     (tests/test_multihost_netns.py; the cause is in Zenoh and not found). The reminder then
     says the router accepts connections, and past ``give_up_s`` (0: never) ``should_exit``
     turns true, so the role can exit for its supervisor to start it with a fresh session.
+    Whether the router's port takes connections is asked by a ListeningProbe, so ``check``
+    never waits on the network: a reminder comes when its probe has answered.
     """
 
     def __init__(self, session: Any, endpoints: list[str], clock: Any, remind_s: float = 30.0,
-                 give_up_s: float = 0.0, listening: Any = None) -> None:
+                 give_up_s: float = 0.0, listening: Any = None, run_probe: Any = None) -> None:
         self.session, self.endpoints, self.clock, self.remind_s = session, endpoints, clock, remind_s
         self.give_up_s = give_up_s
-        self.listening = listening or accepts_tcp  # endpoint -> whether it takes a TCP connection now
+        self.probe = ListeningProbe(endpoints, listening or accepts_tcp, run_probe)
         self.lost_at: float | None = None
         self.reminded_at = 0.0
+        self.remind_asked_at: float | None = None  # a reminder is due and waits for its probe
         self.should_exit = False
-        self.give_up_probed_at: float | None = None
+        self.give_up_asked_at: float | None = None  # past give_up_s: the probe that decides, asked then
 
     def routers(self) -> int:
         return len(list(self.session.info.routers_zid()))
-
-    def _listening(self) -> list[str]:
-        return [e for e in self.endpoints if self.listening(e)]
 
     def check(self) -> tuple[int, str | None]:
         """(routers connected now, a line to log or None)."""
         count, now = self.routers(), self.clock()
         if count:
+            self.remind_asked_at = self.give_up_asked_at = None
             if self.lost_at is None:
                 return count, None
             gone, self.lost_at = now - self.lost_at, None
@@ -276,19 +313,24 @@ class RouterWatch:
             self.lost_at = self.reminded_at = now
             return 0, f"zenoh: no router connected (connect: {', '.join(self.endpoints) or 'none'}); Zenoh retries"
         gone = now - self.lost_at
-        if self.give_up_s and gone >= self.give_up_s and not self.should_exit and (
-                self.give_up_probed_at is None or now - self.give_up_probed_at >= GIVE_UP_PROBE_EVERY_S):
-            # The probe can block for its timeout (a cut link): not on every stats turn.
-            self.give_up_probed_at = now
-            up = self._listening()
+        if self.give_up_s and gone >= self.give_up_s and not self.should_exit:
+            if self.give_up_asked_at is None:
+                self.give_up_asked_at = now
+            up = self.probe.answer_since(self.give_up_asked_at, now)
             if up:
                 self.should_exit = True
                 return 0, (f"zenoh: no router for {gone:.0f} s though {', '.join(up)} accepts connections: "
                            f"this client's Zenoh has not reconnected by itself; exiting after "
                            f"zenoh.exit_without_router_s = {self.give_up_s:.0f} s, for a supervisor to restart it")
+            if up is not None:  # the router is down, not our session: ask again later, not every turn
+                self.give_up_asked_at = now + GIVE_UP_PROBE_EVERY_S
         if now - self.reminded_at >= self.remind_s:
-            self.reminded_at = now
-            up = self._listening()
+            if self.remind_asked_at is None:
+                self.remind_asked_at = now
+            up = self.probe.answer_since(self.remind_asked_at, now)
+            if up is None:
+                return 0, None  # the probe is out; the reminder comes with its answer
+            self.reminded_at, self.remind_asked_at = now, None
             if up:
                 return 0, (f"zenoh: still no router after {gone:.0f} s, though {', '.join(up)} accepts "
                            "connections: this client's Zenoh has not reconnected by itself. Restart this "

@@ -35,7 +35,7 @@ def test_the_watch_says_when_the_router_goes_reminds_and_says_when_it_is_back():
     router = router_on(endpoint)
     client = open_session(ZenohConfig(mode="client", connect=[endpoint], gossip_scouting=False, lease_s=1.0))
     clock = Clock()
-    watch = RouterWatch(client, [endpoint], clock, remind_s=30.0)
+    watch = RouterWatch(client, [endpoint], clock, remind_s=30.0, run_probe=lambda job: job())
     try:
         assert watch.check() == (1, None)
         router.close()
@@ -168,7 +168,7 @@ def test_a_router_that_listens_but_never_comes_back_is_named_and_past_the_limit_
     client = open_session(ZenohConfig(mode="client", connect=[endpoint], gossip_scouting=False, lease_s=1.0))
     clock, up = Clock(), {"listening": True}
     watch = RouterWatch(client, [endpoint], clock, remind_s=30.0, give_up_s=90.0,
-                        listening=lambda e: up["listening"])
+                        listening=lambda e: up["listening"], run_probe=lambda job: job())
     try:
         router.close()
         wait_until(lambda: watch.check()[0] == 0, 30, "the client to lose its router")
@@ -187,6 +187,46 @@ def test_a_router_that_listens_but_never_comes_back_is_named_and_past_the_limit_
         assert watch.should_exit and "exiting after zenoh.exit_without_router_s = 90 s" in line
     finally:
         client.close()
+
+
+def test_the_watch_never_waits_on_its_probe_and_reminds_when_the_probe_answers():
+    # On a cut link a TCP probe blocks for its timeout: the role's loop calls check() on every
+    # stats turn, so check() must return at once and say what the probe found once it has.
+    import threading
+
+    from protocol.session import ListeningProbe
+
+    class NoRouter:
+        class info:
+            @staticmethod
+            def routers_zid():
+                return []
+
+    release, asked = threading.Event(), []
+    def blocked_probe(endpoint):
+        asked.append(endpoint)
+        release.wait(60)
+        return True
+
+    clock = Clock()
+    watch = RouterWatch(NoRouter(), ["tcp/10.0.0.1:7447"], clock, remind_s=30.0, listening=blocked_probe)
+    assert "no router connected" in watch.check()[1]
+    clock.now = 31.0
+    assert watch.check() == (0, None)  # the reminder is due; its probe is out, and check() did not wait
+    wait_until(lambda: asked, 10, "the probe to start on its own thread")
+    assert watch.check() == (0, None) and len(asked) == 1  # one probe out at a time
+    release.set()
+    wait_until(lambda: not watch.probe.busy, 10, "the probe to answer")
+    line = watch.check()[1]
+    assert "though tcp/10.0.0.1:7447 accepts connections" in line
+    assert watch.check() == (0, None)  # reminded: not again until remind_s has passed
+
+    probe = ListeningProbe(["a"], lambda e: (_ for _ in ()).throw(OSError("unreachable")), run=lambda job: job())
+    try:
+        probe.answer_since(0.0, 0.0)
+    except OSError:
+        pass
+    assert probe.answer_since(0.0, 0.0) == [] and not probe.busy  # a probe that raised answers "none"
 
 
 class Idle:
