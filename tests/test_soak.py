@@ -306,3 +306,25 @@ def test_a_launch_that_refuses_to_start_says_why_not_just_no_training(tmp_path: 
     with pytest.raises(RuntimeError, match=r"(?s)launcher exited with 78.*already holds a run"):
         with watched_launch(config, tmp_path, "soak", 1.0):
             pass
+
+
+def test_cpu_per_env_step_is_told_by_role():
+    from benchmarks.reliability.soak import role_cpu_per_step
+
+    def cpu_life(name, pid, born_s, died_s, ms_per_step):
+        """Samples every 10 s of a process that uses ms_per_step(t) CPU ms per env step at 100 steps/s."""
+        rows, cpu = [], 0.0
+        for t in range(int(born_s), int(died_s) + 1, 10):
+            rows.append({"t_s": float(t), "name": name, "pid": pid, "cpu_s": cpu})
+            cpu += ms_per_step(t) * 100 * 10 / 1e3
+        return rows
+
+    # The learner's cost per step doubles in window 2; actor0 is killed at 300 s and restarted.
+    samples = (cpu_life("learner", 2, 0, 600, lambda t: 1.0 if t < 300 else 2.0)
+               + cpu_life("actor0", 3, 0, 300, lambda t: 2.5) + cpu_life("actor0", 4, 310, 600, lambda t: 2.5))
+    wins = windows(snapshots([100, 100]), [])
+    role_cpu_per_step(samples, wins)
+    assert wins[0]["cpu_ms_per_env_step"] == {"learner": 1.0, "actor0": 2.5}
+    assert wins[1]["cpu_ms_per_env_step"]["learner"] == 2.0
+    # The restarted actor0 counts from its first sample (310 s): 290 s of its 300 s window.
+    assert wins[1]["cpu_ms_per_env_step"]["actor0"] == round(2.5 * 290 / 300, 3)

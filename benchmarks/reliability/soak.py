@@ -354,6 +354,28 @@ def windows(snapshots: list[dict[str, Any]], faults: list[dict[str, Any]],
     return out
 
 
+def role_cpu_per_step(samples: list[dict[str, Any]], wins: list[dict[str, Any]]) -> None:
+    """Each window's CPU ms per env step by role (``cpu_ms_per_env_step``), from the
+    processes' own CPU samples: a run that slows itself shows it in one role (the learner
+    whose metrics file grew, 16 December), a machine that runs slower in every role at once.
+    A process's CPU counts from its last sample before the window (or its first) to its last
+    in it; a killed one's seconds after its last sample are missing, and the launcher's is
+    its own, not its reaped children's."""
+    lives: dict[tuple[str, int], list[tuple[float, float]]] = defaultdict(list)
+    for s in samples:
+        lives[(s["name"], s["pid"])].append((s["t_s"], s["cpu_s"]))
+    for w in wins:
+        steps = w["env_steps_per_s"] * (w["to_s"] - w["from_s"])
+        used: dict[str, float] = defaultdict(float)
+        for (name, _), rows in lives.items():
+            inside = [c for t, c in rows if w["from_s"] < t <= w["to_s"]]
+            if inside:
+                before = [c for t, c in rows if t <= w["from_s"]]
+                used[name] += inside[-1] - (before[-1] if before else min(inside))
+        w["cpu_ms_per_env_step"] = ({name: round(used[name] / steps * 1e3, 3) for name in sorted(used, key=role_order)}
+                                    if steps > 0 else {})
+
+
 def steadiness(wins: list[dict[str, Any]], min_span_s: float) -> dict[str, Any]:
     """Each window's env steps/s against the median of the windows judged (those at least
     ``min_span_s`` long; a short last window is shown, not judged). Marks each window."""
@@ -681,6 +703,19 @@ def markdown(result: dict[str, Any], prov: dict[str, Any]) -> str:
           shown(w.get("success_rate"), ".2f"), shown(w.get("touch_rate"), ".2f"), ", ".join(w["faults"]) or "-",
           "yes" if w["judged"] else "no (short)"]
          for w in result["windows"]])
+    wins = result["windows"]
+    if result.get("samples") and not any("cpu_ms_per_env_step" in w for w in wins):
+        wins = [dict(w) for w in wins]  # a soak from before the figure: it comes from the samples alone
+        role_cpu_per_step(result["samples"], wins)
+    by_role = [w for w in wins if w.get("cpu_ms_per_env_step")]
+    if by_role:
+        names = sorted({n for w in by_role for n in w["cpu_ms_per_env_step"]}, key=role_order)
+        lines += ["CPU ms per env step by role, from each process's own CPU samples (a killed process's seconds "
+                  "after its last sample are missing; the launcher's own, not its reaped children's): a run that "
+                  "slows itself shows it in one role, a machine that runs slower in all of them.", ""]
+        lines += md_table(["#", *names, "machine speed"],
+                          [[w.get("n", ""), *(shown(w["cpu_ms_per_env_step"].get(n), ".3f") for n in names),
+                            shown(w.get("machine_speed"), ".3f")] for w in by_role])
     lines += ["## Faults", ""]
     lines += md_table(["#", "fault", "at s", "noticed after s", "judged at s", "survived"],
                       [[f["n"], f["name"], f["t_s"], f.get("noticed_s", "-"), f.get("judged_t_s", "-"),
@@ -793,6 +828,7 @@ def results(state: SoakState, end_flow: dict[str, float], settings: dict[str, An
         finished = set(run.obs.finished)
     bursts = combine_bursts([f["fuzz"] for f in state.faults if "fuzz" in f])
     wins = windows(state.snapshots, state.faults, state.ticks)
+    role_cpu_per_step(state.samples, wins)
     steady = steadiness(wins, settings["report_every_s"] / 2)
     cpu_steady = cpu_steadiness(wins, settings["report_every_s"] / 2)
     summary: dict[str, Any] = {

@@ -183,7 +183,16 @@ def soak(f: dict) -> str:
             f" {s['bad_receptions_counted']} of {s['bad_receptions_to_count']} bad messages counted;"
             f" largest memory growth of a role {max(r['max_rss_growth_mb'] for r in f['roles'].values() if r['max_rss_growth_mb'] is not None):+.1f} MB;"
             f" throughput {f['steadiness']['lowest_ratio']:.2f}-{f['steadiness']['highest_ratio']:.2f} of the median"
-            f" window; verdict {s['verdict']}")
+            f" window{per_cpu_second(f['cpu_steadiness'])}; verdict {s['verdict']}")
+
+
+def per_cpu_second(c: dict) -> str:
+    """The soak's judged throughput line: per own CPU-second, at the machine's speed where probed."""
+    if not c.get("windows_judged") or c.get("lowest_ratio") is None:
+        return ""
+    at_speed = (f" at the machine's speed (which ran {c['slowest_machine']:.2f}-{c['fastest_machine']:.2f} of its"
+                " median)" if c.get("by_machine_speed") else "")
+    return f", {c['lowest_ratio']:.2f}-{c['highest_ratio']:.2f} per own CPU-second{at_speed}"
 
 
 def fault_report(f: dict) -> str:
