@@ -128,3 +128,11 @@ def test_the_cut_link_soak_report_rebuilds_from_its_json(tmp_path: Path) -> None
     run_script("-m", "benchmarks.reliability.cut_link_soak", "--rebuild", str(committed / "cut_link_soak.json"),
                "--out-md", str(tmp_path / "README.md"))
     assert (tmp_path / "README.md").read_text() == (committed / "README.md").read_text()
+
+
+@pytest.mark.parametrize("folder", ["soak", "soak/learning_policy_2026-12-23"])
+def test_the_soak_reports_rebuild_from_their_json(tmp_path: Path, folder: str) -> None:
+    committed = RESULTS / folder
+    run_script("-m", "benchmarks.reliability.soak", "--rebuild", str(committed / "soak.json"),
+               "--out-md", str(tmp_path / "README.md"))
+    assert (tmp_path / "README.md").read_text() == (committed / "README.md").read_text()
