@@ -8,10 +8,10 @@ import os
 from pathlib import Path
 
 from benchmarks.record import provenance
-from benchmarks.reliability.soak import (
+from benchmarks.reliability.soak import cpu_seconds, run_cpu_s
+from benchmarks.reliability.soak_report import (
     block,
     combine_bursts,
-    cpu_seconds,
     cpu_steadiness,
     episodes_lost,
     growth_by_process,
@@ -19,7 +19,7 @@ from benchmarks.reliability.soak import (
     judge,
     markdown,
     overall,
-    run_cpu_s,
+    role_cpu_per_step,
     steadiness,
     summary_text,
     unsteady_notes,
@@ -309,8 +309,6 @@ def test_a_launch_that_refuses_to_start_says_why_not_just_no_training(tmp_path: 
 
 
 def test_cpu_per_env_step_is_told_by_role():
-    from benchmarks.reliability.soak import role_cpu_per_step
-
     def cpu_life(name, pid, born_s, died_s, ms_per_step):
         """Samples every 10 s of a process that uses ms_per_step(t) CPU ms per env step at 100 steps/s."""
         rows, cpu = [], 0.0
