@@ -81,7 +81,7 @@ class InferenceClient:
         self.latencies_ms: deque[float] = deque(maxlen=2000)
         self._request_id = 0
 
-    def _replica(self) -> str:
+    def replica(self) -> str:
         """The live service this actor asks (spread by actor id), or '*' before any is seen."""
         names = sorted(keys.parse_liveliness(name)[1] for name in list(self.services.names))
         return names[self.actor_id % len(names)] if names else "*"
@@ -111,7 +111,7 @@ class InferenceClient:
                     self.stop.wait(NO_SERVICE_RETRY_S)
                 answer, why = self._ask(batch, deterministic)
         if answer is not None:
-            log.info("%s: the inference service (%s) answers again after %.1f s", self.name, self._replica(),
+            log.info("%s: the inference service (%s) answers again after %.1f s", self.name, self.replica(),
                      time.monotonic() - began + self.timeout_s)
         self.waiting = ""
         return answer
@@ -121,7 +121,7 @@ class InferenceClient:
         self._request_id += 1
         request = ActRequest(run_id=self.run_id, actor_id=self.actor_id, request_id=self._request_id,
                              deterministic=deterministic, obs=batch)
-        replica = self._replica()
+        replica = self.replica()
         got: list[Any] = []
         done = threading.Event()
 

@@ -48,11 +48,11 @@ def _policy(seed: int):
 
 
 @contextlib.contextmanager
-def _service(config):
+def _service(config, name: str = "inference"):
     """The inference service in a thread, connected to the test's hub (so it can stop and come back)."""
     stop = threading.Event()
     thread = threading.Thread(target=service.main, args=(dataclasses.replace(config, zenoh=peer_of(config)), stop),
-                              daemon=True)
+                              kwargs={"name": name}, daemon=True)
     thread.start()
     try:
         yield stop
@@ -153,6 +153,33 @@ def test_an_actor_whose_service_is_gone_says_so_and_goes_on_when_it_is_back(capl
     finally:
         stop.set()
         client.close()
+        weights.close()
+        hub.close()
+
+
+def test_actors_spread_over_replicas_and_one_whose_replica_goes_is_answered_by_another():
+    config = _config()
+    hub = open_session(config.zenoh)
+    weights = WeightsServer(hub, config.run.id, learner_id="learner-a")
+    weights.publish(_policy(1), 2)
+    stop = threading.Event()
+    clients = [InferenceClient(hub, config.run.id, i, f"actor{i}", 5.0, stop, contextlib.nullcontext) for i in (0, 1)]
+    obs = random_obs(observation_shapes(ENV), 2, np.random.default_rng(0))
+    try:
+        with _service(config, "inference0"):
+            with _service(config, "inference1"):
+                wait_until(lambda: all(len(c.services.names) == 2 for c in clients), 60, "both replicas' tokens")
+                assert [c.replica() for c in clients] == ["inference0", "inference1"], "one replica per actor"
+                assert all(c.act(obs, True) is not None for c in clients)
+            wait_until(lambda: all(len(c.services.names) == 1 for c in clients), 30, "inference1's token to go")
+            assert [c.replica() for c in clients] == ["inference0", "inference0"]
+            answer = clients[1].act(obs, True)  # the actor whose replica went: answered by the one left
+            assert answer is not None and answer[3] == 2
+            assert clients[1].retries == 0, "asked the live replica at once, not the gone one first"
+    finally:
+        stop.set()
+        for c in clients:
+            c.close()
         weights.close()
         hub.close()
 
