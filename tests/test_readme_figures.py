@@ -29,10 +29,10 @@ FILES = sorted({path for _, _, path, _ in ROWS})
 
 class Keys(dict):
     """Figures that hold whatever key a row asks for: a distinct number each (the soak's
-    "summary" and "steadiness", the cut-link run's "load": more Keys; its "roles": one role's Keys)."""
+    "summary", "steadiness" and "cpu_steadiness", the cut-link run's "load": more Keys; its "roles": one role's Keys)."""
 
     def __missing__(self, key):
-        if key in ("summary", "steadiness", "load"):
+        if key in ("summary", "steadiness", "cpu_steadiness", "load"):
             self[key] = Keys()
         elif key == "roles":
             self[key] = {"actor0": Keys()}

@@ -188,10 +188,10 @@ def soak(f: dict) -> str:
 
 def per_cpu_second(c: dict) -> str:
     """The soak's judged throughput line: per own CPU-second, at the machine's speed where probed."""
-    if not c.get("windows_judged") or c.get("lowest_ratio") is None:
+    if not c["windows_judged"] or c["lowest_ratio"] is None:
         return ""
     at_speed = (f" at the machine's speed (which ran {c['slowest_machine']:.2f}-{c['fastest_machine']:.2f} of its"
-                " median)" if c.get("by_machine_speed") else "")
+                " median)" if c["by_machine_speed"] else "")
     return f", {c['lowest_ratio']:.2f}-{c['highest_ratio']:.2f} per own CPU-second{at_speed}"
 
 
