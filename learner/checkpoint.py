@@ -119,6 +119,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[t
         {k: tuple(v) for k, v in content["obs_shapes"].items()}, content["action_dim"],
         hidden=arch["hidden"], vector_features=arch["vector_features"],
         image_features=arch["image_features"], activation=activation_name(arch),
+        cnn_channels=arch.get("cnn_channels", 32),  # checkpoints from before the setting: the paper's 32
     )
     policy.load_state_dict(content["policy"])
     return policy.to(device).eval(), content

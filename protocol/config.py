@@ -496,6 +496,11 @@ class LearnerConfig(Section):
     max_policy_lag: int = setting(8, "Samples from policies more than this many versions old are dropped.", ge=0)
     hidden: int = setting(512, "Units in each of the two layers of the policy and value heads (paper: 512; 1024 goal image).", ge=1)
     vector_features: int = setting(16, "Units of the linear layer over proprioception and one-hot goal.", ge=1)
+    cnn_channels: int = setting(
+        32, "Channels of the CNN's first layer; its second and third have twice as many (the paper's: 32, so "
+        "32, 64, 64). The learner's update is mostly these convolutions: 16 halves its CPU per sample "
+        "(learner/ppo.py's cost at 48 px).", ge=1,
+    )
     log_std_init: float = setting(0.0, "Initial log standard deviation of the Gaussian policy.")
     activation: Literal["tanh", "relu"] = setting(
         "tanh", "Activation of the policy and value heads' hidden layers: the paper's heads use 'relu'; "

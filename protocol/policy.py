@@ -1,8 +1,8 @@
 """The policy network: the meaning of the weights that ``PolicyWeights`` carries.
 
 Actors act with it and the learner optimises it, so its architecture is part of the
-protocol. As in the paper's code: a CNN (32@8x8/4, 64@4x4/2, 64@3x3/1) over the image
-channels stacked (RGB plus goal image or mask), a linear layer over the vector inputs
+protocol. As in the paper's code: a CNN (32@8x8/4, 64@4x4/2, 64@3x3/1; ``cnn_channels``
+sets the first layer's width, the others twice it) over the image channels stacked (RGB plus goal image or mask), a linear layer over the vector inputs
 (proprioception, one-hot goal), concatenated into separate policy and value heads of two
 ``hidden``-unit layers. Actions are Gaussian with a state-independent log std; the env
 clips them to [-1, 1] and the log-probability is of the unclipped sample (as SB3 does).
@@ -73,6 +73,7 @@ class GoalConditionedPolicy(nn.Module):
         image_features: int = 256,
         log_std_init: float = 0.0,
         activation: str = "tanh",
+        cnn_channels: int = 32,
     ) -> None:
         super().__init__()
         self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
@@ -83,13 +84,14 @@ class GoalConditionedPolicy(nn.Module):
         self.architecture = {
             "action_dim": action_dim, "hidden": hidden, "vector_features": vector_features,
             "image_features": image_features, "activation_id": list(ACTIVATIONS).index(activation),
+            "cnn_channels": cnn_channels,
         }
         channels = sum(obs_shapes[k][0] for k in self.image_keys)
         height, width = obs_shapes["rgb"][1:]
         self.cnn = nn.Sequential(
-            nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Conv2d(channels, cnn_channels, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(cnn_channels, 2 * cnn_channels, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(2 * cnn_channels, 2 * cnn_channels, 3, stride=1), nn.ReLU(),
             nn.Flatten(),
         )
         with torch.no_grad():
@@ -193,6 +195,7 @@ def build_policy(obs_shapes: dict[str, tuple[int, ...]], action_dim: int, learne
     policy = GoalConditionedPolicy(
         obs_shapes, action_dim, hidden=learner_cfg.hidden, vector_features=learner_cfg.vector_features,
         log_std_init=learner_cfg.log_std_init, activation=learner_cfg.activation,
+        cnn_channels=learner_cfg.cnn_channels,
     )
     if learner_cfg.init == "sb3":
         sb3_orthogonal_init(policy)

@@ -271,3 +271,22 @@ def test_acting_with_diverged_weights_says_so():
         policy.log_std.fill_(float("inf"))
     with pytest.raises(ValueError, match="diverged"):
         policy.act(random_obs(2, np.random.default_rng(0)))
+
+
+def test_a_narrower_cnn_is_rebuilt_from_its_checkpoint_and_older_checkpoints_keep_the_papers(tmp_path):
+    from learner.checkpoint import load_policy, save_checkpoint
+
+    narrow = build_policy(SHAPES, ACTION_DIM, LearnerConfig(hidden=32, cnn_channels=8))
+    assert [layer.out_channels for layer in narrow.cnn if isinstance(layer, torch.nn.Conv2d)] == [8, 16, 16]
+    save_checkpoint(tmp_path, narrow, make_optimizer(narrow, LearnerConfig()), {"version": 1}, {})
+    rebuilt, _ = load_policy(tmp_path / "checkpoints" / "latest.pt")
+    tensors = {key: torch.as_tensor(array) for key, array in random_obs(3, np.random.default_rng(0)).items()}
+    with torch.no_grad():
+        torch.testing.assert_close(rebuilt(tensors), narrow.eval()(tensors))
+
+    # A checkpoint written before the setting existed names no width: it was the paper's CNN.
+    paper = build_policy(SHAPES, ACTION_DIM, LearnerConfig(hidden=32))
+    del paper.architecture["cnn_channels"]
+    save_checkpoint(tmp_path / "old", paper, make_optimizer(paper, LearnerConfig()), {"version": 1}, {})
+    old, _ = load_policy(tmp_path / "old" / "checkpoints" / "latest.pt")
+    assert [layer.out_channels for layer in old.cnn if isinstance(layer, torch.nn.Conv2d)] == [32, 64, 64]
