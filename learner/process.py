@@ -112,6 +112,7 @@ class Learner:
                  end_run_at_budget: bool = False) -> None:
         import torch
 
+        from learner.memory import keep_freed_memory
         from learner.ppo import make_optimizer
         from protocol.policy import build_policy
         from protocol.spaces import action_dim, observation_shapes
@@ -128,6 +129,7 @@ class Learner:
         torch.manual_seed(config.run.seed)
         if self.cfg.torch_threads:
             torch.set_num_threads(self.cfg.torch_threads)
+        log.info(keep_freed_memory(self.cfg.malloc_keep_mib))
         self.device = pick_device(self.cfg.device, "learner.device")
         slow = slow_bfloat16(self.device.type, self.cfg.precision, cpu_flags())
         if slow:

@@ -530,6 +530,13 @@ class LearnerConfig(Section):
         "(actors then fetch them about a second later by asking; see actors.weights_check_s).",
     )
     stats_interval_s: float = setting(2.0, "Seconds between published stats.", gt=0)
+    malloc_keep_mib: int = setting(
+        512, "The learner's process keeps freed memory up to this size for reuse (glibc's malloc: allocations "
+        "up to it come from the heap, and up to it of free heap is kept). Without it every minibatch's large "
+        "tensors are mapped afresh from the kernel and page-faulted in: 15-25% of a CPU update at 48 px "
+        "(benchmarks/parts/learner_malloc.py). It holds the update's working set (about 150 MB more resident "
+        "at 48 px). 0: glibc's defaults; other C libraries: no effect.", ge=0,
+    )
     torch_threads: int = setting(
         0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors.", ge=0
     )
