@@ -2,7 +2,7 @@
 
 Two tables, one harness. Every arm trains the ``cpu_learn`` task
 (``deploy/configs/cpu_learn.toml``: ee_delta, 48 px camera, one object, 100-step episodes,
-2 actors x 4 envs, its PPO settings) with the MCAP archive off, one run per arm and seed,
+2 actors x 8 envs, its PPO settings) with the MCAP archive off, one run per arm and seed,
 one after another, through ``gcrl experiment``'s runner (``deploy/experiment.py``: run
 directories, resumable: the same command continues an interrupted measurement).
 
