@@ -95,6 +95,15 @@ def ppo(f: dict) -> str:
             f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}{cpu}; {f['device']}, {threads})")
 
 
+def learner_malloc(f: dict) -> str:
+    defaults, kept = f["medians"]["glibc_defaults"], f["medians"]["kept"]
+    return (f"{f['speedup']:.2f}x faster with freed memory kept ({defaults['cpu_ms_per_minibatch']:.0f} against "
+            f"{kept['cpu_ms_per_minibatch']:.0f} ms of CPU a minibatch of 512 at 48 px, {f['cnn_channels']}-channel CNN); "
+            f"minor page faults a minibatch {defaults['minor_faults_per_minibatch']:.0f} against "
+            f"{kept['minor_faults_per_minibatch']:.0f}; resident {defaults['resident_mb']:.0f} against "
+            f"{kept['resident_mb']:.0f} MB (medians of {f['rounds']} alternating child processes)")
+
+
 def policy_act(f: dict) -> str:
     parts = [f"{f[f'ratio_act_over_normal_{key}']:.2f}x the CPU a call at {size} px, {batch} obs"
              f" ({f[f'act_us_{key}'] / 1e3:.2f} ms)"
@@ -221,6 +230,9 @@ ROWS = [
     ("the same on a CPU without bfloat16 instructions (AMD EPYC, AVX2 only)",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2.json",
      "results/benchmarks/ppo_update_avx2.json", ppo),
+    ("the learner's update with glibc's malloc defaults vs `learner.malloc_keep_mib` (512 MiB kept)",
+     "python -m benchmarks.parts.learner_malloc --json results/benchmarks/learner_malloc.json",
+     "results/benchmarks/learner_malloc.json", learner_malloc),
     ("an actor's forward pass: `policy.act` vs the same step through `torch.distributions.Normal`",
      "python -m benchmarks.parts.policy_act --json results/benchmarks/policy_act.json",
      "results/benchmarks/policy_act.json", policy_act),
