@@ -136,3 +136,16 @@ def test_the_soak_reports_rebuild_from_their_json(tmp_path: Path, folder: str) -
     run_script("-m", "benchmarks.reliability.soak", "--rebuild", str(committed / "soak.json"),
                "--out-md", str(tmp_path / "README.md"))
     assert (tmp_path / "README.md").read_text() == (committed / "README.md").read_text()
+
+
+def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
+    committed = RESULTS / "main_job_2026-12-24"
+    text = (committed / "README.md").read_text()
+    rows = read_metrics(committed / "metrics.csv")
+    first = next(row for row in rows if row["recent_success_rate"] >= 0.5)
+    assert f"at {first['wall_s']:.0f} s of the learner's" in text and f"({first['env_steps'] / 1000:.0f}k env steps" in text
+    assert f"{rows[-1]['recent_success_rate']:.2f} at the 360 s budget" in text
+    finish = json.loads((committed / "finish.json").read_text())["evaluations"]
+    for split, words in (("train", "in distribution"), ("ood", "out of distribution")):
+        low, high = finish[split]["success_ci"]
+        assert f"{words} {finish[split]['success']:.2f} ({'95% CI ' if split == 'train' else ''}{low:.2f}-{high:.2f})" in text
