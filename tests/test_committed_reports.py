@@ -41,7 +41,7 @@ def harness_args(report: dict) -> list[str]:
     words = shlex.split(report["command"])
     keep, i = [], next(i for i, word in enumerate(words) if word.startswith("--"))  # past the script's name
     while i < len(words):
-        if words[i] in ("--out", "--work-dir"):
+        if words[i] in ("--out", "--work-dir", "--json"):  # a rebuild writes nothing into results/
             i += 2
             continue
         if words[i] != "--report-only":
