@@ -4,8 +4,8 @@ A PPO update allocates the same large tensors every minibatch: the minibatch's i
 floats, each layer's activations and gradients (at 48 px and 512 samples, 8-19 MB apiece).
 glibc serves an allocation above its mmap threshold (128 KB to start, raised as memory is
 freed) with fresh pages from the kernel and gives them back when freed, so each minibatch
-page-faults its working set in again: 15-25% of a CPU update at 48 px
-(``benchmarks/parts/ppo_update.py --malloc-keep-mib``). Raising the mmap threshold and the
+page-faults its working set in again: kept, an update at 48 px ran 1.23x faster here
+(``benchmarks/parts/learner_malloc.py``, ``results/benchmarks/learner_malloc.json``). Raising the mmap threshold and the
 trim threshold keeps freed memory in the heap, where the next minibatch finds it.
 """
 
@@ -24,8 +24,9 @@ def keep_freed_memory(mib: int) -> str:
     kept rather than given back. Returns what was done, for the log: glibc only; 0 does nothing."""
     if mib <= 0:
         return "malloc: glibc's defaults (learner.malloc_keep_mib = 0)"
-    if platform.libc_ver()[0] != "glibc":
-        return f"malloc: left as it is (learner.malloc_keep_mib applies to glibc; this is {platform.libc_ver()[0] or 'another C library'})"
+    libc_name = platform.libc_ver()[0]
+    if libc_name != "glibc":
+        return f"malloc: left as it is (learner.malloc_keep_mib applies to glibc; this is {libc_name or 'another C library'})"
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     size = mib << 20
     if not (libc.mallopt(M_MMAP_THRESHOLD, size) and libc.mallopt(M_TRIM_THRESHOLD, size)):

@@ -499,7 +499,7 @@ class LearnerConfig(Section):
     cnn_channels: int = setting(
         32, "Channels of the CNN's first layer; its second and third have twice as many (the paper's: 32, so "
         "32, 64, 64). The learner's update is mostly these convolutions: 16 halves its CPU per sample "
-        "(learner/ppo.py's cost at 48 px).", ge=1,
+        "at 48 px (results/README.md, section 14).", ge=1,
     )
     log_std_init: float = setting(0.0, "Initial log standard deviation of the Gaussian policy.")
     activation: Literal["tanh", "relu"] = setting(
@@ -533,9 +533,9 @@ class LearnerConfig(Section):
     malloc_keep_mib: int = setting(
         512, "The learner's process keeps freed memory up to this size for reuse (glibc's malloc: allocations "
         "up to it come from the heap, and up to it of free heap is kept). Without it every minibatch's large "
-        "tensors are mapped afresh from the kernel and page-faulted in: 15-25% of a CPU update at 48 px "
-        "(benchmarks/parts/learner_malloc.py). It holds the update's working set (about 150 MB more resident "
-        "at 48 px). 0: glibc's defaults; other C libraries: no effect.", ge=0,
+        "tensors are mapped afresh from the kernel and page-faulted in: kept, a CPU update at 48 px ran 1.23x "
+        "faster (results/benchmarks/learner_malloc.json). It holds the update's working set (about 110 MB more "
+        "resident at 48 px). 0: glibc's defaults; other C libraries: no effect.", ge=0,
     )
     torch_threads: int = setting(
         0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors.", ge=0

@@ -29,8 +29,8 @@ FILES = sorted({path for _, _, path, _ in ROWS})
 
 class Keys(dict):
     """Figures that hold whatever key a row asks for: a distinct number each (the soak's
-    "summary", "steadiness" and "cpu_steadiness", the cut-link run's "load": more Keys; its "roles": one role's Keys; the malloc benchmark's
-    "medians": both sides' Keys)."""
+    "summary", "steadiness" and "cpu_steadiness", the cut-link run's "load": more Keys; its
+    "roles": one role's Keys; the malloc benchmark's "medians": both sides' Keys)."""
 
     def __missing__(self, key):
         if key in ("summary", "steadiness", "cpu_steadiness", "load"):

@@ -22,9 +22,10 @@ import time
 from pathlib import Path
 
 from benchmarks.record import write_json
+from protocol.config import LearnerConfig, SystemConfig
 
 ROOT = Path(__file__).resolve().parents[2]
-KEEP_MIB = 512  # the learner's default
+KEEP_MIB = LearnerConfig().malloc_keep_mib  # the learner's default
 
 
 def child(keep_mib: int, updates: int, cnn_channels: int) -> dict[str, float]:
@@ -35,7 +36,6 @@ def child(keep_mib: int, updates: int, cnn_channels: int) -> dict[str, float]:
     from benchmarks.parts.ppo_update import fake_chunks
     from learner.memory import keep_freed_memory
     from learner.ppo import assemble_batch, make_optimizer, ppo_update
-    from protocol.config import SystemConfig
     from protocol.config_loading import load_config
     from protocol.policy import build_policy
     from protocol.spaces import action_dim, observation_shapes
