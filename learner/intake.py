@@ -81,10 +81,11 @@ class ChunkIntake:
         """Episodes that ended in the batch's chunks and in the stale chunks dropped since the last."""
         return self.late_episodes + [e for c in self.chunks for e in c.episodes]
 
-    def trained(self) -> None:
-        """The batch went into an update: its chunks are done; gather the next."""
+    def trained(self, version: int) -> None:
+        """The batch went into the update that made ``version``: its chunks are done; gather the next."""
         self.used.update(c.actor_id for c in self.chunks)
-        self._record("used", self.chunks)
+        if self.ledger is not None:
+            self.ledger.write("used", self.chunks, version=version)
         actors = {c.actor_id for c in self.chunks}
         self.chunks, self.keep, self.fresh_steps, self.late_episodes = [], [], 0, []
         for actor in actors:

@@ -182,6 +182,7 @@ class Learner:
         # learner's versions and ack counts start afresh (and resend what it lacks).
         learner_id = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.intake.ledger = LedgerWriter.for_learner(self.config.run_dir, learner_id)
+        self.intake.ledger.started(self.progress.version)
         self.weights = WeightsServer(session, run_id, learner_id, congestion=self.cfg.weights_congestion)
         self.inbox = ChunkInbox(session, run_id, self.cfg.steps_per_update, self.obs_shapes,
                                 self.action_dim, learner_id)
@@ -276,7 +277,7 @@ class Learner:
         self.inbox.version = progress.version
         self.weights.publish(self.policy, progress.version)
         self.last_update = self._update_figures(batch, losses, episodes, arrived / max(cycle_s, 1e-9), update_s)
-        self.intake.trained()
+        self.intake.trained(progress.version)
         # Acknowledged as done only now, after the update that used them.
         self.inbox.settle(self.intake.done)
         self.metrics.log(self.last_update)

@@ -5,14 +5,20 @@ actor process that made it (``sender_id`` is new with every start of an actor, s
 the incarnation) and its number among that process's chunks. Resends keep the identity.
 
 Each process appends the fate of the chunks it handles to a file of its own under
-``<run dir>/ledger/``, one line per event (``time,event,actor,sender,sequence``):
+``<run dir>/ledger/``, one line per event (``time,event,actor,sender,sequence[,version]``):
 
 * an actor process (``actor<k>-<sender_id>.csv``): ``sent`` (numbered and sent the first
   time), ``done`` (forgotten: the learner said it is trained on, stale or a duplicate),
   ``given_up`` (written off: held too long for a learner that did not train on it);
 * a learner process (``learner-<learner_id>.csv``): ``received`` (taken in the first time
   by this learner), ``duplicate`` (one it, or the run before its checkpoint, had settled
-  already), ``used`` (went into an update), ``stale`` (dropped whole: every sample too old).
+  already), ``used`` (went into an update; ``version`` is the policy version that update
+  made), ``stale`` (dropped whole: every sample too old); and first of all one ``started``
+  line (no chunk: actor -1; ``version`` is the version it resumed at, 0 if none). A learner
+  killed after an update but before its next checkpoint takes that update with it: its
+  successor resumes at the checkpoint's version, and the uses above it are *rolled back*:
+  a chunk used again after such a use (resent, as it was never acknowledged) is not one
+  trained on twice, and the reconciler counts it apart.
 
 Every write is one ``os.write`` to a file opened with ``O_APPEND``: a process killed with
 SIGKILL keeps every line it wrote, since the kernel holds them, not a buffer of ours. That
@@ -32,7 +38,8 @@ from typing import Any
 
 LEDGER_DIR = "ledger"
 ACTOR_EVENTS = ("sent", "done", "given_up")
-LEARNER_EVENTS = ("received", "duplicate", "used", "stale")
+LEARNER_EVENTS = ("started", "received", "duplicate", "used", "stale")
+NO_CHUNK = -1  # the actor field of a line about the process, not a chunk
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,7 @@ class Entry:
     actor: int
     sender: str
     sequence: int
+    version: int | None = None  # on "used" and "started" lines; None in ledgers written before it
 
     @property
     def identity(self) -> tuple[int, str, int]:
@@ -66,13 +74,19 @@ class LedgerWriter:
     def for_learner(cls, run_dir: str | os.PathLike[str], learner_id: str) -> LedgerWriter:
         return cls(run_dir, f"learner-{learner_id}.csv", LEARNER_EVENTS)
 
-    def write(self, event: str, chunks: Iterable[Any]) -> None:
+    def write(self, event: str, chunks: Iterable[Any], version: int | None = None) -> None:
         """One line per chunk (anything with ``actor_id``, ``sender_id`` and ``sequence``)."""
         if event not in self.events:
             raise ValueError(f"{event!r} is not a ledger event of this file (one of {', '.join(self.events)})")
-        now = f"{time.time():.3f}"
-        text = "".join(f"{now},{event},{c.actor_id},{c.sender_id},{c.sequence}\n" for c in chunks
-                       if c.sender_id)  # a chunk without an identity (a hand-made one) has no fate to keep
+        now, tail = f"{time.time():.3f}", "" if version is None else f",{int(version)}"
+        self._append("".join(f"{now},{event},{c.actor_id},{c.sender_id},{c.sequence}{tail}\n" for c in chunks
+                             if c.sender_id))  # a chunk without an identity (a hand-made one) has no fate to keep
+
+    def started(self, version: int) -> None:
+        """A learner's first line: the policy version it resumed at (0: from scratch)."""
+        self._append(f"{time.time():.3f},started,{NO_CHUNK},,0,{int(version)}\n")
+
+    def _append(self, text: str) -> None:
         if text and self._fd >= 0:
             os.write(self._fd, text.encode())
 
@@ -94,9 +108,10 @@ def read_entries(path: Path) -> Iterator[Entry]:
     """A ledger file's lines; a last line cut short (the writer killed mid-write) is skipped."""
     with open(path, newline="") as f:
         for row in csv.reader(f):
-            if len(row) != 5:
+            if len(row) not in (5, 6):
                 continue
             try:
-                yield Entry(float(row[0]), row[1], int(row[2]), row[3], int(row[4]))
+                version = int(row[5]) if len(row) == 6 else None
+                yield Entry(float(row[0]), row[1], int(row[2]), row[3], int(row[4]), version)
             except ValueError:
                 continue

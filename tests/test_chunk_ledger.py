@@ -65,6 +65,44 @@ def test_a_chunk_trained_twice_or_lost_is_named(tmp_path: Path) -> None:
     assert "IT DOES NOT RECONCILE" in describe(result)
 
 
+def test_a_use_rolled_back_with_its_learner_and_trained_again_is_not_trained_twice(tmp_path: Path) -> None:
+    a0 = LedgerWriter.for_actor(tmp_path, 0, "p0")
+    first, second = LedgerWriter.for_learner(tmp_path, "L1"), LedgerWriter.for_learner(tmp_path, "L2")
+    first.started(0)
+    a0.write("sent", chunks(0, "p0", range(6)))
+    first.write("received", chunks(0, "p0", range(6)))
+    first.write("used", chunks(0, "p0", [0, 1]), version=1)  # checkpointed at version 1
+    a0.write("done", chunks(0, "p0", [0, 1]))
+    first.write("used", chunks(0, "p0", [2, 3]), version=2)
+    a0.write("done", chunks(0, "p0", [2]))  # only 2's acknowledgement arrives before the SIGKILL
+    first.write("used", chunks(0, "p0", [4]), version=3)  # killed before 4's acknowledgement
+    # The successor resumes at version 1: the updates that made 2 and 3 are gone with the first.
+    second.started(1)
+    second.write("received", chunks(0, "p0", [3, 4, 5]))  # resent: never acknowledged
+    second.write("used", chunks(0, "p0", [3, 4, 5]), version=2)
+    a0.write("done", chunks(0, "p0", [3, 4, 5]))
+    result = reconcile(tmp_path)
+    assert result["holds"], describe(result)
+    assert result["rolled_back"] == {"uses": 3, "not_retrained": 1}  # 2 was acknowledged: gone for good
+    assert list(result["actors"]) == [0] and result["actors"][0]["used"] == 8
+    assert "3 chunks' updates died with a learner" in describe(result)
+    # Trained on twice within the weights kept is still named.
+    second.write("used", chunks(0, "p0", [5]), version=3)
+    assert reconcile(tmp_path)["checks"]["used_twice"] == 1
+
+
+def test_a_learner_that_kept_its_updates_rolls_nothing_back(tmp_path: Path) -> None:
+    first, second = LedgerWriter.for_learner(tmp_path, "L1"), LedgerWriter.for_learner(tmp_path, "L2")
+    first.started(0)
+    first.write("received", chunks(0, "p", range(2)))
+    first.write("used", chunks(0, "p", range(2)), version=4)
+    second.started(4)  # resumed at the checkpoint of that very update
+    second.write("received", chunks(0, "p", [0]))
+    second.write("used", chunks(0, "p", [0]), version=5)  # so this is a second use
+    result = reconcile(tmp_path)
+    assert result["rolled_back"]["uses"] == 0 and result["checks"]["used_twice"] == 1
+
+
 def test_given_up_and_in_flight_are_not_lost(tmp_path: Path) -> None:
     actor, learner = LedgerWriter.for_actor(tmp_path, 0, "p"), LedgerWriter.for_learner(tmp_path, "L")
     actor.write("sent", chunks(0, "p", range(4)))

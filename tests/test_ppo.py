@@ -120,7 +120,7 @@ def test_the_intake_drops_duplicates_and_marks_done_only_what_no_waiting_chunk_p
     assert intake.dropped[0] == 1 and intake.done[0] == ("a1", 2)
     intake.take_in([chunk(5), chunk(3)], learner_version=5)  # 3 again while it waits: a duplicate too
     assert intake.duplicates[0] == 3 and intake.batch_full and [c.sequence for c in intake.chunks] == [3, 5]
-    intake.trained()
+    intake.trained(6)
     assert intake.done[0] == ("a1", 5) and intake.used[0] == 2 and intake.waiting() == 0
     # A restarted actor (a new sender) starts its count afresh: nothing of it is a duplicate.
     intake.take_in([chunk(0, sender="a2")], learner_version=5)

@@ -11,7 +11,11 @@ the machine hits every side alike; the table
 shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
 shared machine); medians go in the JSON too.
 
-    .venv/bin/python -m benchmarks.parts.ppo_update [--image-size 84] [--json out.json]
+``--malloc-keep-mib N`` applies the learner's ``learner.malloc_keep_mib`` to this process,
+so to both sides alike (malloc's settings are per process): the ratio with glibc kept from
+paging memory in afresh every minibatch, as the learner runs, and SB3 given the same.
+
+    .venv/bin/python -m benchmarks.parts.ppo_update [--image-size 84] [--malloc-keep-mib 512] [--json out.json]
 """
 
 from __future__ import annotations
@@ -160,6 +164,9 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=5, help="alternating runs of each; the fastest reported")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (0: torch's default); 1 is steadier on a loaded machine")
+    parser.add_argument("--malloc-keep-mib", type=int, default=0,
+                        help="keep freed memory up to this size, for both sides (learner.malloc_keep_mib; "
+                             "0: glibc's defaults)")
     parser.add_argument("--device", default="auto", help="'auto' (CUDA when present), 'cpu' or 'cuda'")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as one flat JSON object")
     args = parser.parse_args()
@@ -168,6 +175,9 @@ def main() -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    from learner.memory import keep_freed_memory
+    malloc_note = keep_freed_memory(args.malloc_keep_mib)
+    print(malloc_note, "(both sides)")
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if args.device == "auto" else args.device))
     env = EnvConfig(image_size=args.image_size, goal_mode="mask")
@@ -204,6 +214,7 @@ def main() -> int:
     samples = args.steps * args.epochs
     figures: dict = {
         "device": str(device), "torch_threads": torch.get_num_threads(),
+        "malloc_keep_mib": args.malloc_keep_mib, "malloc": malloc_note,
         "image_size": args.image_size, "steps_per_update": args.steps, "minibatch": args.minibatch,
         "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
         "ours_parameters": ours_params, "sb3_parameters": sb3_params,
