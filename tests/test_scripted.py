@@ -116,3 +116,14 @@ def test_reward_pays_touch_reward_per_touching_step_and_ten_for_the_grasp():
         assert reward == pytest.approx(expected)
         touching_steps += int(info["touched"])
     assert info["success"] and touching_steps >= 1
+
+
+def test_the_gt_mask_count_covers_every_step_of_the_scripted_grasps():
+    from benchmarks.experiments.gt_mask_empty import count_empty
+
+    figures = count_empty(2)
+    assert figures["successes"] == 2
+    for table in ("by_phase", "by_distance"):
+        assert sum(row["steps"] for row in figures[table].values()) == figures["steps"]
+        assert sum(row["empty"] for row in figures[table].values()) == figures["empty_steps"]
+    assert set(figures["by_phase"]) == {"hover", "descend", "close"}

@@ -91,8 +91,9 @@ def ppo(f: dict) -> str:
                if "ratio_ours_over_sb3_median" in f else "")
     cpu = (f"; of the runs' CPU seconds, medians: {f['ratio_ours_over_sb3_cpu_median']:.2f}x in float32"
            if "ratio_ours_over_sb3_cpu_median" in f else "")
+    malloc = (f", freed memory up to {f['malloc_keep_mib']} MiB kept on both sides" if f.get("malloc_keep_mib") else "")
     return (f"{f['ratio_ours_over_sb3']:.2f}x SB3's samples/s in float32, {f['ratio_ours_bf16_over_sb3']:.2f}x"
-            f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}{cpu}; {f['device']}, {threads})")
+            f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}{cpu}; {f['device']}, {threads}{malloc})")
 
 
 def learner_malloc(f: dict) -> str:
@@ -175,12 +176,13 @@ def collect_vs_shaped_bare(f: dict) -> str:
             f" actors: {roles}, a bare loop {f[f'bare_cpu_us_per_step_{last}'] / 1e3:.2f}")
 
 
-def env_envs4(f: dict) -> str:
-    return (f"env/floor CPU per env step, 4 envs stepped then rendered: {f['envs4_ee_delta_env_cost_over_bare_cpu']:.2f}x"
-            f" `ee_delta`, {f['envs4_joint_velocity_env_cost_over_bare_cpu']:.2f}x `joint_velocity` at"
-            f" {f['image_size']:.0f} px; {f['cpu_learn48_envs4_ee_delta_env_cost_over_bare_cpu']:.2f}x and"
-            f" {f['cpu_learn48_envs4_joint_velocity_env_cost_over_bare_cpu']:.2f}x at 48 px with one object"
-            f" (goal <= 1.15 {met(f['cpu_learn48_envs4_ee_delta_goal_1_15_met'])}; medians of {f['rounds']:.0f}"
+def env_envs(f: dict) -> str:
+    n = f"envs{f.get('envs_per_actor', 4):.0f}"
+    return (f"env/floor CPU per env step, {n[4:]} envs stepped then rendered: {f[f'{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x"
+            f" `ee_delta`, {f[f'{n}_joint_velocity_env_cost_over_bare_cpu']:.2f}x `joint_velocity` at"
+            f" {f['image_size']:.0f} px; {f[f'cpu_learn48_{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x and"
+            f" {f[f'cpu_learn48_{n}_joint_velocity_env_cost_over_bare_cpu']:.2f}x at 48 px with one object"
+            f" (goal <= 1.15 {met(f[f'cpu_learn48_{n}_ee_delta_goal_1_15_met'])}; medians of {f['rounds']:.0f}"
             f" interleaved rounds, load {f['load_average_1min']:.1f})")
 
 
@@ -230,6 +232,10 @@ ROWS = [
     ("the same on a CPU without bfloat16 instructions (AMD EPYC, AVX2 only)",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2.json",
      "results/benchmarks/ppo_update_avx2.json", ppo),
+    ("the same with the learner's malloc setting (`learner.malloc_keep_mib`) applied to both sides",
+     "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --malloc-keep-mib 512 "
+     "--json results/benchmarks/ppo_update_avx2_malloc.json",
+     "results/benchmarks/ppo_update_avx2_malloc.json", ppo),
     ("the learner's update with glibc's malloc defaults vs `learner.malloc_keep_mib` (512 MiB kept)",
      "python -m benchmarks.parts.learner_malloc --json results/benchmarks/learner_malloc.json",
      "results/benchmarks/learner_malloc.json", learner_malloc),
@@ -254,7 +260,11 @@ ROWS = [
      "results/benchmarks/system_throughput_cpu_learn.json", collect_vs_shaped_bare),
     ("env step vs its floor with an actor's 4 envs (224 px, and `cpu_learn.toml`'s 48 px)",
      "python -m benchmarks.parts.env_speed --envs-per-actor-only --rounds 5 --json results/benchmarks/env_speed_envs4.json",
-     "results/benchmarks/env_speed_envs4.json", env_envs4),
+     "results/benchmarks/env_speed_envs4.json", env_envs),
+    ("the same with 8 envs, `cpu_learn.toml`'s since 24 December",
+     "python -m benchmarks.parts.env_speed --envs-per-actor 8 --envs-per-actor-only --rounds 5 "
+     "--json results/benchmarks/env_speed_envs8.json",
+     "results/benchmarks/env_speed_envs8.json", env_envs),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),
