@@ -18,6 +18,7 @@ import collections
 from benchmarks.record import write_json
 
 DISTANCE_BIN_M = 0.05
+LAST_BIN = 6  # from 0.30 m on, one bin
 
 
 def count_empty(episodes: int) -> dict:
@@ -36,8 +37,10 @@ def count_empty(episodes: int) -> dict:
         while True:
             obs, _, terminated, truncated, info = env.step(expert.act(env))
             empty = int(obs["goal_mask"].max() == 0)
-            low = min(int(info["distance"] / DISTANCE_BIN_M), 6) * DISTANCE_BIN_M
-            for table, key in ((by_phase, expert.phase), (by_distance, f"{low:.2f}-{low + DISTANCE_BIN_M:.2f} m")):
+            bin_index = min(int(info["distance"] / DISTANCE_BIN_M), LAST_BIN)
+            low = bin_index * DISTANCE_BIN_M
+            distance = f"{low:.2f} m on" if bin_index == LAST_BIN else f"{low:.2f}-{low + DISTANCE_BIN_M:.2f} m"
+            for table, key in ((by_phase, expert.phase), (by_distance, distance)):
                 table[key][0] += empty
                 table[key][1] += 1
             if terminated or truncated:
