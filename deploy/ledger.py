@@ -20,9 +20,9 @@ its next checkpoint loses that update: its successor resumes at the checkpoint's
 (its ``started`` line), so the killed learner's uses above that version are *rolled back*.
 A rolled-back chunk its actor had not yet heard about is resent and trained on again, which
 is right, not twice; one whose acknowledgement had reached the actor is gone from the
-weights for good (``rolled_back_not_retrained``: the price of acknowledging after the
-update rather than after the checkpoint, at most ``learner.checkpoint_interval_s`` of
-chunks per learner death).
+weights for good (the result's ``rolled_back["not_retrained"]``: the price of acknowledging
+after the update rather than after the checkpoint, at most ``learner.checkpoint_interval_s``
+of chunks per learner death).
 """
 
 from __future__ import annotations

@@ -84,16 +84,15 @@ class ChunkIntake:
     def trained(self, version: int) -> None:
         """The batch went into the update that made ``version``: its chunks are done; gather the next."""
         self.used.update(c.actor_id for c in self.chunks)
-        if self.ledger is not None:
-            self.ledger.write("used", self.chunks, version=version)
+        self._record("used", self.chunks, version)
         actors = {c.actor_id for c in self.chunks}
         self.chunks, self.keep, self.fresh_steps, self.late_episodes = [], [], 0, []
         for actor in actors:
             self._settle(actor)
 
-    def _record(self, event: str, chunks: list[Any]) -> None:
+    def _record(self, event: str, chunks: list[Any], version: int | None = None) -> None:
         if self.ledger is not None:
-            self.ledger.write(event, chunks)
+            self.ledger.write(event, chunks, version)
 
     def waiting(self) -> int:
         return len(self.chunks)

@@ -5,8 +5,9 @@ floats, each layer's activations and gradients (at 48 px and 512 samples, 8-19 M
 glibc serves an allocation above its mmap threshold (128 KB to start, raised as memory is
 freed) with fresh pages from the kernel and gives them back when freed, so each minibatch
 page-faults its working set in again: kept, an update at 48 px ran 1.23x faster here
-(``benchmarks/parts/learner_malloc.py``, ``results/benchmarks/learner_malloc.json``). Raising the mmap threshold and the
-trim threshold keeps freed memory in the heap, where the next minibatch finds it.
+(``benchmarks/parts/learner_malloc.py``, ``results/benchmarks/learner_malloc.json``).
+Raising the mmap threshold and the trim threshold keeps freed memory in the heap, where the
+next minibatch finds it.
 """
 
 from __future__ import annotations

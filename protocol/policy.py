@@ -3,9 +3,10 @@
 Actors act with it and the learner optimises it, so its architecture is part of the
 protocol. As in the paper's code: a CNN (32@8x8/4, 64@4x4/2, 64@3x3/1; ``cnn_channels``
 sets the first layer's width, the others twice it) over the image channels stacked (RGB
-plus goal image or mask), a linear layer over the vector inputs (proprioception, one-hot goal), concatenated into separate policy and value heads of two
-``hidden``-unit layers. Actions are Gaussian with a state-independent log std; the env
-clips them to [-1, 1] and the log-probability is of the unclipped sample (as SB3 does).
+plus goal image or mask), a linear layer over the vector inputs (proprioception, one-hot
+goal), concatenated into separate policy and value heads of two ``hidden``-unit layers.
+Actions are Gaussian with a state-independent log std; the env clips them to [-1, 1] and
+the log-probability is of the unclipped sample (as SB3 does).
 
 The heads' activation (``learner.activation``: the paper's ReLU, or Tanh, SB3's default
 for PPO) and the initialisation (``learner.init``: PyTorch's default, or SB3's orthogonal

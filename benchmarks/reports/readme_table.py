@@ -177,8 +177,9 @@ def collect_vs_shaped_bare(f: dict) -> str:
 
 
 def env_envs(f: dict) -> str:
-    n = f"envs{f.get('envs_per_actor', 4):.0f}"
-    return (f"env/floor CPU per env step, {n[4:]} envs stepped then rendered: {f[f'{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x"
+    count = f"{f.get('envs_per_actor', 4):.0f}"  # files before the option ran 4
+    n = f"envs{count}"
+    return (f"env/floor CPU per env step, {count} envs stepped then rendered: {f[f'{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x"
             f" `ee_delta`, {f[f'{n}_joint_velocity_env_cost_over_bare_cpu']:.2f}x `joint_velocity` at"
             f" {f['image_size']:.0f} px; {f[f'cpu_learn48_{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x and"
             f" {f[f'cpu_learn48_{n}_joint_velocity_env_cost_over_bare_cpu']:.2f}x at 48 px with one object"
