@@ -149,3 +149,16 @@ def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
     for split, words in (("train", "in distribution"), ("ood", "out of distribution")):
         low, high = finish[split]["success_ci"]
         assert f"{words} {finish[split]['success']:.2f} ({'95% CI ' if split == 'train' else ''}{low:.2f}-{high:.2f})" in text
+
+
+def test_section_15s_policy_lags_are_what_the_runs_logged() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split())
+    for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3"):
+        per_arm: dict[str, list[float]] = {}
+        for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
+            lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
+            per_arm.setdefault(metrics.parent.name.rsplit("-s", 1)[0], []).append(sum(lags) / len(lags))
+        assert per_arm, folder
+        said = text.split("Policy lag", 1)[1].split(f"`{folder}/` ", 1)[1].split("; `")[0].split(". ")[0]
+        for arm, means in per_arm.items():
+            assert f"{arm} {sum(means) / len(means):.2f}" in said, (folder, arm, said)
