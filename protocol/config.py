@@ -22,6 +22,7 @@ DEFAULT_PROMPTS = {name: name.replace("_", " ") for name in ALL_OBJECTS}
 GoalMode = Literal["onehot", "image", "mask"]
 MaskSource = Literal["gt", "external"]
 MaskStyle = Literal["bbox", "paper_code"]
+GtBoxFit = Literal["corners", "outline"]
 GoalImageFraming = Literal["table", "object"]
 Control = Literal["joint_velocity", "ee_delta"]
 
@@ -173,6 +174,12 @@ class EnvConfig(Section):
     )
     mask_style: MaskStyle = setting(
         "bbox", "GT mask shape: 'bbox' (projected bounding box, the paper) or 'paper_code' (the original code's square)."
+    )
+    gt_box_fit: GtBoxFit = setting(
+        "corners", "What a ground-truth box (GT masks, the oracle detectors' answers) is fitted to: 'corners', "
+        "the image of the object's 3D bounding box (its eight corners), or 'outline', the image of the object "
+        "itself, as a detector boxes it (tighter up close: a hand's width from a round object, the corners' box "
+        "fills the view)."
     )
     image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.", ge=1)
     detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.", ge=1)

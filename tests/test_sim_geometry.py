@@ -80,3 +80,48 @@ def test_ee_delta_joint_speeds_are_damped_least_squares_within_vmax():
         np.testing.assert_allclose(speeds, qdot / max(1.0, np.max(np.abs(qdot) * INVERSE_VMAX)), rtol=1e-7,
                                    atol=1e-10)
     env.close()
+
+
+def goal_pixel_box(env: ReachGraspEnv, renderer: mujoco.Renderer) -> np.ndarray | None:
+    """The box around the goal object's pixels in a segmentation render of the wrist camera."""
+    renderer.update_scene(env.data, camera=env.cam)
+    segmentation = renderer.render()
+    pixels = np.isin(segmentation[..., 0], env.gt.object_geoms[env.names.index(env.goal)])
+    pixels &= segmentation[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
+    if not pixels.any():
+        return None
+    ys, xs = np.nonzero(pixels)
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+
+
+def test_outline_boxes_fit_the_objects_pixels_and_corner_boxes_do_not():
+    """A GT box fitted to the object's outline is the box a perfect detector draws around its
+    pixels (to a pixel, at the detector's 224 px, along scripted grasps of every training
+    object); the box of its 3D bounding box's corners holds the object with a margin."""
+    from actors.sim.scripted import ScriptedGrasper
+
+    size = 224
+    excess = {}
+    for fit in ("outline", "corners"):
+        env = ReachGraspEnv(image_size=48, goal_mode="mask", objects="train", n_objects=1, control="ee_delta",
+                            gt_box_fit=fit, detector_size=size)
+        renderer = mujoco.Renderer(env.model, size, size)
+        renderer.enable_segmentation_rendering()
+        expert, rows = ScriptedGrasper(), []
+        for episode in range(5):
+            env.reset(seed=episode)
+            expert.reset(env)
+            for step in range(60):
+                _, _, terminated, truncated, info = env.step(expert.act(env))
+                if terminated or truncated:
+                    break
+                pixel_box = goal_pixel_box(env, renderer) if step % 5 == 0 else None
+                if pixel_box is not None and info["goal_box"] is not None:
+                    rows.append((info["goal_box"] - pixel_box) * (-1, -1, 1, 1))  # > 0: the box is wider
+        renderer.close()
+        env.close()
+        excess[fit] = np.array(rows)
+    assert len(excess["outline"]) >= 30
+    assert np.all(np.abs(np.median(excess["outline"], axis=0)) <= 1.0), np.median(excess["outline"], axis=0)
+    assert excess["outline"].min() >= -2.5  # never cuts into the object by more than its sampling allows
+    assert np.median(excess["corners"], axis=0).max() >= 3.0  # the margin the outline fit takes away

@@ -22,14 +22,15 @@ def box_corners(half: np.ndarray, centre: np.ndarray) -> np.ndarray:
 def project_boxes(
     corners_world: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float, size: int
 ) -> np.ndarray:
-    """(K, 8, 3) world corners -> (K, 4) boxes x0, y0, x1, y1 in a ``size`` x ``size`` image.
+    """(K, P, 3) world points (a box's 8 corners, an object's outline) -> (K, 4) boxes x0, y0,
+    x1, y1 around each set's image in a ``size`` x ``size`` image.
 
     Boxes are clipped to the image; a box with no area left (out of view, behind the
     camera) comes back as NaNs.
     """
     f = (size / 2) / math.tan(math.radians(fovy_deg) / 2)
     p_cam = (corners_world - cam_pos) @ cam_mat  # R^T (p - c) for every corner
-    if len(p_cam) <= FEW_BOXES:
+    if len(p_cam) <= FEW_BOXES and p_cam.shape[1] <= 8:
         return _boxes_in_floats(p_cam.tolist(), f, size)
     depth = -p_cam[..., 2]
     near = depth < NEAR
@@ -45,8 +46,8 @@ def project_boxes(
     return boxes
 
 
-# Up to this many boxes, plain floats cost less than numpy's calls (1 box: 10 us against 27,
-# 3: 22 against 29); the arithmetic is the same, so are the boxes, to the bit.
+# Up to this many boxes of 8 corners, plain floats cost less than numpy's calls (1 box: 10 us
+# against 27, 3: 22 against 29); the arithmetic is the same, so are the boxes, to the bit.
 FEW_BOXES = 3
 
 

@@ -22,7 +22,7 @@ from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_points  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
-from actors.sim.scene import build_model, object_local_box, render_goal_image  # noqa: E402
+from actors.sim.scene import build_model, object_local_box, object_outline, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 from protocol.masks import boxes_to_mask, scale_boxes  # noqa: E402
@@ -106,7 +106,9 @@ class ReachGraspEnv(gym.Env):
         self._arm_q, self._arm_v, self._box_rows = (contiguous(ids) for ids in (self.arm_qpos, self.arm_dof,
                                                                                  self.box_bodies))
         self.local_corners = np.stack([object_local_box(m, b) for b in self.obj_body])
-        self.gt = VisibleBoxes(m, self.obj_body, self.local_corners, self.cam)
+        box_points = (list(self.local_corners) if self.cfg.gt_box_fit == "corners"
+                      else [object_outline(m, b) for b in self.obj_body])
+        self.gt = VisibleBoxes(m, self.obj_body, box_points, self.cam)
         self.centre_local = self.local_corners.mean(axis=1)
         self.grasp_local = np.array([objs.OBJECTS[n].grasp for n in self.names])
         self.servo_gain = robot.SERVO_KP / robot.SERVO_KV  # steady joint speed per rad of servo error

@@ -1,7 +1,8 @@
 """Ground-truth boxes: which objects on the table the wrist camera sees, and where.
 
-Every env step projects each object's bounding box into the camera (``camera.project_boxes``)
-and casts a ray from the camera to the object's geom centres, so an object hidden behind
+Every env step projects each object's points into the camera (``camera.project_boxes``) and
+boxes them: the points on its outline (``env.gt_box_fit = "outline"``, ``scene.object_outline``)
+or the eight corners of its 3D bounding box (``"corners"``). Then it casts a ray from the camera to the object's geom centres, so an object hidden behind
 another, or behind the arm, has no box. The env's GT masks, the oracle detector's answers and
 the archive's true boxes all come from here.
 """
@@ -22,14 +23,14 @@ from actors.sim.camera import project_boxes  # noqa: E402
 class VisibleBoxes:
     """The boxes of ``object_bodies`` (one body per object name) seen by camera ``camera``.
 
-    ``local_corners`` are each object's (8, 3) bounding-box corners in its own frame;
-    ``start_episode`` names the objects on the table, the only ones that can be seen.
+    ``local_points`` are each object's (P_k, 3) points in its own frame that its box is fitted
+    to; ``start_episode`` names the objects on the table, the only ones that can be seen.
     """
 
-    def __init__(self, model: mujoco.MjModel, object_bodies: np.ndarray, local_corners: np.ndarray,
+    def __init__(self, model: mujoco.MjModel, object_bodies: np.ndarray, local_points: list[np.ndarray],
                  camera: int) -> None:
         self.model, self.camera = model, camera
-        self.object_bodies, self.local_corners = object_bodies, local_corners
+        self.object_bodies, self.local_points = object_bodies, local_points
         self.object_geoms = [np.flatnonzero(model.geom_bodyid == b) for b in object_bodies]  # the rays' targets
         object_of_geom = np.full(model.ngeom, -1, np.int64)
         for k, geoms in enumerate(self.object_geoms):
@@ -43,17 +44,22 @@ class VisibleBoxes:
         """What every step of an episode reads about its objects, worked out once."""
         self._on_table, self._on_table_list = on_table, on_table.tolist()
         self._bodies = self.object_bodies[on_table]
-        self._corners = self.local_corners[on_table]
+        # One array of equal rows: each object's points padded with copies of its first, which
+        # leave its box as it is, so a step projects every object in one set of numpy calls.
+        chosen = [self.local_points[k] for k in self._on_table_list]
+        most = max((len(p) for p in chosen), default=0)
+        self._points = np.stack([np.concatenate([p, np.repeat(p[:1], most - len(p), axis=0)]) for p in chosen]) \
+            if chosen else np.zeros((0, 8, 3))
         self._first_geoms = np.array([self.object_geoms[k][0] for k in self._on_table_list], np.int64)
 
     def boxes(self, data: mujoco.MjData, size: int) -> tuple[np.ndarray, list[int]]:
         """-> ((n_objects, 4) boxes at ``size`` pixels, NaN rows for objects out of view, occluded
         or off the table; the indices of the objects seen, ascending)."""
         d, boxes = data, self._no_boxes.copy()
-        corners = self._corners @ d.xmat[self._bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
-        corners += d.xpos[self._bodies][:, None, :]
+        points = self._points @ d.xmat[self._bodies].reshape(-1, 3, 3).transpose(0, 2, 1)
+        points += d.xpos[self._bodies][:, None, :]
         cam_pos = d.cam_xpos[self.camera]
-        boxes[self._on_table] = project_boxes(corners, cam_pos, d.cam_xmat[self.camera].reshape(3, 3),
+        boxes[self._on_table] = project_boxes(points, cam_pos, d.cam_xmat[self.camera].reshape(3, 3),
                                               robot.CAMERA_FOVY, size)
         in_view = (boxes[:, 0] == boxes[:, 0]).tolist()  # NaN rows are out of view, or off the table
         first_rays = d.geom_xpos[self._first_geoms] - cam_pos  # every object's first ray at once

@@ -1,7 +1,8 @@
 """Building the scene model and the pictures rendered outside the step loop.
 
 ``build_model`` puts the robot (robot.py), the table and the objects (objects.py) into one
-MuJoCo model; ``object_local_box`` gives each object's bounding box for GT masks;
+MuJoCo model; ``object_local_box`` gives each object's bounding box and ``object_outline``
+the points on its surface that its GT box is fitted to (``env.gt_box_fit``);
 ``render_goal_image`` makes the canonical goal pictures of ``goal_mode="image"``.
 """
 
@@ -47,6 +48,57 @@ def object_local_box(model, body: int) -> np.ndarray:
             continue
         lo, hi = np.minimum(lo, model.geom_pos[g] - half), np.maximum(hi, model.geom_pos[g] + half)
     return box_corners((hi - lo) / 2, (hi + lo) / 2)
+
+
+def object_outline(model, body: int) -> np.ndarray:
+    """(P, 3) points on the surface of a body's primitive geoms, in its own frame: those whose
+    projection bounds the body's image from any viewpoint (its convex hull's extreme points).
+
+    A detector boxes what it sees, the object's outline. The box around the eight corners of
+    its 3D bounding box is larger, the more so the closer the camera: a round object seen from
+    a hand's width fills the whole view that way, where its outline fills a third of it
+    (benchmarks/experiments/gt_box_fit.py). Spheres, ellipsoids and capsule ends are sampled at
+    OUTLINE_DIRECTIONS directions (within 2% of the radius), cylinder rims at RIM_POINTS points.
+    """
+    g_type = mujoco.mjtGeom
+    sphere = fibonacci_directions(OUTLINE_DIRECTIONS)
+    rim = np.linspace(0.0, 2 * np.pi, RIM_POINTS, endpoint=False)
+    circle = np.stack([np.cos(rim), np.sin(rim), np.zeros_like(rim)], axis=1)
+    clouds = []
+    for g in np.flatnonzero(model.geom_bodyid == body):
+        size, kind = model.geom_size[g], model.geom_type[g]
+        if kind == g_type.mjGEOM_SPHERE:
+            local = sphere * size[0]
+        elif kind == g_type.mjGEOM_ELLIPSOID:
+            local = sphere * size[:3]
+        elif kind == g_type.mjGEOM_CAPSULE:  # two half spheres, the ends of its axis (local z)
+            local = sphere * size[0] + np.where(sphere[:, 2:] >= 0, 1.0, -1.0) * np.array([0.0, 0.0, size[1]])
+        elif kind == g_type.mjGEOM_CYLINDER:  # its two rims
+            local = np.concatenate([circle * size[0] + (0.0, 0.0, z) for z in (-size[1], size[1])])
+        else:  # boxes and anything else: the corners of MuJoCo's own geom bounds
+            local = box_corners(model.geom_aabb[g, 3:], model.geom_aabb[g, :3])
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        clouds.append(local @ rot.reshape(3, 3).T + model.geom_pos[g])
+    points = np.concatenate(clouds)
+    # Keep the points that lie furthest out along some direction: the rest are inside the hull,
+    # and no camera sees them at the edge of the object's image.
+    extreme = np.unique(np.argmax(points @ fibonacci_directions(SUPPORT_DIRECTIONS).T, axis=0))
+    return points[extreme]
+
+
+OUTLINE_DIRECTIONS = 64
+RIM_POINTS = 24
+SUPPORT_DIRECTIONS = 400
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    angle = np.pi * (1.0 + 5 ** 0.5) * i
+    return np.stack([r * np.cos(angle), r * np.sin(angle), z], axis=1)
 
 
 def build_model(names: tuple[str, ...], cfg: EnvConfig) -> mujoco.MjModel:
