@@ -82,23 +82,12 @@ def test_ee_delta_joint_speeds_are_damped_least_squares_within_vmax():
     env.close()
 
 
-def goal_pixel_box(env: ReachGraspEnv, renderer: mujoco.Renderer) -> np.ndarray | None:
-    """The box around the goal object's pixels in a segmentation render of the wrist camera."""
-    renderer.update_scene(env.data, camera=env.cam)
-    segmentation = renderer.render()
-    pixels = np.isin(segmentation[..., 0], env.gt.object_geoms[env.names.index(env.goal)])
-    pixels &= segmentation[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
-    if not pixels.any():
-        return None
-    ys, xs = np.nonzero(pixels)
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
-
-
 def test_outline_boxes_fit_the_objects_pixels_and_corner_boxes_do_not():
     """A GT box fitted to the object's outline is the box a perfect detector draws around its
-    pixels (to a pixel, at the detector's 224 px, along scripted grasps of every training
-    object); the box of its 3D bounding box's corners holds the object with a margin."""
+    pixels (to a pixel in the median, at the detector's 224 px, along five scripted grasps); the
+    box of its 3D bounding box's corners holds the object with a margin."""
     from actors.sim.scripted import ScriptedGrasper
+    from benchmarks.experiments.gt_box_fit import pixel_box
 
     size = 224
     excess = {}
@@ -115,9 +104,9 @@ def test_outline_boxes_fit_the_objects_pixels_and_corner_boxes_do_not():
                 _, _, terminated, truncated, info = env.step(expert.act(env))
                 if terminated or truncated:
                     break
-                pixel_box = goal_pixel_box(env, renderer) if step % 5 == 0 else None
-                if pixel_box is not None and info["goal_box"] is not None:
-                    rows.append((info["goal_box"] - pixel_box) * (-1, -1, 1, 1))  # > 0: the box is wider
+                seen = pixel_box(env, renderer) if step % 5 == 0 else None
+                if seen is not None and info["goal_box"] is not None:
+                    rows.append((info["goal_box"] - seen) * (-1, -1, 1, 1))  # > 0: the box is wider
         renderer.close()
         env.close()
         excess[fit] = np.array(rows)

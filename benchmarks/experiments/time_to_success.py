@@ -118,7 +118,12 @@ TIME_ARMS = {
     "bounded": Arm("gcrl, mask_sync bounded, max_mask_age 4",
                    ["actors.mask_sync='bounded'", "actors.max_mask_age=4", *detector(G_DINO_MS)]),
     "gt_local": Arm("gcrl, ground truth in the actors, no detector (the ceiling)", ["actors.mask_sync='gt_local'"]),
+    # Not run unless named with --arms: the detector arm's path without its delay, the question
+    # between gt_local and latest_pose (issue 34: which of the two differences learns sooner).
+    "latest_pose_0ms": Arm("gcrl, latest_pose with exact masks at 0 ms (the service's path, no delay)",
+                           ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(0)]),
 }
+NAMED_ONLY = {"latest_pose_0ms"}
 # The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
 # --arms gt_local sweep_... (not run unless named).
 SWEEP_LEVERS = {
@@ -153,7 +158,7 @@ STALENESS_ARMS = {
     "pose_120ms": Arm("exact masks, 120 ms, latest + the box moved by the camera's pose",
                       ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS)]),
 }
-DEFAULT_ARMS = {"time": [name for name in TIME_ARMS if name not in SWEEP_LEVERS],
+DEFAULT_ARMS = {"time": [name for name in TIME_ARMS if name not in SWEEP_LEVERS and name not in NAMED_ONLY],
                 "staleness": ["exact_0ms", "exact_30ms", "exact_120ms", "noisy_0ms", "noisy_120ms", "gt_local"]}
 COMMON = ["archive.enabled=false", "learner.checkpoint_interval_s=60"]
 
