@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -151,9 +151,9 @@ def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
         assert f"{words} {finish[split]['success']:.2f} ({'95% CI ' if split == 'train' else ''}{low:.2f}-{high:.2f})" in text
 
 
-def test_section_15s_policy_lags_are_what_the_runs_logged() -> None:
+def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
-    for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3"):
+    for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -162,3 +162,39 @@ def test_section_15s_policy_lags_are_what_the_runs_logged() -> None:
         said = text.split("Policy lag", 1)[1].split(f"`{folder}/` ", 1)[1].split("; `")[0].split(". ")[0]
         for arm, means in per_arm.items():
             assert f"{arm} {sum(means) / len(means):.2f}" in said, (folder, arm, said)
+
+
+# The replicates at cpu_learn.toml's default that results/README section 16 pools: folder -> {arm there: arm}.
+DEFAULT_REPLICATES = {
+    "two_minute_grasp_4": {"latest_pose+c16e8": "latest_pose"},
+    "two_minute_grasp_5": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "main_job_lr": {"latest_pose": "latest_pose"},
+    "lr_1e-3": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "gt_box_fit": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "detector_path_0ms": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+}
+
+
+def test_section_16s_pooled_seeds_are_what_the_reports_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 16.", 1)[1].split())
+    minutes: dict[str, list[float]] = {}
+    for folder, arms in DEFAULT_REPLICATES.items():
+        report = json.loads((RESULTS / folder / "report.json").read_text())
+        for there, arm in arms.items():
+            minutes.setdefault(arm, []).extend(seed["minutes_to_half"] for seed in report["arms"][there]["seeds"].values())
+    for arm, values in minutes.items():
+        within = sum(value <= 2.0 for value in values)
+        said = f"`{arm}` has run {len(values)} seeds: mean {sum(values) / len(values):.2f} minutes, {within} within 2"
+        assert said in text, said
+
+
+def test_section_16s_box_fit_figures_are_what_the_benchmark_wrote() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 16.", 1)[1].split())
+    figures = json.loads((RESULTS / "benchmarks" / "gt_box_fit.json").read_text())["figures"]
+    share = {fit: figures[f"noise_1/{fit}"] for fit in ("corners", "outline")}
+    assert (f"within 5 cm of the goal, the corners' mask covers {share['corners']['0.00-0.05 m']['mask_share']:.2f} of "
+            f"the 48 px image, the outline's {share['outline']['0.00-0.05 m']['mask_share']:.2f}") in text
+    assert (f"from 5 to 10 cm, {share['corners']['0.05-0.10 m']['mask_share']:.2f} against "
+            f"{share['outline']['0.05-0.10 m']['mask_share']:.2f}") in text
+    one = figures["boxes_us/1_objects"]
+    assert f"({one['outline']:.0f} against {one['corners']:.0f} us)" in text

@@ -10,7 +10,9 @@ training) on ``cpu_learn.toml``'s env, per distance from the pinch point to the 
 
 - the goal mask's share of the 48 px image, for each ``env.gt_box_fit``;
 - at the detector's 224 px, how many pixels each edge of the box lies outside the box around
-  the goal's pixels in a segmentation render (what a perfect detector would draw), as medians.
+  the goal's pixels in a segmentation render (what a perfect detector would draw), as medians;
+- what a step's boxes cost (``VisibleBoxes.boxes``: projection and visibility rays) with one
+  and three objects on the table, both fits timed side by side.
 
     .venv/bin/python -m benchmarks.experiments.gt_box_fit [--episodes 12] [--noise 0 1.0] [--json out.json]
 """
@@ -92,6 +94,20 @@ def measure(fit: str, episodes: int, noise: float) -> dict[str, dict[str, float]
     return out
 
 
+def boxes_cost_us(fit: str, n_objects: int, calls: int = 2000, rounds: int = 5) -> float:
+    """Microseconds of ``VisibleBoxes.boxes`` per call (the best of ``rounds``), one step's state."""
+    import timeit
+
+    from actors.sim.env import ReachGraspEnv
+
+    env = ReachGraspEnv(image_size=48, goal_mode="mask", control="ee_delta", objects="train", n_objects=n_objects,
+                        gt_box_fit=fit)
+    env.reset(seed=0)
+    best = min(timeit.repeat(lambda: env.gt.boxes(env.data, env.cfg.detector_size), number=calls, repeat=rounds))
+    env.close()
+    return 1e6 * best / calls
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=12)
@@ -108,6 +124,11 @@ def main() -> int:
                 edges = " ".join(f"{row.get('excess_px_' + e, float('nan')):5.1f}" for e in ("x0", "y0", "x1", "y1"))
                 print(f"  {where:<12} steps {row['steps']:4d}  mask share {row['mask_share']:.3f}  "
                       f"excess over the pixels (x0 y0 x1 y1) {edges}")
+    for n_objects in (1, 3):
+        costs = {fit: boxes_cost_us(fit, n_objects) for fit in FITS}
+        figures[f"boxes_us/{n_objects}_objects"] = costs
+        print(f"a step's boxes, {n_objects} object(s): corners {costs['corners']:.1f} us, outline "
+              f"{costs['outline']:.1f} us ({costs['outline'] / costs['corners']:.2f}x)")
     if args.json:
         write_json(args.json, "gt_box_fit", figures)
     return 0
