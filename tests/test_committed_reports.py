@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -153,7 +153,8 @@ def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
 
 def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
-    for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms"):
+    for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
+                   "detector_path_0ms_more"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -172,6 +173,7 @@ DEFAULT_REPLICATES = {
     "lr_1e-3": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
     "gt_box_fit": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
     "detector_path_0ms": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "detector_path_0ms_more": {"latest_pose": "latest_pose"},
 }
 
 
