@@ -177,8 +177,13 @@ DEFAULT_REPLICATES = {
 }
 
 
+def section_16_text() -> str:
+    """results/README.md's section 16 (and on), its whitespace made single spaces."""
+    return " ".join((RESULTS / "README.md").read_text().split("## 16.", 1)[1].split())
+
+
 def test_section_16s_pooled_seeds_are_what_the_reports_hold() -> None:
-    text = " ".join((RESULTS / "README.md").read_text().split("## 16.", 1)[1].split())
+    text = section_16_text()
     minutes: dict[str, list[float]] = {}
     for folder, arms in DEFAULT_REPLICATES.items():
         report = json.loads((RESULTS / folder / "report.json").read_text())
@@ -191,7 +196,7 @@ def test_section_16s_pooled_seeds_are_what_the_reports_hold() -> None:
 
 
 def test_section_16s_box_fit_figures_are_what_the_benchmark_wrote() -> None:
-    text = " ".join((RESULTS / "README.md").read_text().split("## 16.", 1)[1].split())
+    text = section_16_text()
     figures = json.loads((RESULTS / "benchmarks" / "gt_box_fit.json").read_text())["figures"]
     share = {fit: figures[f"noise_1/{fit}"] for fit in ("corners", "outline")}
     assert (f"within 5 cm of the goal, the corners' mask covers {share['corners']['0.00-0.05 m']['mask_share']:.2f} of "

@@ -2,8 +2,9 @@
 
 Every env step projects each object's points into the camera (``camera.project_boxes``) and
 boxes them: the points on its outline (``env.gt_box_fit = "outline"``, ``scene.object_outline``)
-or the eight corners of its 3D bounding box (``"corners"``). Then it casts a ray from the camera to the object's geom centres, so an object hidden behind
-another, or behind the arm, has no box. The env's GT masks, the oracle detector's answers and
+or the eight corners of its 3D bounding box (``"corners"``). Then it casts a ray from the
+camera to the object's geom centres, so an object hidden behind another, or behind the arm,
+has no box. The env's GT masks, the oracle detector's answers and
 the archive's true boxes all come from here.
 """
 

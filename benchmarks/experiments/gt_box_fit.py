@@ -26,18 +26,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from benchmarks.experiments.gt_mask_empty import bin_name
 from benchmarks.record import write_json
 
-DISTANCE_BIN_M = 0.05
-LAST_BIN = 6  # from 0.30 m on, one bin
 FITS = ("corners", "outline")
 DETECTOR_SIZE = 224
-
-
-def bin_name(distance: float) -> str:
-    k = min(int(distance / DISTANCE_BIN_M), LAST_BIN)
-    low = k * DISTANCE_BIN_M
-    return f"{low:.2f} m on" if k == LAST_BIN else f"{low:.2f}-{low + DISTANCE_BIN_M:.2f} m"
 
 
 def pixel_box(env, renderer) -> np.ndarray | None:

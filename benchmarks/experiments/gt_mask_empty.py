@@ -21,6 +21,13 @@ DISTANCE_BIN_M = 0.05
 LAST_BIN = 6  # from 0.30 m on, one bin
 
 
+def bin_name(distance: float) -> str:
+    """The distance bin (pinch point to the goal's centre, m) a step's figures are counted in."""
+    k = min(int(distance / DISTANCE_BIN_M), LAST_BIN)
+    low = k * DISTANCE_BIN_M
+    return f"{low:.2f} m on" if k == LAST_BIN else f"{low:.2f}-{low + DISTANCE_BIN_M:.2f} m"
+
+
 def count_empty(episodes: int) -> dict:
     from actors.sim.env import ReachGraspEnv
     from actors.sim.scripted import ScriptedGrasper
@@ -37,9 +44,7 @@ def count_empty(episodes: int) -> dict:
         while True:
             obs, _, terminated, truncated, info = env.step(expert.act(env))
             empty = int(obs["goal_mask"].max() == 0)
-            bin_index = min(int(info["distance"] / DISTANCE_BIN_M), LAST_BIN)
-            low = bin_index * DISTANCE_BIN_M
-            distance = f"{low:.2f} m on" if bin_index == LAST_BIN else f"{low:.2f}-{low + DISTANCE_BIN_M:.2f} m"
+            distance = bin_name(info["distance"])
             for table, key in ((by_phase, expert.phase), (by_distance, distance)):
                 table[key][0] += empty
                 table[key][1] += 1
