@@ -181,6 +181,16 @@ class EnvConfig(Section):
         "itself, as a detector boxes it (tighter up close: a hand's width from a round object, the corners' box "
         "fills the view)."
     )
+    gt_mask_delay_steps: int = setting(
+        0, "Ground-truth masks (mask_source 'gt', mask_style 'bbox') as a detector this many steps late gives "
+        "them with actors.mask_tracking = 'pose': each box is shown from this many steps after its frame, "
+        "carried with the camera's pose until the next (1 to 2x this old; info['mask_age'] says). 0: the "
+        "current frame's box. actors/sim/late_masks.py.", ge=0,
+    )
+    gt_box_jitter_frac: float = setting(
+        0.0, "Ground-truth masks (mask_style 'bbox'): every step each edge of the goal box moves by normal noise "
+        "of this fraction of the box's side, a detector's imprecision. 0: exact.", ge=0,
+    )
     image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.", ge=1)
     detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.", ge=1)
     detector_frame: bool = setting(False, "Render the detector-resolution frame into info['detector_frame'] every step.")
@@ -219,6 +229,11 @@ class EnvConfig(Section):
         unknown = [k for k in self.prompts if k not in DEFAULT_PROMPTS]
         if unknown:
             raise ConfigError(f"prompts name unknown objects {unknown}; valid: {', '.join(ALL_OBJECTS)}")
+        if (self.gt_mask_delay_steps or self.gt_box_jitter_frac) and self.mask_style != "bbox":
+            raise ConfigError(
+                f"gt_mask_delay_steps / gt_box_jitter_frac move a box, but mask_style = {self.mask_style!r} "
+                "draws a square on the object's centre; set mask_style = 'bbox' or both to 0"
+            )
 
     def prompt_for(self, name: str) -> str:
         return self.prompts.get(name, DEFAULT_PROMPTS[name])
@@ -625,6 +640,13 @@ class SystemConfig(Section):
                 f"actors.mask_tracking = {self.actors.mask_tracking!r} tracks detector boxes, but "
                 "actors.mask_sync = 'gt_local' computes ground truth every step; set mask_tracking = 'off' "
                 "or take masks from the detector service (mask_sync = 'latest' or 'bounded')"
+            )
+        late_gt = self.env.gt_mask_delay_steps or self.env.gt_box_jitter_frac
+        if late_gt and self.env.goal_mode == "mask" and self.actors.mask_sync != "gt_local":
+            raise ConfigError(
+                "env.gt_mask_delay_steps / env.gt_box_jitter_frac shape ground-truth masks, but actors.mask_sync = "
+                f"{self.actors.mask_sync!r} takes masks from the detector service; set actors.mask_sync = "
+                "'gt_local', or give the detector its latency and jitter (detector.latency_ms, detector.jitter_frac)"
             )
         if self.actors.inference == "service" and self.inference.replicas == 0:
             raise ConfigError(

@@ -9,5 +9,6 @@
   (with the camera's pose, ``"pose"``) and ``fusion`` (replies as evidence of where the goal
   lies, ``"fused"``).
 
-Nothing here is imported until a run uses the service (``mask_sync != "gt_local"``).
+Nothing here is imported until a run uses the service (``mask_sync != "gt_local"``), but for
+``pose``'s geometry, which the env's late ground-truth masks share (``actors/sim/late_masks.py``).
 """

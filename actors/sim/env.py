@@ -22,6 +22,7 @@ from actors.sim import robot  # noqa: E402
 from actors.sim.camera import project_points  # noqa: E402
 from actors.sim.frames import OffscreenCamera  # noqa: E402
 from actors.sim.gt_boxes import VisibleBoxes  # noqa: E402
+from actors.sim.late_masks import LateGoalBox, jittered  # noqa: E402
 from actors.sim.scene import build_model, object_local_box, object_outline, render_goal_image  # noqa: E402
 from protocol.config import ALL_OBJECTS, EnvConfig, resolve_objects  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
@@ -79,6 +80,9 @@ class ReachGraspEnv(gym.Env):
         self._goal_images: dict[str, np.ndarray] = {}
         self._external_mask: np.ndarray | None = None
         self._mask_age = -1
+        late = cfg.gt_mask_delay_steps and cfg.goal_mode == "mask" and cfg.mask_source == "gt"
+        self._late = LateGoalBox(cfg.gt_mask_delay_steps, size) if late else None
+        self._jitter_rng = np.random.default_rng(0)
         self.goal = self.names[0]
         self.on_table: tuple[str, ...] = ()
         self.on_table_idx = np.zeros(0, np.int64)
@@ -167,6 +171,7 @@ class ReachGraspEnv(gym.Env):
         self.gripper_cmd = 0.0
         self.steps = 0
         self._external_mask, self._mask_age = None, -1
+        self._jitter_rng = np.random.default_rng([self.episode_seed, 1])
         obs, info = self._observe()
         return obs, info
 
@@ -314,10 +319,14 @@ class ReachGraspEnv(gym.Env):
         size = self.cfg.image_size
         if self.cfg.mask_source == "external":
             return self._external_mask if self._external_mask is not None else np.zeros((1, size, size), np.uint8)
+        if self.cfg.mask_style == "bbox":
+            box = None if goal_box is None else goal_box * self._detector_to_image
+            if self._late is not None:
+                box = self._late.shown(self.steps, box, self.camera_pose())
+            box = jittered(box, self.cfg.gt_box_jitter_frac, self._jitter_rng)
+            return np.zeros((1, size, size), np.uint8) if box is None else boxes_to_mask(box, (size, size))
         if goal_box is None:
             return np.zeros((1, size, size), np.uint8)
-        if self.cfg.mask_style == "bbox":
-            return boxes_to_mask(goal_box * self._detector_to_image, (size, size))
         # The original code: a square on the projected centre, half-side 4/d pixels (at 224).
         centre = self.object_centres()[self.names.index(self.goal)]
         uv, _ = project_points(centre[None], self.data.cam_xpos[self.cam],
@@ -325,6 +334,10 @@ class ReachGraspEnv(gym.Env):
         half = 4.0 / max(float(np.linalg.norm(centre - self.pinch_position())), 1e-3) * size / 224
         u, v = uv[0]
         return boxes_to_mask(np.array([u - half, v - half, u + half, v + half]), (size, size))
+
+    def camera_pose(self) -> np.ndarray:
+        """The wrist camera's position and rotation (row-major), float (12,)."""
+        return np.concatenate([self.data.cam_xpos[self.cam], self.data.cam_xmat[self.cam]])
 
     def _observe_state(self) -> tuple[dict, dict]:
         """Everything of an observation but its frames."""
@@ -365,11 +378,12 @@ class ReachGraspEnv(gym.Env):
             "gt_boxes": boxes[visible].astype(np.float32),  # (0, 4) when none is seen
             "gt_labels": [self.prompts[k] for k in visible],
             "gt_names": [self.names[k] for k in visible],
-            "mask_age": self._mask_age if cfg.mask_source == "external" else 0,
+            "mask_age": (self._mask_age if cfg.mask_source == "external"
+                         else self._late.age(self.steps) if self._late is not None else 0),
             "step": self.steps,
             # What the arm's forward kinematics gives a real robot: the wrist camera's position and
             # rotation (row-major, camera axes as columns; it looks down its -z), for mask_tracking='pose'.
-            "camera_pose": np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]]),
+            "camera_pose": self.camera_pose(),
         }
         if cfg.detector_frame:
             info["detector_frame"] = None

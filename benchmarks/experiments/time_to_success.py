@@ -122,8 +122,14 @@ TIME_ARMS = {
     # between gt_local and latest_pose (issue 34: which of the two differences learns sooner).
     "latest_pose_0ms": Arm("gcrl, latest_pose with exact masks at 0 ms (the service's path, no delay)",
                            ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(0)]),
+    # Which part of the detector arm's mask learns sooner (issue 34): gt_local given, in the env,
+    # the late pose-carried box alone (17 steps: a mean age near the 120 ms arm's 23), or noise alone.
+    "gt_late_pose": Arm("gcrl, ground truth in the actors, shown as a 17-step-late detector's box carried with the pose",
+                        ["actors.mask_sync='gt_local'", "env.gt_mask_delay_steps=17"]),
+    "gt_jitter": Arm("gcrl, ground truth in the actors, each box edge moved by noise of 0.1 its side every step",
+                     ["actors.mask_sync='gt_local'", "env.gt_box_jitter_frac=0.1"]),
 }
-NAMED_ONLY = {"latest_pose_0ms"}
+NAMED_ONLY = {"latest_pose_0ms", "gt_late_pose", "gt_jitter"}
 # The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
 # --arms gt_local sweep_... (not run unless named).
 SWEEP_LEVERS = {
