@@ -301,8 +301,8 @@ class Actor:
 
     def _observe(self, i: int, obs: dict, info: dict) -> tuple[dict, int]:
         """The observation the policy sees, with the newest mask, and that mask's age."""
-        if self.masks is None:
-            return obs, 0
+        if self.masks is None:  # ground truth: its age is the env's (env.gt_mask_delay_steps makes it late)
+            return obs, max(0, int(info.get("mask_age", 0)))
         state, step = self.masks.envs[i], self.trackers[i].length
         obs = dict(obs)
         # With tracking the box is carried onto this frame; its age stays the detection's.

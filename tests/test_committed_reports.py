@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -154,7 +154,7 @@ def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
 def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
     for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
-                   "detector_path_0ms_more"):
+                   "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -174,6 +174,8 @@ DEFAULT_REPLICATES = {
     "gt_box_fit": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
     "detector_path_0ms": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
     "detector_path_0ms_more": {"latest_pose": "latest_pose"},
+    "late_gt_masks": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "late_gt_masks_more": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
 }
 
 
@@ -185,13 +187,19 @@ def section_16_text() -> str:
 def test_section_16s_pooled_seeds_are_what_the_reports_hold() -> None:
     text = section_16_text()
     minutes: dict[str, list[float]] = {}
+    missed: dict[str, int] = {}
     for folder, arms in DEFAULT_REPLICATES.items():
         report = json.loads((RESULTS / folder / "report.json").read_text())
         for there, arm in arms.items():
-            minutes.setdefault(arm, []).extend(seed["minutes_to_half"] for seed in report["arms"][there]["seeds"].values())
+            for seed in report["arms"][there]["seeds"].values():
+                # A seed not at 0.5 by the budget counts as the budget: the mean is then a lower bound.
+                minutes.setdefault(arm, []).append(seed["minutes_to_half"] or report["budget"]["minutes"])
+                missed[arm] = missed.get(arm, 0) + (seed["minutes_to_half"] is None)
     for arm, values in minutes.items():
         within = sum(value <= 2.0 for value in values)
         said = f"`{arm}` has run {len(values)} seeds: mean {sum(values) / len(values):.2f} minutes, {within} within 2"
+        if missed[arm]:
+            said += f", {missed[arm]} not at 0.5 by 4 minutes (counted as 4)"
         assert said in text, said
 
 

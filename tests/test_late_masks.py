@@ -88,3 +88,16 @@ def test_late_or_jittered_gt_masks_say_where_they_do_not_apply():
         EnvConfig(gt_mask_delay_steps=3, mask_style="paper_code")
     with pytest.raises(ConfigError, match="gt_local"):
         load_config(SystemConfig, None, ["env.gt_box_jitter_frac=0.1", "actors.mask_sync='latest'"])
+
+
+def test_an_actor_with_ground_truth_records_the_late_masks_age_in_its_transitions():
+    from types import SimpleNamespace
+
+    from actors.process import Actor
+
+    env = make_env(gt_mask_delay_steps=DELAY)
+    obs, info = env.reset(seed=0)
+    for _ in range(DELAY + 2):
+        obs, _, _, _, info = env.step(np.zeros(4))
+    seen, age = Actor._observe(SimpleNamespace(masks=None), 0, obs, info)  # a gt_local actor: no mask exchange
+    assert seen is obs and age == info["mask_age"] and DELAY <= age <= 2 * DELAY

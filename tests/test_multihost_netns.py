@@ -15,10 +15,12 @@ from deploy.ledger import describe, reconcile
 from testkit.netns import System, can_make_namespaces
 from testkit.poll import wait_until
 
+CUT_S = 10.0  # three of the namespaced system's Zenoh leases (testkit.netns: zenoh.lease_s=3): the cut host is declared gone
+
 pytestmark = [
     pytest.mark.skipif(not can_make_namespaces(),
                        reason="needs root and iproute2 to make network namespaces (ip netns)"),
-    # It cuts a link for 10 s and reads its timeline by the clock: tests/check.sh runs it with
+    # Four namespaced systems' processes and a cut of 10 s or more: tests/check.sh runs it with
     # nothing beside it. (Beside launched systems it once failed 2 runs in 4, both actors paused
     # on acks the router had dropped; the learner now repeats its acks. deploy/README.md.)
     pytest.mark.alone,
@@ -34,17 +36,26 @@ def test_two_actor_hosts_survive_a_cut_link(tmp_path: Path) -> None:
         except AssertionError:
             pytest.fail(f"training did not start across namespaces:\n{dump()}")
 
-        # Cut actor1's host off for 10 s: actor0 must keep going meanwhile.
+        # Cut actor1's host off for at least CUT_S: actor0 must keep going meanwhile. The cut
+        # lasts until actor0 has sent 3 more chunks as well, so a loaded machine, where actor0
+        # may sit at its in-flight bound for a while, makes the cut longer, not the test fail.
         before_cut = {i: received(i) for i in (0, 1)}
         system.hosts.set_link("cpu1", up=False)
+        cut_at = time.monotonic()
         timeline = []  # (s since the cut, actor0's chunks, actor1's chunks, learner version)
-        for second in range(10):
-            time.sleep(1.0)
-            timeline.append((second + 1, received(0), received(1), probe.figure("learner", "version")))
+
+        def cut_long_enough() -> bool:
+            timeline.append((round(time.monotonic() - cut_at, 1), received(0), received(1),
+                             probe.figure("learner", "version")))
+            return time.monotonic() - cut_at >= CUT_S and received(0) >= before_cut[0] + 3
+
+        try:
+            wait_until(cut_long_enough, CUT_S + 60, "actor0's chunks to go on while actor1's link is down")
+        except AssertionError:
+            pytest.fail(f"actor0 stopped while actor1's link was down: {timeline[-5:]}\n{dump()}")
         during = {i: received(i) for i in (0, 1)}
         system.hosts.set_link("cpu1", up=True)
-        print("during the cut (s, actor0 chunks, actor1 chunks, version):", timeline)
-        assert during[0] > before_cut[0], f"actor0 stopped while actor1's link was down: {timeline}\n{dump()}"
+        print("during the cut (s, actor0 chunks, actor1 chunks, version), last samples:", timeline[-5:])
         restored_from = during[1]
         try:
             wait_until(lambda: received(1) >= restored_from + 3, 40, "actor1's chunks to flow again after restore")

@@ -29,9 +29,9 @@ def object_local_box(model, body: int) -> np.ndarray:
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     g_type = mujoco.mjtGeom
     for g in np.flatnonzero(model.geom_bodyid == body):
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-        rot = rot.reshape(3, 3)
+        flat = np.zeros(9)
+        mujoco.mju_quat2Mat(flat, model.geom_quat[g])
+        rot = flat.reshape(3, 3)
         size, kind = model.geom_size[g], model.geom_type[g]
         if kind == g_type.mjGEOM_SPHERE:
             half = np.full(3, size[0])
