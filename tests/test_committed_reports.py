@@ -213,3 +213,28 @@ def test_section_16s_box_fit_figures_are_what_the_benchmark_wrote() -> None:
             f"{share['outline']['0.05-0.10 m']['mask_share']:.2f}") in text
     one = figures["boxes_us/1_objects"]
     assert f"({one['outline']:.0f} against {one['corners']:.0f} us)" in text
+
+
+def success_at(metrics: Path, env_steps: int) -> float:
+    """The run's success (last 100 episodes) at its first update with at least ``env_steps``."""
+    return next(row["recent_success_rate"] for row in read_metrics(metrics) if row["env_steps"] >= env_steps)
+
+
+def test_section_17s_table_is_what_the_late_mask_runs_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 17.", 1)[1].split())
+    seeds: dict[str, list[dict]] = {}
+    for folder in ("late_gt_masks", "late_gt_masks_more"):
+        report = json.loads((RESULTS / folder / "report.json").read_text())
+        for arm, figures in report["arms"].items():
+            for seed in figures["seeds"].values():
+                seeds.setdefault(arm, []).append(dict(seed, metrics=RESULTS / folder / "runs" / Path(seed["metrics"]).parent.name / "metrics.csv"))
+    for arm, runs in seeds.items():
+        steps = [run["steps_to_half"] for run in runs]
+        reached = [s for s in steps if s is not None]
+        per_seed = " / ".join("-" if s is None else f"{s / 1000:.0f}" for s in steps)
+        mean = f"{sum(reached) / len(reached) / 1000:.0f}k" + ("" if len(reached) == len(steps) else f" ({len(reached)} of {len(steps)})")
+        at = [sum(success_at(run["metrics"], k) for run in runs) / len(runs) for k in (100_000, 140_000)]
+        budget = sum(run["success_at_budget"] for run in runs) / len(runs)
+        rate = sum(run["steps_per_s"] for run in runs) / len(runs)
+        row = f"| `{arm}` | {per_seed} | {mean} | {at[0]:.2f} / {at[1]:.2f} | {budget:.2f} | {rate:.0f} |"
+        assert row in text, row
