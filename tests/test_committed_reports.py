@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -154,7 +154,7 @@ def test_the_main_jobs_figures_are_what_its_files_hold() -> None:
 def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
     for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
-                   "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more"):
+                   "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -176,6 +176,7 @@ DEFAULT_REPLICATES = {
     "detector_path_0ms_more": {"latest_pose": "latest_pose"},
     "late_gt_masks": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
     "late_gt_masks_more": {"gt_local": "gt_local", "latest_pose": "latest_pose"},
+    "late_gt_masks_9": {"gt_local": "gt_local"},
 }
 
 
@@ -220,15 +221,21 @@ def success_at(metrics: Path, env_steps: int) -> float:
     return next(row["recent_success_rate"] for row in read_metrics(metrics) if row["env_steps"] >= env_steps)
 
 
-def test_section_17s_table_is_what_the_late_mask_runs_hold() -> None:
-    text = " ".join((RESULTS / "README.md").read_text().split("## 17.", 1)[1].split())
+def late_mask_seeds(folders: tuple[str, ...]) -> dict[str, list[dict]]:
+    """arm -> its seeds' figures over ``folders`` in order, each with the path of its metrics.csv."""
     seeds: dict[str, list[dict]] = {}
-    for folder in ("late_gt_masks", "late_gt_masks_more"):
+    for folder in folders:
         report = json.loads((RESULTS / folder / "report.json").read_text())
         for arm, figures in report["arms"].items():
             for seed in figures["seeds"].values():
-                seeds.setdefault(arm, []).append(dict(seed, metrics=RESULTS / folder / "runs" / Path(seed["metrics"]).parent.name / "metrics.csv"))
-    for arm, runs in seeds.items():
+                metrics = RESULTS / folder / "runs" / Path(seed["metrics"]).parent.name / "metrics.csv"
+                seeds.setdefault(arm, []).append(dict(seed, metrics=metrics))
+    return seeds
+
+
+def test_section_17s_tables_are_what_the_late_mask_runs_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 17.", 1)[1].split())
+    for arm, runs in late_mask_seeds(("late_gt_masks", "late_gt_masks_more")).items():
         steps = [run["steps_to_half"] for run in runs]
         reached = [s for s in steps if s is not None]
         per_seed = " / ".join("-" if s is None else f"{s / 1000:.0f}" for s in steps)
@@ -237,4 +244,14 @@ def test_section_17s_table_is_what_the_late_mask_runs_hold() -> None:
         budget = sum(run["success_at_budget"] for run in runs) / len(runs)
         rate = sum(run["steps_per_s"] for run in runs) / len(runs)
         row = f"| `{arm}` | {per_seed} | {mean} | {at[0]:.2f} / {at[1]:.2f} | {budget:.2f} | {rate:.0f} |"
+        assert row in text, row
+    for arm, runs in late_mask_seeds(("late_gt_masks", "late_gt_masks_more", "late_gt_masks_9")).items():
+        if arm not in ("gt_local", "gt_late_pose"):
+            continue
+        steps = sorted(run["steps_to_half"] for run in runs)
+        per_seed = " / ".join(f"{run['steps_to_half'] / 1000:.0f}" for run in runs)
+        median = steps[len(steps) // 2]
+        at = [sum(success_at(run["metrics"], k) for run in runs) / len(runs) for k in (100_000, 140_000)]
+        row = (f"| `{arm}` | {per_seed} | {sum(steps) / len(steps) / 1000:.0f}k; {median / 1000:.0f}k | "
+               f"{at[0]:.2f} / {at[1]:.2f} |")
         assert row in text, row
