@@ -13,7 +13,8 @@ import pytest
 
 from actors.masks.exchange import EnvMasks, PendingRequest
 from actors.masks.fusion import MaskFusion
-from actors.masks.pose import PLANE_Z, MaskReprojection, project_to_box
+from actors.masks.pose import MaskReprojection
+from actors.sim.table_plane import PLANE_Z, project_to_box
 from protocol.masks import boxes_to_mask
 
 SIZE = 48

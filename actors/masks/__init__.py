@@ -9,6 +9,5 @@
   (with the camera's pose, ``"pose"``) and ``fusion`` (replies as evidence of where the goal
   lies, ``"fused"``).
 
-Nothing here is imported until a run uses the service (``mask_sync != "gt_local"``), but for
-``pose``'s geometry, which the env's late ground-truth masks share (``actors/sim/late_masks.py``).
+Nothing here is imported until a run uses the service (``mask_sync != "gt_local"``).
 """

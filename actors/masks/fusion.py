@@ -10,7 +10,7 @@ the best-supported answer projected into the current frame.
 The rule, per env and episode (the objects are re-placed every episode):
 
 1. **Lift.** A reply's box is lifted onto the table plane from the camera pose its frame
-   was taken at (:func:`actors.masks.pose.lift_to_table`): four world points.
+   was taken at (:func:`actors.sim.table_plane.lift_to_table`): four world points.
 2. **Associate.** Every place seen so far is a *hypothesis* (its lifted corners, a score,
    its hits). The reply goes to the nearest hypothesis whose centre lies within
    :data:`GATE_M` of the reply's (the training objects stand :data:`~actors.sim.objects.SLOT_SPACING`
@@ -58,9 +58,10 @@ from typing import Any
 import numpy as np
 
 from actors.masks.carried import CarriedMasks
-from actors.masks.pose import MaskReprojection, lift_to_table, project_to_box
+from actors.masks.pose import MaskReprojection
 from actors.sim.camera import project_points
 from actors.sim.robot import CAMERA_FOVY
+from actors.sim.table_plane import lift_to_table, project_to_box
 from protocol.masks import boxes_to_mask, scale_boxes
 from protocol.metric_names import Actor as A
 

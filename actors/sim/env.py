@@ -82,7 +82,7 @@ class ReachGraspEnv(gym.Env):
         self._mask_age = -1
         late = cfg.gt_mask_delay_steps and cfg.goal_mode == "mask" and cfg.mask_source == "gt"
         self._late = LateGoalBox(cfg.gt_mask_delay_steps, size) if late else None
-        self._jitter_rng = np.random.default_rng(0)
+        self._jitter_rng: np.random.Generator | None = None  # drawn from each episode's seed
         self.goal = self.names[0]
         self.on_table: tuple[str, ...] = ()
         self.on_table_idx = np.zeros(0, np.int64)
@@ -171,7 +171,8 @@ class ReachGraspEnv(gym.Env):
         self.gripper_cmd = 0.0
         self.steps = 0
         self._external_mask, self._mask_age = None, -1
-        self._jitter_rng = np.random.default_rng([self.episode_seed, 1])
+        if self.cfg.gt_box_jitter_frac:
+            self._jitter_rng = np.random.default_rng([self.episode_seed, 1])
         obs, info = self._observe()
         return obs, info
 
@@ -315,15 +316,16 @@ class ReachGraspEnv(gym.Env):
         """(n_names, 4) boxes at ``size`` pixels; NaN rows for objects out of view, occluded or parked."""
         return self.gt.boxes(self.data, size)[0]
 
-    def _goal_mask(self, goal_box: np.ndarray | None) -> np.ndarray:
+    def _goal_mask(self, goal_box: np.ndarray | None, camera_pose: np.ndarray) -> np.ndarray:
         size = self.cfg.image_size
         if self.cfg.mask_source == "external":
             return self._external_mask if self._external_mask is not None else np.zeros((1, size, size), np.uint8)
         if self.cfg.mask_style == "bbox":
             box = None if goal_box is None else goal_box * self._detector_to_image
             if self._late is not None:
-                box = self._late.shown(self.steps, box, self.camera_pose())
-            box = jittered(box, self.cfg.gt_box_jitter_frac, self._jitter_rng)
+                box = self._late.shown(self.steps, box, camera_pose)
+            if self._jitter_rng is not None:
+                box = jittered(box, self.cfg.gt_box_jitter_frac, self._jitter_rng)
             return np.zeros((1, size, size), np.uint8) if box is None else boxes_to_mask(box, (size, size))
         if goal_box is None:
             return np.zeros((1, size, size), np.uint8)
@@ -334,10 +336,6 @@ class ReachGraspEnv(gym.Env):
         half = 4.0 / max(float(np.linalg.norm(centre - self.pinch_position())), 1e-3) * size / 224
         u, v = uv[0]
         return boxes_to_mask(np.array([u - half, v - half, u + half, v + half]), (size, size))
-
-    def camera_pose(self) -> np.ndarray:
-        """The wrist camera's position and rotation (row-major), float (12,)."""
-        return np.concatenate([self.data.cam_xpos[self.cam], self.data.cam_xmat[self.cam]])
 
     def _observe_state(self) -> tuple[dict, dict]:
         """Everything of an observation but its frames."""
@@ -353,6 +351,7 @@ class ReachGraspEnv(gym.Env):
         obs: dict = {"rgb": None, "proprio": np.array(values, np.float32)}
 
         boxes, visible = self.gt.boxes(d, cfg.detector_size)
+        camera_pose = np.concatenate([d.cam_xpos[self.cam], d.cam_xmat[self.cam]])
         goal_k = self._goal_k
         goal_box = boxes[goal_k].astype(np.float32) if math.isfinite(boxes[goal_k, 0]) else None
         if cfg.goal_mode == "onehot":
@@ -361,7 +360,7 @@ class ReachGraspEnv(gym.Env):
         elif cfg.goal_mode == "image":
             obs["goal_image"] = self.goal_image(self.goal).copy()
         else:
-            obs["goal_mask"] = self._goal_mask(goal_box)
+            obs["goal_mask"] = self._goal_mask(goal_box, camera_pose)
 
         left, right = self._pads_touching()
         goal_centre = self.object_centre(goal_k)
@@ -383,7 +382,7 @@ class ReachGraspEnv(gym.Env):
             "step": self.steps,
             # What the arm's forward kinematics gives a real robot: the wrist camera's position and
             # rotation (row-major, camera axes as columns; it looks down its -z), for mask_tracking='pose'.
-            "camera_pose": self.camera_pose(),
+            "camera_pose": camera_pose,
         }
         if cfg.detector_frame:
             info["detector_frame"] = None

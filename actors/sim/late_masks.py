@@ -4,7 +4,7 @@
 with ``actors.mask_tracking = "pose"``, reproduced in the env. A box is "sent" with its
 frame's camera pose; K steps later it "arrives" and is shown from then on, lifted onto the
 table plane from the pose it was seen from and projected from each step's pose
-(``actors/masks/pose.py``'s geometry), until the next one arrives; the next is sent the step
+(``actors/sim/table_plane.py``, the geometry ``actors/masks/pose.py`` uses), until the next one arrives; the next is sent the step
 one arrives, as ``actors.mask_sync = "latest"`` sends. An episode's first step sees its own
 frame's box, as ``actors.first_frame = "wait"`` gives it. So the mask shown is 1 to 2K steps
 old (mean about 1.5K), and the env's ``info["mask_age"]`` says how old.
@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from actors.sim.table_plane import lift_to_table, project_to_box
+
 
 @dataclass
 class LateGoalBox:
@@ -37,8 +39,6 @@ class LateGoalBox:
     sent: tuple[int, np.ndarray | None, np.ndarray] | None = None  # (step, box, pose) in flight
 
     def _lift(self, box: np.ndarray | None, pose: np.ndarray) -> np.ndarray | None:
-        from actors.masks.pose import lift_to_table  # here: actors.masks.pose imports actors.sim
-
         if box is None:
             return None
         return lift_to_table(np.asarray(box, np.float64).reshape(1, 4), pose, self.size)
@@ -57,8 +57,6 @@ class LateGoalBox:
             self.sent = (step, box, pose)
         if self.points is None:
             return None
-        from actors.masks.pose import project_to_box
-
         boxes = project_to_box(self.points, pose, self.size)
         return boxes[0] if len(boxes) else None
 
