@@ -133,3 +133,51 @@ def test_an_env_dropped_without_close_leaves_the_others_frames_intact():
     np.testing.assert_array_equal(first.reset(seed=1)[0]["rgb"], expected)
     first.close()
     kept.close()
+
+
+def culled_and_full_frames(env: ReachGraspEnv, camera: OffscreenCamera, camera_id: int, steps: int):
+    """Along a random episode: (the culled frame equals the full one at every step, the fewest geoms
+    a culled scene drew)."""
+    rng = np.random.default_rng(0)
+    env.reset(seed=4)
+    same, fewest = True, env.model.ngeom
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        full = camera.render_raw(env.data, camera_id).copy()
+        same &= np.array_equal(camera.render_raw(env.data, camera_id, cull=True), full)
+        fewest = min(fewest, camera._scene.ngeom)
+        if terminated or truncated:
+            env.reset(seed=int(rng.integers(1 << 30)))
+    return same, fewest
+
+
+def test_frames_leave_out_the_geoms_out_of_view_and_keep_every_pixel():
+    # The software renderer pays for every geom in the scene, seen or not (actors/sim/view_culling.py).
+    env = ReachGraspEnv(image_size=48, n_objects=3, control="ee_delta")
+    groups = env.model.geom_group.copy()
+    wrist = OffscreenCamera(env.model, 40, 64)  # not square: the sides' slopes differ
+    same, fewest = culled_and_full_frames(env, wrist, env.cam, steps=60)
+    assert same, "a culled frame differs from the full one"
+    assert fewest < env.model.ngeom - 10, "the arm behind the camera and the parked objects are left out"
+    scene = OffscreenCamera(env.model, 48, 64)
+    same, _ = culled_and_full_frames(env, scene, env.model.camera("scene").id, steps=10)
+    assert same, "the overview camera's culled frame differs from the full one"
+    np.testing.assert_array_equal(env.model.geom_group, groups)  # the model is left as it was
+    obs, _ = env.reset(seed=2)
+    np.testing.assert_array_equal(obs["rgb"], env._rgb.render_planes(env.data, env.cam))
+    assert env._rgb.cull_out_of_view, "the env's frames are culled"
+    for camera in (wrist, scene):
+        camera.close()
+    env.close()
+
+
+def test_a_model_with_every_geom_group_taken_renders_every_geom():
+    env = ReachGraspEnv(image_size=32, n_objects=3)
+    env.reset(seed=1)
+    env.model.geom_group[:] = np.arange(env.model.ngeom) % mujoco.mjNGROUP  # no group left to hide geoms in
+    camera = OffscreenCamera(env.model, 32, 32)
+    frame = camera.render_raw(env.data, env.cam, cull=True).copy()
+    assert not camera._out_of_view[env.cam].usable
+    np.testing.assert_array_equal(frame, camera.render_raw(env.data, env.cam))
+    camera.close()
+    env.close()

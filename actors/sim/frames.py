@@ -29,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402
 
+from actors.sim.view_culling import OutOfView  # noqa: E402
 from protocol.config_loading import ConfigError  # noqa: E402
 
 GL_PACK_INVERT_MESA = 0x8758  # GL_MESA_pack_invert's pixel-store flag: glReadPixels gives the top row first
@@ -38,7 +39,7 @@ class OffscreenCamera:
     """Renders ``model`` at ``height`` x ``width`` from a model camera (by id) or a free ``MjvCamera``."""
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000,
-                 upright_reads: bool = True):
+                 upright_reads: bool = True, cull_out_of_view: bool = True):
         if width < 1 or height < 1:
             raise ConfigError(f"a {width}x{height} frame has no pixels; ask for a width and height of 1 or more")
         if mujoco.GLContext is None:
@@ -62,6 +63,10 @@ class OffscreenCamera:
         self._option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._fixed: dict[int, mujoco.MjvCamera] = {}
+        # A model camera's frames leave out the geoms it cannot see (actors/sim/view_culling.py):
+        # the same pixels, at 48 px in 0.4 of the time.
+        self.cull_out_of_view = cull_out_of_view
+        self._out_of_view: dict[int, OutOfView] = {}
         # The read-back buffer. OpenGL's rows run bottom to top unless the driver inverts the read.
         self._read = np.empty((height, width, 3), np.uint8)
         self._upright = np.empty((height, width, 3), np.uint8)
@@ -69,12 +74,12 @@ class OffscreenCamera:
 
     def render(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
         """A new (H, W, 3) RGB uint8 frame."""
-        raw = self.render_raw(data, camera)
+        raw = self.render_raw(data, camera, cull=self.cull_out_of_view)
         return raw.copy() if self.reads_upright else cv2.flip(raw, 0)
 
     def render_planes(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
         """A new (3, H, W) uint8 frame, one plane per colour (what the policy's encoder takes)."""
-        upright = self.render_raw(data, camera)
+        upright = self.render_raw(data, camera, cull=self.cull_out_of_view)
         if not self.reads_upright:
             upright = cv2.flip(upright, 0, self._upright)
         planes = np.empty((3, self.height, self.width), np.uint8)
@@ -96,18 +101,25 @@ class OffscreenCamera:
         if getattr(self, "_gl", None) is not None and not sys.is_finalizing():
             self.close()
 
-    def render_raw(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera) -> np.ndarray:
-        """MuJoCo's work and nothing else: the frame as OpenGL reads it (the top row first where
-        ``reads_upright``, else the bottom row first), in a buffer that the next call overwrites
-        (what a benchmark's floor is measured with)."""
+    def render_raw(self, data: mujoco.MjData, camera: int | mujoco.MjvCamera, cull: bool = False) -> np.ndarray:
+        """The frame as OpenGL reads it (the top row first where ``reads_upright``, else the bottom
+        row first), in a buffer that the next call overwrites. Without ``cull``, MuJoCo's work and
+        nothing else (what a benchmark's floor is measured with); with it, a model camera's scene
+        leaves out the geoms outside its view (the same pixels)."""
         if self._gl is None:
             raise RuntimeError("this OffscreenCamera is closed")
-        if not isinstance(camera, mujoco.MjvCamera):
+        if isinstance(camera, mujoco.MjvCamera):
+            mujoco.mjv_updateScene(self._model, data, self._option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
+                                   self._scene)
+        else:
             if camera not in self._fixed:
                 self._fixed[camera] = fixed_camera(camera)
-            camera = self._fixed[camera]
-        mujoco.mjv_updateScene(self._model, data, self._option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
-                               self._scene)
+                self._out_of_view[camera] = OutOfView(self._model, camera, self.width / self.height, self._option)
+            if cull:
+                self._out_of_view[camera].update_scene(data, self._option, self._fixed[camera], self._scene)
+            else:
+                mujoco.mjv_updateScene(self._model, data, self._option, None, self._fixed[camera],
+                                       mujoco.mjtCatBit.mjCAT_ALL, self._scene)
         self._gl.make_current()  # 4 us; another renderer in this process may have switched it
         mujoco.mjr_render(self._rect, self._scene, self._context)
         mujoco.mjr_readPixels(self._read, None, self._rect, self._context)

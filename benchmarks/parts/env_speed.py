@@ -8,9 +8,11 @@ scene at the same size(s), measured in the same run, the two taking turns every 
 the settings in interleaved rounds) so that other load on the machine hits both alike. The
 bare render is MuJoCo's own work only (update the
 scene, render, read the pixels back: ``OffscreenCamera.render_raw``), not even the split into
-the policy's planes; beside it, the policy's planes as the env makes them (read upright where
-the driver inverts the read) and flipped by OpenCV instead, and what ``mujoco.Renderer.render``
-costs for the same frame.
+the policy's planes; it draws every geom, as a loop on MuJoCo's API does, where the env's camera
+leaves out those out of view (``actors/sim/view_culling.py``, the same pixels), so the env can
+cost less than this floor. Beside it: the same frame culled as the env's is, the policy's
+planes as the env makes them (culled, read upright where the driver inverts the read) and
+flipped by OpenCV instead, and what ``mujoco.Renderer.render`` costs for the same frame.
 Goals: one env step with the 224 camera and GT mask costs at most 1.15x the bare loop's
 CPU, in both control modes; >= 400 steps/s.
 
@@ -19,7 +21,9 @@ CPU, in both control modes; >= 400 steps/s.
 run back to back, and so do the renders. Four envs (224 camera + GT mask, both control
 modes) stepped that way and stepped one after the other (``step``), beside the bare loop in
 both orders (each env's ``mj_step`` then its render; all the ``mj_step`` then all the
-renders); the floor is the cheaper of the two. The four take turns every 5 steps of all the envs.
+renders); the floor is the cheaper of the two. A third bare loop renders in runs with the
+geoms out of view left out, as the env does: the env against it is what the step's own work
+(control, GT boxes and mask, info) adds beyond its physics and frames. The four take turns every 5 steps of all the envs.
 
 "Draw order": the wrist frame's render cost (MuJoCo's own work) with the scene as built,
 the floor last, against the same scene with the floor first; and whether their pixels differ.
@@ -141,9 +145,9 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCam
     upright (the env's way, where the driver inverts the read) and flipped by OpenCV; through
     mujoco.Renderer."""
 
-    def raw_loop() -> None:
+    def raw_loop(cull: bool = False) -> None:
         for _ in range(frames):
-            raw.render_raw(env.data, env.cam)
+            raw.render_raw(env.data, env.cam, cull=cull)
 
     def wrapper_loop() -> None:
         for _ in range(frames):
@@ -155,6 +159,7 @@ def frame_costs(env: ReachGraspEnv, raw: OffscreenCamera, flipping: OffscreenCam
             camera.render_planes(env.data, env.cam)
 
     return {"render_raw": timed(raw_loop)[1] / frames * 1e3,
+            "render_raw_culled": timed(functools.partial(raw_loop, True))[1] / frames * 1e3,
             "planes_upright_read": timed(functools.partial(planes_loop, raw))[1] / frames * 1e3,
             "planes_flipped": timed(functools.partial(planes_loop, flipping))[1] / frames * 1e3,
             "mujoco_renderer": timed(wrapper_loop)[1] / frames * 1e3}
@@ -169,13 +174,14 @@ def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int, 
     figures: dict[str, float] = {}
     print(f"\nenvs per actor ({n_envs} envs, {image_size} camera + GT mask{', ' if table else ''}"
           f"{', '.join(f'{k} {v}' for k, v in table.items())}), CPU ms per env step:")
-    print(f"{'control':<16}{'one by one':>12}{'two runs':>10}{'bare by env':>13}{'bare in runs':>14}"
-          f"{'two runs/one by one':>21}{'two runs/bare':>15}")
+    print(f"{'control':<16}{'one by one':>12}{'two runs':>10}{'bare by env':>13}{'bare in runs':>14}{'bare culled':>13}"
+          f"{'two runs/one by one':>21}{'two runs/bare':>15}{'two runs/culled':>16}")
     for control in ("ee_delta", "joint_velocity"):
         envs = [ReachGraspEnv(image_size=image_size, goal_mode="mask", mask_source="gt", control=control, **table)
                 for _ in range(n_envs)]
         rng = np.random.default_rng(0)
-        samples: dict[str, list[float]] = {"one_by_one": [], "two_runs": [], "bare_by_env": [], "bare_in_runs": []}
+        samples: dict[str, list[float]] = {"one_by_one": [], "two_runs": [], "bare_by_env": [], "bare_in_runs": [],
+                                           "bare_in_runs_culled": []}
         width = envs[0].action_space.shape[0]
         for _ in range(rounds):
             for env, seed in zip(envs, rng.integers(1 << 30, size=n_envs)):
@@ -191,8 +197,9 @@ def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int, 
                     actions = rng.uniform(-0.3, 0.3, (rows, n_envs, width))
                     cpu[mode] += timed(functools.partial(multi_env_loop, envs, actions, kept, mode == "two_runs"))[1]
                 after = [state_of(env) for env in envs]
-                for mode in ("bare_by_env", "bare_in_runs")[:: 1 if turn % (2 * TURN_ROWS) == 0 else -1]:
-                    cpu[mode] += timed(functools.partial(multi_bare_loop, envs, states, mode == "bare_in_runs"))[1]
+                for mode in BARE_MODES[:: 1 if turn % (2 * TURN_ROWS) == 0 else -1]:
+                    cpu[mode] += timed(functools.partial(multi_bare_loop, envs, states, mode != "bare_by_env",
+                                                         mode == "bare_in_runs_culled"))[1]
                 for env, state in zip(envs, after):
                     go_on_from(env, state)
             for mode, seconds in cpu.items():
@@ -204,8 +211,12 @@ def envs_per_actor_costs(n_envs: int, steps: int, rounds: int, image_size: int, 
         figures[f"envs{n_envs}_{control}_two_runs_over_one_by_one"] = round(row["two_runs"] / row["one_by_one"], 3)
         figures[f"envs{n_envs}_{control}_env_cost_over_bare_cpu"] = round(row["two_runs"] / floor, 3)
         figures[f"envs{n_envs}_{control}_goal_1_15_met"] = float(row["two_runs"] / floor <= 1.15)
+        figures[f"envs{n_envs}_{control}_env_cost_over_culled_bare_cpu"] = round(
+            row["two_runs"] / row["bare_in_runs_culled"], 3)
         print(f"{control:<16}{row['one_by_one']:>12.3f}{row['two_runs']:>10.3f}{row['bare_by_env']:>13.3f}"
-              f"{row['bare_in_runs']:>14.3f}{row['two_runs'] / row['one_by_one']:>21.2f}{row['two_runs'] / floor:>15.2f}")
+              f"{row['bare_in_runs']:>14.3f}{row['bare_in_runs_culled']:>13.3f}"
+              f"{row['two_runs'] / row['one_by_one']:>21.2f}{row['two_runs'] / floor:>15.2f}"
+              f"{row['two_runs'] / row['bare_in_runs_culled']:>16.2f}")
         for env in envs:
             env.close()
     return figures
@@ -229,8 +240,15 @@ def multi_env_loop(envs: list, actions: np.ndarray, states: list, two_runs: bool
                 env.reset()
 
 
-def multi_bare_loop(envs: list, states: list, in_runs: bool) -> None:
-    """mj_step + one render per env and step, from the envs' own states: by env, or in two runs."""
+# The floors: MuJoCo's own render of every geom (as a bare loop on MuJoCo's API does), env by
+# env or in two runs; and, beside them, the same frames with the geoms out of view left out as
+# the env's camera does (actors/sim/view_culling.py): what the env's step adds beyond its frames.
+BARE_MODES = ("bare_by_env", "bare_in_runs", "bare_in_runs_culled")
+
+
+def multi_bare_loop(envs: list, states: list, in_runs: bool, cull: bool = False) -> None:
+    """mj_step + one render per env and step, from the envs' own states: by env, or in two runs
+    (``cull``: with the geoms out of view left out)."""
     for step in range(len(states[0])):
         for env, kept in zip(envs, states):
             d = env.data
@@ -240,7 +258,7 @@ def multi_bare_loop(envs: list, states: list, in_runs: bool) -> None:
                 env._rgb.render_raw(d, env.cam)
         if in_runs:
             for env in envs:
-                env._rgb.render_raw(env.data, env.cam)
+                env._rgb.render_raw(env.data, env.cam, cull=cull)
 
 
 def floor_first_xml(xml: str) -> str:
@@ -440,8 +458,8 @@ def main() -> int:
             "camera224_gtmask_det800": [cam, det]}
     rng = np.random.default_rng(0)
     runs: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in SETTINGS}
-    frame_cpu_ms: dict[str, list[float]] = {"render_raw": [], "planes_upright_read": [], "planes_flipped": [],
-                                            "mujoco_renderer": []}
+    frame_cpu_ms: dict[str, list[float]] = {"render_raw": [], "render_raw_culled": [], "planes_upright_read": [],
+                                            "planes_flipped": [], "mujoco_renderer": []}
     for _ in range(args.rounds):
         for k, env in envs.items():
             runs[k].append(paired_rates(env, bare[k], args.steps, rng))
@@ -467,7 +485,8 @@ def main() -> int:
     figures["frame_planes_upright_over_flipped"] = round(frame_ms["planes_upright_read"] / frame_ms["planes_flipped"], 3)
     figures["frame_reads_upright"] = float(cam.reads_upright)
     print(f"one {args.image_size} frame: {frame_ms['render_raw']:.3f} ms of CPU for MuJoCo's own work (the bare "
-          f"loops' render); the policy's planes {frame_ms['planes_upright_read']:.3f} read upright "
+          f"loops' render), {frame_ms['render_raw_culled']:.3f} with the geoms out of view left out (the env's); "
+          f"the policy's planes {frame_ms['planes_upright_read']:.3f} read upright "
           f"({'the driver inverts the read' if cam.reads_upright else 'NOT inverted here'}), "
           f"{frame_ms['planes_flipped']:.3f} flipped by OpenCV; {frame_ms['mujoco_renderer']:.3f} through "
           "mujoco.Renderer.render")
