@@ -194,6 +194,10 @@ class EnvConfig(Section):
     image_size: int = setting(224, "Side of the square wrist-camera image and goal mask/image given to the policy.", ge=1)
     detector_size: int = setting(800, "Side of the frame sent to the detector and of the ground-truth boxes in info.", ge=1)
     detector_frame: bool = setting(False, "Render the detector-resolution frame into info['detector_frame'] every step.")
+    cull_out_of_view: bool = setting(
+        True, "Leave the geoms outside a camera's view out of its frames' scenes: the same pixels, and at 48 px "
+        "about 0.4 of the render's CPU on a software renderer (actors/sim/view_culling.py). False draws every geom."
+    )
     camera: bool = setting(
         True, "Render the wrist camera into obs['rgb'] each step; False leaves it black (state-only experts, physics benchmarks)."
     )

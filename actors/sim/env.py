@@ -74,7 +74,7 @@ class ReachGraspEnv(gym.Env):
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim(cfg),), np.float32)
 
-        self._rgb = OffscreenCamera(self.model, size, size)
+        self._rgb = OffscreenCamera(self.model, size, size, cull_out_of_view=cfg.cull_out_of_view)
         self._detector: OffscreenCamera | None = None
         self._scene: OffscreenCamera | None = None
         self._goal_images: dict[str, np.ndarray] = {}
@@ -260,7 +260,8 @@ class ReachGraspEnv(gym.Env):
     def render_detector_frame(self) -> np.ndarray:
         """The wrist camera at ``detector_size`` (D, D, 3) RGB uint8, for a detector."""
         if self._detector is None:
-            self._detector = OffscreenCamera(self.model, self.cfg.detector_size, self.cfg.detector_size)
+            self._detector = OffscreenCamera(self.model, self.cfg.detector_size, self.cfg.detector_size,
+                                             cull_out_of_view=self.cfg.cull_out_of_view)
         return self._detector.render(self.data, self.cam)
 
     def render_scene(self, width: int = 640, height: int = 480) -> np.ndarray:
@@ -268,7 +269,7 @@ class ReachGraspEnv(gym.Env):
         if self._scene is None or (self._scene.width, self._scene.height) != (width, height):
             if self._scene is not None:
                 self._scene.close()
-            self._scene = OffscreenCamera(self.model, height, width)
+            self._scene = OffscreenCamera(self.model, height, width, cull_out_of_view=self.cfg.cull_out_of_view)
         return self._scene.render(self.data, self.model.camera("scene").id)
 
     def goal_image(self, name: str) -> np.ndarray:

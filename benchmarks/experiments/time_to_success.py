@@ -128,8 +128,15 @@ TIME_ARMS = {
                         ["actors.mask_sync='gt_local'", "env.gt_mask_delay_steps=17"]),
     "gt_jitter": Arm("gcrl, ground truth in the actors, each box edge moved by noise of 0.1 its side every step",
                      ["actors.mask_sync='gt_local'", "env.gt_box_jitter_frac=0.1"]),
+    # Every geom drawn, as before frames left out the geoms out of view (the same pixels): the
+    # two default arms' minutes with and without it, at one commit.
+    "gt_local_unculled": Arm("gt_local with every geom drawn (env.cull_out_of_view false)",
+                             ["actors.mask_sync='gt_local'", "env.cull_out_of_view=false"]),
+    "latest_pose_unculled": Arm("latest_pose with every geom drawn (env.cull_out_of_view false)",
+                                ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS),
+                                 "env.cull_out_of_view=false"]),
 }
-NAMED_ONLY = {"latest_pose_0ms", "gt_late_pose", "gt_jitter"}
+NAMED_ONLY = {"latest_pose_0ms", "gt_late_pose", "gt_jitter", "gt_local_unculled", "latest_pose_unculled"}
 # The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
 # --arms gt_local sweep_... (not run unless named).
 SWEEP_LEVERS = {

@@ -24,12 +24,18 @@
    system at 2 actors, and 2 bare loops, with Mesa's default (one thread per core) against 0
    (the calling thread, ``actors/sim/frames.py``'s default), rounds interleaved.
 
+5. ``--against KEY=VALUE`` (alone): at ``--counts`` actors, the system (training and
+   collect-only) and the bare loops with the settings as they are, against the same with
+   ``KEY=VALUE`` on top, the two taking turns in each of ``--rounds`` rounds.
+
 Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH]
        [--envs-per-actor 4 --skip-slow-detector --skip-ppo]   (item 1 only, batched actors)
        [--rounds 3]   (item 1 over every count in turn, 3 times: medians, and each round kept)
        [--config deploy/configs/cpu_learn.toml --counts 2,4 --collect-only --skip-slow-detector --skip-ppo
         --rounds 3]   (collect-only in the actor's default mode: cpu_learn.toml's settings on top)
        [--envs-per-actor 4 --render-threads-rounds 3 --seconds 20]   (item 4 only)
+       [--config deploy/configs/cpu_learn.toml --counts 2 --against env.cull_out_of_view=false --rounds 3]
+           (item 5 only)
        [--counts 1 --image-size 224 --hidden 512 --envs-per-actor 2 --skip-slow-detector --skip-ppo]
            (one actor as paper.toml runs it: the capacity plan's 224 px actor)
 """
@@ -332,6 +338,36 @@ def render_threads_comparison(rounds: int, seconds: float, fig: dict[str, float]
         print(f"{name}: in-thread / threads = {ratio:.3f} (medians of {rounds} rounds)")
 
 
+def setting_comparison(setting: str, rounds: int, counts: list[int], seconds: float, fig: dict[str, Any],
+                       extra: list[str]) -> None:
+    """Item 5: at each of ``counts`` actors, the system training and collect-only, and as many bare
+    loops, with the settings as they are against ``setting`` on top (bare loops included), the two
+    taking turns in every round; medians of ``rounds``, and each round kept."""
+    modes = {"as_is": extra, "against": extra + [setting]}
+    names = ("bare_steps_per_s", "system_steps_per_s", "collect_only_steps_per_s", "collect_only_cpu_us_per_step")
+    runs: dict[tuple[int, str], list[dict[str, float]]] = {(n, mode): [] for n in counts for mode in modes}
+    print(f"{setting} against the settings as they are (training, collect-only, bare loops)")
+    print(f"{'round':>5} {'actors':>6} {'setting':>8} {'bare':>8} {'system':>8} {'collect-only':>13} "
+          f"{'system CPU us/step':>19}")
+    for r in range(rounds):
+        for n in counts:
+            # The order alternates round by round: the machine's speed drifts.
+            for mode in list(modes)[:: 1 if r % 2 == 0 else -1]:
+                got = measure_count(n, seconds, modes[mode], mask_sync=None)
+                runs[(n, mode)].append(got)
+                print(f"{r:>5} {n:>6} {mode:>8} " + " ".join(f"{got[k]:{w}.1f}" for k, w in zip(names, (8, 8, 13, 19))))
+    fig.update({"against_setting": setting, "against_rounds": rounds})
+    for (n, mode), got in runs.items():
+        for name in names:
+            fig[f"{mode}_{name}_{n}"] = float(np.median([g[name] for g in got]))
+            fig.update({f"{mode}_{name}_{n}_round{r}": g[name] for r, g in enumerate(got)})
+    for n in counts:
+        for name in names:
+            fig[f"against_over_as_is_{name}_{n}"] = fig[f"against_{name}_{n}"] / fig[f"as_is_{name}_{n}"]
+        print(f"{n} actors, {setting} over as is (medians of {rounds} rounds): "
+              + ", ".join(f"{name} {fig[f'against_over_as_is_{name}_{n}']:.3f}" for name in names))
+
+
 def measure_count(n: int, seconds: float, extra: list[str], mask_sync: str | None = "latest",
                   skip_training: bool = False) -> dict[str, float]:
     """One round at ``n`` actors: n bare loops in the actors' shape, the system training (unless
@@ -385,6 +421,9 @@ def main() -> None:
                         help="'latest' (without --config): oracle masks through the detector service; "
                              "'gt_local': in the actors")
     parser.add_argument("--collect-only", action="store_true", help="skip the training runs of item 1")
+    parser.add_argument("--against", metavar="KEY=VALUE",
+                        help="only item 5: at --counts actors, this setting against the settings as they are "
+                             "(env.cull_out_of_view=false, say), in --rounds interleaved rounds")
     args = parser.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
     shape = file_overrides(args.config) if args.config else []
@@ -401,6 +440,13 @@ def main() -> None:
                            "n_objects": resolved.env.n_objects, "mask_sync": resolved.actors.mask_sync,
                            "control": resolved.env.control, "steps_per_update": resolved.learner.steps_per_update}
     policy_size = shape
+    if args.against:
+        fig["mask_sync_note"] = "the config's" if mask_sync is None else mask_sync
+        setting_comparison(args.against, args.rounds, counts, args.seconds, fig,
+                           policy_size + ([] if mask_sync is None else [f"actors.mask_sync='{mask_sync}'"]))
+        if args.json_path:
+            write_json(args.json_path, "system_throughput", fig)
+        return
     if args.render_threads_rounds:
         render_threads_comparison(args.render_threads_rounds, args.seconds, fig, policy_size)
         if args.json_path:
