@@ -184,7 +184,34 @@ def env_envs(f: dict) -> str:
             f" {f['image_size']:.0f} px; {f[f'cpu_learn48_{n}_ee_delta_env_cost_over_bare_cpu']:.2f}x and"
             f" {f[f'cpu_learn48_{n}_joint_velocity_env_cost_over_bare_cpu']:.2f}x at 48 px with one object"
             f" (goal <= 1.15 {met(f[f'cpu_learn48_{n}_ee_delta_goal_1_15_met'])}; medians of {f['rounds']:.0f}"
-            f" interleaved rounds, load {f['load_average_1min']:.1f})")
+            f" interleaved rounds, load {f['load_average_1min']:.1f}){culled_floor(f, n)}")
+
+
+def culled_floor(f: dict, n: str) -> str:
+    """The env against a floor that leaves out the geoms out of view as the env's frames do (files since it)."""
+    if f"{n}_ee_delta_env_cost_over_culled_bare_cpu" not in f:
+        return ""
+    return (f"; against a floor whose frames leave out the geoms out of view as the env's do:"
+            f" {f[f'{n}_ee_delta_env_cost_over_culled_bare_cpu']:.2f}x and"
+            f" {f[f'{n}_joint_velocity_env_cost_over_culled_bare_cpu']:.2f}x at {f['image_size']:.0f} px,"
+            f" {f[f'cpu_learn48_{n}_ee_delta_env_cost_over_culled_bare_cpu']:.2f}x and"
+            f" {f[f'cpu_learn48_{n}_joint_velocity_env_cost_over_culled_bare_cpu']:.2f}x at 48 px")
+
+
+def setting_against(f: dict) -> str:
+    """system_throughput's item 5: a setting against the settings as they are."""
+    n = next(int(k.rsplit("_", 1)[1]) for k in f if k.startswith("as_is_bare_steps_per_s_") and "round" not in k)
+
+    def inverse(name: str) -> str:  # the settings as they are over the setting: what they gain
+        return f"{1 / f[f'against_over_as_is_{name}_{n}']:.2f}x"
+    return (f"the default against `{f['against_setting']}`, {n} actors: training {inverse('system_steps_per_s')} the"
+            f" env steps/s ({f[f'as_is_system_steps_per_s_{n}']:.0f} vs {f[f'against_system_steps_per_s_{n}']:.0f}),"
+            f" collect-only {inverse('collect_only_steps_per_s')}"
+            f" ({f[f'as_is_collect_only_steps_per_s_{n}']:.0f} vs {f[f'against_collect_only_steps_per_s_{n}']:.0f}),"
+            f" bare loops {inverse('bare_steps_per_s')}; the system's CPU per env step"
+            f" {f[f'as_is_collect_only_cpu_us_per_step_{n}'] / 1e3:.2f} vs"
+            f" {f[f'against_collect_only_cpu_us_per_step_{n}'] / 1e3:.2f} ms (medians of {f['against_rounds']:.0f}"
+            f" interleaved rounds)")
 
 
 def soak(f: dict) -> str:
@@ -266,6 +293,11 @@ ROWS = [
      "python -m benchmarks.parts.env_speed --envs-per-actor 8 --envs-per-actor-only --rounds 5 "
      "--json results/benchmarks/env_speed_envs8.json",
      "results/benchmarks/env_speed_envs8.json", env_envs),
+    ("the system with frames that leave out the geoms out of view (the default) vs every geom drawn,"
+     " `cpu_learn.toml`",
+     "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2"
+     " --against env.cull_out_of_view=false --rounds 3 --seconds 20 --json results/benchmarks/culling_system.json",
+     "results/benchmarks/culling_system.json", setting_against),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),
