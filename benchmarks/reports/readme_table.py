@@ -200,7 +200,7 @@ def culled_floor(f: dict, n: str) -> str:
 
 def setting_against(f: dict) -> str:
     """system_throughput's item 5: a setting against the settings as they are."""
-    n = next(int(k.rsplit("_", 1)[1]) for k in f if k.startswith("as_is_bare_steps_per_s_") and "round" not in k)
+    n = 2  # actors: the row's command runs --counts 2
 
     def inverse(name: str) -> str:  # the settings as they are over the setting: what they gain
         return f"{1 / f[f'against_over_as_is_{name}_{n}']:.2f}x"
