@@ -181,3 +181,26 @@ def test_a_model_with_every_geom_group_taken_renders_every_geom():
     np.testing.assert_array_equal(frame, camera.render_raw(env.data, env.cam))
     camera.close()
     env.close()
+
+
+def test_culled_frames_keep_every_pixel_up_close_through_a_grasp():
+    # Random actions seldom bring the camera in among the objects; the scripted expert's grasps
+    # do, where a geom may lie around or behind the camera and still show.
+    from actors.sim import ScriptedGrasper
+
+    env = ReachGraspEnv(image_size=48, n_objects=3, control="ee_delta")
+    expert = ScriptedGrasper()
+    compared = grasped = 0
+    for episode in range(2):
+        env.reset(seed=episode)
+        expert.reset(env)
+        for _ in range(100):
+            _, _, terminated, truncated, info = env.step(expert.act(env))
+            full = env._rgb.render_raw(env.data, env.cam).copy()
+            np.testing.assert_array_equal(env._rgb.render_raw(env.data, env.cam, cull=True), full)
+            compared += 1
+            if terminated or truncated:
+                grasped += bool(info["success"])
+                break
+    assert grasped == 2 and compared > 60
+    env.close()
