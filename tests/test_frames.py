@@ -204,3 +204,19 @@ def test_culled_frames_keep_every_pixel_up_close_through_a_grasp():
                 break
     assert grasped == 2 and compared > 60
     env.close()
+
+
+def test_an_orthographic_camera_renders_every_geom():
+    # Its view is a box, not the pyramid the culling assumes.
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><light pos="0 0 3"/><camera name="top" projection="orthographic" fovy="4" pos="0 0 2"/>'
+        '<geom type="box" size=".3 .3 .3" pos="1.5 0 0" rgba="1 0 0 1"/><geom type="plane" size="5 5 .1"/>'
+        '</worldbody></mujoco>')
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    camera = OffscreenCamera(model, 32, 32)
+    frame = camera.render_raw(data, 0, cull=True).copy()
+    assert not camera._out_of_view[0].usable
+    np.testing.assert_array_equal(frame, camera.render_raw(data, 0))
+    assert (frame[..., 0] > 200).any(), "the box beside the view's centre shows"
+    camera.close()

@@ -26,15 +26,18 @@ SPHERE_MARGIN = (1.01, 1e-3)  # bounding radii scaled and padded (m): the tessel
 class OutOfView:
     """The geoms of ``model`` outside fixed camera ``camera_id``'s view at ``aspect`` = width / height.
 
-    ``usable`` is False (and ``hide`` does nothing) where the camera's view is not its
-    ``fovy`` (a camera with sensor intrinsics) or every geom group is taken.
+    ``usable`` is False (and every geom is drawn) where the camera's view is not the pyramid
+    of its ``fovy`` (an orthographic camera, one with sensor intrinsics or lens distortion) or
+    every geom group is taken.
     """
 
     def __init__(self, model: mujoco.MjModel, camera_id: int, aspect: float, option: mujoco.MjvOption) -> None:
         self.model, self.camera_id = model, camera_id
         taken = set(model.geom_group.tolist())
         free = [g for g in range(mujoco.mjNGROUP) if g not in taken]
-        self.usable = bool(free) and not model.cam_sensorsize[camera_id].any()
+        perspective = int(model.cam_projection[camera_id]) == int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE)
+        pyramid = perspective and not model.cam_sensorsize[camera_id].any() and not model.cam_distortion[camera_id].any()
+        self.usable = bool(free) and pyramid
         if not self.usable:
             return
         self.group = free[-1]
