@@ -108,18 +108,16 @@ class OffscreenCamera:
         leaves out the geoms outside its view (the same pixels)."""
         if self._gl is None:
             raise RuntimeError("this OffscreenCamera is closed")
-        if isinstance(camera, mujoco.MjvCamera):
-            mujoco.mjv_updateScene(self._model, data, self._option, None, camera, mujoco.mjtCatBit.mjCAT_ALL,
-                                   self._scene)
-        else:
+        view, out_of_view = camera, None
+        if not isinstance(camera, mujoco.MjvCamera):
             if camera not in self._fixed:
                 self._fixed[camera] = fixed_camera(camera)
                 self._out_of_view[camera] = OutOfView(self._model, camera, self.width / self.height, self._option)
-            if cull:
-                self._out_of_view[camera].update_scene(data, self._option, self._fixed[camera], self._scene)
-            else:
-                mujoco.mjv_updateScene(self._model, data, self._option, None, self._fixed[camera],
-                                       mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            view, out_of_view = self._fixed[camera], self._out_of_view[camera]
+        if cull and out_of_view is not None:
+            out_of_view.update_scene(data, self._option, view, self._scene)
+        else:
+            mujoco.mjv_updateScene(self._model, data, self._option, None, view, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
         self._gl.make_current()  # 4 us; another renderer in this process may have switched it
         mujoco.mjr_render(self._rect, self._scene, self._context)
         mujoco.mjr_readPixels(self._read, None, self._rect, self._context)

@@ -38,9 +38,9 @@ class OutOfView:
         perspective = int(model.cam_projection[camera_id]) == int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE)
         pyramid = perspective and not model.cam_sensorsize[camera_id].any() and not model.cam_distortion[camera_id].any()
         self.usable = bool(free) and pyramid
+        self.group = free[-1] if free else -1  # where the geoms out of view go, for the scene only
         if not self.usable:
             return
-        self.group = free[-1]
         option.geomgroup[self.group] = 0
         tan_y = math.tan(math.radians(float(model.cam_fovy[camera_id])) / 2)
         tan_x = tan_y * aspect
@@ -64,10 +64,7 @@ class OutOfView:
     def update_scene(self, data: mujoco.MjData, option: mujoco.MjvOption, camera: mujoco.MjvCamera,
                      scene: mujoco.MjvScene) -> None:
         """``mjv_updateScene`` with the geoms outside the view left out; the model's groups restored."""
-        hidden = np.flatnonzero(self.outside(data)) if self.usable else ()
-        if len(hidden) == 0:
-            mujoco.mjv_updateScene(self.model, data, option, None, camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
-            return
+        hidden = np.flatnonzero(self.outside(data)) if self.usable else np.zeros(0, np.int64)
         groups = self.model.geom_group
         kept = groups[hidden]
         groups[hidden] = self.group

@@ -339,7 +339,7 @@ def render_threads_comparison(rounds: int, seconds: float, fig: dict[str, float]
 
 
 def setting_comparison(setting: str, rounds: int, counts: list[int], seconds: float, fig: dict[str, Any],
-                       extra: list[str]) -> None:
+                       extra: list[str], mask_sync: str | None) -> None:
     """Item 5: at each of ``counts`` actors, the system training and collect-only, and as many bare
     loops, with the settings as they are against ``setting`` on top (bare loops included), the two
     taking turns in every round; medians of ``rounds``, and each round kept."""
@@ -353,7 +353,7 @@ def setting_comparison(setting: str, rounds: int, counts: list[int], seconds: fl
         for n in counts:
             # The order alternates round by round: the machine's speed drifts.
             for mode in list(modes)[:: 1 if r % 2 == 0 else -1]:
-                got = measure_count(n, seconds, modes[mode], mask_sync=None)
+                got = measure_count(n, seconds, modes[mode], mask_sync)
                 runs[(n, mode)].append(got)
                 print(f"{r:>5} {n:>6} {mode:>8} " + " ".join(f"{got[k]:{w}.1f}" for k, w in zip(names, (8, 8, 13, 19))))
     fig.update({"against_setting": setting, "against_rounds": rounds})
@@ -441,9 +441,7 @@ def main() -> None:
                            "control": resolved.env.control, "steps_per_update": resolved.learner.steps_per_update}
     policy_size = shape
     if args.against:
-        fig["mask_sync_note"] = "the config's" if mask_sync is None else mask_sync
-        setting_comparison(args.against, args.rounds, counts, args.seconds, fig,
-                           policy_size + ([] if mask_sync is None else [f"actors.mask_sync='{mask_sync}'"]))
+        setting_comparison(args.against, args.rounds, counts, args.seconds, fig, policy_size, mask_sync)
         if args.json_path:
             write_json(args.json_path, "system_throughput", fig)
         return
