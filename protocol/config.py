@@ -187,6 +187,11 @@ class EnvConfig(Section):
         "carried with the camera's pose until the next (1 to 2x this old; info['mask_age'] says). 0: the "
         "current frame's box. actors/sim/late_masks.py.", ge=0,
     )
+    gt_mask_late_tracking: Literal["pose", "off"] = setting(
+        "pose", "How a late ground-truth box (gt_mask_delay_steps > 0) is shown between arrivals, as "
+        "actors.mask_tracking would show a detector's: 'pose', carried with the camera's pose; 'off', held "
+        "where it was in its own frame's pixels until the next arrives."
+    )
     gt_box_jitter_frac: float = setting(
         0.0, "Ground-truth masks (mask_style 'bbox'): every step each edge of the goal box moves by normal noise "
         "of this fraction of the box's side, a detector's imprecision. 0: exact.", ge=0,

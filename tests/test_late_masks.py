@@ -59,6 +59,33 @@ def test_a_late_gt_mask_is_what_the_detector_path_with_pose_tracking_shows_that_
     assert DELAY < ages / compared < 2 * DELAY  # 1 to 2 DELAY old, 0 at an episode's first step
 
 
+def test_a_late_gt_mask_without_tracking_is_its_own_frames_mask_held_until_the_next_arrives():
+    """gt_mask_late_tracking = 'off': every step shows exactly the mask the current-frame env showed
+    mask_age steps before, on the same schedule and ages as the pose-carried box."""
+    held = make_env(gt_mask_delay_steps=DELAY, gt_mask_late_tracking="off")
+    carried, exact = make_env(gt_mask_delay_steps=DELAY), make_env()
+    rng = np.random.default_rng(1)
+    compared = changed = 0
+    for episode in range(2):
+        (obs_held, info_held), (_, info_carried), (obs, _) = (env.reset(seed=episode) for env in (held, carried, exact))
+        exact_masks = []
+        for step in range(100):
+            exact_masks.append(obs["goal_mask"])
+            age = info_held["mask_age"]
+            assert age == info_carried["mask_age"]
+            np.testing.assert_array_equal(obs_held["goal_mask"], exact_masks[step - age],
+                                          err_msg=f"episode {episode} step {step}")
+            compared += 1
+            changed += step > 0 and age > 0 and not np.array_equal(exact_masks[step - age], obs["goal_mask"])
+            action = rng.uniform(-1.0, 1.0, 4)
+            (obs_held, _, _, _, info_held), (_, _, _, _, info_carried), (obs, _, done, cut, _) = (
+                env.step(action) for env in (held, carried, exact))
+            if done or cut:
+                break
+    assert compared > 150
+    assert changed > compared / 2  # the held mask is not the current frame's
+
+
 def test_jittered_gt_boxes_stay_near_the_object_and_repeat_with_the_episode_seed():
     def masks(env, seed):
         obs, info = env.reset(seed=seed)

@@ -81,7 +81,8 @@ class ReachGraspEnv(gym.Env):
         self._external_mask: np.ndarray | None = None
         self._mask_age = -1
         late = cfg.gt_mask_delay_steps and cfg.goal_mode == "mask" and cfg.mask_source == "gt"
-        self._late = LateGoalBox(cfg.gt_mask_delay_steps, size) if late else None
+        self._late = (LateGoalBox(cfg.gt_mask_delay_steps, size, carried=cfg.gt_mask_late_tracking == "pose")
+                      if late else None)
         self._jitter_rng: np.random.Generator | None = None  # drawn from each episode's seed
         self.goal = self.names[0]
         self.on_table: tuple[str, ...] = ()

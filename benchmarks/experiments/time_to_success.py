@@ -126,6 +126,9 @@ TIME_ARMS = {
     # the late pose-carried box alone (17 steps: a mean age near the 120 ms arm's 23), or noise alone.
     "gt_late_pose": Arm("gcrl, ground truth in the actors, shown as a 17-step-late detector's box carried with the pose",
                         ["actors.mask_sync='gt_local'", "env.gt_mask_delay_steps=17"]),
+    # The same late box held in its own frame's pixels (no carry): lateness without the plane's shape.
+    "gt_late_held": Arm("gcrl, ground truth in the actors, shown as a 17-step-late detector's box held where it was seen",
+                        ["actors.mask_sync='gt_local'", "env.gt_mask_delay_steps=17", "env.gt_mask_late_tracking='off'"]),
     "gt_jitter": Arm("gcrl, ground truth in the actors, each box edge moved by noise of 0.1 its side every step",
                      ["actors.mask_sync='gt_local'", "env.gt_box_jitter_frac=0.1"]),
     # Every geom drawn, as before frames left out the geoms out of view (the same pixels): the
@@ -136,7 +139,7 @@ TIME_ARMS = {
                                 ["actors.mask_sync='latest'", "actors.mask_tracking='pose'", *detector(G_DINO_MS),
                                  "env.cull_out_of_view=false"]),
 }
-NAMED_ONLY = {"latest_pose_0ms", "gt_late_pose", "gt_jitter", "gt_local_unculled", "latest_pose_unculled"}
+NAMED_ONLY = {"latest_pose_0ms", "gt_late_pose", "gt_late_held", "gt_jitter", "gt_local_unculled", "latest_pose_unculled"}
 # The sweep of PPO's levers (issue 34): gt_local with one setting changed each; run with
 # --arms gt_local sweep_... (not run unless named).
 SWEEP_LEVERS = {
