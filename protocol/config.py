@@ -568,6 +568,11 @@ class LearnerConfig(Section):
         "faster (results/benchmarks/learner_malloc.json). It holds the update's working set (about 110 MB more "
         "resident at 48 px). 0: glibc's defaults; other C libraries: no effect.", ge=0,
     )
+    onednn_linear: bool = setting(
+        True, "Run the policy's large linear products on the CPU by oneDNN instead of MKL (learner and actors): "
+        "the same float32 arithmetic summed in another order, about 2x faster for the update's heads on an AMD "
+        "CPU, where MKL takes its AVX2 code (protocol/linear_kernels.py). False: PyTorch's own nn.Linear."
+    )
     torch_threads: int = setting(
         0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors.", ge=0
     )

@@ -24,15 +24,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from protocol.linear_kernels import Linear
+
 IMAGE_KEYS = ("rgb", "goal_image", "goal_mask")
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 # The order is part of the protocol: ``architecture["activation_id"]`` indexes it.
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
 
-def _mlp(inputs: int, hidden: int, outputs: int, activation: type[nn.Module]) -> nn.Sequential:
+def _mlp(inputs: int, hidden: int, outputs: int, activation: type[nn.Module], onednn: bool) -> nn.Sequential:
     return nn.Sequential(
-        nn.Linear(inputs, hidden), activation(), nn.Linear(hidden, hidden), activation(), nn.Linear(hidden, outputs)
+        Linear(inputs, hidden, onednn), activation(), Linear(hidden, hidden, onednn), activation(),
+        Linear(hidden, outputs, onednn),
     )
 
 
@@ -75,6 +78,7 @@ class GoalConditionedPolicy(nn.Module):
         log_std_init: float = 0.0,
         activation: str = "tanh",
         cnn_channels: int = 32,
+        onednn_linear: bool = True,
     ) -> None:
         super().__init__()
         self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
@@ -100,12 +104,13 @@ class GoalConditionedPolicy(nn.Module):
         # Channels-last conv weights run the CNN about 10-15% faster on CPU (measured in
         # benchmarks/parts/ppo_update.py); the values, state dict keys and shapes are unchanged.
         self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self.image_head = nn.Sequential(nn.Linear(flat, image_features), nn.ReLU())
+        # The linear layers run their large CPU products by oneDNN (protocol/linear_kernels.py).
+        self.image_head = nn.Sequential(Linear(flat, image_features, onednn_linear), nn.ReLU())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
-        self.vector_head = nn.Sequential(nn.Linear(vector_size, vector_features), nn.ReLU())
+        self.vector_head = nn.Sequential(Linear(vector_size, vector_features, onednn_linear), nn.ReLU())
         features = image_features + vector_features
-        self.policy_head = _mlp(features, hidden, action_dim, ACTIVATIONS[activation])
-        self.value_head = _mlp(features, hidden, 1, ACTIVATIONS[activation])
+        self.policy_head = _mlp(features, hidden, action_dim, ACTIVATIONS[activation], onednn_linear)
+        self.value_head = _mlp(features, hidden, 1, ACTIVATIONS[activation], onednn_linear)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
         # Small initial actions, as SB3 initialises its action head.
         last_layer: nn.Linear = self.policy_head[-1]  # type: ignore[assignment]
@@ -196,7 +201,7 @@ def build_policy(obs_shapes: dict[str, tuple[int, ...]], action_dim: int, learne
     policy = GoalConditionedPolicy(
         obs_shapes, action_dim, hidden=learner_cfg.hidden, vector_features=learner_cfg.vector_features,
         log_std_init=learner_cfg.log_std_init, activation=learner_cfg.activation,
-        cnn_channels=learner_cfg.cnn_channels,
+        cnn_channels=learner_cfg.cnn_channels, onednn_linear=learner_cfg.onednn_linear,
     )
     if learner_cfg.init == "sb3":
         sb3_orthogonal_init(policy)

@@ -6,7 +6,9 @@ mask stacked, a 16-unit layer over proprioception, policy and value heads of two
 epochs of ``--minibatch`` samples. Ours: ``learner.ppo.ppo_update`` on a batch assembled
 from TrajectoryChunks with the learner's optimizer (fused Adam), once in float32 and once
 with ``learner.precision = "bfloat16"``; SB3: ``PPO.train`` on a filled ``DictRolloutBuffer``
-(float32, its own Adam). The runs alternate (ours, ours bf16, SB3, ours, ...) so load on
+(float32, its own Adam). Ours runs its large linear products by oneDNN (``learner.onednn_linear``,
+``protocol/linear_kernels.py``); a fourth side runs it with ``nn.Linear``'s own kernels, as SB3's
+are. The runs alternate (ours, ours bf16, ours with nn.Linear, SB3, ours, ...) so load on
 the machine hits every side alike; the table
 shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
 shared machine); medians go in the JSON too.
@@ -193,7 +195,8 @@ def main() -> int:
     for warm_cfg in (cfg, low):  # first calls pay for kernel selection
         time_ours(shapes, n_actions, chunks[:1], dataclasses.replace(warm_cfg, steps_per_update=CHUNK_STEPS,
                                                                      epochs=1), device)
-    runs: dict[str, list[float]] = {"ours": [], "ours_bf16": [], "sb3": []}
+    plain_linear = dataclasses.replace(cfg, onednn_linear=False)  # PyTorch's own nn.Linear (MKL on the CPU)
+    runs: dict[str, list[float]] = {"ours": [], "ours_bf16": [], "ours_mkl_linear": [], "sb3": []}
     # This process's CPU seconds per run as well: on a machine shared with other jobs the wall
     # times of alternating runs swing several-fold, their CPU much less.
     cpu_runs: dict[str, list[float]] = {side: [] for side in runs}
@@ -207,6 +210,9 @@ def main() -> int:
         cpu = time.process_time()
         runs["ours_bf16"].append(time_ours(shapes, n_actions, chunks, low, device)[0])
         cpu_runs["ours_bf16"].append(time.process_time() - cpu)
+        cpu = time.process_time()
+        runs["ours_mkl_linear"].append(time_ours(shapes, n_actions, chunks, plain_linear, device)[0])
+        cpu_runs["ours_mkl_linear"].append(time.process_time() - cpu)
         cpu = time.process_time()
         runs["sb3"].append(time_sb3(model, chunks))
         cpu_runs["sb3"].append(time.process_time() - cpu)
@@ -224,10 +230,13 @@ def main() -> int:
         figures[f"{side}_update_s"] = min(times)
         figures[f"{side}_update_s_median"] = statistics.median(times)
         figures[f"{side}_samples_per_s"] = samples / min(times)
-    for side in ("ours", "ours_bf16"):
+    for side in ("ours", "ours_bf16", "ours_mkl_linear"):
         figures[f"ratio_{side}_over_sb3"] = figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]
         figures[f"ratio_{side}_over_sb3_median"] = statistics.median(runs["sb3"]) / statistics.median(runs[side])
-    figures["ratio_ours_over_sb3_cpu_median"] = statistics.median(cpu_runs["sb3"]) / statistics.median(cpu_runs["ours"])
+    for side in ("ours", "ours_mkl_linear"):
+        suffix = "" if side == "ours" else "_mkl_linear"
+        figures[f"ratio_ours{suffix}_over_sb3_cpu_median"] = (statistics.median(cpu_runs["sb3"])
+                                                              / statistics.median(cpu_runs[side]))
     figures["ours_with_assembly_samples_per_s"] = samples / (min(runs["ours"]) + min(assembly))
     figures["ratio_ours_with_assembly_over_sb3"] = (
         figures["ours_with_assembly_samples_per_s"] / figures["sb3_samples_per_s"])
@@ -241,6 +250,7 @@ def main() -> int:
         table.add_column(column, justify="right")
     rows = [("ours: ppo_update (float32)", "ours", f"{ours_params:,}"),
             ("ours: ppo_update, learner.precision bfloat16", "ours_bf16", ""),
+            ("ours: ppo_update, learner.onednn_linear false (nn.Linear's own kernels)", "ours_mkl_linear", ""),
             ("stable-baselines3 PPO.train (float32)", "sb3", f"{sb3_params:,}")]
     for label, side, params in rows:
         ratio = figures["sb3_samples_per_s"] and figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]
