@@ -60,10 +60,14 @@ class _OneDnnLinear(torch.autograd.Function):
 
 def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether oneDNN runs this product, and can be expected to run it faster than PyTorch's default."""
-    if (_onednn_linear is None or x.device.type != "cpu" or x.dim() != 2 or x.dtype != torch.float32
-            or weight.dtype != torch.float32 or torch.is_autocast_enabled("cpu")):
+    if _onednn_linear is None or x.dim() != 2:
         return False
     macs = x.shape[0] * weight.shape[0] * weight.shape[1]
+    if macs < FORWARD_MACS:  # first, and cheap: most of an actor's products end here
+        return False
+    if (x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32
+            or torch.is_autocast_enabled("cpu")):
+        return False
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
         return macs >= TRAINING_MACS and x.shape[0] >= TRAINING_ROWS
     return macs >= FORWARD_MACS

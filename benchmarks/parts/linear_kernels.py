@@ -5,8 +5,9 @@ For a config's policy (default ``cpu_learn.toml``: 48 px, 256-unit heads, miniba
 - each linear layer alone: an actor's forward (rows: ``actors.envs_per_actor``, no gradient)
   and a learner's forward and backward (rows: ``learner.minibatch_size``), by each kernel;
 - the whole PPO update (``learner.ppo.ppo_update`` on a random batch of
-  ``learner.steps_per_update``) with ``learner.onednn_linear`` true and false, its CPU seconds,
-  freed memory kept as the learner keeps it (``learner.malloc_keep_mib``);
+  ``learner.steps_per_update``) with ``learner.onednn_linear`` true and false, its CPU seconds:
+  two policies trained side by side, update for update, freed memory kept as the learner keeps
+  it (``learner.malloc_keep_mib``);
 - an actor's batched ``act``, the same way.
 The figures are medians over the rounds; ``chosen`` says which kernel each product runs on
 (``protocol.linear_kernels.usable``). Also a large square product's rate, by each.
@@ -65,39 +66,44 @@ def layer_timings(rows: int, in_features: int, out_features: int, train: bool) -
         return {"default_us": cpu_us(run(F.linear)), "onednn_us": cpu_us(run(onednn)), "chosen": chosen}
 
 
-def update_cpu_s(config: SystemConfig, use_onednn: bool) -> float:
-    """CPU seconds of one PPO update (after a warm-up one) with ``learner.onednn_linear`` as given."""
-    import dataclasses
+class Sides:
+    """The policy twice, ``learner.onednn_linear`` true and false, each with its optimizer, trained on
+    one random batch of ``learner.steps_per_update``: long-lived, as in a learner and an actor."""
 
-    from benchmarks.parts.ppo_update import fake_chunks
-    from learner.ppo import assemble_batch, make_optimizer, ppo_update
-    from protocol.policy import build_policy
-    from protocol.spaces import action_dim, observation_shapes
+    def __init__(self, config: SystemConfig) -> None:
+        import dataclasses
 
-    cfg = dataclasses.replace(config.learner, onednn_linear=use_onednn)
-    shapes, n_actions = observation_shapes(config.env), action_dim(config.env)
-    chunks = fake_chunks(shapes, n_actions, cfg.steps_per_update, np.random.default_rng(0))
-    batch = assemble_batch(chunks, [np.ones(c.steps, bool) for c in chunks], 0, cfg.gamma, cfg.gae_lambda)
-    torch.manual_seed(0)
-    policy = build_policy(shapes, n_actions, cfg)
-    optimizer = make_optimizer(policy, cfg)
-    ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
-    start = time.process_time()
-    ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
-    return time.process_time() - start
+        from benchmarks.parts.ppo_update import fake_chunks
+        from learner.ppo import assemble_batch, make_optimizer
+        from protocol.policy import build_policy
+        from protocol.spaces import action_dim, observation_shapes
+        from testkit.chunks import random_obs
 
+        shapes, n_actions = observation_shapes(config.env), action_dim(config.env)
+        chunks = fake_chunks(shapes, n_actions, config.learner.steps_per_update, np.random.default_rng(0))
+        self.batch = assemble_batch(chunks, [np.ones(c.steps, bool) for c in chunks], 0,
+                                    config.learner.gamma, config.learner.gae_lambda)
+        self.obs = random_obs(shapes, config.actors.envs_per_actor, np.random.default_rng(0))
+        self.trained: dict[bool, tuple] = {}
+        for use_onednn in (True, False):
+            cfg = dataclasses.replace(config.learner, onednn_linear=use_onednn)
+            torch.manual_seed(0)
+            policy = build_policy(shapes, n_actions, cfg)
+            self.trained[use_onednn] = (policy, make_optimizer(policy, cfg), cfg)
+            self.update_cpu_s(use_onednn)  # the first update pays for kernel selection
 
-def act_us(config: SystemConfig, use_onednn: bool) -> float:
-    import dataclasses
+    def update_cpu_s(self, use_onednn: bool) -> float:
+        """CPU seconds of one PPO update."""
+        from learner.ppo import ppo_update
 
-    from protocol.policy import build_policy
-    from protocol.spaces import action_dim, observation_shapes
-    from testkit.chunks import random_obs
+        policy, optimizer, cfg = self.trained[use_onednn]
+        start = time.process_time()
+        ppo_update(policy, optimizer, self.batch, cfg, cfg.learning_rate, cfg.clip_range)
+        return time.process_time() - start
 
-    shapes = observation_shapes(config.env)
-    policy = build_policy(shapes, action_dim(config.env), dataclasses.replace(config.learner, onednn_linear=use_onednn))
-    obs = random_obs(shapes, config.actors.envs_per_actor, np.random.default_rng(0))
-    return cpu_us(lambda: policy.act(obs), 0.5)
+    def act_us(self, use_onednn: bool) -> float:
+        policy = self.trained[use_onednn][0]
+        return cpu_us(lambda: policy.act(self.obs), 0.5)
 
 
 def square_gmacs(side: int = 1024) -> dict[str, float]:
@@ -127,14 +133,17 @@ def main() -> int:
     policy = build_policy(observation_shapes(config.env), action_dim(config.env), config.learner)
     shapes = [(m.in_features, m.out_features) for m in policy.modules() if isinstance(m, torch.nn.Linear)]
     actor_rows, learner_rows = config.actors.envs_per_actor, config.learner.minibatch_size
+    sides = Sides(config)
     rounds: dict[str, list] = {}
     for r in range(args.rounds):
         for i, o in shapes:
             rounds.setdefault(f"actor {actor_rows}x{i}->{o}", []).append(layer_timings(actor_rows, i, o, train=False))
             rounds.setdefault(f"learner {learner_rows}x{i}->{o}", []).append(layer_timings(learner_rows, i, o, train=True))
-        for side in (True, False):  # the two sides in turn, in this process (the same malloc settings)
-            rounds.setdefault(f"update_cpu_s_{'onednn' if side else 'default'}", []).append(update_cpu_s(config, side))
-            rounds.setdefault(f"act_us_{'onednn' if side else 'default'}", []).append(act_us(config, side))
+        # The two sides in turn, in this process (the same malloc settings), each first in every other round.
+        for side in ((True, False) if r % 2 == 0 else (False, True)):
+            name = "onednn" if side else "default"
+            rounds.setdefault(f"update_cpu_s_{name}", []).append(sides.update_cpu_s(side))
+            rounds.setdefault(f"act_us_{name}", []).append(sides.act_us(side))
         for kernel, rate in square_gmacs().items():
             rounds.setdefault(f"square_gmacs_{kernel}", []).append(rate)
         print(f"round {r + 1}/{args.rounds}: update CPU s {rounds['update_cpu_s_onednn'][-1]:.2f} oneDNN, "
