@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes", "late_box_held"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -155,7 +155,7 @@ def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
     for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
                    "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9",
-                   "culling_minutes"):
+                   "culling_minutes", "late_box_held"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -271,4 +271,19 @@ def test_section_18s_table_is_what_the_culling_runs_hold() -> None:
         steps = " / ".join(f"{seed['steps_to_half'] / 1000:.0f}" for seed in seeds)
         row = (f"| `{arm}` | {minutes} | {mean('minutes_to_half'):.2f} | {steps} | {mean('steps_to_half') / 1000:.0f}k | "
                f"{mean('steps_per_s'):.0f} | {mean('success_at_budget'):.2f} |")
+        assert row in text, row
+
+
+def test_section_19s_table_is_what_the_held_box_runs_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 19.", 1)[1].split())
+    for arm, runs in late_mask_seeds(("late_box_held",)).items():
+        steps = [run["steps_to_half"] for run in runs]
+        reached = [s for s in steps if s is not None]
+        per_seed = " / ".join("-" if s is None else f"{s / 1000:.0f}" for s in steps)
+        mean = f"{sum(reached) / len(reached) / 1000:.0f}k" + ("" if len(reached) == len(steps) else f" ({len(reached)} of {len(steps)})")
+        minutes = " / ".join("-" if run["minutes_to_half"] is None else f"{run['minutes_to_half']:.2f}" for run in runs)
+        at = [sum(success_at(run["metrics"], k) for run in runs) / len(runs) for k in (100_000, 140_000)]
+        budget = sum(run["success_at_budget"] for run in runs) / len(runs)
+        rate = sum(run["steps_per_s"] for run in runs) / len(runs)
+        row = f"| `{arm}` | {per_seed} | {mean} | {minutes} | {at[0]:.2f} / {at[1]:.2f} | {budget:.2f} | {rate:.0f} |"
         assert row in text, row
