@@ -568,10 +568,11 @@ class LearnerConfig(Section):
         "faster (results/benchmarks/learner_malloc.json). It holds the update's working set (about 110 MB more "
         "resident at 48 px). 0: glibc's defaults; other C libraries: no effect.", ge=0,
     )
-    onednn_linear: bool = setting(
-        True, "Run the policy's large linear products on the CPU by oneDNN instead of MKL (learner and actors): "
-        "the same float32 arithmetic summed in another order, about 2x faster for the update's heads on an AMD "
-        "CPU, where MKL takes its AVX2 code (protocol/linear_kernels.py). False: PyTorch's own nn.Linear."
+    onednn_linear: Literal["auto", "on", "off"] = setting(
+        "auto", "Run the policy's large linear products on the CPU by oneDNN instead of MKL (learner and actors): "
+        "the same float32 arithmetic summed in another order. 'auto': where PyTorch reports the CPU as AVX-512, "
+        "where it made the update 1.15x faster (an AMD EPYC; on an AVX2-only one it was 0.95x, so there it is "
+        "off; results/benchmarks/linear_kernels*.json). 'on' / 'off': on every CPU (protocol/linear_kernels.py)."
     )
     torch_threads: int = setting(
         0, "CPU threads for torch in the learner (0: torch's default, all cores); fewer leaves cores to actors.", ge=0

@@ -1,16 +1,20 @@
 """The policy's linear layers, run on the CPU by oneDNN's matrix products where those are faster.
 
-PyTorch runs a float32 ``nn.Linear`` on the CPU through MKL. On this project's AMD EPYC MKL
-takes its AVX2 code, about 40 GMAC/s on one core, while oneDNN, the library PyTorch's
-convolutions already run on, uses AVX-512 there and reaches about 100: twice as fast for the
-learner's 512-sample minibatches through the heads (``benchmarks/parts/linear_kernels.py``).
-Small products (an actor's batch of 8, the 4-unit action output) stay on MKL, where oneDNN's
-per-call overhead would cost more than it saves.
+PyTorch runs a float32 ``nn.Linear`` on the CPU through MKL. On an AMD EPYC with AVX-512 MKL
+still takes its AVX2 code, about 40 GMAC/s on one core, while oneDNN, the library PyTorch's
+convolutions already run on, uses AVX-512 and reaches about 100: twice as fast for the
+learner's 512-sample minibatches through the heads, the update 1.15x faster
+(``results/benchmarks/linear_kernels.json``). On an AVX2-only EPYC it is the other way round:
+oneDNN's products are 0.83-0.91x MKL's, the update 0.95x (``linear_kernels_avx2.json``). So
+``learner.onednn_linear = "auto"`` (the default) takes oneDNN only where PyTorch's CPU
+capability is AVX-512; "on" and "off" choose for every CPU. Small products (an actor's batch
+of 8, the 4-unit action output) stay on MKL, where oneDNN's per-call overhead would cost more
+than it saves.
 
 It is the same float32 arithmetic summed in another order: outputs and gradients agree with
 PyTorch's to float32 rounding (relative 1e-6; ``tests/test_linear_kernels.py``). Off the CPU,
 under autocast, in other dtypes, or where this PyTorch has no oneDNN linear, the layer is
-PyTorch's own. ``learner.onednn_linear = false`` turns it off.
+PyTorch's own.
 """
 
 from __future__ import annotations
@@ -32,6 +36,16 @@ except (AttributeError, RuntimeError):
 FORWARD_MACS = 2 ** 21
 TRAINING_MACS = 2 ** 23
 TRAINING_ROWS = 32
+
+
+def wanted(setting: str) -> bool:
+    """Whether ``learner.onednn_linear``'s value ("auto", "on", "off") runs the large products by oneDNN here."""
+    if setting not in ("auto", "on", "off"):
+        raise ValueError(f"learner.onednn_linear is {setting!r}; choose 'auto' (oneDNN on AVX-512 CPUs), 'on' or 'off'")
+    if setting == "auto":
+        # Measured both ways: faster on AVX-512 (1.15x the update), slower on AVX2 alone (0.95x).
+        return torch.backends.cpu.get_cpu_capability() == "AVX512"
+    return setting == "on"
 
 
 def onednn(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from protocol.linear_kernels import Linear
+from protocol.linear_kernels import Linear, wanted
 
 IMAGE_KEYS = ("rgb", "goal_image", "goal_mask")
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -78,7 +78,7 @@ class GoalConditionedPolicy(nn.Module):
         log_std_init: float = 0.0,
         activation: str = "tanh",
         cnn_channels: int = 32,
-        onednn_linear: bool = True,
+        onednn_linear: str = "auto",
     ) -> None:
         super().__init__()
         self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
@@ -104,13 +104,14 @@ class GoalConditionedPolicy(nn.Module):
         # Channels-last conv weights run the CNN about 10-15% faster on CPU (measured in
         # benchmarks/parts/ppo_update.py); the values, state dict keys and shapes are unchanged.
         self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        # The linear layers run their large CPU products by oneDNN (protocol/linear_kernels.py).
-        self.image_head = nn.Sequential(Linear(flat, image_features, onednn_linear), nn.ReLU())
+        # The linear layers may run their large CPU products by oneDNN (protocol/linear_kernels.py).
+        onednn = wanted(onednn_linear)
+        self.image_head = nn.Sequential(Linear(flat, image_features, onednn), nn.ReLU())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
-        self.vector_head = nn.Sequential(Linear(vector_size, vector_features, onednn_linear), nn.ReLU())
+        self.vector_head = nn.Sequential(Linear(vector_size, vector_features, onednn), nn.ReLU())
         features = image_features + vector_features
-        self.policy_head = _mlp(features, hidden, action_dim, ACTIVATIONS[activation], onednn_linear)
-        self.value_head = _mlp(features, hidden, 1, ACTIVATIONS[activation], onednn_linear)
+        self.policy_head = _mlp(features, hidden, action_dim, ACTIVATIONS[activation], onednn)
+        self.value_head = _mlp(features, hidden, 1, ACTIVATIONS[activation], onednn)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
         # Small initial actions, as SB3 initialises its action head.
         last_layer: nn.Linear = self.policy_head[-1]  # type: ignore[assignment]

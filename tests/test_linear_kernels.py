@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from protocol import linear_kernels
-from protocol.linear_kernels import Linear, usable
+from protocol.linear_kernels import Linear, usable, wanted
 
 needs_onednn = pytest.mark.skipif(linear_kernels._onednn_linear is None, reason="this PyTorch has no oneDNN linear")
 
@@ -65,11 +65,34 @@ def test_the_policy_has_the_same_parameters_either_way_and_the_same_outputs():
     env = EnvConfig(image_size=48, goal_mode="mask")
     shapes = observation_shapes(env)
     torch.manual_seed(0)
-    fast = build_policy(shapes, action_dim(env), LearnerConfig(hidden=256))
-    plain = build_policy(shapes, action_dim(env), LearnerConfig(hidden=256, onednn_linear=False))
+    fast = build_policy(shapes, action_dim(env), LearnerConfig(hidden=256, onednn_linear="on"))
+    plain = build_policy(shapes, action_dim(env), LearnerConfig(hidden=256, onednn_linear="off"))
     plain.load_state_dict(fast.state_dict())  # the same keys and shapes
     obs = {k: torch.randint(0, 255, (512, *s), dtype=torch.uint8) if len(s) == 3 else torch.randn(512, *s)
            for k, s in shapes.items()}
     with torch.no_grad():
         (mean, _, value), (plain_mean, _, plain_value) = fast(obs), plain(obs)  # the log std is a parameter
     assert relative_error(mean, plain_mean) < 1e-5 and relative_error(value, plain_value) < 1e-5
+
+
+def test_auto_takes_onednn_only_where_the_cpu_has_avx512(monkeypatch):
+    # oneDNN made the update 1.15x faster on an AVX-512 EPYC and 0.95x on an AVX2-only one.
+    for capability, chosen in (("AVX512", True), ("AVX2", False), ("DEFAULT", False)):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability)
+        assert wanted("auto") is chosen, capability
+        assert wanted("on") and not wanted("off")
+    with pytest.raises(ValueError, match="choose 'auto'"):
+        wanted("true")
+
+
+def test_a_policy_built_on_auto_follows_the_cpu(monkeypatch):
+    from protocol.config import EnvConfig, LearnerConfig
+    from protocol.policy import build_policy
+    from protocol.spaces import action_dim, observation_shapes
+
+    env = EnvConfig(image_size=48, goal_mode="mask")
+    for capability in ("AVX512", "AVX2"):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability)
+        policy = build_policy(observation_shapes(env), action_dim(env), LearnerConfig(hidden=64))
+        layers = [m for m in policy.modules() if isinstance(m, Linear)]
+        assert layers and all(m.use_onednn is (capability == "AVX512") for m in layers), capability

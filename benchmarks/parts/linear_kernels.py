@@ -5,12 +5,13 @@ For a config's policy (default ``cpu_learn.toml``: 48 px, 256-unit heads, miniba
 - each linear layer alone: an actor's forward (rows: ``actors.envs_per_actor``, no gradient)
   and a learner's forward and backward (rows: ``learner.minibatch_size``), by each kernel;
 - the whole PPO update (``learner.ppo.ppo_update`` on a random batch of
-  ``learner.steps_per_update``) with ``learner.onednn_linear`` true and false, its CPU seconds:
+  ``learner.steps_per_update``) with ``learner.onednn_linear`` "on" and "off", its CPU seconds:
   two policies trained side by side, update for update, freed memory kept as the learner keeps
   it (``learner.malloc_keep_mib``);
 - an actor's batched ``act``, the same way.
 The figures are medians over the rounds; ``chosen`` says which kernel each product runs on
-(``protocol.linear_kernels.usable``). Also a large square product's rate, by each.
+(``protocol.linear_kernels.usable``) when oneDNN is on, and ``auto_chooses_onednn`` whether the
+default ("auto") turns it on for this CPU. Also a large square product's rate, by each.
 
     .venv/bin/python -m benchmarks.parts.linear_kernels [--config deploy/configs/cpu_learn.toml] [--json out.json]
 """
@@ -86,7 +87,7 @@ class Sides:
         self.obs = random_obs(shapes, config.actors.envs_per_actor, np.random.default_rng(0))
         self.trained: dict[bool, tuple] = {}
         for use_onednn in (True, False):
-            cfg = dataclasses.replace(config.learner, onednn_linear=use_onednn)
+            cfg = dataclasses.replace(config.learner, onednn_linear="on" if use_onednn else "off")
             torch.manual_seed(0)
             policy = build_policy(shapes, n_actions, cfg)
             self.trained[use_onednn] = (policy, make_optimizer(policy, cfg), cfg)
@@ -150,7 +151,9 @@ def main() -> int:
               f"{rounds['update_cpu_s_default'][-1]:.2f} default", flush=True)
 
     figures: dict = {"config": args.config, "overrides": args.set, "rounds": args.rounds, "torch_threads": 1,
-                     "actor_rows": actor_rows, "learner_rows": learner_rows, "layers": {}}
+                     "actor_rows": actor_rows, "learner_rows": learner_rows, "layers": {},
+                     "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                     "auto_chooses_onednn": linear_kernels.wanted("auto")}
     print(f"\n{'product':>28} {'default us':>11} {'oneDNN us':>10} {'speedup':>8} {'chosen':>8}")
     for name, runs in rounds.items():
         if not name.startswith(("actor ", "learner ")):
@@ -171,7 +174,9 @@ def main() -> int:
           f"against {figures['update_cpu_s_default']:.2f} CPU s, {figures['update_speedup']:.2f}x; an actor's act "
           f"({actor_rows} obs): {figures['act_us_onednn']:.0f} against {figures['act_us_default']:.0f} us, "
           f"{figures['act_speedup']:.2f}x; a 1024^3 product: {figures['square_gmacs_onednn']:.0f} against "
-          f"{figures['square_gmacs_default']:.0f} GMAC/s (medians of {args.rounds} rounds)")
+          f"{figures['square_gmacs_default']:.0f} GMAC/s (medians of {args.rounds} rounds); "
+          f"PyTorch's CPU capability {figures['cpu_capability']}, so 'auto' runs "
+          f"{'oneDNN' if figures['auto_chooses_onednn'] else 'MKL'} here")
     if args.json:
         write_json(args.json, "linear_kernels", figures)
     return 0

@@ -6,9 +6,9 @@ mask stacked, a 16-unit layer over proprioception, policy and value heads of two
 epochs of ``--minibatch`` samples. Ours: ``learner.ppo.ppo_update`` on a batch assembled
 from TrajectoryChunks with the learner's optimizer (fused Adam), once in float32 and once
 with ``learner.precision = "bfloat16"``; SB3: ``PPO.train`` on a filled ``DictRolloutBuffer``
-(float32, its own Adam). Ours runs its large linear products by oneDNN (``learner.onednn_linear``,
-``protocol/linear_kernels.py``); a fourth side runs it with ``nn.Linear``'s own kernels, as SB3's
-are. The runs alternate (ours, ours bf16, ours with nn.Linear, SB3, ours, ...) so load on
+(float32, its own Adam). Ours runs its large linear products by oneDNN where the CPU has AVX-512
+(``learner.onednn_linear = "auto"``, ``protocol/linear_kernels.py``; the JSON's ``onednn_linear_auto``
+says which); a fourth side runs it with ``nn.Linear``'s own kernels, as SB3's are. The runs alternate (ours, ours bf16, ours with nn.Linear, SB3, ours, ...) so load on
 the machine hits every side alike; the table
 shows the fastest of ``--repeats`` runs each (the one least disturbed by other load on a
 shared machine); medians go in the JSON too.
@@ -35,6 +35,7 @@ from torch import nn
 from benchmarks.record import write_json
 from learner.ppo import assemble_batch, make_optimizer, ppo_update
 from protocol.config import EnvConfig, LearnerConfig
+from protocol.linear_kernels import wanted
 from protocol.messages import TrajectoryChunk
 from protocol.policy import IMAGE_KEYS, build_policy
 from protocol.spaces import action_dim, observation_shapes
@@ -195,7 +196,7 @@ def main() -> int:
     for warm_cfg in (cfg, low):  # first calls pay for kernel selection
         time_ours(shapes, n_actions, chunks[:1], dataclasses.replace(warm_cfg, steps_per_update=CHUNK_STEPS,
                                                                      epochs=1), device)
-    plain_linear = dataclasses.replace(cfg, onednn_linear=False)  # PyTorch's own nn.Linear (MKL on the CPU)
+    plain_linear = dataclasses.replace(cfg, onednn_linear="off")  # PyTorch's own nn.Linear (MKL on the CPU)
     runs: dict[str, list[float]] = {"ours": [], "ours_bf16": [], "ours_mkl_linear": [], "sb3": []}
     # This process's CPU seconds per run as well: on a machine shared with other jobs the wall
     # times of alternating runs swing several-fold, their CPU much less.
@@ -225,6 +226,7 @@ def main() -> int:
         "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
         "ours_parameters": ours_params, "sb3_parameters": sb3_params,
         "ours_assembly_s": min(assembly), "runs_s": runs, "cpu_runs_s": cpu_runs,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(), "onednn_linear_auto": wanted("auto"),
     }
     for side, times in runs.items():
         figures[f"{side}_update_s"] = min(times)
@@ -250,7 +252,7 @@ def main() -> int:
         table.add_column(column, justify="right")
     rows = [("ours: ppo_update (float32)", "ours", f"{ours_params:,}"),
             ("ours: ppo_update, learner.precision bfloat16", "ours_bf16", ""),
-            ("ours: ppo_update, learner.onednn_linear false (nn.Linear's own kernels)", "ours_mkl_linear", ""),
+            ("ours: ppo_update, learner.onednn_linear off (nn.Linear's own kernels)", "ours_mkl_linear", ""),
             ("stable-baselines3 PPO.train (float32)", "sb3", f"{sb3_params:,}")]
     for label, side, params in rows:
         ratio = figures["sb3_samples_per_s"] and figures[f"{side}_samples_per_s"] / figures["sb3_samples_per_s"]

@@ -92,7 +92,7 @@ def ppo(f: dict) -> str:
     cpu = (f"; of the runs' CPU seconds, medians: {f['ratio_ours_over_sb3_cpu_median']:.2f}x in float32"
            if "ratio_ours_over_sb3_cpu_median" in f else "")
     malloc = (f", freed memory up to {f['malloc_keep_mib']} MiB kept on both sides" if f.get("malloc_keep_mib") else "")
-    plain = (f"; ours with `nn.Linear`'s own kernels (`learner.onednn_linear` false) {f['ratio_ours_mkl_linear_over_sb3']:.2f}x,"
+    plain = (f"; ours with `nn.Linear`'s own kernels (`learner.onednn_linear` off) {f['ratio_ours_mkl_linear_over_sb3']:.2f}x,"
              f" of the medians {f['ratio_ours_mkl_linear_over_sb3_median']:.2f}x"
              if "ratio_ours_mkl_linear_over_sb3" in f else "")
     return (f"{f['ratio_ours_over_sb3']:.2f}x SB3's samples/s in float32, {f['ratio_ours_bf16_over_sb3']:.2f}x"
@@ -100,12 +100,16 @@ def ppo(f: dict) -> str:
 
 
 def linear_kernels(f: dict) -> str:
-    return (f"{f['update_speedup']:.2f}x faster PPO update ({f['update_cpu_s_onednn']:.2f} against "
+    auto = ""
+    if "auto_chooses_onednn" in f:
+        auto = (f"; PyTorch's CPU capability {f['cpu_capability']}, so `auto` runs "
+                f"{'oneDNN' if f['auto_chooses_onednn'] else 'MKL'} here")
+    return (f"the PPO update {f['update_speedup']:.2f}x as fast ({f['update_cpu_s_onednn']:.2f} against "
             f"{f['update_cpu_s_default']:.2f} CPU s, minibatches of {f['learner_rows']:.0f}); the "
-            f"{f['learner_layers_by_onednn']:.0f} layers oneDNN runs there {f['learner_layer_speedup_min']:.2f}-"
+            f"{f['learner_layers_by_onednn']:.0f} layers oneDNN would run there {f['learner_layer_speedup_min']:.2f}-"
             f"{f['learner_layer_speedup_max']:.2f}x; an actor's act of {f['actor_rows']:.0f} {f['act_speedup']:.2f}x "
             f"(its products stay on MKL); a 1024^3 product {f['square_gmacs_onednn']:.0f} against "
-            f"{f['square_gmacs_default']:.0f} GMAC/s (medians of {f['rounds']:.0f} alternating rounds, 1 thread)")
+            f"{f['square_gmacs_default']:.0f} GMAC/s (medians of {f['rounds']:.0f} alternating rounds, 1 thread{auto})")
 
 
 def learner_malloc(f: dict) -> str:
@@ -285,6 +289,9 @@ ROWS = [
     ("the policy's linear layers by oneDNN vs PyTorch's default (MKL), `cpu_learn.toml` (`learner.onednn_linear`)",
      "python -m benchmarks.parts.linear_kernels --json results/benchmarks/linear_kernels.json",
      "results/benchmarks/linear_kernels.json", linear_kernels),
+    ("the same on an AMD EPYC without AVX-512 (24 December, later)",
+     "python -m benchmarks.parts.linear_kernels --json results/benchmarks/linear_kernels_avx2.json",
+     "results/benchmarks/linear_kernels_avx2.json", linear_kernels),
     ("an actor's forward pass: `policy.act` vs the same step through `torch.distributions.Normal`",
      "python -m benchmarks.parts.policy_act --json results/benchmarks/policy_act.json",
      "results/benchmarks/policy_act.json", policy_act),
