@@ -276,7 +276,7 @@ ROWS = [
     ("the same on a CPU without bfloat16 instructions (AMD EPYC, AVX2 only)",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2.json",
      "results/benchmarks/ppo_update_avx2.json", ppo),
-    ("the same on this CPU since 24 December (AMD EPYC with AVX-512 and bfloat16 instructions)",
+    ("the same on an AMD EPYC with AVX-512 and bfloat16 instructions (one session of 24 December)",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx512.json",
      "results/benchmarks/ppo_update_avx512.json", ppo),
     ("the same with the learner's malloc setting (`learner.malloc_keep_mib`) applied to both sides",
