@@ -31,6 +31,17 @@ from protocol.session import LiveTokens
 log = logging.getLogger("gcrl.actor")
 
 
+def pin_to_cpu(actor_id: int) -> None:
+    """Pin this thread, and the threads it starts later, to the (actor_id mod n)-th CPU it may use."""
+    if not hasattr(os, "sched_setaffinity"):
+        log.warning("actors.pin_cpu: this OS cannot pin a process to a CPU; the actor runs unpinned")
+        return
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = allowed[actor_id % len(allowed)]
+    os.sched_setaffinity(0, {cpu})
+    log.info("actor%d pinned to CPU %d (of %s)", actor_id, cpu, allowed)
+
+
 def env_seed(run_seed: int, actor_id: int, env_index: int, purpose: str = "train", incarnation: int = 0) -> int:
     """Distinct, reproducible seeds per (run, actor, env); evaluation draws from another stream.
 
@@ -80,6 +91,8 @@ class Actor:
 
         config, actor_id = self.config, self.actor_id
         torch.set_num_threads(1)  # many actors share the cores; one thread each scales best
+        if config.actors.pin_cpu:
+            pin_to_cpu(actor_id)
         # Sampled actions are reproducible too: evaluation draws from its own stream.
         purpose = "eval" if self.is_eval else "train"
         torch.manual_seed(env_seed(config.run.seed, actor_id, 0, purpose, self.incarnation) % 2**63)

@@ -339,6 +339,11 @@ class ActorsConfig(Section):
 
     count: int = setting(2, "Actor processes to launch.", ge=1)
     envs_per_actor: int = setting(1, "Environments each actor process steps in turn.", ge=1)
+    pin_cpu: bool = setting(
+        False, "Pin actor i to one CPU, the (i mod n)-th of the n its process may run on (Linux), so that the "
+        "scheduler does not move it between cores and its caches stay warm; its Zenoh threads and the other "
+        "processes stay free. For hosts with about as many cores as actors.",
+    )
     device: str = device_setting(
         "cpu", "Where each actor runs its policy's forward: 'cpu' (one torch thread), 'cuda' / 'cuda:N', or "
         "'auto' (CUDA when present). At 224 px the paper's network is most of an actor's CPU (docs/scaling.md); "
