@@ -323,6 +323,11 @@ ROWS = [
      "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2"
      " --against env.cull_out_of_view=false --rounds 3 --seconds 20 --json results/benchmarks/culling_system.json",
      "results/benchmarks/culling_system.json", setting_against),
+    ("the system with each actor on a CPU of its own (`actors.pin_cpu`) vs as the scheduler places it, `cpu_learn.toml`",
+     "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2,4"
+     " --collect-only --skip-slow-detector --skip-ppo --against actors.pin_cpu=true --rounds 3 --seconds 20"
+     " --json results/benchmarks/system_pin_cpu.json",
+     "results/benchmarks/system_pin_cpu.json", setting_against),
     ("the multi-host test (4 network namespaces, one actor's link cut for 10 s) on a loaded machine",
      "sudo python -m benchmarks.reliability.cut_link_under_load --runs 10 --busy-loops 2 --json results/benchmarks/cut_link_under_load.json",
      "results/benchmarks/cut_link_under_load.json", cut_link),

@@ -179,20 +179,27 @@ def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> 
     policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), cfg.learner)
     current = [env.reset(seed=seed * n_envs + i)[0] for i, env in enumerate(envs)]
     steps, start, cpu = 0, time.monotonic(), time.process_time()
+    policy_s = env_s = 0.0  # this thread's CPU in each part, as actors/cpu_breakdown.py splits an actor's
     while time.monotonic() - start < seconds:
+        t0 = time.thread_time()
         actions, _, _ = policy.act({k: np.stack([obs[k] for obs in current]) for k in current[0]})
+        t1 = time.thread_time()
         stepped = [env.step_deferring_frames(np.clip(action, -1, 1)) for env, action in zip(envs, actions)]
         for env, (obs, _, _, _, info) in zip(envs, stepped):
             env.render_frames(obs, info)
         for i, (obs, _, terminated, truncated, _) in enumerate(stepped):
             current[i] = envs[i].reset()[0] if terminated or truncated else obs
+        policy_s, env_s = policy_s + t1 - t0, env_s + time.thread_time() - t1
         steps += n_envs
-    queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / max(steps, 1)))
+    per_step = max(steps, 1)
+    queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / per_step,
+               {"env": env_s / per_step * 1e6, "policy": policy_s / per_step * 1e6}))
 
 
-def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float]:
+def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float, dict[str, float]]:
     """(steps/s of ``n`` bare loops together, each of an actor's envs, their mean CPU us per env step:
-    all threads, the renderer's too); ``extra``: overrides on top of ``BASE`` (the image size, say)."""
+    all threads, the renderer's too, and their main thread's CPU us per env step in the env and the
+    policy); ``extra``: overrides on top of ``BASE`` (the image size, say)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
     procs = [ctx.Process(target=_bare_loop, args=(seconds, i, queue, extra)) for i in range(n)]
@@ -201,7 +208,8 @@ def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float]:
     results = [queue.get(timeout=seconds + 120) for _ in procs]
     for p in procs:
         p.join()
-    return float(sum(r[0] for r in results)), float(np.mean([r[1] for r in results])) * 1e6
+    split = {part: float(np.mean([r[2][part] for r in results])) for part in results[0][2]}
+    return float(sum(r[0] for r in results)), float(np.mean([r[1] for r in results])) * 1e6, split
 
 
 def _detector_process(config_data: dict) -> None:
@@ -317,7 +325,7 @@ def render_threads_comparison(rounds: int, seconds: float, fig: dict[str, float]
         for r in range(rounds):
             for mode, value in settings.items():
                 os.environ["LP_NUM_THREADS"] = value  # the launcher and the bare loops inherit it
-                bare, _ = bare_rate(2, seconds, extra)
+                bare, _, _ = bare_rate(2, seconds, extra)
                 roles: dict[str, float] = {}
                 collect = system_rate(system, seconds, role_cpu_us_per_step=roles)
                 runs[mode].append((bare, collect, roles.get("actors", float("nan"))))
@@ -372,7 +380,7 @@ def measure_count(n: int, seconds: float, extra: list[str], mask_sync: str | Non
                   skip_training: bool = False) -> dict[str, float]:
     """One round at ``n`` actors: n bare loops in the actors' shape, the system training (unless
     ``skip_training``: nan), the system collect-only."""
-    bare, bare_cpu_us = bare_rate(n, seconds, extra)
+    bare, bare_cpu_us, bare_split = bare_rate(n, seconds, extra)
     system = extra + system_overrides(n, mask_sync)
     trained = float("nan") if skip_training else system_rate(system, seconds)
     split: dict[str, float] = {}
@@ -386,6 +394,7 @@ def measure_count(n: int, seconds: float, extra: list[str], mask_sync: str | Non
     system_cpu_us = sum(roles.values()) if roles else float("nan")
     return {
         "bare_steps_per_s": bare, "bare_cpu_us_per_step": bare_cpu_us, "system_steps_per_s": trained,
+        **{f"bare_cpu_us_per_step_{part}": us for part, us in bare_split.items()},
         "system_over_bare": trained / bare, "collect_only_steps_per_s": collect,
         "collect_only_over_bare": collect / bare,
         "collect_only_cpu_us_per_step": system_cpu_us, "collect_only_cpu_over_bare": bare_cpu_us / system_cpu_us,
@@ -488,6 +497,9 @@ def main() -> None:
     print(f"{'actors':>6} " + " ".join(f"{part:>13}" for part in CPU_PARTS))
     for n, split in splits.items():
         print(f"{n:>6} " + " ".join(f"{split.get(part, float('nan')):13.0f}" for part in CPU_PARTS))
+        bare_split = {part: fig.get(f"bare_cpu_us_per_step_{part}_{n}", float("nan")) for part in ("env", "policy")}
+        print(f"{'bare':>6} " + " ".join(f"{bare_split.get(part, float('nan')):13.0f}" for part in CPU_PARTS)
+              + "   (a bare loop's main thread, beside them)")
     print("\nCPU per env step by process, collect-only (us, all threads; a bare loop's beside them)")
     role_names = ["bare loop", "actors", "detector", "learner", "launcher"]
     print(f"{'actors':>6} " + " ".join(f"{role:>10}" for role in role_names) + f" {'system':>10}"
