@@ -32,6 +32,24 @@ HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
 
+def stack_channels_last(planes: list[torch.Tensor]) -> torch.Tensor:
+    """(N, C_k, H, W) tensors -> their channels stacked, (N, sum C_k, H, W) in the channels-last layout.
+
+    On the CPU, uint8 images are interleaved by OpenCV's ``merge``, about 4x faster than PyTorch's
+    transposing copy for a learner's batch (4096 48 px images with a mask: ~30 against ~140 ms, a
+    twentieth of a CPU update); elsewhere, and for other dtypes, by PyTorch.
+    """
+    if not all(t.device.type == "cpu" and t.dtype == torch.uint8 and t.dim() == 4 for t in planes):
+        return torch.cat(planes, dim=1).contiguous(memory_format=torch.channels_last)
+    import cv2  # lazily: only a CPU policy's images need it
+
+    n, _, height, width = planes[0].shape
+    channels = [np.ascontiguousarray(t[:, c].numpy()).reshape(n * height, width)
+                for t in planes for c in range(t.shape[1])]
+    merged = cv2.merge(channels) if len(channels) > 1 else channels[0][..., None]
+    return torch.from_numpy(merged.reshape(n, height, width, len(channels))).permute(0, 3, 1, 2)
+
+
 def _mlp(inputs: int, hidden: int, outputs: int, activation: type[nn.Module], onednn: bool) -> nn.Sequential:
     return nn.Sequential(
         Linear(inputs, hidden, onednn), activation(), Linear(hidden, hidden, onednn), activation(),
@@ -124,7 +142,7 @@ class GoalConditionedPolicy(nn.Module):
         as float. The learner makes them once per batch and indexes its minibatches out of
         them (indexing keeps the layout): changing the layout is a transposing copy, 15% of
         a CPU update when it was made for every minibatch."""
-        images = torch.cat([obs[k] for k in self.image_keys], dim=1).contiguous(memory_format=torch.channels_last)
+        images = stack_channels_last([obs[k] for k in self.image_keys])
         vectors = torch.cat([obs[k].float().flatten(1) for k in self.vector_keys], dim=1)
         return images, vectors
 

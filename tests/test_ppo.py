@@ -290,3 +290,15 @@ def test_a_narrower_cnn_is_rebuilt_from_its_checkpoint_and_older_checkpoints_kee
     save_checkpoint(tmp_path / "old", paper, make_optimizer(paper, LearnerConfig()), {"version": 1}, {})
     old, _ = load_policy(tmp_path / "old" / "checkpoints" / "latest.pt")
     assert [layer.out_channels for layer in old.cnn if isinstance(layer, torch.nn.Conv2d)] == [32, 64, 64]
+
+
+@pytest.mark.parametrize("channels", [(3,), (3, 1), (3, 3)])
+def test_the_policys_images_are_the_channels_stacked_in_the_channels_last_layout(channels):
+    from protocol.policy import stack_channels_last
+
+    torch.manual_seed(0)
+    planes = [torch.randint(0, 256, (5, c, 6, 7), dtype=torch.uint8) for c in channels]
+    got = stack_channels_last(planes)
+    want = torch.cat(planes, dim=1)
+    assert torch.equal(got, want) and got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(stack_channels_last([p.float() for p in planes]), want.float())  # PyTorch's path
