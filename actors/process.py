@@ -363,17 +363,16 @@ class Actor:
         if answer is None:  # stopped while the inference service did not answer
             return None
         actions, log_probs, values, self.acted_version = answer
-        stepped = []
         for j, i in enumerate(acting):
             if len(buffers[i]) >= cfg.actors.chunk_steps and not self.is_eval:
                 with self.cpu.part("send"):
                     self._send(buffers[i], float(values[j]))
             obs_seen, mask_age = seen[j]
             buffers[i].add(obs_seen, actions[j], float(log_probs[j]), float(values[j]), self.acted_version, mask_age)
-            with self.cpu.part("env"):
-                stepped.append(self.envs[i].step_deferring_frames(np.clip(actions[j], -1.0, 1.0)))
         # Every env's physics first, then every env's frames: each run keeps its code warm.
         with self.cpu.part("env"):
+            clipped = np.clip(actions, -1.0, 1.0)
+            stepped = [self.envs[i].step_deferring_frames(clipped[j]) for j, i in enumerate(acting)]
             for i, (next_obs, _, _, _, info) in zip(acting, stepped):
                 self.envs[i].render_frames(next_obs, info)
         for j, i in enumerate(acting):
