@@ -112,6 +112,13 @@ def linear_kernels(f: dict) -> str:
             f"{f['square_gmacs_default']:.0f} GMAC/s (medians of {f['rounds']:.0f} alternating rounds, 1 thread{auto})")
 
 
+def image_stacking(f: dict) -> str:
+    rows = "; ".join(f"{n}: {f[f'opencv_us_{n}'] / 1e3:.2f} against {f[f'torch_us_{n}'] / 1e3:.2f} ms, "
+                     f"{f[f'speedup_{n}']:.1f}x" for n in (8, 512, 4096))  # image_stacking.BATCHES
+    return (f"by batch of {f['image_size']:.0f} px images with a mask, OpenCV's merge against PyTorch's copy: {rows}"
+            f" (medians of {f['rounds']:.0f} alternating rounds, 1 thread)")
+
+
 def learner_malloc(f: dict) -> str:
     defaults, kept = f["medians"]["glibc_defaults"], f["medians"]["kept"]
     return (f"{f['speedup']:.2f}x faster with freed memory kept ({defaults['cpu_ms_per_minibatch']:.0f} against "
@@ -279,6 +286,9 @@ ROWS = [
     ("the same on an AMD EPYC with AVX-512 and bfloat16 instructions (one session of 24 December)",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx512.json",
      "results/benchmarks/ppo_update_avx512.json", ppo),
+    ("the same on the AVX2-only EPYC, the images' channels interleaved by OpenCV (`protocol.policy.stack_channels_last`)",
+     "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2_merge.json",
+     "results/benchmarks/ppo_update_avx2_merge.json", ppo),
     ("the same with the learner's malloc setting (`learner.malloc_keep_mib`) applied to both sides",
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --malloc-keep-mib 512 "
      "--json results/benchmarks/ppo_update_avx2_malloc.json",
@@ -292,6 +302,9 @@ ROWS = [
     ("the same on an AMD EPYC without AVX-512 (24 December, later)",
      "python -m benchmarks.parts.linear_kernels --json results/benchmarks/linear_kernels_avx2.json",
      "results/benchmarks/linear_kernels_avx2.json", linear_kernels),
+    ("the policy's images stacked channels-last (`protocol.policy.stack_channels_last`), an actor's, a minibatch's and an update's batch",
+     "python -m benchmarks.parts.image_stacking --json results/benchmarks/image_stacking.json",
+     "results/benchmarks/image_stacking.json", image_stacking),
     ("an actor's forward pass: `policy.act` vs the same step through `torch.distributions.Normal`",
      "python -m benchmarks.parts.policy_act --json results/benchmarks/policy_act.json",
      "results/benchmarks/policy_act.json", policy_act),
