@@ -305,7 +305,8 @@ class Actor:
         self.episode_index[i] += 1
         purpose = "eval" if self.is_eval else "train"
         seed = env_seed(self.config.run.seed, self.actor_id, i, purpose, self.incarnation) + self.episode_index[i]
-        obs, info = self.envs[i].reset(seed=seed % 2**31)
+        with self.cpu.part("env"):  # as a bare loop counts it: the env's own work
+            obs, info = self.envs[i].reset(seed=seed % 2**31)
         self.trackers[i] = EpisodeTracker(seed=seed % 2**31, goal=info["goal"], prompt=info["prompt"],
                                           objects=list(info["objects"]))
         if self.timing is not None:

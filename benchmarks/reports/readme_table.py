@@ -193,10 +193,18 @@ def collect_vs_shaped_bare(f: dict) -> str:
     last = counts[-1]
     roles = ", ".join(f"{role} {f[f'collect_only_role_cpu_us_per_step_{role}_{last}'] / 1e3:.2f}"
                       for role in ("actors", "learner", "launcher"))
+    spread = "; ".join(
+        f"{n} actors {min(rounds):.2f}-{max(rounds):.2f}" for n in counts
+        if (rounds := [f[f"collect_only_over_bare_{n}_round{r}"] for r in range(int(f["rounds"]))]))
+    split = ""
+    if f"bare_cpu_us_per_step_env_{last}" in f:  # the bare loops' own split, since 24 December
+        split = (f"; env and policy: actors {f[f'collect_only_cpu_us_per_step_env_{last}'] / 1e3:.2f} and"
+                 f" {f[f'collect_only_cpu_us_per_step_policy_{last}'] / 1e3:.2f}, a bare loop"
+                 f" {f[f'bare_cpu_us_per_step_env_{last}'] / 1e3:.2f} and {f[f'bare_cpu_us_per_step_policy_{last}'] / 1e3:.2f}")
     return (f"collect-only {wall} of bare steps/s at {actors} actors ({f['envs_per_actor']:.0f} envs each,"
             f" {f['image_size']:.0f} px, bare loops in the same shape); CPU ratio (a bare loop's CPU per env step"
-            f" over the system's) {cpu} (medians of {f['rounds']:.0f} rounds); CPU ms per env step at {last}"
-            f" actors: {roles}, a bare loop {f[f'bare_cpu_us_per_step_{last}'] / 1e3:.2f}")
+            f" over the system's) {cpu} (medians of {f['rounds']:.0f} rounds; the rounds: {spread}); CPU ms per env"
+            f" step at {last} actors: {roles}, a bare loop {f[f'bare_cpu_us_per_step_{last}'] / 1e3:.2f}{split}")
 
 
 def env_envs(f: dict) -> str:
@@ -324,6 +332,14 @@ ROWS = [
      " --collect-only --skip-slow-detector --skip-ppo --rounds 3 --seconds 20"
      " --json results/benchmarks/system_throughput_cpu_learn.json",
      "results/benchmarks/system_throughput_cpu_learn.json", collect_vs_shaped_bare),
+    ("the same on 24 December's AVX2-only EPYC, images interleaved by OpenCV in the learner (`stack_channels_last`)",
+     "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2,4 --collect-only"
+     " --skip-slow-detector --skip-ppo --rounds 3 --seconds 20 --json results/benchmarks/system_throughput_cpu_learn_2.json",
+     "results/benchmarks/system_throughput_cpu_learn_2.json", collect_vs_shaped_bare),
+    ("the same again, 5 rounds, from the same commit, straight after",
+     "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2,4 --collect-only"
+     " --skip-slow-detector --skip-ppo --rounds 5 --seconds 20 --json results/benchmarks/system_throughput_cpu_learn_5rounds.json",
+     "results/benchmarks/system_throughput_cpu_learn_5rounds.json", collect_vs_shaped_bare),
     ("env step vs its floor with an actor's 4 envs (224 px, and `cpu_learn.toml`'s 48 px)",
      "python -m benchmarks.parts.env_speed --envs-per-actor-only --rounds 5 --json results/benchmarks/env_speed_envs4.json",
      "results/benchmarks/env_speed_envs4.json", env_envs),
