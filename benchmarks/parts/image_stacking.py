@@ -57,7 +57,7 @@ def main() -> int:
         for r in range(args.rounds):  # in turns, each first every other round
             sides = [("torch_us", torch_copy), ("opencv_us", stack_channels_last)]
             for name, stack in sides if r % 2 == 0 else sides[::-1]:
-                runs[name].append(cpu_us(lambda stack=stack: stack(planes)))
+                runs[name].append(cpu_us(lambda stack=stack, planes=planes: stack(planes)))
         row = {name: statistics.median(times) for name, times in runs.items()}
         row["speedup"] = row["torch_us"] / row["opencv_us"]
         figures.update({f"{name}_{n}": value for name, value in row.items()})
