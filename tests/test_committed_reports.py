@@ -287,3 +287,17 @@ def test_section_19s_table_is_what_the_held_box_runs_hold() -> None:
         rate = sum(run["steps_per_s"] for run in runs) / len(runs)
         row = f"| `{arm}` | {per_seed} | {mean} | {minutes} | {at[0]:.2f} / {at[1]:.2f} | {budget:.2f} | {rate:.0f} |"
         assert row in text, row
+
+
+def test_section_20s_collect_only_table_is_what_its_files_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 20.", 1)[1].split())
+    for name in ("system_throughput_cpu_learn", "system_throughput_cpu_learn_2", "system_throughput_cpu_learn_5rounds"):
+        record = json.loads((RESULTS / "benchmarks" / f"{name}.json").read_text())
+        figures, commit = record["figures"], record["provenance"]["commit"][:7]
+        cells = []
+        for n in (2, 4):
+            rounds = [figures[f"collect_only_over_bare_{n}_round{r}"] for r in range(figures["rounds"])]
+            cells.append(f"{figures[f'collect_only_over_bare_{n}']:.2f} ({min(rounds):.2f}-{max(rounds):.2f})")
+        learner = " / ".join(f"{figures[f'collect_only_role_cpu_us_per_step_learner_{n}']:.0f}" for n in (2, 4))
+        row = f"| {figures['rounds']} | {cells[0]} | {cells[1]} | {learner} |"
+        assert f"`{name}.json` ({commit}" in text and row in text, (name, row)
