@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
-from collections.abc import Callable
 
 import torch
 
+from benchmarks.parts.linear_kernels import cpu_us
 from benchmarks.record import write_json
 from protocol.policy import stack_channels_last
 
@@ -27,15 +26,6 @@ BATCHES = (8, 512, 4096)  # cpu_learn.toml: an actor's envs, a minibatch, an upd
 
 def torch_copy(planes: list[torch.Tensor]) -> torch.Tensor:
     return torch.cat(planes, dim=1).contiguous(memory_format=torch.channels_last)
-
-
-def cpu_us(call: Callable[[], object], min_s: float = 0.2) -> float:
-    call()
-    done, start = 0, time.process_time()
-    while time.process_time() - start < min_s:
-        call()
-        done += 1
-    return (time.process_time() - start) / done * 1e6
 
 
 def main() -> int:
