@@ -50,7 +50,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes", "late_box_held"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -155,7 +155,7 @@ def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
     for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
                    "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9",
-                   "culling_minutes", "late_box_held"):
+                   "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -258,19 +258,23 @@ def test_section_17s_tables_are_what_the_late_mask_runs_hold() -> None:
         assert row in text, row
 
 
-def test_section_18s_table_is_what_the_culling_runs_hold() -> None:
-    text = " ".join((RESULTS / "README.md").read_text().split("## 18.", 1)[1].split())
-    report = json.loads((RESULTS / "culling_minutes" / "report.json").read_text())
+@pytest.mark.parametrize("section, folder", [("18", "culling_minutes"), ("21", "two_minute_grasp_6"), ("21", "three_objects_5")])
+def test_a_minutes_tables_rows_are_what_its_runs_hold(section: str, folder: str) -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split(f"## {section}.", 1)[1].split())
+    report = json.loads((RESULTS / folder / "report.json").read_text())
     for arm, figures in report["arms"].items():
         seeds = [figures["seeds"][k] for k in sorted(figures["seeds"], key=int)]
 
         def mean(key: str, seeds: list[dict] = seeds) -> float:
             return sum(seed[key] for seed in seeds) / len(seeds)
 
-        minutes = " / ".join(f"{seed['minutes_to_half']:.2f}" for seed in seeds)
-        steps = " / ".join(f"{seed['steps_to_half'] / 1000:.0f}" for seed in seeds)
-        row = (f"| `{arm}` | {minutes} | {mean('minutes_to_half'):.2f} | {steps} | {mean('steps_to_half') / 1000:.0f}k | "
-               f"{mean('steps_per_s'):.0f} | {mean('success_at_budget'):.2f} |")
+        reached = [seed for seed in seeds if seed["steps_to_half"] is not None]
+        # A seed not at 0.5 by the budget shows as "-"; the means are then of the seeds that were.
+        part = "" if len(reached) == len(seeds) else f" ({len(reached)} of {len(seeds)})"
+        minutes = " / ".join("-" if seed["minutes_to_half"] is None else f"{seed['minutes_to_half']:.2f}" for seed in seeds)
+        steps = " / ".join("-" if seed["steps_to_half"] is None else f"{seed['steps_to_half'] / 1000:.0f}" for seed in seeds)
+        row = (f"| `{arm}` | {minutes} | {mean('minutes_to_half', reached):.2f}{part} | {steps} | "
+               f"{mean('steps_to_half', reached) / 1000:.0f}k{part} | {mean('steps_per_s'):.0f} | {mean('success_at_budget'):.2f} |")
         assert row in text, row
 
 
