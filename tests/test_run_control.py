@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import pytest
 from protocol.exit_status import EXIT_CONFIG
 from protocol.run_dir import LOCK_NAME, RunDirHoldsRun, RunDirInUse, RunDirLock, claim_run_dir
 from testkit.launching import ROOT, Run, finish, launch, log_text, pid_alive, read_processes
-from testkit.poll import wait_until
+from testkit.poll import eventually, wait_until
 
 ENV = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
 
@@ -175,7 +176,9 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
         assert len(children) == 4 and all(pid_alive(pid) for pid in children)
         os.kill(proc.pid, signal.SIGKILL)  # what the OOM killer or a closed terminal does
         killed = time.monotonic()
-        proc.communicate(timeout=30)
+        proc.wait(timeout=30)  # the launcher itself; its children may hold its output pipe a while yet
+        # Drained beside the wait below, so a child still writing to the pipe never blocks on it.
+        threading.Thread(target=proc.communicate, daemon=True).start()
         last_exit: dict[int, float] = {}
 
         def all_gone() -> bool:
@@ -184,7 +187,9 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
                     last_exit[pid] = time.monotonic() - killed
             return len(last_exit) == len(children)
 
-        wait_until(all_gone, lease_s + 60, "the launcher's processes to exit")
+        names = {p["pid"]: p["name"] for p in read_processes(run_dir)["processes"] if p["pid"]}
+        assert eventually(all_gone, lease_s + 60), \
+            f"still running {lease_s + 60:g} s after the launcher: {[names[p] for p in children if p not in last_exit]}"
         gone_after = max(last_exit.values())
     finally:
         if proc.poll() is None:
