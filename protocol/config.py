@@ -576,7 +576,7 @@ class LearnerConfig(Section):
     onednn_linear: Literal["auto", "on", "off"] = setting(
         "auto", "Run the policy's large linear products on the CPU by oneDNN instead of MKL (learner and actors): "
         "the same float32 arithmetic summed in another order. 'auto': where PyTorch reports the CPU as AVX-512, "
-        "where it made the update 1.15x faster (an AMD EPYC; on an AVX2-only one it was 0.95x, so there it is "
+        "where it made the update 1.15x faster (an AMD EPYC; on an AVX2-only one it was 0.94x, so there it is "
         "off; results/benchmarks/linear_kernels*.json). 'on' / 'off': on every CPU (protocol/linear_kernels.py)."
     )
     torch_threads: int = setting(

@@ -5,7 +5,7 @@ still takes its AVX2 code, about 40 GMAC/s on one core, while oneDNN, the librar
 convolutions already run on, uses AVX-512 and reaches about 100: twice as fast for the
 learner's 512-sample minibatches through the heads, the update 1.15x faster
 (``results/benchmarks/linear_kernels.json``). On an AVX2-only EPYC it is the other way round:
-oneDNN's products are 0.83-0.91x MKL's, the update 0.95x (``linear_kernels_avx2.json``). So
+oneDNN's products are 0.81-0.94x MKL's, the update 0.94x (``linear_kernels_avx2.json``). So
 ``learner.onednn_linear = "auto"`` (the default) takes oneDNN only where PyTorch's CPU
 capability is AVX-512; "on" and "off" choose for every CPU. Small products (an actor's batch
 of 8, the 4-unit action output) stay on MKL, where oneDNN's per-call overhead would cost more
@@ -43,7 +43,7 @@ def wanted(setting: str) -> bool:
     if setting not in ("auto", "on", "off"):
         raise ValueError(f"learner.onednn_linear is {setting!r}; choose 'auto' (oneDNN on AVX-512 CPUs), 'on' or 'off'")
     if setting == "auto":
-        # Measured both ways: faster on AVX-512 (1.15x the update), slower on AVX2 alone (0.95x).
+        # Measured both ways: faster on AVX-512 (1.15x the update), slower on AVX2 alone (0.94x).
         return torch.backends.cpu.get_cpu_capability() == "AVX512"
     return setting == "on"
 
@@ -84,7 +84,7 @@ def usable(x: torch.Tensor, weight: torch.Tensor) -> bool:
         return False
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
         return macs >= TRAINING_MACS and x.shape[0] >= TRAINING_ROWS
-    return macs >= FORWARD_MACS
+    return True  # a forward product of at least FORWARD_MACS
 
 
 class Linear(nn.Linear):

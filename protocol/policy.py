@@ -35,9 +35,9 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 def stack_channels_last(planes: list[torch.Tensor]) -> torch.Tensor:
     """(N, C_k, H, W) tensors -> their channels stacked, (N, sum C_k, H, W) in the channels-last layout.
 
-    On the CPU, uint8 images are interleaved by OpenCV's ``merge``, about 4x faster than PyTorch's
-    transposing copy for a learner's batch (4096 48 px images with a mask: ~30 against ~140 ms, a
-    twentieth of a CPU update); elsewhere, and for other dtypes, by PyTorch.
+    On the CPU, uint8 images are interleaved by OpenCV's ``merge``, 6x faster than PyTorch's
+    transposing copy for a learner's batch (4096 48 px images with a mask: 15 against 93 ms of CPU,
+    results/benchmarks/image_stacking.json); elsewhere, and for other dtypes, by PyTorch.
     """
     if not all(t.device.type == "cpu" and t.dtype == torch.uint8 and t.dim() == 4 for t in planes):
         return torch.cat(planes, dim=1).contiguous(memory_format=torch.channels_last)

@@ -76,7 +76,7 @@ def test_the_policy_has_the_same_parameters_either_way_and_the_same_outputs():
 
 
 def test_auto_takes_onednn_only_where_the_cpu_has_avx512(monkeypatch):
-    # oneDNN made the update 1.15x faster on an AVX-512 EPYC and 0.95x on an AVX2-only one.
+    # oneDNN made the update 1.15x faster on an AVX-512 EPYC and 0.94x on an AVX2-only one.
     for capability, chosen in (("AVX512", True), ("AVX2", False), ("DEFAULT", False)):
         monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability)
         assert wanted("auto") is chosen, capability

@@ -172,7 +172,8 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
         wait_until(lambda: (run_dir / "checkpoints" / "latest.pt").is_file()
                  and all("collecting with policy version" in log_text(run_dir / "logs" / f"actor{i}.log")
                          for i in (0, 1)), 180, "a checkpoint and both actors collecting")
-        children = [p["pid"] for p in read_processes(run_dir)["processes"] if p["pid"]]
+        names = {p["pid"]: p["name"] for p in read_processes(run_dir)["processes"] if p["pid"]}
+        children = list(names)
         assert len(children) == 4 and all(pid_alive(pid) for pid in children)
         os.kill(proc.pid, signal.SIGKILL)  # what the OOM killer or a closed terminal does
         killed = time.monotonic()
@@ -187,7 +188,6 @@ def test_a_sigkilled_launcher_leaves_no_process_behind_and_the_run_resumes(tmp_p
                     last_exit[pid] = time.monotonic() - killed
             return len(last_exit) == len(children)
 
-        names = {p["pid"]: p["name"] for p in read_processes(run_dir)["processes"] if p["pid"]}
         assert eventually(all_gone, lease_s + 60), \
             f"still running {lease_s + 60:g} s after the launcher: {[names[p] for p in children if p not in last_exit]}"
         gone_after = max(last_exit.values())
