@@ -43,6 +43,7 @@ Usage: python -m benchmarks.system.system_throughput [--seconds 25] [--json PATH
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -51,6 +52,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +99,60 @@ def machine_ticks() -> dict[str, int]:
     return {"total": sum(fields[:8]), "idle": fields[3] + fields[4], "steal": fields[7]}
 
 
+@contextlib.contextmanager
+def launched_system(overrides: list[str], warmup_s: float = 25.0, budget_s: float = 90.0,
+                    ) -> Iterator[tuple[subprocess.Popen, Any, list[str], str]]:
+    """Launch the system (its launcher leads a process group of its own), wait until every actor
+    collects and ``warmup_s`` has passed; -> (the launcher, a ``RunMonitor`` on the run, the actors'
+    names, the run directory). The run's time budget is ``warmup_s + budget_s``; on leaving, the
+    group gets SIGINT (SIGKILL after 60 s)."""
+    from deploy.live_view import RunMonitor
+    from protocol.config import ZenohConfig
+    from protocol.session import open_session
+
+    port = free_port()
+    run_id = f"bench{port}"
+    run_dir = tempfile.mkdtemp(prefix="gcrl-bench-")
+    args = launch_command(None, BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'",
+                                                   f"zenoh.hub_port={port}", f"run.time_budget_s={warmup_s + budget_s}"])
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    count = int(next(o for o in overrides if o.startswith("actors.count=")).split("=")[1])
+    names = [f"actor{i}" for i in range(count)]
+    time.sleep(1.0)
+    session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{port}"])
+    monitor = RunMonitor(session, run_id)
+    try:
+        eventually(lambda: all(monitor.figure("actor", n, "steps") > 0 for n in names), 120, 0.5)
+        time.sleep(max(0.0, warmup_s - 20))
+        yield proc, monitor, names, run_dir
+    finally:
+        monitor.close()
+        session.close()
+        os.killpg(proc.pid, signal.SIGCONT)  # a group left stopped would not see the SIGINT
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def actor_totals(monitor: Any, names: list[str]) -> dict[str, float]:
+    """The actors' steps, paused seconds and CPU seconds by part, summed, as their last stats say."""
+    keys = {"steps": "steps", "paused_s": "paused_s", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
+    return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
+
+
+def by_role(roles_before: dict[str, float], roles_after: dict[str, float]) -> dict[str, float]:
+    """CPU seconds each role used between two ``role_cpu_seconds`` readings (actors summed); a
+    process restarted between them is left out."""
+    used: dict[str, float] = {}
+    for name in roles_before.keys() & roles_after.keys():
+        role = "actors" if name.startswith("actor") else name.rstrip("0123456789") or name
+        used[role] = used.get(role, 0.0) + roles_after[name] - roles_before[name]
+    return used
+
+
 def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
                 cpu_us_per_step: dict[str, float] | None = None,
                 role_cpu_us_per_step: dict[str, float] | None = None,
@@ -108,33 +164,11 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
     ``role_cpu_us_per_step`` with every process's CPU per env step (actors summed), read
     from /proc: where the machine's cores went; ``machine`` with the fractions of the cores'
     time that were idle and stolen by the hypervisor in the window."""
-    from deploy.live_view import RunMonitor
-    from protocol.config import ZenohConfig
-    from protocol.session import open_session
-
-    port = free_port()
-    run_id = f"bench{port}"
-    run_dir = tempfile.mkdtemp(prefix="gcrl-bench-")
-    args = launch_command(None, BASE + overrides + [f"run.id='{run_id}'", f"run.dir='{run_dir}'",
-                                                   f"zenoh.hub_port={port}", f"run.time_budget_s={warmup_s + seconds + 90}"])
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    count = int(next(o for o in overrides if o.startswith("actors.count=")).split("=")[1])
-    names = [f"actor{i}" for i in range(count)]
-    time.sleep(1.0)
-    session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{port}"])
-    monitor = RunMonitor(session, run_id)
-    try:
-        eventually(lambda: all(monitor.figure("actor", n, "steps") > 0 for n in names), 120, 0.5)
-        time.sleep(max(0.0, warmup_s - 20))
-        def totals() -> dict[str, float]:
-            keys = {"steps": "steps", "paused_s": "paused_s", **{part: f"cpu/{part}_s" for part in CPU_PARTS}}
-            return {name: sum(monitor.figure("actor", n, key) for n in names) for name, key in keys.items()}
-
-        before, roles_before, ticks_before = totals(), role_cpu_seconds(run_dir), machine_ticks()
+    with launched_system(overrides, warmup_s, seconds + 90) as (_, monitor, names, run_dir):
+        before, roles_before, ticks_before = actor_totals(monitor, names), role_cpu_seconds(run_dir), machine_ticks()
         start = time.monotonic()
         time.sleep(seconds)
-        after, roles_after, ticks_after = totals(), role_cpu_seconds(run_dir), machine_ticks()
+        after, roles_after, ticks_after = actor_totals(monitor, names), role_cpu_seconds(run_dir), machine_ticks()
         if machine is not None:
             elapsed = max(ticks_after["total"] - ticks_before["total"], 1)
             machine.update({f"{kind}_fraction": (ticks_after[kind] - ticks_before[kind]) / elapsed
@@ -145,55 +179,54 @@ def system_rate(overrides: list[str], seconds: float, warmup_s: float = 25.0,
         if cpu_us_per_step is not None and steps > 0:
             cpu_us_per_step.update({part: (after[part] - before[part]) / steps * 1e6 for part in CPU_PARTS})
         if role_cpu_us_per_step is not None and steps > 0:
-            used: dict[str, float] = {}
-            for name in roles_before.keys() & roles_after.keys():  # a process restarted in the window is left out
-                role = "actors" if name.startswith("actor") else name.rstrip("0123456789") or name
-                used[role] = used.get(role, 0.0) + roles_after[name] - roles_before[name]
-            role_cpu_us_per_step.update({role: cpu / steps * 1e6 for role, cpu in used.items()})
+            role_cpu_us_per_step.update({role: cpu / steps * 1e6
+                                         for role, cpu in by_role(roles_before, roles_after).items()})
         return steps / (time.monotonic() - start)
-    finally:
-        monitor.close()
-        session.close()
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> None:
+class BareLoop:
     """One bare loop in an actor's shape: ``actors.envs_per_actor`` envs behind one batched forward,
     every env's physics first and then every env's frames (``actors/process.py``'s step), nothing else."""
-    import torch
 
-    from actors.sim import ReachGraspEnv
-    from protocol.config import SystemConfig
-    from protocol.config_loading import load_config
-    from protocol.policy import build_policy
-    from protocol.spaces import action_dim, observation_shapes
+    def __init__(self, seed: int, extra: list[str]) -> None:
+        import torch
 
-    torch.set_num_threads(1)
-    cfg = load_config(SystemConfig, None, BASE + extra + ["actors.mask_sync='gt_local'"])
-    n_envs = cfg.actors.envs_per_actor
-    envs = [ReachGraspEnv(cfg.env) for _ in range(n_envs)]
-    policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), cfg.learner)
-    current = [env.reset(seed=seed * n_envs + i)[0] for i, env in enumerate(envs)]
-    steps, start, cpu = 0, time.monotonic(), time.process_time()
-    policy_s = env_s = 0.0  # this thread's CPU in each part, as actors/cpu_breakdown.py splits an actor's
-    while time.monotonic() - start < seconds:
+        from actors.sim import ReachGraspEnv
+        from protocol.policy import build_policy
+        from protocol.spaces import action_dim, observation_shapes
+
+        torch.set_num_threads(1)
+        cfg = load_config(SystemConfig, None, BASE + extra + ["actors.mask_sync='gt_local'"])
+        self.n_envs = cfg.actors.envs_per_actor
+        self.envs = [ReachGraspEnv(cfg.env) for _ in range(self.n_envs)]
+        self.policy = build_policy(observation_shapes(cfg.env), action_dim(cfg.env), cfg.learner)
+        self.current = [env.reset(seed=seed * self.n_envs + i)[0] for i, env in enumerate(self.envs)]
+        self.policy_s = self.env_s = 0.0  # this thread's CPU in each part, as actors/cpu_breakdown.py splits an actor's
+
+    def step(self) -> int:
+        """One batched step of every env; -> the env steps taken."""
+        envs, current = self.envs, self.current
         t0 = time.thread_time()
-        actions, _, _ = policy.act({k: np.stack([obs[k] for obs in current]) for k in current[0]})
+        actions, _, _ = self.policy.act({k: np.stack([obs[k] for obs in current]) for k in current[0]})
         t1 = time.thread_time()
         stepped = [env.step_deferring_frames(np.clip(action, -1, 1)) for env, action in zip(envs, actions)]
         for env, (obs, _, _, _, info) in zip(envs, stepped):
             env.render_frames(obs, info)
         for i, (obs, _, terminated, truncated, _) in enumerate(stepped):
             current[i] = envs[i].reset()[0] if terminated or truncated else obs
-        policy_s, env_s = policy_s + t1 - t0, env_s + time.thread_time() - t1
-        steps += n_envs
+        self.policy_s, self.env_s = self.policy_s + t1 - t0, self.env_s + time.thread_time() - t1
+        return self.n_envs
+
+
+def _bare_loop(seconds: float, seed: int, queue: mp.Queue, extra: list[str]) -> None:
+    """A ``BareLoop`` for ``seconds``; puts (steps/s, CPU s per env step, main thread's split in us)."""
+    loop = BareLoop(seed, extra)
+    steps, start, cpu = 0, time.monotonic(), time.process_time()
+    while time.monotonic() - start < seconds:
+        steps += loop.step()
     per_step = max(steps, 1)
     queue.put((steps / (time.monotonic() - start), (time.process_time() - cpu) / per_step,
-               {"env": env_s / per_step * 1e6, "policy": policy_s / per_step * 1e6}))
+               {"env": loop.env_s / per_step * 1e6, "policy": loop.policy_s / per_step * 1e6}))
 
 
 def bare_rate(n: int, seconds: float, extra: list[str]) -> tuple[float, float, dict[str, float]]:
