@@ -63,9 +63,8 @@ def _counting_bare_loop(seed: int, extra: list[str], counters: Any, ready: Any) 
     ready.set()
     while True:
         steps += loop.step()
-        with counters.get_lock():
-            counters[STEPS], counters[CPU_S] = steps, time.process_time() - cpu_start
-            counters[ENV_S], counters[POLICY_S] = loop.env_s, loop.policy_s
+        counters[STEPS], counters[CPU_S] = steps, time.process_time() - cpu_start
+        counters[ENV_S], counters[POLICY_S] = loop.env_s, loop.policy_s
 
 
 class BareLoops:
@@ -73,7 +72,9 @@ class BareLoops:
 
     def __init__(self, n: int, extra: list[str]) -> None:
         ctx = mp.get_context("spawn")
-        self.counters = [ctx.Array("d", 4) for _ in range(n)]
+        # No lock: a loop frozen while holding it would freeze the reader too. They are read while
+        # the loops are frozen; one caught between two of its writes is off by one step's CPU.
+        self.counters = [ctx.Array("d", 4, lock=False) for _ in range(n)]
         ready = [ctx.Event() for _ in range(n)]
         self.procs = [ctx.Process(target=_counting_bare_loop, args=(i, extra, c, r), daemon=True)
                       for i, (c, r) in enumerate(zip(self.counters, ready))]
@@ -91,9 +92,8 @@ class BareLoops:
         """[env steps, CPU s, env s, policy s], summed over the loops."""
         sums = [0.0] * 4
         for c in self.counters:
-            with c.get_lock():
-                for k in range(4):
-                    sums[k] += c[k]
+            for k in range(4):
+                sums[k] += c[k]
         return sums
 
     def close(self) -> None:
