@@ -11,12 +11,27 @@ a step at 64 px) together. ``benchmarks/system/system_throughput.py`` prints the
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from typing import Any
 
 from protocol.metric_names import Actor as A
 
 PARTS = ("env", "policy", "masks", "send", "archive")
+
+
+class _Part:
+    """One timed stretch of the main thread. A plain class: ``contextlib.contextmanager``'s
+    generator cost about 1% of an actor's CPU at 8 envs, three parts a step."""
+
+    __slots__ = ("seconds", "name", "start")
+
+    def __init__(self, seconds: dict[str, float], name: str) -> None:
+        self.seconds, self.name = seconds, name
+
+    def __enter__(self) -> None:
+        self.start = time.thread_time()
+
+    def __exit__(self, *_: Any) -> None:
+        self.seconds[self.name] += time.thread_time() - self.start
 
 
 class CpuBreakdown:
@@ -25,13 +40,11 @@ class CpuBreakdown:
         self._thread_start = time.thread_time()
         self._process_start = time.process_time()
 
-    @contextmanager
-    def part(self, name: str) -> Iterator[None]:
-        start = time.thread_time()
-        try:
-            yield
-        finally:
-            self.seconds[name] += time.thread_time() - start
+    def part(self, name: str) -> _Part:
+        """``with cpu.part("env"): ...`` adds the main thread's CPU in the block to ``name``."""
+        if name not in self.seconds:
+            raise KeyError(f"{name!r} is not a part of an actor's step (one of {', '.join(PARTS)})")
+        return _Part(self.seconds, name)
 
     def figures(self) -> dict[str, float]:
         """``cpu/<part>_s`` for each part, ``cpu/main_rest_s`` (the loop's own bookkeeping) and

@@ -376,10 +376,13 @@ class Actor:
             stepped = [self.envs[i].step_deferring_frames(clipped[j]) for j, i in enumerate(acting)]
             for i, (next_obs, _, _, _, info) in zip(acting, stepped):
                 self.envs[i].render_frames(next_obs, info)
+        cut_short: list[tuple[Any, dict]] = []  # (buffer, final observation) of episodes cut at max_steps
         for j, i in enumerate(acting):
             obs_seen, mask_age = seen[j]
             current[i] = self._after_step(i, obs_seen, actions[j], buffers[i], mask_age, float(log_probs[j]),
-                                          float(values[j]), stepped[j])
+                                          float(values[j]), stepped[j], cut_short)
+        if cut_short:
+            self._value_cut_short(cut_short)
         self.steps += len(acting)
         spent = time.monotonic() - loop_start
         for i in acting:
@@ -387,8 +390,11 @@ class Actor:
         return None
 
     def _after_step(self, i: int, obs_seen: dict, action: np.ndarray, buffer: Any, mask_age: int,
-                    log_prob: float, value: float, stepped: tuple) -> tuple[dict, dict]:
-        """Book env ``i``'s step (its outcome, the archive, an episode's end); -> what it sees next."""
+                    log_prob: float, value: float, stepped: tuple, cut_short: list) -> tuple[dict, dict]:
+        """Book env ``i``'s step (its outcome, the archive, an episode's end); -> what it sees next.
+
+        An episode cut at max_steps goes on ``cut_short`` with its final observation, for
+        :meth:`_value_cut_short` to value in one forward with the others of this step."""
         from protocol.messages import StepRecord
 
         tracker = self.trackers[i]
@@ -417,10 +423,9 @@ class Actor:
                 self.writer.write_step(i, self.episode_index[i], tracker.length, obs_seen, record, **detection)
         tracker.length += 1
         final_seen = self._observe(i, next_obs, info)[0] if terminated or truncated else None
-        truncation_value = 0.0
+        buffer.add_outcome(float(reward), bool(terminated), bool(truncated), 0.0)
         if final_seen is not None and truncated and not terminated:
-            truncation_value = float(self.policy.value({k: v[None] for k, v in final_seen.items()})[0])
-        buffer.add_outcome(float(reward), bool(terminated), bool(truncated), truncation_value)
+            cut_short.append((buffer, final_seen))
         if not (terminated or truncated):
             return next_obs, info
         summary = tracker.summary(self.actor_id, i, self.episode_index[i], bool(info["success"]),
@@ -435,6 +440,15 @@ class Actor:
         if self.on_episode is not None:
             self.on_episode(summary)
         return self._reset(i)
+
+    def _value_cut_short(self, cut_short: list[tuple[Any, dict]]) -> None:
+        """Bootstrap each episode cut at max_steps from the value of its final observation: the
+        step's last outcome in its buffer. Envs that start together reach max_steps together,
+        so this is one batched forward where one each cost the actor ~1% of its CPU."""
+        finals = [final for _, final in cut_short]
+        values = self.policy.value({k: np.stack([f[k] for f in finals]) for k in finals[0]})
+        for (buffer, _), value in zip(cut_short, values):
+            buffer.truncation_values[-1] = float(value)
 
     def _send(self, buffer: Any, next_value: float) -> None:
         self.learner.send(buffer.to_chunk(next_value))
