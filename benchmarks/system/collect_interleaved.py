@@ -33,7 +33,7 @@ import os
 import signal
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from benchmarks.record import write_json
@@ -113,9 +113,11 @@ def run_slice(resume: Callable[[], None], freeze: Callable[[], None], seconds: f
     return ran, {k: after[k] - ticks[k] for k in ticks}
 
 
-def interleaved(n: int, extra: list[str], slices: int, slice_s: float) -> dict[str, Any]:
-    """One actor count: the system collect-only and ``n`` bare loops in ``slices`` turns each."""
-    overrides = extra + system_overrides(n, None) + ["learner.epochs=0", "actors.stats_interval_s=0.5"]
+def interleaved(n: int, extra: list[str], slices: int, slice_s: float, system_only: Sequence[str] = ()) -> dict[str, Any]:
+    """One actor count: the system collect-only and ``n`` bare loops in ``slices`` turns each;
+    ``system_only``: settings for the system and not the bare loops (Zenoh's, say)."""
+    overrides = extra + system_overrides(n, None) + ["learner.epochs=0", "actors.stats_interval_s=0.5",
+                                                     *system_only]
     # The bare loops are built first: a system frozen while they build would outlast zenoh.lease_s.
     bare = BareLoops(n, extra)
     bare.signal(signal.SIGSTOP)
@@ -171,6 +173,19 @@ def interleaved(n: int, extra: list[str], slices: int, slice_s: float) -> dict[s
     return got
 
 
+def print_row(label: Any, got: dict[str, Any]) -> None:
+    rates = got["bare_slice_steps_per_s"]
+    print(f"{label:>6} {got['bare_steps_per_s']:8.0f} {got['system_steps_per_s']:9.0f} {got['wall_ratio']:11.3f}"
+          f" {got['bare_cpu_us_per_step']:8.0f} {got['system_cpu_us_per_step']:10.0f} {got['cpu_ratio']:10.3f}"
+          f" {got['system_idle_fraction']:6.1%} {min(rates):11.0f}-{max(rates):.0f}"
+          f" (median {statistics.median(rates):.0f})")
+    print("       per env step (us): actors " + ", ".join(
+        f"{p} {got[f'actors_cpu_us_per_step_{p}']:.0f}" for p in CPU_PARTS)
+        + f"; bare env {got['bare_cpu_us_per_step_env']:.0f}, policy {got['bare_cpu_us_per_step_policy']:.0f}; "
+        + ", ".join(f"{k[len('role_cpu_us_per_step_'):]} {v:.0f}" for k, v in got.items()
+                    if k.startswith("role_cpu_us_per_step_")))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="deploy/configs/cpu_learn.toml",
@@ -178,6 +193,9 @@ def main() -> None:
     parser.add_argument("--counts", default="2,4", help="actor counts (and as many bare loops), comma-separated")
     parser.add_argument("--slices", type=int, default=12, help="turns each side runs")
     parser.add_argument("--slice-s", type=float, default=3.0, help="seconds of one turn (under zenoh.lease_s)")
+    parser.add_argument("--against", metavar="KEY=VALUE",
+                        help="also run each count with this setting on the system (zenoh.shared_memory=true, "
+                             "say), the two runs in turns, each against its own bare loops")
     parser.add_argument("--json", dest="json_path")
     args = parser.parse_args()
     if not 0.5 <= args.slice_s <= 6.0:
@@ -188,19 +206,17 @@ def main() -> None:
     print(f"collect-only against bare loops, {args.slices} turns of {args.slice_s:g} s each ({args.config})")
     print(f"{'actors':>6} {'bare/s':>8} {'system/s':>9} {'wall ratio':>11} {'bare us':>8} {'system us':>10}"
           f" {'CPU ratio':>10} {'idle':>6} {'bare slices/s (min-max)':>24}")
-    for n in (int(c) for c in args.counts.split(",")):
-        got = interleaved(n, extra, args.slices, args.slice_s)
-        fig.update({f"{key}_{n}": value for key, value in got.items()})
-        rates = got["bare_slice_steps_per_s"]
-        print(f"{n:>6} {got['bare_steps_per_s']:8.0f} {got['system_steps_per_s']:9.0f} {got['wall_ratio']:11.3f}"
-              f" {got['bare_cpu_us_per_step']:8.0f} {got['system_cpu_us_per_step']:10.0f} {got['cpu_ratio']:10.3f}"
-              f" {got['system_idle_fraction']:6.1%} {min(rates):11.0f}-{max(rates):.0f}"
-              f" (median {statistics.median(rates):.0f})")
-        print("       per env step (us): actors " + ", ".join(
-            f"{p} {got[f'actors_cpu_us_per_step_{p}']:.0f}" for p in CPU_PARTS)
-            + f"; bare env {got['bare_cpu_us_per_step_env']:.0f}, policy {got['bare_cpu_us_per_step_policy']:.0f}; "
-            + ", ".join(f"{k[len('role_cpu_us_per_step_'):]} {v:.0f}" for k, v in got.items()
-                        if k.startswith("role_cpu_us_per_step_")))
+    arms = {"as_is": []} if not args.against else {"as_is": [], "against": [args.against]}
+    if args.against:
+        fig["against_setting"] = args.against
+    for k, n in enumerate(int(c) for c in args.counts.split(",")):
+        for arm in list(arms)[:: 1 if k % 2 == 0 else -1]:  # the order swaps from count to count
+            got = interleaved(n, extra, args.slices, args.slice_s, arms[arm])
+            prefix = "" if arm == "as_is" else "against_"
+            fig.update({f"{prefix}{key}_{n}": value for key, value in got.items()})
+            print_row(n if arm == "as_is" else f"{n}+", got)
+    if args.against:
+        print(f"(+: with {args.against})")
     if args.json_path:
         write_json(args.json_path, "collect_interleaved", fig)
 
