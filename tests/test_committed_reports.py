@@ -305,3 +305,37 @@ def test_section_20s_collect_only_table_is_what_its_files_hold() -> None:
         learner = " / ".join(f"{figures[f'collect_only_role_cpu_us_per_step_learner_{n}']:.0f}" for n in (2, 4))
         row = f"| {figures['rounds']} | {cells[0]} | {cells[1]} | {learner} |"
         assert f"`{name}.json` ({commit}" in text and row in text, (name, row)
+
+
+def collect_interleaved_rows(name: str, counts: tuple[int, ...]) -> list[str]:
+    """Section 22's rows of one ``collect_interleaved`` file: each arm at each of ``counts`` actors."""
+    record = json.loads((RESULTS / "benchmarks" / f"{name}.json").read_text())
+    figures, commit = record["figures"], record["provenance"]["commit"][:7]
+    rows = []
+    for n in counts:
+        for prefix, arm in (("", "as is"), ("against_", "shared memory")):
+            if f"{prefix}cpu_ratio_{n}" not in figures:
+                continue
+
+            def at(key: str, prefix: str = prefix, n: int = n) -> float:
+                return figures[f"{prefix}{key}_{n}"]
+
+            rows.append(f"| `{name}.json` ({commit}) | {arm} | {n} | {at('cpu_ratio'):.3f} | {at('wall_ratio'):.3f} | "
+                        f"{at('system_cpu_us_per_step'):.0f} / {at('bare_cpu_us_per_step'):.0f} | "
+                        f"{at('actors_cpu_us_per_step_main_rest'):.0f} | {at('role_cpu_us_per_step_learner'):.0f} | "
+                        f"{at('actors_cpu_us_per_step_send'):.0f} + {at('actors_cpu_us_per_step_other_threads'):.0f} |")
+    return rows
+
+
+# The 2-actor runs of collect_interleaved_shm_2 ran beside a profile: section 22 leaves them out.
+SECTION_22_FILES = (("collect_interleaved_before", (2, 4)), ("collect_interleaved", (2, 4)),
+                    ("collect_interleaved_shm", (2, 4)), ("collect_interleaved_shm_2", (4,)),
+                    ("collect_interleaved_shm_3", (2, 4)))
+
+
+def test_section_22s_interleaved_collect_only_table_is_what_its_files_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 22.", 1)[1].split("\n## ", 1)[0].split())
+    rows = [row for name, counts in SECTION_22_FILES for row in collect_interleaved_rows(name, counts)]
+    assert len(rows) == 14
+    for row in rows:
+        assert row in text, row
