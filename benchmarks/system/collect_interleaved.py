@@ -113,12 +113,11 @@ def run_slice(resume: Callable[[], None], freeze: Callable[[], None], seconds: f
     return ran, {k: after[k] - ticks[k] for k in ticks}
 
 
-def interleaved(n: int, extra: list[str], slices: int, slice_s: float, system_only: Sequence[str] = (),
-                train: bool = False) -> dict[str, Any]:
-    """One actor count: the system collect-only (``train``: training) and ``n`` bare loops in
-    ``slices`` turns each; ``system_only``: settings for the system and not the bare loops (Zenoh's, say)."""
-    overrides = extra + system_overrides(n, None) + ([] if train else ["learner.epochs=0"]) + [
-        "actors.stats_interval_s=0.5", *system_only]
+def interleaved(n: int, extra: list[str], slices: int, slice_s: float, system_only: Sequence[str] = ()) -> dict[str, Any]:
+    """One actor count: the system collect-only and ``n`` bare loops in ``slices`` turns each;
+    ``system_only``: settings for the system and not the bare loops (Zenoh's, say)."""
+    overrides = extra + system_overrides(n, None) + ["learner.epochs=0", "actors.stats_interval_s=0.5",
+                                                     *system_only]
     # The bare loops are built first: a system frozen while they build would outlast zenoh.lease_s.
     bare = BareLoops(n, extra)
     bare.signal(signal.SIGSTOP)
@@ -197,18 +196,14 @@ def main() -> None:
     parser.add_argument("--against", metavar="KEY=VALUE",
                         help="also run each count with this setting on the system (zenoh.shared_memory=true, "
                              "say), the two runs in turns, each against its own bare loops")
-    parser.add_argument("--train", action="store_true",
-                        help="the system trains as a run does (the wall ratio is then the figure: the learner's "
-                             "updates take CPU the bare loops do not spend)")
     parser.add_argument("--json", dest="json_path")
     args = parser.parse_args()
     if not 0.5 <= args.slice_s <= 6.0:
         parser.error(f"--slice-s {args.slice_s}: use 0.5 to 6 s (a frozen system must not outlast zenoh.lease_s, "
                      "10 s, and a slice must hold several stats intervals)")
     extra = file_overrides(args.config)
-    fig: dict[str, Any] = {"config": args.config, "slices": args.slices, "slice_s": args.slice_s, "train": args.train}
-    print(f"{'training' if args.train else 'collect-only'} against bare loops, {args.slices} turns of "
-          f"{args.slice_s:g} s each ({args.config})")
+    fig: dict[str, Any] = {"config": args.config, "slices": args.slices, "slice_s": args.slice_s}
+    print(f"collect-only against bare loops, {args.slices} turns of {args.slice_s:g} s each ({args.config})")
     print(f"{'actors':>6} {'bare/s':>8} {'system/s':>9} {'wall ratio':>11} {'bare us':>8} {'system us':>10}"
           f" {'CPU ratio':>10} {'idle':>6} {'bare slices/s (min-max)':>24}")
     arms = {"as_is": []} if not args.against else {"as_is": [], "against": [args.against]}
@@ -216,7 +211,7 @@ def main() -> None:
         fig["against_setting"] = args.against
     for k, n in enumerate(int(c) for c in args.counts.split(",")):
         for arm in list(arms)[:: 1 if k % 2 == 0 else -1]:  # the order swaps from count to count
-            got = interleaved(n, extra, args.slices, args.slice_s, arms[arm], args.train)
+            got = interleaved(n, extra, args.slices, args.slice_s, arms[arm])
             prefix = "" if arm == "as_is" else "against_"
             fig.update({f"{prefix}{key}_{n}": value for key, value in got.items()})
             print_row(n if arm == "as_is" else f"{n}+", got)
