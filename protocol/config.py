@@ -276,7 +276,7 @@ class ZenohConfig(Section):
         False, "Let Zenoh pass large messages between processes of one host through shared memory. Off: "
         "every process that dies leaves its 16 MiB segments mapped, and two descriptors open, in each process "
         "that read from it (Zenoh 1.10; benchmarks/reliability/soak.py saw actors grow 18 MB at every learner restart). "
-        "On: about 5% more env steps per CPU on one host; deploy/configs/cpu_learn.toml turns it on "
+        "On: about 2% more env steps per CPU on one host (the median of 7 paired runs); deploy/configs/cpu_learn.toml turns it on "
         "(results/README.md section 22).",
     )
     shm_pool_mib: int = setting(0, "With shared_memory: the pool size in MiB (0: Zenoh's default, 16).", ge=0)

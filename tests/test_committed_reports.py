@@ -311,9 +311,13 @@ def collect_interleaved_rows(name: str, counts: tuple[int, ...]) -> list[str]:
     """Section 22's rows of one ``collect_interleaved`` file: each arm at each of ``counts`` actors."""
     record = json.loads((RESULTS / "benchmarks" / f"{name}.json").read_text())
     figures, commit = record["figures"], record["provenance"]["commit"][:7]
+    # Each file's own settings are Zenoh over TCP, beside shared memory (--against), until
+    # cpu_learn.toml turned shared memory on: then the file sets TCP beside it.
+    shared_first = figures.get("against_setting") == "zenoh.shared_memory=false"
+    arms = (("", "shared memory"), ("against_", "TCP")) if shared_first else (("", "TCP"), ("against_", "shared memory"))
     rows = []
     for n in counts:
-        for prefix, arm in (("", "as is"), ("against_", "shared memory")):
+        for prefix, arm in arms:
             if f"{prefix}cpu_ratio_{n}" not in figures:
                 continue
 
@@ -330,12 +334,21 @@ def collect_interleaved_rows(name: str, counts: tuple[int, ...]) -> list[str]:
 # The 2-actor runs of collect_interleaved_shm_2 ran beside a profile: section 22 leaves them out.
 SECTION_22_FILES = (("collect_interleaved_before", (2, 4)), ("collect_interleaved", (2, 4)),
                     ("collect_interleaved_shm", (2, 4)), ("collect_interleaved_shm_2", (4,)),
-                    ("collect_interleaved_shm_3", (2, 4)))
+                    ("collect_interleaved_shm_3", (2, 4)), ("collect_interleaved_shm_default", (2, 4)))
 
 
 def test_section_22s_interleaved_collect_only_table_is_what_its_files_hold() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split("## 22.", 1)[1].split("\n## ", 1)[0].split())
     rows = [row for name, counts in SECTION_22_FILES for row in collect_interleaved_rows(name, counts)]
-    assert len(rows) == 14
+    assert len(rows) == 18
     for row in rows:
         assert row in text, row
+
+
+def test_section_22s_env_step_figures_are_what_the_env_benchmark_wrote() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 22.", 1)[1].split())
+    figures = json.loads((RESULTS / "benchmarks" / "env_speed_envs4_2.json").read_text())["figures"]
+    bare = [figures[f"envs4_{mode}_env_cost_over_bare_cpu"] for mode in ("ee_delta", "joint_velocity")]
+    culled = [figures[f"envs4_{mode}_env_cost_over_culled_bare_cpu"] for mode in ("ee_delta", "joint_velocity")]
+    assert f"{bare[0]:.2f}x its floor with end-effector control and {bare[1]:.2f}x with joint velocities" in text
+    assert f"Against the culled bare render it is {culled[0]:.2f}x and {culled[1]:.2f}x" in text
