@@ -19,8 +19,8 @@ PARTS = ("env", "policy", "masks", "send", "archive")
 
 
 class _Part:
-    """One timed stretch of the main thread. A plain class: ``contextlib.contextmanager``'s
-    generator cost about 1% of an actor's CPU at 8 envs, three parts a step."""
+    """One timed stretch of the main thread. A plain class: with ``contextlib.contextmanager``'s
+    generator a part cost 4.5 us, now 3.2, of which the two ``thread_time`` calls are 2.3."""
 
     __slots__ = ("seconds", "name", "start")
 

@@ -25,3 +25,21 @@ def test_parts_get_their_own_cpu_and_other_threads_are_counted_apart():
     assert figures["cpu/policy_s"] == 0.0
     # three times the work inside the part as outside it, counted in CPU time (load does not change it)
     assert figures["cpu/env_s"] > figures["cpu/main_rest_s"]
+
+
+def test_a_part_that_is_not_one_of_the_steps_parts_is_named_with_those_that_are():
+    cpu = CpuBreakdown()
+    try:
+        cpu.part("physics")
+    except KeyError as error:
+        assert "'physics'" in str(error) and all(part in str(error) for part in PARTS)
+    else:
+        raise AssertionError("an unknown part was timed")
+    with cpu.part("env"):  # an exception inside a part still counts its CPU, and goes on up
+        try:
+            with cpu.part("masks"):
+                busy(50_000)
+                raise ValueError("inside")
+        except ValueError:
+            pass
+    assert cpu.seconds["masks"] > 0 and cpu.seconds["env"] >= cpu.seconds["masks"]
