@@ -207,6 +207,20 @@ def collect_vs_shaped_bare(f: dict) -> str:
             f" step at {last} actors: {roles}, a bare loop {f[f'bare_cpu_us_per_step_{last}'] / 1e3:.2f}{split}")
 
 
+def collect_in_turns(f: dict) -> str:
+    counts = (2, 4)
+    def ratios(prefix: str) -> str:
+        return ", ".join(f"{f[f'{prefix}cpu_ratio_{n}']:.2f}" for n in counts)
+    against = f" with `{f['against_setting']}`" if "against_setting" in f else ""
+    learner = " / ".join(f"{f[f'{prefix}role_cpu_us_per_step_learner_4']:.0f}" for prefix in ("", "against_")
+                         if f"{prefix}role_cpu_us_per_step_learner_4" in f)
+    return (f"collect-only and bare loops in the actors' shape frozen in turns ({f['slices']:.0f} turns of"
+            f" {f['slice_s']:g} s each): CPU ratio (a bare loop's CPU per env step over the system's)"
+            f" {ratios('')} at 2, 4 actors as configured"
+            + (f", {ratios('against_')}{against}" if against else "")
+            + f"; the learner's CPU per env step at 4 actors {learner} us")
+
+
 def env_envs(f: dict) -> str:
     count = f"{f.get('envs_per_actor', 4):.0f}"  # files before the option ran 4
     n = f"envs{count}"
@@ -347,6 +361,14 @@ ROWS = [
      "python -m benchmarks.parts.env_speed --envs-per-actor 8 --envs-per-actor-only --rounds 5 "
      "--json results/benchmarks/env_speed_envs8.json",
      "results/benchmarks/env_speed_envs8.json", env_envs),
+    ("the same with 4 envs on 25 December, after culling",
+     "python -m benchmarks.parts.env_speed --envs-per-actor 4 --envs-per-actor-only --rounds 5"
+     " --json results/benchmarks/env_speed_envs4_2.json",
+     "results/benchmarks/env_speed_envs4_2.json", env_envs),
+    ("collect-only in turns with bare loops, `cpu_learn.toml` (Zenoh's shared memory on since 25 December) vs TCP",
+     "python -m benchmarks.system.collect_interleaved --counts 2,4 --slices 16 --slice-s 3"
+     " --against zenoh.shared_memory=false --json results/benchmarks/collect_interleaved_shm_default.json",
+     "results/benchmarks/collect_interleaved_shm_default.json", collect_in_turns),
     ("the system with frames that leave out the geoms out of view (the default) vs every geom drawn,"
      " `cpu_learn.toml`",
      "python -m benchmarks.system.system_throughput --config deploy/configs/cpu_learn.toml --counts 2"
