@@ -6,7 +6,6 @@ its ratios are right only if a frozen loop's counters stand still and a resumed 
 
 from __future__ import annotations
 
-import signal
 import time
 from pathlib import Path
 
@@ -28,12 +27,12 @@ def test_a_frozen_bare_loop_counts_nothing_and_a_resumed_one_goes_on():
     loops = BareLoops(1, ["env.image_size=48", "env.n_objects=1", "actors.envs_per_actor=2"])
     pid = loops.procs[0].pid
     try:
-        loops.signal(signal.SIGSTOP)
+        loops.freeze()
         wait_until(lambda: stopped(pid), 30, "the bare loop to stop", 0.05)
         frozen = loops.totals()
         time.sleep(0.3)  # however long: a stopped process takes no step
         assert loops.totals() == frozen
-        loops.signal(signal.SIGCONT)
+        loops.run()
         wait_until(lambda: loops.totals()[STEPS] >= frozen[STEPS] + 20, 120, "the resumed loop's steps", 0.05)
         now = loops.totals()
         assert (now[STEPS] - frozen[STEPS]) % 2 == 0, "steps count in whole batches of the loop's envs"

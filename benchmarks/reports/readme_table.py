@@ -209,16 +209,18 @@ def collect_vs_shaped_bare(f: dict) -> str:
 
 def collect_in_turns(f: dict) -> str:
     counts = (2, 4)
+
     def ratios(prefix: str) -> str:
         return ", ".join(f"{f[f'{prefix}cpu_ratio_{n}']:.2f}" for n in counts)
     against = f" with `{f['against_setting']}`" if "against_setting" in f else ""
-    learner = " / ".join(f"{f[f'{prefix}role_cpu_us_per_step_learner_4']:.0f}" for prefix in ("", "against_")
+    learner = " / ".join(f"{f[f'{prefix}role_cpu_us_per_step_learner_4']:.0f} {arm}"
+                         for prefix, arm in (("", "as configured"), ("against_", against.strip()))
                          if f"{prefix}role_cpu_us_per_step_learner_4" in f)
     return (f"collect-only and bare loops in the actors' shape frozen in turns ({f['slices']:.0f} turns of"
             f" {f['slice_s']:g} s each): CPU ratio (a bare loop's CPU per env step over the system's)"
             f" {ratios('')} at 2, 4 actors as configured"
             + (f", {ratios('against_')}{against}" if against else "")
-            + f"; the learner's CPU per env step at 4 actors {learner} us")
+            + f"; the learner's CPU us per env step at 4 actors: {learner}")
 
 
 def env_envs(f: dict) -> str:

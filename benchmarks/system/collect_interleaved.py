@@ -68,7 +68,7 @@ def _counting_bare_loop(seed: int, extra: list[str], counters: Any, ready: Any) 
 
 
 class BareLoops:
-    """``n`` counting bare loops, started frozen-able: ``run()`` and ``freeze()`` send SIGCONT/SIGSTOP."""
+    """``n`` counting bare loops, running once built: ``freeze()`` and ``run()`` send SIGSTOP/SIGCONT."""
 
     def __init__(self, n: int, extra: list[str]) -> None:
         ctx = mp.get_context("spawn")
@@ -88,6 +88,12 @@ class BareLoops:
         for p in self.procs:
             os.kill(p.pid, sig)
 
+    def freeze(self) -> None:
+        self.signal(signal.SIGSTOP)
+
+    def run(self) -> None:
+        self.signal(signal.SIGCONT)
+
     def totals(self) -> list[float]:
         """[env steps, CPU s, env s, policy s], summed over the loops."""
         sums = [0.0] * 4
@@ -97,7 +103,7 @@ class BareLoops:
         return sums
 
     def close(self) -> None:
-        self.signal(signal.SIGCONT)
+        self.run()
         for p in self.procs:
             p.kill()
             p.join(10)
@@ -120,28 +126,26 @@ def interleaved(n: int, extra: list[str], slices: int, slice_s: float, system_on
                                                      *system_only]
     # The bare loops are built first: a system frozen while they build would outlast zenoh.lease_s.
     bare = BareLoops(n, extra)
-    bare.signal(signal.SIGSTOP)
+    bare.freeze()
     try:
         with launched_system(overrides, budget_s=slices * 2 * slice_s + 300) as (proc, monitor, names, run_dir):
             def system(sig: int) -> Callable[[], None]:
                 return lambda: os.killpg(proc.pid, sig)
 
-            system(signal.SIGSTOP)()
+            sides = {"system": (system(signal.SIGCONT), system(signal.SIGSTOP)), "bare": (bare.run, bare.freeze)}
+            sides["system"][1]()
             time.sleep(0.6)  # the actors' last stats before the freeze reach the monitor
             actors_0, roles_0, bare_0 = actor_totals(monitor, names), role_cpu_seconds(run_dir), bare.totals()
-            wall = {"system": 0.0, "bare": 0.0}
-            idle = {"system": 0, "bare": 0}
-            total_ticks = {"system": 0, "bare": 0}
+            wall = dict.fromkeys(sides, 0.0)
+            idle = dict.fromkeys(sides, 0)
+            total_ticks = dict.fromkeys(sides, 0)
             bare_slice_rates = []
             for turn in range(slices):
                 for side in (("system", "bare") if turn % 2 == 0 else ("bare", "system")):
-                    before = bare.totals()[STEPS]
-                    if side == "system":
-                        ran, ticks = run_slice(system(signal.SIGCONT), system(signal.SIGSTOP), slice_s)
-                    else:
-                        ran, ticks = run_slice(lambda: bare.signal(signal.SIGCONT),
-                                               lambda: bare.signal(signal.SIGSTOP), slice_s)
-                        bare_slice_rates.append((bare.totals()[STEPS] - before) / ran)
+                    steps_before = bare.totals()[STEPS] if side == "bare" else 0.0
+                    ran, ticks = run_slice(*sides[side], slice_s)
+                    if side == "bare":
+                        bare_slice_rates.append((bare.totals()[STEPS] - steps_before) / ran)
                     wall[side] += ran
                     idle[side] += ticks["idle"]
                     total_ticks[side] += ticks["total"]
@@ -206,8 +210,9 @@ def main() -> None:
     print(f"collect-only against bare loops, {args.slices} turns of {args.slice_s:g} s each ({args.config})")
     print(f"{'actors':>6} {'bare/s':>8} {'system/s':>9} {'wall ratio':>11} {'bare us':>8} {'system us':>10}"
           f" {'CPU ratio':>10} {'idle':>6} {'bare slices/s (min-max)':>24}")
-    arms = {"as_is": []} if not args.against else {"as_is": [], "against": [args.against]}
+    arms: dict[str, list[str]] = {"as_is": []}
     if args.against:
+        arms["against"] = [args.against]
         fig["against_setting"] = args.against
     for k, n in enumerate(int(c) for c in args.counts.split(",")):
         for arm in list(arms)[:: 1 if k % 2 == 0 else -1]:  # the order swaps from count to count
