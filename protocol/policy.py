@@ -50,6 +50,12 @@ def stack_channels_last(planes: list[torch.Tensor]) -> torch.Tensor:
     return torch.from_numpy(merged.reshape(n, height, width, len(channels))).permute(0, 3, 1, 2)
 
 
+def _relu() -> nn.ReLU:
+    # In place: the layers before keep their inputs for the backward, not their outputs, so
+    # rectifying the output where it lies saves a tensor per layer (about 1% of a CPU update).
+    return nn.ReLU(inplace=True)
+
+
 def _mlp(inputs: int, hidden: int, outputs: int, activation: type[nn.Module], onednn: bool) -> nn.Sequential:
     return nn.Sequential(
         Linear(inputs, hidden, onednn), activation(), Linear(hidden, hidden, onednn), activation(),
@@ -112,9 +118,9 @@ class GoalConditionedPolicy(nn.Module):
         channels = sum(obs_shapes[k][0] for k in self.image_keys)
         height, width = obs_shapes["rgb"][1:]
         self.cnn = nn.Sequential(
-            nn.Conv2d(channels, cnn_channels, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(cnn_channels, 2 * cnn_channels, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(2 * cnn_channels, 2 * cnn_channels, 3, stride=1), nn.ReLU(),
+            nn.Conv2d(channels, cnn_channels, 8, stride=4), _relu(),
+            nn.Conv2d(cnn_channels, 2 * cnn_channels, 4, stride=2), _relu(),
+            nn.Conv2d(2 * cnn_channels, 2 * cnn_channels, 3, stride=1), _relu(),
             nn.Flatten(),
         )
         with torch.no_grad():
@@ -124,9 +130,9 @@ class GoalConditionedPolicy(nn.Module):
         self.cnn.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         # The linear layers may run their large CPU products by oneDNN (protocol/linear_kernels.py).
         onednn = wanted(onednn_linear)
-        self.image_head = nn.Sequential(Linear(flat, image_features, onednn), nn.ReLU())
+        self.image_head = nn.Sequential(Linear(flat, image_features, onednn), _relu())
         vector_size = sum(int(np.prod(obs_shapes[k])) for k in self.vector_keys)
-        self.vector_head = nn.Sequential(Linear(vector_size, vector_features, onednn), nn.ReLU())
+        self.vector_head = nn.Sequential(Linear(vector_size, vector_features, onednn), _relu())
         features = image_features + vector_features
         self.policy_head = _mlp(features, hidden, action_dim, ACTIVATIONS[activation], onednn)
         self.value_head = _mlp(features, hidden, 1, ACTIVATIONS[activation], onednn)
