@@ -52,7 +52,7 @@ def stack_channels_last(planes: list[torch.Tensor]) -> torch.Tensor:
 
 def _relu() -> nn.ReLU:
     # In place: the layers before keep their inputs for the backward, not their outputs, so
-    # rectifying the output where it lies saves a tensor per layer (about 1% of a CPU update).
+    # the output can be rectified where it lies, one tensor less per layer and step.
     return nn.ReLU(inplace=True)
 
 

@@ -14,6 +14,7 @@ import os
 import re
 import shlex
 import shutil
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -352,3 +353,28 @@ def test_section_22s_env_step_figures_are_what_the_env_benchmark_wrote() -> None
     culled = [figures[f"envs4_{mode}_env_cost_over_culled_bare_cpu"] for mode in ("ee_delta", "joint_velocity")]
     assert f"{bare[0]:.2f}x its floor with end-effector control and {bare[1]:.2f}x with joint velocities" in text
     assert f"Against the culled bare render it is {culled[0]:.2f}x and {culled[1]:.2f}x" in text
+
+
+def test_section_23s_ppo_ceiling_table_and_ratios_are_what_the_files_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 23.", 1)[1].split("\n## ", 1)[0].split())
+    figures = json.loads((RESULTS / "benchmarks" / "ppo_ceiling.json").read_text())["figures"]
+    for side, label in (("ours", "ours (`learner.ppo.ppo_update`)"), ("sb3", "SB3 (`PPO.train`)")):
+
+        def part(name: str, rate: bool = True, side: str = side) -> str:
+            cell = f"{figures[f'{side}_{name}_cpu_s']:.3f} s ({figures[f'{side}_{name}_share']:.0%})"
+            return cell + (f", {figures[f'{side}_{name}_gflops']:.0f} GFLOP/s" if rate else "")
+
+        row = (f"| {label} | {figures[f'{side}_update_cpu_s']:.3f} | {part('convolutions')} | {part('linear')} | "
+               f"{part('rest', rate=False)} |")
+        assert row in text, row
+    assert f"so {figures['ratio_ours_over_sb3_cpu_median']:.2f}x in this run" in text
+    assert f"One large product runs at {figures['large_product_gflops']:.0f} GFLOP/s" in text
+    assert (f"With all of the rest free, ours would be {figures['ceiling_ratio_rest_free']:.2f}x**; with half of "
+            f"it, {figures['ratio_if_rest_halved']:.2f}x") in text
+    runs = [json.loads((RESULTS / "benchmarks" / f"ppo_update_avx2_{i}.json").read_text()) for i in (2, 3, 4)]
+    ratios = [f"{run['figures']['ratio_ours_over_sb3_median']:.2f}x" for run in runs]
+    assert f"{ratios[0]} (`ppo_update_avx2_2.json`, at `{runs[0]['provenance']['commit'][:7]}`), then {ratios[1]} and {ratios[2]}" in text
+    medians = {side: ", ".join(f"{statistics.median(run['figures']['runs_s'][side]):.2f}" for run in runs)
+               for side in ("sb3", "ours")}
+    sb3, ours = (m.rsplit(", ", 1) for m in (medians["sb3"], medians["ours"]))
+    assert f"medians were {sb3[0]} and {sb3[1]} s, against ours' {ours[0]} and {ours[1]} s" in text

@@ -99,6 +99,17 @@ def ppo(f: dict) -> str:
             f" in bfloat16 (fastest of {f['repeats']} alternating runs{medians}{cpu}{plain}; {f['device']}, {threads}{malloc})")
 
 
+def ppo_ceiling(f: dict) -> str:
+    def parts(side: str) -> str:
+        return (f"convolutions {f[f'{side}_convolutions_share']:.0%} at {f[f'{side}_convolutions_gflops']:.0f} GFLOP/s, "
+                f"linear {f[f'{side}_linear_share']:.0%} at {f[f'{side}_linear_gflops']:.0f}, the rest "
+                f"{f[f'{side}_rest_share']:.0%}")
+    return (f"ours {f['ours_update_cpu_s']:.2f} CPU s: {parts('ours')}; SB3 {f['sb3_update_cpu_s']:.2f}: {parts('sb3')}; "
+            f"one large product {f['large_product_gflops']:.0f} GFLOP/s; ours {f['ratio_ours_over_sb3_cpu_median']:.2f}x "
+            f"SB3, {f['ceiling_ratio_rest_free']:.2f}x if all of the rest were free (medians of {f['repeats']} "
+            f"alternating; {f['torch_threads']} torch thread)")
+
+
 def linear_kernels(f: dict) -> str:
     auto = ""
     if "auto_chooses_onednn" in f:
@@ -317,6 +328,12 @@ ROWS = [
      "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --malloc-keep-mib 512 "
      "--json results/benchmarks/ppo_update_avx2_malloc.json",
      "results/benchmarks/ppo_update_avx2_malloc.json", ppo),
+    ("the same on the AVX2-only EPYC, 25 December, the policy's ReLUs in place (the second of two runs there)",
+     "python -m benchmarks.parts.ppo_update --threads 1 --repeats 5 --json results/benchmarks/ppo_update_avx2_4.json",
+     "results/benchmarks/ppo_update_avx2_4.json", ppo),
+    ("where the PPO update's CPU goes, ours beside SB3's, and what ours could reach (AVX2-only EPYC)",
+     "python -m benchmarks.parts.ppo_ceiling --repeats 5 --json results/benchmarks/ppo_ceiling.json",
+     "results/benchmarks/ppo_ceiling.json", ppo_ceiling),
     ("the learner's update with glibc's malloc defaults vs `learner.malloc_keep_mib` (512 MiB kept)",
      "python -m benchmarks.parts.learner_malloc --json results/benchmarks/learner_malloc.json",
      "results/benchmarks/learner_malloc.json", learner_malloc),
