@@ -12,8 +12,8 @@ many small ops, not on the few large products.
 
 Beside them, the products' arithmetic rate: their floating-point operations, counted from the
 network's layer shapes, over their time. It is set against what one large matrix product
-reaches on this core (``torch.mm`` of 2048 x 2048 in float32, the same threads), which is
-about as fast as this core multiplies.
+reaches on this core (``torch.mm`` of 2048 x 2048 in float32, the same threads; the fastest,
+measured once per pair of runs), which is about as fast as this core multiplies.
 
 The ceiling is SB3's update time over our products' alone: the ratio ours would reach if all
 of the rest were free and the products ran no faster.
@@ -138,7 +138,9 @@ def main() -> int:
 
     plain: dict[str, list[float]] = {side: [] for side in sides}
     profiled: dict[str, dict[str, list[float]]] = {side: {part: [] for part in PARTS} for side in sides}
+    peaks = []
     for _ in range(args.repeats):  # alternating, so load on the machine hits both sides alike
+        peaks.append(large_product_gflops())
         for side, run in sides.items():
             plain[side].append(cpu_seconds(run))
             for part, seconds in profiled_parts(run).items():
@@ -146,7 +148,7 @@ def main() -> int:
 
     flops = product_flops_per_sample(policy, batch.obs)
     samples = args.steps * args.epochs
-    peak = large_product_gflops()
+    peak = max(peaks)  # the core's rate is its best: a slow spell of the machine only lowers it
     figures: dict = {"image_size": args.image_size, "steps_per_update": args.steps, "minibatch": args.minibatch,
                      "epochs": args.epochs, "hidden": args.hidden, "repeats": args.repeats,
                      "torch_threads": torch.get_num_threads(),
