@@ -52,12 +52,10 @@ from protocol import keys
 from protocol.ledger import LedgerWriter
 from protocol.messages import ChunkAck, PolicyWeights, TrajectoryChunk
 from protocol.metric_names import Actor as M
-from protocol.role import should_log
 from protocol.session import LiveTokens, subscribe
-from protocol.session import get as session_get
+from protocol.weights_follow import WeightsFollower
 
 log = logging.getLogger("gcrl.actor")
-ACK_GRACE_S = 1.0  # an ack may outrun the weights it mentions; after this long they were lost
 ACK_SILENCE_S = 10.0  # the learner repeats its acks every second: ten seconds without one is a dead link
 GAP_RESEND_S = 3.0  # the learner repeats its acks every second: a gap it still names this long after a resend
 
@@ -97,19 +95,11 @@ class LearnerLink:
         self._learner_phase = ""  # what the current learner's last ack said it is doing
         self._last_ack_at: float | None = None  # any ack of the current learner, repeats too
         self.chunks_resent = 0
-        self.version = -1
-        self.learner_id: str | None = None
         self.chunks_sent = 0
-        self.learner_restarts = 0
         self.chunks_written_off = 0
-        self.weights_caught_up = 0
-        self.weights_taken = 0  # policy versions swapped in
-        self.check_every_s = check_every_s
-        self._last_check = time.monotonic()
-        self._learner_version = -1  # the newest version the learner's acks mention
-        self._behind_since: float | None = None  # when an ack first showed a version we lack
-        self._pending: PolicyWeights | None = None  # set by Zenoh's thread, taken by the actor's
-        self._asked: PolicyWeights | None = None  # the last weights an ask (not the subscription) brought
+        # The weights in, and the learner they come from: its acks count for us only once they have.
+        self.weights = WeightsFollower(session, run_id, policy, count_bad, check_every_s=check_every_s, log=log,
+                                       name=name, doing="acting with", on_new_learner=self._take_on_learner)
         self._acked = 0
         self._sent_to_learner = 0  # sends (resends too) to the current learner process
         self._present: bool | None = None
@@ -123,7 +113,6 @@ class LearnerLink:
             keys.trajectories(run_id, actor_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._subs = [
-            subscribe(session, keys.weights(run_id), self._on_weights),
             subscribe(session, keys.chunk_acks(run_id, actor_id), self._on_ack),
             session.liveliness().declare_subscriber(keys.liveliness(run_id, "learner", "*"),
                                                     self._on_liveliness, history=True),
@@ -132,23 +121,28 @@ class LearnerLink:
             self.actors_alive = LiveTokens(session, keys.liveliness(run_id, "actor", "*"))
             self._subs.append(self.actors_alive)
 
+    # The follower's figures, as the actor's stats name them.
+    @property
+    def version(self) -> int:
+        return self.weights.version
+
+    @property
+    def learner_id(self) -> str | None:
+        return self.weights.learner_id
+
+    @property
+    def learner_restarts(self) -> int:
+        return self.weights.learner_restarts
+
+    @property
+    def weights_taken(self) -> int:
+        return self.weights.swaps
+
+    @property
+    def weights_caught_up(self) -> int:
+        return self.weights.caught_up
+
     # --- Zenoh callbacks: they only record ------------------------------------------------
-    def _decode_weights(self, payload: Any) -> PolicyWeights | None:
-        try:
-            return PolicyWeights.decode(payload.to_bytes())
-        except ValueError:
-            self.count_bad("weights")
-            return None
-
-    def _on_weights(self, sample: Any) -> None:
-        weights = self._decode_weights(sample.payload)
-        if weights is None:
-            return
-        if weights.run_id == self.run_id:
-            self._pending = weights
-        else:
-            self.count_bad("weights_wrong_run")
-
     def _on_ack(self, sample: Any) -> None:
         try:
             ack = ChunkAck.decode(sample.payload.to_bytes())
@@ -157,7 +151,7 @@ class LearnerLink:
             return
         if ack.learner_id == self.learner_id:  # acks of a learner that has gone are void
             self._last_ack_at = time.monotonic()
-            self._learner_version = max(self._learner_version, ack.policy_version)
+            self.weights.learner_has(ack.policy_version)
             self._learner_phase = ack.learner_phase
             # Counts of this actor id's earlier process (we were restarted) are not ours: taken
             # for ours, they would hide sends lost in a cut from the resend.
@@ -166,15 +160,6 @@ class LearnerLink:
             if ack.sender_id == self.sender_id:
                 self._trained_through = max(self._trained_through, ack.trained_through)
                 self._missing_from = ack.missing_from
-
-    def _on_newer(self, reply: Any) -> None:
-        weights = None if reply.ok is None else self._decode_weights(reply.ok.payload)
-        if weights is None:
-            return
-        pending = self._pending
-        if weights.run_id == self.run_id and (pending is None or weights.version > pending.version
-                                              or weights.learner_id != pending.learner_id):
-            self._asked = self._pending = weights
 
     def _on_liveliness(self, sample: Any) -> None:
         import zenoh
@@ -199,85 +184,25 @@ class LearnerLink:
                      self.name, bound, alive)
         return bound
 
-    def _query_latest(self, timeout_s: float) -> PolicyWeights | None:
-        latest = None
-        for reply in self.session.get(keys.latest_weights(self.run_id), timeout=timeout_s):
-            if reply.ok is not None:
-                latest = self._decode_weights(reply.ok.payload) or latest
-        return latest
-
     def fetch_initial_weights(self, stop: Any, on_wait: Callable[[float], None], timeout_s: float = 600.0) -> bool:
         """Ask the learner for its newest weights until it answers (``on_wait`` while it does not)."""
-        start = time.monotonic()
-        while not stop.is_set() and time.monotonic() - start < timeout_s:
-            self._pending = self._query_latest(2.0) or self._pending
-            if self.swap_weights():
-                return True
-            if self._pending is None:
-                on_wait(time.monotonic() - start)
-                time.sleep(0.5)
-        return False
-
-    def ask_for_newer(self) -> None:
-        """Ask (without waiting) for weights newer than ours: every ``check_every_s``, and as
-        soon as the acks have named a newer version for a second without its weights arriving."""
-        now = time.monotonic()
-        if not self.check_every_s or self.learner_id is None:
-            return
-        if self._learner_version <= self.version:
-            self._behind_since = None
-        elif self._behind_since is None:
-            self._behind_since = now
-        overdue = self._behind_since is not None and now - self._behind_since > ACK_GRACE_S
-        since_last = now - self._last_check
-        if not (since_last >= self.check_every_s or (overdue and since_last >= ACK_GRACE_S)):
-            return
-        self._last_check = now
-        session_get(self.session, keys.newer_weights(self.run_id, self.learner_id, self.version), self._on_newer,
-                    timeout=max(1.0, self.check_every_s))
+        return self.weights.fetch_initial(stop, on_wait, timeout_s)
 
     def swap_weights(self) -> bool:
         """Load the newest published weights into the policy, if any; True when it changed."""
-        self.ask_for_newer()
-        weights, self._pending = self._pending, None
-        caught_up = weights is not None and weights is self._asked
-        if weights is None:
-            return False
-        new_learner = weights.learner_id != self.learner_id
-        if not new_learner and weights.version <= self.version:
-            return False
-        from protocol.policy import load_state_bytes
+        return self.weights.swap()
 
-        try:
-            load_state_bytes(self.policy, weights.state)
-        except Exception as exc:  # a well-formed envelope around unloadable tensors: keep acting as before
-            self.count_bad("weights_state")
-            log.warning("%s ignored weights version %d that do not load: %s", self.name, weights.version, exc)
-            return False
-        if new_learner:
-            if self.learner_id is not None:
-                self.learner_restarts += 1
-                log.warning("%s: learner restarted (%s); taking its weights, version %d",
-                            self.name, weights.learner_id, weights.version)
-            taken_in_before = self._acked
-            # This resend covers every absence so far: a token that comes back after it is the
-            # new learner's own (it declares it after publishing these weights), not a cut.
-            # Read before the resend: an absence counted meanwhile is resent for (never lost).
-            self._absences_covered = self._absences
-            self.learner_id = weights.learner_id
-            self._acked = self._sent_to_learner = 0
-            self._learner_version, self._behind_since = -1, None
-            self._missing_from, self._gap_resent = -1, (-1, 0.0)  # a gap was the old learner's
-            self._resend(list(self._held), taken_in_before)
-        if caught_up and not new_learner:
-            self.weights_caught_up += 1
-            log.info("%s caught up on weights version %d, which its subscription missed", self.name, weights.version)
-        self.weights_taken += 1
-        # Every update brings one (2-3 a second in a small run): the first ten, then 1 in 1000.
-        log.log(logging.INFO if should_log(self.weights_taken) else logging.DEBUG,
-                "%s now acting with policy version %d (was %d)", self.name, weights.version, self.version)
-        self.version = weights.version
-        return True
+    def _take_on_learner(self, weights: PolicyWeights) -> None:
+        """A learner not served before (a restart, or the first): its counts of our chunks start
+        afresh, and every chunk we hold is resent to it."""
+        taken_in_before = self._acked
+        # This resend covers every absence so far: a token that comes back after it is the
+        # new learner's own (it declares it after publishing these weights), not a cut.
+        # Read before the resend: an absence counted meanwhile is resent for (never lost).
+        self._absences_covered = self._absences
+        self._acked = self._sent_to_learner = 0
+        self._missing_from, self._gap_resent = -1, (-1, 0.0)  # a gap was the old learner's
+        self._resend(list(self._held), taken_in_before)
 
     def send(self, chunk: TrajectoryChunk) -> None:
         """Number ``chunk``, address it to the current learner, send it and hold it until done."""
@@ -352,12 +277,12 @@ class LearnerLink:
         if not self._back or time.monotonic() - self._checked < 0.5:
             return
         self._checked = time.monotonic()
-        latest = self._query_latest(1.0)
+        latest = self.weights.query_latest(1.0)
         if latest is None:
             return  # its token is back but it does not serve weights yet: still starting
         self._back = False
         if latest.learner_id != self.learner_id:
-            self._pending = latest  # a new learner: swap_weights resends everything held
+            self.weights.offer(latest)  # a new learner: swap_weights resends everything held
             return
         if self._absences_covered >= self._absences:
             return  # we took this learner on after its predecessor went, and resent to it then
@@ -392,7 +317,7 @@ class LearnerLink:
         return (f"{self.unacknowledged()} chunks unacknowledged (flow control allows {max_in_flight}), "
                 f"{len(self._held)} held untrained (bound {self.max_held}"
                 + (f", {alive} actors alive" if alive else "") + f"); the learner's acks name version "
-                f"{self._learner_version}, ours is {self.version}" + self._ack_silence())
+                f"{self.weights.named_version}, ours is {self.version}" + self._ack_silence())
 
     def _ack_silence(self) -> str:
         """'; no ack for 45 s though its token is present: the link to it looks down' when the
@@ -415,6 +340,7 @@ class LearnerLink:
         }
 
     def close(self) -> None:
+        self.weights.close()
         for sub in self._subs:
             sub.undeclare()
         if self.ledger is not None:

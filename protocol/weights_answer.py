@@ -7,12 +7,14 @@ queryables and answered on the answerer's own thread.
 
 from __future__ import annotations
 
+import functools
+import queue
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 from protocol import keys
+from protocol.session import declare_queryable
 
 
 class LatestWeights:
@@ -21,6 +23,9 @@ class LatestWeights:
     ``skip(parameters, version)``, when given, says that an asker already holds ``version``
     (a :func:`keys.newer_weights` ask): it gets no reply, so asking costs a few bytes.
     Nothing is answered for a run before its first :meth:`set`.
+
+    The queryables' callbacks only put each query in an inbox; the answerer's thread blocks on
+    it, so it wakes once a query, not a hundred times a second to look.
     """
 
     def __init__(self, session: Any, run_ids: list[str], *, name: str = "latest-weights",
@@ -28,9 +33,10 @@ class LatestWeights:
         self.skip = skip
         self.lock = threading.Lock()
         self.latest: dict[str, tuple[bytes, int]] = {run: (b"", -1) for run in run_ids}
-        self.queryables = {run: session.declare_queryable(keys.latest_weights(run), complete=True)
+        self.inbox: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
+        self.queryables = {run: declare_queryable(session, keys.latest_weights(run),
+                                                  functools.partial(self._take, run), complete=True)
                            for run in run_ids}
-        self.closing = threading.Event()
         self.thread = threading.Thread(target=self._answer, name=name, daemon=True)
         self.thread.start()
 
@@ -39,24 +45,27 @@ class LatestWeights:
         with self.lock:
             self.latest[run_id] = (payload, version)
 
+    def _take(self, run_id: str, query: Any) -> None:
+        self.inbox.put((run_id, query))
+
     def _answer(self) -> None:
-        while not self.closing.is_set():
-            answered = False
-            for run_id, queryable in self.queryables.items():
-                query = queryable.try_recv()
-                if query is None:
-                    continue
-                answered = True
-                with query:  # a query must always be dropped, or its asker waits for the timeout
-                    with self.lock:
-                        payload, version = self.latest[run_id]
-                    if payload and not (self.skip is not None and self.skip(query.parameters, version)):
-                        query.reply(keys.latest_weights(run_id), payload)
-            if not answered:
-                time.sleep(0.01)
+        while (item := self.inbox.get()) is not None:
+            run_id, query = item
+            with query:  # a query must always be dropped, or its asker waits for the timeout
+                with self.lock:
+                    payload, version = self.latest[run_id]
+                if payload and not (self.skip is not None and self.skip(query.parameters, version)):
+                    query.reply(keys.latest_weights(run_id), payload)
 
     def close(self) -> None:
-        self.closing.set()
-        self.thread.join(timeout=5)
         for queryable in self.queryables.values():
             queryable.undeclare()
+        self.inbox.put(None)
+        self.thread.join(timeout=5)
+        while True:  # queries taken after the last answer: dropped now, so their askers hear at once
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            if item is not None:
+                item[1].drop()

@@ -51,7 +51,7 @@ def harness_args(report: dict) -> list[str]:
     return keep
 
 
-@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5"])
+@pytest.mark.parametrize("name", ["time_to_success", "staleness", "ppo_levers", "ppo_levers_2", "two_minute_grasp", "two_minute_grasp_2", "two_minute_grasp_3", "three_objects", "three_objects_lr", "lr_final_8min", "levers_3", "two_minute_grasp_4", "three_objects_4", "two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms", "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9", "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5", "two_minute_grasp_7", "three_objects_6"])
 def test_time_to_success_tables_rebuild_from_their_runs(tmp_path: Path, name: str) -> None:
     committed = RESULTS / name
     report = json.loads((committed / "report.json").read_text())
@@ -156,7 +156,8 @@ def test_sections_15_and_16s_policy_lags_are_what_the_runs_logged() -> None:
     text = " ".join((RESULTS / "README.md").read_text().split())
     for folder in ("two_minute_grasp_5", "main_job_lr", "lr_1e-3", "gt_box_fit", "detector_path_0ms",
                    "detector_path_0ms_more", "late_gt_masks", "late_gt_masks_more", "late_gt_masks_9",
-                   "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5"):
+                   "culling_minutes", "late_box_held", "two_minute_grasp_6", "three_objects_5",
+                   "two_minute_grasp_7", "three_objects_6"):
         per_arm: dict[str, list[float]] = {}
         for metrics in sorted((RESULTS / folder / "runs").glob("*/metrics.csv")):
             lags = [row["lag_mean"] for row in read_metrics(metrics) if row["lag_mean"] == row["lag_mean"]]
@@ -259,7 +260,8 @@ def test_section_17s_tables_are_what_the_late_mask_runs_hold() -> None:
         assert row in text, row
 
 
-@pytest.mark.parametrize("section, folder", [("18", "culling_minutes"), ("21", "two_minute_grasp_6"), ("21", "three_objects_5")])
+@pytest.mark.parametrize("section, folder", [("18", "culling_minutes"), ("21", "two_minute_grasp_6"), ("21", "three_objects_5"),
+                                             ("24", "two_minute_grasp_7"), ("24", "three_objects_6")])
 def test_a_minutes_tables_rows_are_what_its_runs_hold(section: str, folder: str) -> None:
     text = " ".join((RESULTS / "README.md").read_text().split(f"## {section}.", 1)[1].split())
     report = json.loads((RESULTS / folder / "report.json").read_text())
@@ -378,3 +380,34 @@ def test_section_23s_ppo_ceiling_table_and_ratios_are_what_the_files_hold() -> N
                for side in ("sb3", "ours")}
     sb3, ours = (m.rsplit(", ", 1) for m in (medians["sb3"], medians["ours"]))
     assert f"medians were {sb3[0]} and {sb3[1]} s, against ours' {ours[0]} and {ours[1]} s" in text
+
+
+def test_section_23s_further_ceiling_runs_are_what_their_files_hold() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 23.", 1)[1].split("\n## ", 1)[0].split())
+    records = [json.loads((RESULTS / "benchmarks" / f"ppo_ceiling_{i}.json").read_text()) for i in (2, 3)]
+    first, second = (record["figures"] for record in records)
+    rates = [f[f"ours_{part}_gflops"] for f in (first, second) for part in ("convolutions", "linear")]
+    assert (f"at `{records[0]['provenance']['commit'][:7]}`, where the large product's rate is the fastest of one "
+            f"measured before each pair of runs): ours {first['ratio_ours_over_sb3_cpu_median']:.2f}x and "
+            f"{second['ratio_ours_over_sb3_cpu_median']:.2f}x SB3, with the rest free "
+            f"{first['ceiling_ratio_rest_free']:.2f}x and {second['ceiling_ratio_rest_free']:.2f}x; our products at "
+            f"{min(rates):.0f}-{max(rates):.0f} GFLOP/s against one large product's "
+            f"{first['large_product_gflops']:.0f} and {second['large_product_gflops']:.0f}.") in text
+    ceilings = [json.loads((RESULTS / "benchmarks" / name).read_text())["figures"]["ceiling_ratio_rest_free"]
+                for name in ("ppo_ceiling.json", "ppo_ceiling_2.json", "ppo_ceiling_3.json")]
+    assert f"the three ceiling runs give {min(ceilings):.2f}-{max(ceilings):.2f}x" in text
+
+
+def test_the_readmes_headline_minutes_with_shared_memory_are_what_the_runs_hold() -> None:
+    text = " ".join((ROOT / "README.md").read_text().split())
+
+    def mean_minutes(folder: str, arm: str) -> float:
+        seeds = json.loads((RESULTS / folder / "report.json").read_text())["arms"][arm]["seeds"].values()
+        return sum(seed["minutes_to_half"] for seed in seeds) / len(seeds)
+
+    within = sum(seed["minutes_to_half"] <= 2.0
+                 for arm in ("gt_local", "latest_pose")
+                 for seed in json.loads((RESULTS / "two_minute_grasp_7" / "report.json").read_text())["arms"][arm]["seeds"].values())
+    assert (f"{mean_minutes('two_minute_grasp_7', 'gt_local'):.2f} and {mean_minutes('two_minute_grasp_7', 'latest_pose'):.2f} "
+            f"minutes, {['none', 'one', 'two', 'three', 'four', 'five', 'six', 'seven', 'eight'][within]} of eight runs within 2 "
+            f"(`results/two_minute_grasp_7/`), and three objects in {mean_minutes('three_objects_6', 'latest_pose'):.2f}") in text
