@@ -32,12 +32,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from benchmarks.parts.ppo_update import fake_chunks, sb3_model, time_sb3
+from benchmarks.parts.ppo_update import add_update_shape, sb3_model, time_sb3, update_inputs
 from benchmarks.record import write_json
 from learner.ppo import assemble_batch, make_optimizer, ppo_update
-from protocol.config import EnvConfig, LearnerConfig
 from protocol.policy import build_policy
-from protocol.spaces import action_dim, observation_shapes
 
 CONVOLUTION_OPS = ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::_convolution",
                    "aten::thnn_conv2d", "aten::_slow_conv2d_forward", "aten::_slow_conv2d_backward")
@@ -106,11 +104,7 @@ def large_product_gflops(size: int = 2048, repeats: int = 5) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--image-size", type=int, default=84, help="image side (ppo_update.py's default)")
-    parser.add_argument("--steps", type=int, default=512, help="samples per update")
-    parser.add_argument("--minibatch", type=int, default=64, help="minibatch size (paper: 64)")
-    parser.add_argument("--epochs", type=int, default=2, help="epochs per update")
-    parser.add_argument("--hidden", type=int, default=512, help="head width (paper: 512)")
+    add_update_shape(parser)
     parser.add_argument("--repeats", type=int, default=5, help="alternating pairs of runs of each side")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as one flat JSON object")
@@ -118,11 +112,7 @@ def main() -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    env = EnvConfig(image_size=args.image_size, goal_mode="mask")
-    shapes, n_actions = observation_shapes(env), action_dim(env)
-    cfg = LearnerConfig(steps_per_update=args.steps, minibatch_size=args.minibatch, epochs=args.epochs,
-                        hidden=args.hidden)
-    chunks = fake_chunks(shapes, n_actions, args.steps, np.random.default_rng(0))
+    shapes, n_actions, cfg, chunks = update_inputs(args)
     torch.manual_seed(0)
     policy = build_policy(shapes, n_actions, cfg)
     optimizer = make_optimizer(policy, cfg)

@@ -157,13 +157,27 @@ def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_update_shape(parser: argparse.ArgumentParser) -> None:
+    """The update's shape: the options of every benchmark that runs these two sides."""
     parser.add_argument("--image-size", type=int, default=84, help="image side (paper: 224)")
     parser.add_argument("--steps", type=int, default=512, help="samples per update (paper: 2048 x 4 envs)")
     parser.add_argument("--minibatch", type=int, default=64, help="minibatch size (paper: 64)")
     parser.add_argument("--epochs", type=int, default=2, help="epochs per update (paper: 10)")
     parser.add_argument("--hidden", type=int, default=512, help="head width (paper: 512)")
+
+
+def update_inputs(args: argparse.Namespace) -> tuple[dict, int, LearnerConfig, list[TrajectoryChunk]]:
+    """-> (observation shapes, action width, the learner's settings, the batch as chunks) of ``add_update_shape``'s options."""
+    env = EnvConfig(image_size=args.image_size, goal_mode="mask")
+    shapes, n_actions = observation_shapes(env), action_dim(env)
+    cfg = LearnerConfig(steps_per_update=args.steps, minibatch_size=args.minibatch, epochs=args.epochs,
+                        hidden=args.hidden)
+    return shapes, n_actions, cfg, fake_chunks(shapes, n_actions, args.steps, np.random.default_rng(0))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_update_shape(parser)
     parser.add_argument("--repeats", type=int, default=5, help="alternating runs of each; the fastest reported")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (0: torch's default); 1 is steadier on a loaded machine")
@@ -183,11 +197,7 @@ def main() -> int:
     print(malloc_note, "(both sides)")
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if args.device == "auto" else args.device))
-    env = EnvConfig(image_size=args.image_size, goal_mode="mask")
-    shapes, n_actions = observation_shapes(env), action_dim(env)
-    cfg = LearnerConfig(steps_per_update=args.steps, minibatch_size=args.minibatch, epochs=args.epochs,
-                        hidden=args.hidden)
-    chunks = fake_chunks(shapes, n_actions, args.steps, np.random.default_rng(0))
+    shapes, n_actions, cfg, chunks = update_inputs(args)
     model = sb3_model(shapes, n_actions, cfg, device)
     ours_params = parameter_count(build_policy(shapes, n_actions, cfg))
     sb3_params = parameter_count(model.policy)
