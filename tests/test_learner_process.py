@@ -296,7 +296,7 @@ def test_an_actor_catches_up_on_weights_its_subscription_missed():
         assert time.monotonic() - started < 5.0
         assert link.weights_caught_up == 1 and all(bool((p == 1.0).all()) for p in actor_policy.parameters())
         # No ack at all: the periodic ask finds version 2.
-        link.check_every_s = 0.5
+        link.weights.check_every_s = 0.5
         publish_lost(2)
         wait_until(lambda: link.swap_weights() or link.version == 2, 10, "the periodic ask to find version 2")
         assert link.figures()["weights_caught_up"] == 2.0 and not bad
