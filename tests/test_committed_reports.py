@@ -411,3 +411,20 @@ def test_the_readmes_headline_minutes_with_shared_memory_are_what_the_runs_hold(
     assert (f"{mean_minutes('two_minute_grasp_7', 'gt_local'):.2f} and {mean_minutes('two_minute_grasp_7', 'latest_pose'):.2f} "
             f"minutes, {['none', 'one', 'two', 'three', 'four', 'five', 'six', 'seven', 'eight'][within]} of eight runs within 2 "
             f"(`results/two_minute_grasp_7/`), and three objects in {mean_minutes('three_objects_6', 'latest_pose'):.2f}") in text
+
+
+def test_section_25s_env_step_table_is_what_the_env_benchmark_wrote() -> None:
+    text = " ".join((RESULTS / "README.md").read_text().split("## 25.", 1)[1].split("\n## ", 1)[0].split())
+    ratios: dict[str, list[float]] = {"ee_delta": [], "joint_velocity": []}
+    for name in ("env_speed_envs8_avx2", "env_speed_envs8_avx2_2", "env_speed_envs8_avx2_3"):
+        figures = json.loads((RESULTS / "benchmarks" / f"{name}.json").read_text())["figures"]
+        cells = []
+        for mode in ratios:
+            floor = min(figures[f"envs8_{mode}_cpu_ms_bare_by_env"], figures[f"envs8_{mode}_cpu_ms_bare_in_runs"])
+            ratio = figures[f"envs8_{mode}_env_cost_over_bare_cpu"]
+            ratios[mode].append(ratio)
+            cells.append(f"{figures[f'envs8_{mode}_cpu_ms_two_runs']:.3f} / {floor:.3f} | {ratio:.3f}")
+        row = f"| `{name}.json` | {cells[0]} | {cells[1]} |"
+        assert row in text, row
+    ee, joint = (statistics.median(values) for values in ratios.values())
+    assert f"medians {ee:.3f}x with end-effector control and {joint:.3f}x with joint velocities" in text

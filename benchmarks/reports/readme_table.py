@@ -376,10 +376,14 @@ ROWS = [
     ("env step vs its floor with an actor's 4 envs (224 px, and `cpu_learn.toml`'s 48 px)",
      "python -m benchmarks.parts.env_speed --envs-per-actor-only --rounds 5 --json results/benchmarks/env_speed_envs4.json",
      "results/benchmarks/env_speed_envs4.json", env_envs),
-    ("the same with 8 envs, `cpu_learn.toml`'s since 24 December",
+    ("the same with 8 envs, `cpu_learn.toml`'s since 24 December (on the AVX-512 EPYC of that day)",
      "python -m benchmarks.parts.env_speed --envs-per-actor 8 --envs-per-actor-only --rounds 5 "
      "--json results/benchmarks/env_speed_envs8.json",
      "results/benchmarks/env_speed_envs8.json", env_envs),
+    ("the same with 8 envs on the AVX2-only EPYC, 25 December (the first of three runs, section 25)",
+     "python -m benchmarks.parts.env_speed --envs-per-actor 8 --envs-per-actor-only --rounds 5 "
+     "--json results/benchmarks/env_speed_envs8_avx2.json",
+     "results/benchmarks/env_speed_envs8_avx2.json", env_envs),
     ("the same with 4 envs on 25 December, after culling",
      "python -m benchmarks.parts.env_speed --envs-per-actor 4 --envs-per-actor-only --rounds 5"
      " --json results/benchmarks/env_speed_envs4_2.json",
