@@ -32,7 +32,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from benchmarks.parts.ppo_update import add_update_shape, sb3_model, time_sb3, update_inputs
+from benchmarks.parts.ppo_update import (
+    add_update_shape,
+    fill_sb3_buffer,
+    sb3_model,
+    train_sb3,
+    update_inputs,
+)
 from benchmarks.record import write_json
 from learner.ppo import assemble_batch, make_optimizer, ppo_update
 from protocol.policy import build_policy
@@ -119,11 +125,14 @@ def main() -> int:
     keep = [np.ones(len(chunk.actions), bool) for chunk in chunks]
     batch = assemble_batch(chunks, keep, 0, cfg.gamma, cfg.gae_lambda)
     model = sb3_model(shapes, n_actions, cfg, torch.device("cpu"))
-    sides: dict[str, Callable[[], object]] = {
-        "ours": lambda: ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range),
-        "sb3": lambda: time_sb3(model, chunks),
+    # Each side: (what comes before an update, untimed; the update). SB3's rollout buffer is
+    # filled afresh each time, as its collection does; ours' batch is assembled once, as the learner's is.
+    sides: dict[str, tuple[Callable[[], object], Callable[[], object]]] = {
+        "ours": (lambda: None, lambda: ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)),
+        "sb3": (lambda: fill_sb3_buffer(model, chunks), lambda: train_sb3(model)),
     }
-    for run in sides.values():  # first calls pay for kernel selection
+    for before, run in sides.values():  # first calls pay for kernel selection
+        before()
         run()
 
     plain: dict[str, list[float]] = {side: [] for side in sides}
@@ -131,8 +140,10 @@ def main() -> int:
     peaks = []
     for _ in range(args.repeats):  # alternating, so load on the machine hits both sides alike
         peaks.append(large_product_gflops())
-        for side, run in sides.items():
+        for side, (before, run) in sides.items():
+            before()
             plain[side].append(cpu_seconds(run))
+            before()
             for part, seconds in profiled_parts(run).items():
                 profiled[side][part].append(seconds)
 

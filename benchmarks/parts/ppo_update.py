@@ -60,19 +60,20 @@ def fake_chunks(shapes: dict, n_actions: int, steps: int, rng: np.random.Generat
     return chunks
 
 
-def time_ours(shapes, n_actions, chunks, cfg: LearnerConfig, device) -> tuple[float, float]:
-    """-> (seconds for the update alone, seconds for batch assembly incl. GAE), as the learner runs them."""
+def time_ours(shapes, n_actions, chunks, cfg: LearnerConfig, device) -> tuple[float, float, float]:
+    """-> (wall and CPU seconds of the update alone, wall seconds of batch assembly incl. GAE), as the
+    learner runs them; building the policy is timed in neither."""
     torch.manual_seed(0)
     policy = build_policy(shapes, n_actions, cfg).to(device)
     optimizer = make_optimizer(policy, cfg)
     start = time.perf_counter()
     keep = [np.ones(len(chunk.actions), bool) for chunk in chunks]
     batch = assemble_batch(chunks, keep, 0, cfg.gamma, cfg.gae_lambda, device)
-    assembled = time.perf_counter()
+    assembled, cpu = time.perf_counter(), time.process_time()
     ppo_update(policy, optimizer, batch, cfg, cfg.learning_rate, cfg.clip_range)
     if device.type == "cuda":
         torch.cuda.synchronize()
-    return time.perf_counter() - assembled, assembled - start
+    return time.perf_counter() - assembled, time.process_time() - cpu, assembled - start
 
 
 def sb3_model(shapes, n_actions, cfg: LearnerConfig, device):
@@ -131,8 +132,9 @@ def sb3_model(shapes, n_actions, cfg: LearnerConfig, device):
     return model
 
 
-def time_sb3(model, chunks) -> float:
-    """Fill the rollout buffer from the same chunks, then time ``PPO.train``."""
+def fill_sb3_buffer(model, chunks) -> None:
+    """SB3's rollout buffer filled from the same chunks, with its returns and advantages: what its
+    collection does before an update, as our batch assembly is."""
     buffer = model.rollout_buffer
     buffer.reset()
     steps = buffer.buffer_size
@@ -146,11 +148,20 @@ def time_sb3(model, chunks) -> float:
     buffer.pos, buffer.full = steps, True
     buffer.compute_returns_and_advantage(torch.zeros(1), np.zeros(1, bool))
     model._current_progress_remaining = 1.0
-    start = time.perf_counter()
+
+
+def train_sb3(model) -> None:
     model.train()
     if model.device.type == "cuda":
         torch.cuda.synchronize()
-    return time.perf_counter() - start
+
+
+def time_sb3(model, chunks) -> tuple[float, float]:
+    """Fill the rollout buffer from the same chunks, then -> wall and CPU seconds of ``PPO.train`` alone."""
+    fill_sb3_buffer(model, chunks)
+    start, cpu = time.perf_counter(), time.process_time()
+    train_sb3(model)
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def parameter_count(module: nn.Module) -> int:
@@ -213,20 +224,15 @@ def main() -> int:
     cpu_runs: dict[str, list[float]] = {side: [] for side in runs}
     assembly = []
     for _ in range(args.repeats):  # alternating, so load on the machine hits every side alike
-        cpu = time.process_time()
-        update_s, assemble_s = time_ours(shapes, n_actions, chunks, cfg, device)
-        runs["ours"].append(update_s)
-        assembly.append(assemble_s)
-        cpu_runs["ours"].append(time.process_time() - cpu - assemble_s)
-        cpu = time.process_time()
-        runs["ours_bf16"].append(time_ours(shapes, n_actions, chunks, low, device)[0])
-        cpu_runs["ours_bf16"].append(time.process_time() - cpu)
-        cpu = time.process_time()
-        runs["ours_mkl_linear"].append(time_ours(shapes, n_actions, chunks, plain_linear, device)[0])
-        cpu_runs["ours_mkl_linear"].append(time.process_time() - cpu)
-        cpu = time.process_time()
-        runs["sb3"].append(time_sb3(model, chunks))
-        cpu_runs["sb3"].append(time.process_time() - cpu)
+        for side, side_cfg in (("ours", cfg), ("ours_bf16", low), ("ours_mkl_linear", plain_linear)):
+            update_s, update_cpu_s, assemble_s = time_ours(shapes, n_actions, chunks, side_cfg, device)
+            runs[side].append(update_s)
+            cpu_runs[side].append(update_cpu_s)
+            if side == "ours":
+                assembly.append(assemble_s)
+        update_s, update_cpu_s = time_sb3(model, chunks)
+        runs["sb3"].append(update_s)
+        cpu_runs["sb3"].append(update_cpu_s)
 
     samples = args.steps * args.epochs
     figures: dict = {
