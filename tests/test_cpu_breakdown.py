@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import threading
 
+import pytest
+
 from actors.cpu_breakdown import PARTS, CpuBreakdown
 
 
@@ -29,12 +31,9 @@ def test_parts_get_their_own_cpu_and_other_threads_are_counted_apart():
 
 def test_a_part_that_is_not_one_of_the_steps_parts_is_named_with_those_that_are():
     cpu = CpuBreakdown()
-    try:
+    with pytest.raises(KeyError) as error:
         cpu.part("physics")
-    except KeyError as error:
-        assert "'physics'" in str(error) and all(part in str(error) for part in PARTS)
-    else:
-        raise AssertionError("an unknown part was timed")
+    assert "'physics'" in str(error.value) and all(part in str(error.value) for part in PARTS)
     with cpu.part("env"):  # an exception inside a part still counts its CPU, and goes on up
         try:
             with cpu.part("masks"):
